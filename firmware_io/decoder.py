@@ -1,0 +1,272 @@
+"""Decoders for CH110 byte streams: incremental (live serial) and bulk (captured files).
+
+Both follow the same scanning rule, so they agree frame for frame: at each position find
+the next ``5A A5``; a header with an impossible length, or a frame whose CRC fails, is
+stepped over by one byte; a good frame is consumed whole. Nothing here raises on input
+bytes; every kind of trouble is counted in ``DecoderStats``.
+
+Time: a 0x91 frame carries the device system time (u32 ms since power-up), unwrapped
+across its 49.7-day wrap into ``t_s``. Legacy frames carry no time and take the host
+receive time. With a configured rate, gaps in device time count as dropped samples.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from firmware_io.protocol import (
+    HEADER_LEN,
+    IMUSOL_DTYPE,
+    MAX_PAYLOAD_LEN,
+    SYNC,
+    TAG_IMUSOL,
+    PayloadCounts,
+    crc16_words,
+    decode_imusol_rows,
+    decode_payloads,
+    frame_crc,
+)
+from firmware_io.schema import SAMPLE_DTYPE, empty_samples
+
+_WRAP_MS = 1 << 32
+
+
+@dataclass
+class DecoderStats:
+    """Counters of a decoder's life. ``bytes_skipped`` counts bytes that belonged to no
+    good frame (garbage, rejected headers, and an incomplete frame discarded at flush);
+    ``resyncs`` counts good frames found after skipped bytes."""
+
+    frames: int = 0
+    bytes_in: int = 0
+    bytes_skipped: int = 0
+    resyncs: int = 0
+    crc_errors: int = 0
+    bad_lengths: int = 0
+    unknown_tags: int = 0
+    truncated_packets: int = 0
+    dropped_samples: int = 0
+    time_wraps: int = 0
+    time_resets: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+class DeviceClock:
+    """Unwraps u32 millisecond device time and counts samples missing against a rate."""
+
+    def __init__(self, rate_hz: float | None = None) -> None:
+        self.rate_hz = rate_hz
+        self._last_raw_ms: int | None = None
+        self._last_ms = 0
+
+    def assign(self, samples: np.ndarray, time_ms: np.ndarray, host_t_s: float, stats: DecoderStats) -> None:
+        """Fill ``t_s`` and ``host_t_s``; ``time_ms`` is -1 for frames without device time."""
+        samples["host_t_s"] = host_t_s
+        timed = time_ms >= 0
+        samples["t_s"][~timed] = host_t_s
+        if not timed.any():
+            return
+        raw = time_ms[timed]
+        if self._last_raw_ms is None:
+            self._last_raw_ms = self._last_ms = int(raw[0])
+        steps = np.diff(raw, prepend=self._last_raw_ms)
+        wraps = steps < -(_WRAP_MS // 2)
+        steps[wraps] += _WRAP_MS
+        stats.time_wraps += int(wraps.sum())
+        stats.time_resets += int((steps < 0).sum())
+        unwrapped_ms = self._last_ms + np.cumsum(steps)
+        self._last_raw_ms, self._last_ms = int(raw[-1]), int(unwrapped_ms[-1])
+        samples["t_s"][timed] = unwrapped_ms / 1000.0
+        if self.rate_hz:
+            missing = np.rint(steps * self.rate_hz / 1000.0).astype(np.int64) - 1
+            stats.dropped_samples += int(missing[missing > 0].sum())
+
+
+class StreamDecoder:
+    """Incremental decoder: feed byte chunks of any size, get samples back."""
+
+    def __init__(self, rate_hz: float | None = None) -> None:
+        self.stats = DecoderStats()
+        self.clock = DeviceClock(rate_hz)
+        self._buffer = bytearray()
+        self._counts = PayloadCounts()
+        self._skipped_since_frame = False
+
+    def feed(self, chunk: bytes, host_t_s: float = float("nan")) -> np.ndarray:
+        """Decode what ``chunk`` completes; an unfinished frame waits for the next chunk."""
+        self.stats.bytes_in += len(chunk)
+        self._buffer += chunk
+        return self._drain(host_t_s, final=False)
+
+    def flush(self, host_t_s: float = float("nan")) -> np.ndarray:
+        """End of stream: an incomplete frame is given up and the bytes after it scanned."""
+        return self._drain(host_t_s, final=True)
+
+    def _drain(self, host_t_s: float, final: bool) -> np.ndarray:
+        buf = self._buffer
+        payloads: list[bytes] = []
+        pos = 0
+        while True:
+            start = buf.find(SYNC, pos)
+            if start < 0:
+                keep = 1 if (not final and buf.endswith(SYNC[:1])) else 0
+                self._skip(len(buf) - keep - pos)
+                pos = len(buf) - keep
+                break
+            self._skip(start - pos)
+            pos = start
+            if len(buf) - pos < HEADER_LEN:
+                if final:
+                    self._skip(len(buf) - pos)
+                    pos = len(buf)
+                break
+            length = buf[pos + 2] | (buf[pos + 3] << 8)
+            if length == 0 or length > MAX_PAYLOAD_LEN:
+                self.stats.bad_lengths += 1
+                self._skip(1)
+                pos += 1
+                continue
+            end = pos + HEADER_LEN + length
+            if end > len(buf):
+                if final:
+                    self._skip(1)
+                    pos += 1
+                    continue
+                break
+            crc = buf[pos + 4] | (buf[pos + 5] << 8)
+            payload = bytes(buf[pos + HEADER_LEN : end])
+            if frame_crc(bytes(buf[pos : pos + 4]), payload) != crc:
+                self.stats.crc_errors += 1
+                self._skip(1)
+                pos += 1
+                continue
+            payloads.append(payload)
+            if self._skipped_since_frame:
+                self.stats.resyncs += 1
+                self._skipped_since_frame = False
+            pos = end
+        del buf[:pos]
+        return self._samples(payloads, host_t_s)
+
+    def _skip(self, n: int) -> None:
+        if n > 0:
+            self.stats.bytes_skipped += n
+            self._skipped_since_frame = True
+
+    def _samples(self, payloads: list[bytes], host_t_s: float) -> np.ndarray:
+        if not payloads:
+            return np.zeros(0, dtype=SAMPLE_DTYPE)
+        samples, time_ms = decode_payloads(payloads, self._counts)
+        self.stats.frames += len(payloads)
+        self.stats.unknown_tags = self._counts.unknown_tags
+        self.stats.truncated_packets = self._counts.truncated_packets
+        self.clock.assign(samples, time_ms, host_t_s, self.stats)
+        return samples
+
+
+def decode_capture(data: bytes, rate_hz: float | None = None) -> tuple[np.ndarray, DecoderStats]:
+    """Decode a whole capture at once, vectorised with numpy.
+
+    Gives the same frames and counters as feeding ``data`` to a ``StreamDecoder`` and
+    flushing it (``host_t_s`` is NaN: a file has no receive times).
+    """
+    stats = DecoderStats(bytes_in=len(data))
+    raw = np.frombuffer(data, dtype=np.uint8)
+    n = raw.size
+    if n < HEADER_LEN:
+        stats.bytes_skipped = n
+        return np.zeros(0, dtype=SAMPLE_DTYPE), stats
+
+    cand = np.flatnonzero((raw[:-1] == SYNC[0]) & (raw[1:] == SYNC[1]))
+    cand = cand[cand + HEADER_LEN <= n]
+    length = raw[cand + 2].astype(np.int64) | (raw[cand + 3].astype(np.int64) << 8)
+    bad_length = (length == 0) | (length > MAX_PAYLOAD_LEN)
+    complete = ~bad_length & (cand + HEADER_LEN + length <= n)
+    crc_ok = np.zeros(cand.size, dtype=bool)
+    for frame_len in np.unique(length[complete]):
+        group = np.flatnonzero(complete & (length == frame_len))
+        crc_ok[group] = _crc_matches(raw, cand[group], int(frame_len))
+
+    good = np.flatnonzero(crc_ok)
+    accepted = good[_non_overlapping(cand[good], cand[good] + HEADER_LEN + length[good])]
+    starts, lengths = cand[accepted], length[accepted]
+    ends = starts + HEADER_LEN + lengths
+
+    examined = ~_covered(cand, starts, ends)
+    stats.frames = int(accepted.size)
+    stats.bad_lengths = int((bad_length & examined).sum())
+    stats.crc_errors = int((complete & ~crc_ok & examined).sum())
+    stats.bytes_skipped = int(n - (ends - starts).sum())
+    stats.resyncs = int((starts > np.concatenate([[0], ends[:-1]])).sum())
+
+    samples, time_ms = _decode_accepted(raw, starts, lengths, stats)
+    DeviceClock(rate_hz).assign(samples, time_ms, float("nan"), stats)
+    return samples, stats
+
+
+def _crc_matches(raw: np.ndarray, starts: np.ndarray, payload_len: int, block: int = 16384) -> np.ndarray:
+    """CRC check of the frames at ``starts``, in blocks that stay in cache while transposed."""
+    windows = np.lib.stride_tricks.sliding_window_view(raw, HEADER_LEN + payload_len)
+    even = HEADER_LEN + payload_len - payload_len % 2
+    ok = np.empty(starts.size, dtype=bool)
+    for first in range(0, starts.size, block):
+        rows = windows[starts[first : first + block]]
+        words = rows[:, :even].view("<u2")  # header 0-1, 2-3, the CRC at 4-5, then the payload
+        covered = np.concatenate([words[:, :2], words[:, 3:]], axis=1).T.copy()
+        crc = crc16_words(covered, rows[:, -1] if payload_len % 2 else None)
+        ok[first : first + block] = crc == words[:, 2]
+    return ok
+
+
+def _non_overlapping(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Mask of frames a left-to-right scan keeps: a frame inside a kept one is skipped.
+
+    Overlaps between CRC-valid frames are rare (a sync pattern inside a payload that
+    also passes the CRC), so only those neighbourhoods are walked in Python.
+    """
+    keep = np.ones(starts.size, dtype=bool)
+    clash = np.flatnonzero(starts[1:] < ends[:-1])
+    if clash.size == 0:
+        return keep
+    involved = np.union1d(clash, clash + 1)
+    last_end = -1
+    previous = -2
+    for i in involved:
+        if i != previous + 1:
+            last_end = -1  # the frame before i does not reach into i
+        if starts[i] < last_end:
+            keep[i] = False
+        else:
+            last_end = ends[i]
+        previous = i
+    return keep
+
+
+def _covered(positions: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """True where a position lies strictly inside an accepted frame (after its start)."""
+    if starts.size == 0:
+        return np.zeros(positions.size, dtype=bool)
+    j = np.searchsorted(starts, positions, side="right") - 1
+    inside = (j >= 0) & (positions < ends[np.maximum(j, 0)])
+    return inside & (positions != starts[np.maximum(j, 0)])
+
+
+def _decode_accepted(raw: np.ndarray, starts: np.ndarray, lengths: np.ndarray, stats: DecoderStats):
+    samples = empty_samples(starts.size)
+    time_ms = np.full(starts.size, -1, dtype=np.int64)
+    imusol = (lengths == IMUSOL_DTYPE.itemsize) & (raw[starts + HEADER_LEN] == TAG_IMUSOL)
+    if imusol.any():
+        fast = slice(None) if imusol.all() else np.flatnonzero(imusol)
+        windows = np.lib.stride_tricks.sliding_window_view(raw, HEADER_LEN + IMUSOL_DTYPE.itemsize)
+        time_ms[fast] = decode_imusol_rows(windows[starts[fast]][:, HEADER_LEN:], samples, fast)
+    slow = np.flatnonzero(~imusol)
+    if slow.size:
+        counts = PayloadCounts()
+        payloads = [raw[s + HEADER_LEN : s + HEADER_LEN + l].tobytes() for s, l in zip(starts[slow], lengths[slow])]
+        samples[slow], time_ms[slow] = decode_payloads(payloads, counts)
+        stats.unknown_tags += counts.unknown_tags
+        stats.truncated_packets += counts.truncated_packets
+    return samples, time_ms

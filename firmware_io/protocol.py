@@ -1,0 +1,253 @@
+"""HiPNUC CH110 binary protocol: frames, CRC, packets, and the 0x91 encoder.
+
+Frame (little-endian): ``5A A5 | len u16 | crc u16 | payload[len]``. The CRC is
+CRC-16/XMODEM over the first four header bytes followed by the payload. A payload holds
+one or more packets, each opening with a one-byte tag (see ``ch110-protocol.md``).
+
+Everything here works on numpy arrays of frames at once where it can, because captured
+files hold millions of frames; the per-frame paths share the same packet tables.
+"""
+from __future__ import annotations
+
+import binascii
+import math
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_io.schema import SAMPLE_DTYPE, STANDARD_GRAVITY_MPS2, empty_samples
+
+SYNC = b"\x5a\xa5"
+HEADER_LEN = 6
+MAX_PAYLOAD_LEN = 506  # the vendor decoder's 512-byte buffer less the header
+
+TAG_IMUSOL = 0x91
+IMUSOL_DTYPE = np.dtype(
+    [
+        ("tag", "u1"),
+        ("status", "<u2"),
+        ("temperature_c", "i1"),
+        ("pressure_pa", "<f4"),
+        ("time_ms", "<u4"),
+        ("acc_g", "<f4", (3,)),
+        ("gyro_dps", "<f4", (3,)),
+        ("mag_uT", "<f4", (3,)),
+        ("rpy_deg", "<f4", (3,)),
+        ("quat_wxyz", "<f4", (4,)),
+    ]
+)
+assert IMUSOL_DTYPE.itemsize == 76
+IMUSOL_FRAME_LEN = HEADER_LEN + IMUSOL_DTYPE.itemsize  # 82 bytes on the wire
+
+_DEG = math.pi / 180.0
+
+# Legacy packets: tag -> (bytes after the tag, struct format, sample field, scale to SI).
+# 0xD0 and 0xD9 carry pitch, roll, yaw; the schema stores roll, pitch, yaw.
+_LEGACY_PACKETS: dict[int, tuple[int, str, str, tuple[float, ...]]] = {
+    0x90: (1, "<B", "user_id", (1.0,)),
+    0xA0: (6, "<3h", "acc_mps2", (0.001 * STANDARD_GRAVITY_MPS2,) * 3),
+    0xA1: (6, "<3h", "acc_mps2", (0.001 * STANDARD_GRAVITY_MPS2,) * 3),
+    0xA5: (6, "<3h", "lin_acc_mps2", (0.001 * STANDARD_GRAVITY_MPS2,) * 3),
+    0xB0: (6, "<3h", "gyro_radps", (0.1 * _DEG,) * 3),
+    0xB1: (6, "<3h", "gyro_radps", (0.1 * _DEG,) * 3),
+    0xC0: (6, "<3h", "mag_uT", (0.1,) * 3),
+    0xD0: (6, "<3h", "euler_rad", (0.01 * _DEG, 0.01 * _DEG, 0.1 * _DEG)),
+    0xD9: (12, "<3f", "euler_rad", (_DEG,) * 3),
+    0xD1: (16, "<4f", "quat_wxyz", (1.0,) * 4),
+    0xF0: (4, "<f", "pressure_pa", (1.0,)),
+}
+_PITCH_ROLL_YAW_TAGS = (0xD0, 0xD9)
+
+
+def _crc_tables() -> tuple[np.ndarray, np.ndarray]:
+    table8 = np.zeros(256, dtype=np.uint16)
+    for byte in range(256):
+        crc = byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
+        table8[byte] = crc & 0xFFFF
+    # Two bytes at a time: the 16-bit register is replaced wholesale, so the next value
+    # depends only on (crc ^ word), word being the two bytes read big-endian.
+    word = np.arange(65536, dtype=np.uint32)
+    crc = table8[word >> 8].astype(np.uint32)
+    crc = ((crc << 8) & 0xFFFF) ^ table8[(crc >> 8) ^ (word & 0xFF)]
+    return table8, crc.astype(np.uint16)
+
+
+CRC_TABLE8, CRC_TABLE16 = _crc_tables()
+# The same two-byte step for words read little-endian (numpy's native view of the bytes),
+# with the register kept byte-swapped: swapped_next = table[swapped ^ word_le].
+_CRC_TABLE16_SWAPPED = CRC_TABLE16[np.arange(65536, dtype=np.uint16).byteswap()].byteswap()
+
+
+def crc16(data: bytes) -> int:
+    """CRC-16/XMODEM (poly 0x1021, init 0, no reflection, no final XOR)."""
+    return binascii.crc_hqx(data, 0)
+
+
+def crc16_words(words_le: np.ndarray, tail: np.ndarray | None = None) -> np.ndarray:
+    """CRC-16/XMODEM of rows given as (M, N) little-endian uint16 words, one column per
+    row (so each step reads contiguous memory), plus an optional odd last byte per row."""
+    swapped = np.zeros(words_le.shape[1], dtype=np.uint16)
+    step = np.empty_like(swapped)
+    for word in words_le:
+        np.bitwise_xor(swapped, word, out=step)
+        np.take(_CRC_TABLE16_SWAPPED, step, out=swapped)
+    crc = swapped.byteswap()
+    if tail is not None:
+        crc = ((crc << 8) & 0xFFFF).astype(np.uint16) ^ CRC_TABLE8[(crc >> 8) ^ tail]
+    return crc
+
+
+def crc16_rows(data: np.ndarray) -> np.ndarray:
+    """CRC-16/XMODEM of every row of a (N, M) uint8 array, vectorised across rows."""
+    even = data.shape[1] - data.shape[1] % 2
+    words = np.ascontiguousarray(data[:, :even]).view("<u2").T.copy()
+    return crc16_words(words, data[:, -1] if data.shape[1] % 2 else None)
+
+
+def frame_crc(header4: bytes, payload: bytes) -> int:
+    return binascii.crc_hqx(payload, binascii.crc_hqx(header4, 0))
+
+
+def encode_frame(payload: bytes) -> bytes:
+    """Wrap a payload (one or more packets) into a frame."""
+    if not 0 < len(payload) <= MAX_PAYLOAD_LEN:
+        raise ValueError(f"payload length {len(payload)} outside 1..{MAX_PAYLOAD_LEN}")
+    header4 = SYNC + struct.pack("<H", len(payload))
+    return header4 + struct.pack("<H", frame_crc(header4, payload)) + payload
+
+
+@dataclass
+class PayloadCounts:
+    """What the packet parser had to step over inside CRC-valid payloads."""
+
+    unknown_tags: int = 0
+    truncated_packets: int = 0
+
+
+def decode_payloads(payloads: list[bytes], counts: PayloadCounts) -> tuple[np.ndarray, np.ndarray]:
+    """Decode CRC-checked payloads into samples (``t_s`` left NaN).
+
+    Returns the samples and, per sample, the 0x91 system time in ms (-1 where the frame
+    carries none). Payloads that are exactly one 0x91 packet take a vectorised path.
+    """
+    samples = empty_samples(len(payloads))
+    time_ms = np.full(len(payloads), -1, dtype=np.int64)
+    imusol_only = np.fromiter(
+        (len(p) == IMUSOL_DTYPE.itemsize and p[0] == TAG_IMUSOL for p in payloads),
+        dtype=bool,
+        count=len(payloads),
+    )
+    idx = np.flatnonzero(imusol_only)
+    if idx.size:
+        packets = np.frombuffer(b"".join(payloads[i] for i in idx), dtype=IMUSOL_DTYPE)
+        time_ms[idx] = _fill_from_imusol(samples, idx, packets)
+    for i in np.flatnonzero(~imusol_only):
+        time_ms[i] = _decode_mixed_payload(payloads[i], samples[i], counts)
+    return samples, time_ms
+
+
+def decode_imusol_rows(rows: np.ndarray, samples: np.ndarray, where) -> np.ndarray:
+    """Vectorised decode of (N, 76) uint8 rows that each hold exactly one 0x91 packet into
+    ``samples[where]``; returns the system times in ms."""
+    packets = np.ascontiguousarray(rows).view(IMUSOL_DTYPE).reshape(-1)
+    return _fill_from_imusol(samples, where, packets)
+
+
+def _fill_from_imusol(samples: np.ndarray, idx: np.ndarray, packets: np.ndarray) -> np.ndarray:
+    samples["status"][idx] = packets["status"]
+    samples["temperature_c"][idx] = packets["temperature_c"]
+    samples["pressure_pa"][idx] = packets["pressure_pa"]
+    samples["acc_mps2"][idx] = packets["acc_g"] * np.float32(STANDARD_GRAVITY_MPS2)
+    samples["gyro_radps"][idx] = packets["gyro_dps"] * np.float32(_DEG)
+    samples["mag_uT"][idx] = packets["mag_uT"]
+    samples["euler_rad"][idx] = packets["rpy_deg"] * np.float32(_DEG)
+    samples["quat_wxyz"][idx] = packets["quat_wxyz"]
+    return packets["time_ms"].astype(np.int64)
+
+
+def _decode_mixed_payload(payload: bytes, sample: np.void, counts: PayloadCounts) -> int:
+    """Walk the packets of one payload into ``sample``; returns the 0x91 time or -1."""
+    time_ms = -1
+    pos = 0
+    while pos < len(payload):
+        tag = payload[pos]
+        if tag == TAG_IMUSOL:
+            if pos + IMUSOL_DTYPE.itemsize > len(payload):
+                counts.truncated_packets += 1
+                break
+            packet = np.frombuffer(payload, IMUSOL_DTYPE, count=1, offset=pos)
+            one = empty_samples(1)
+            time_ms = int(_fill_from_imusol(one, np.arange(1), packet)[0])
+            for name in SAMPLE_DTYPE.names:
+                if name not in ("t_s", "host_t_s", "lin_acc_mps2", "user_id"):
+                    sample[name] = one[0][name]
+            pos += IMUSOL_DTYPE.itemsize
+            continue
+        spec = _LEGACY_PACKETS.get(tag)
+        if spec is None:
+            counts.unknown_tags += 1  # the vendor parser steps one byte and goes on
+            pos += 1
+            continue
+        size, fmt, field, scale = spec
+        if pos + 1 + size > len(payload):
+            counts.truncated_packets += 1
+            break
+        raw = struct.unpack_from(fmt, payload, pos + 1)
+        values = [r * s for r, s in zip(raw, scale)]
+        if tag in _PITCH_ROLL_YAW_TAGS:
+            values = [values[1], values[0], values[2]]
+        sample[field] = values[0] if len(values) == 1 else values
+        pos += 1 + size
+    return time_ms
+
+
+def encode_imusol_frames(
+    samples: np.ndarray,
+    time_ms: np.ndarray,
+    temperature_c: float = 25.0,
+) -> bytes:
+    """Encode samples as consecutive 0x91 frames (82 bytes each), vectorised.
+
+    ``time_ms`` is the device system time for each sample (wrapped to u32 here).
+    Roll, pitch and yaw are taken from ``euler_rad`` where finite, else derived from the
+    quaternion (aerospace ZYX convention).
+    """
+    n = len(samples)
+    packets = np.zeros(n, dtype=IMUSOL_DTYPE)
+    packets["tag"] = TAG_IMUSOL
+    packets["status"] = samples["status"]
+    packets["temperature_c"] = np.where(
+        np.isfinite(samples["temperature_c"]), samples["temperature_c"], temperature_c
+    ).astype(np.int8)
+    packets["pressure_pa"] = np.nan_to_num(samples["pressure_pa"], nan=0.0)
+    packets["time_ms"] = (np.asarray(time_ms, dtype=np.int64) % (1 << 32)).astype(np.uint32)
+    packets["acc_g"] = samples["acc_mps2"] / STANDARD_GRAVITY_MPS2
+    packets["gyro_dps"] = samples["gyro_radps"] / _DEG
+    packets["mag_uT"] = samples["mag_uT"]
+    euler = np.where(
+        np.isfinite(samples["euler_rad"]), samples["euler_rad"], quat_to_euler_rad(samples["quat_wxyz"])
+    )
+    packets["rpy_deg"] = euler / _DEG
+    packets["quat_wxyz"] = samples["quat_wxyz"]
+
+    frames = np.zeros((n, IMUSOL_FRAME_LEN), dtype=np.uint8)
+    frames[:, 0:2] = np.frombuffer(SYNC, dtype=np.uint8)
+    frames[:, 2:4] = np.frombuffer(struct.pack("<H", IMUSOL_DTYPE.itemsize), dtype=np.uint8)
+    frames[:, HEADER_LEN:] = packets.view(np.uint8).reshape(n, IMUSOL_DTYPE.itemsize)
+    crc = crc16_rows(np.concatenate([frames[:, 0:4], frames[:, HEADER_LEN:]], axis=1))
+    frames[:, 4] = crc & 0xFF
+    frames[:, 5] = crc >> 8
+    return frames.tobytes()
+
+
+def quat_to_euler_rad(quat_wxyz: np.ndarray) -> np.ndarray:
+    """Roll, pitch, yaw (rad, ZYX aerospace sequence) of (..., 4) unit quaternions."""
+    q = np.asarray(quat_wxyz, dtype=np.float64)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=-1)

@@ -1,0 +1,38 @@
+"""Shared fixtures: small synthetic recordings in the reference layout, free ports."""
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+import pytest
+
+from firmware_io.recording import GroundTruth, Recording, write_recording
+
+
+def synthetic_recording(seconds: float = 4.0, rate_hz: float = 200.0, seed: int = 0, magnetometer: bool = True) -> Recording:
+    """A robot turning slowly on a circle: enough structure to check values end to end."""
+    rng = np.random.default_rng(seed)
+    n = int(seconds * rate_hz)
+    t = np.arange(n) / rate_hz
+    yaw = 0.3 * t
+    quat = np.column_stack([np.cos(yaw / 2), np.zeros(n), np.zeros(n), np.sin(yaw / 2)])
+    gyro = np.column_stack([0.01 * rng.standard_normal(n), 0.01 * rng.standard_normal(n), np.full(n, 0.3)])
+    acc = np.column_stack([0.1 * np.sin(t), 0.3 * 0.5 * np.ones(n), np.full(n, 9.80665)])
+    mag = np.column_stack([20 * np.cos(yaw), -20 * np.sin(yaw), np.full(n, -40.0)]) if magnetometer else np.full((n, 3), np.nan)
+    pos = np.column_stack([0.5 * np.sin(yaw) / 0.3, 0.5 * (1 - np.cos(yaw)) / 0.3, np.zeros(n)])
+    return Recording(
+        t_s=t, gyro_radps=gyro, acc_mps2=acc, mag_uT=mag, quat_wxyz=quat,
+        groundtruth=GroundTruth(t_s=t, pos_m=pos, quat_wxyz=quat),
+        info={"rate_hz": rate_hz, "source": "tests.synthetic", "seed": seed},
+    )
+
+
+@pytest.fixture
+def recording_dir(tmp_path):
+    return write_recording(tmp_path / "seq", synthetic_recording())
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -1,0 +1,132 @@
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from firmware_io.decoder import StreamDecoder, decode_capture
+from firmware_io.protocol import encode_frame, encode_imusol_frames
+from firmware_io.schema import empty_samples
+
+FIELDS = ("t_s", "acc_mps2", "gyro_radps", "mag_uT", "quat_wxyz")
+
+
+def frames(n: int, start_ms: int = 0, step_ms: int = 5, seed: int = 0) -> bytes:
+    rng = np.random.default_rng(seed)
+    samples = empty_samples(n)
+    samples["acc_mps2"] = rng.normal(0, 3, (n, 3))
+    samples["gyro_radps"] = rng.normal(0, 1, (n, 3))
+    samples["mag_uT"] = rng.normal(0, 30, (n, 3))
+    samples["quat_wxyz"] = [1, 0, 0, 0]
+    return encode_imusol_frames(samples, start_ms + step_ms * np.arange(n))
+
+
+def stream_decode(data: bytes, cuts: list[int]) -> tuple[np.ndarray, object]:
+    decoder = StreamDecoder()
+    parts, last = [], 0
+    for cut in sorted(set(c for c in cuts if 0 < c < len(data))) + [len(data)]:
+        parts.append(decoder.feed(data[last:cut]))
+        last = cut
+    parts.append(decoder.flush())
+    return np.concatenate(parts), decoder.stats
+
+
+def assert_same_samples(a: np.ndarray, b: np.ndarray) -> None:
+    assert len(a) == len(b)
+    for field in FIELDS:
+        np.testing.assert_array_equal(a[field], b[field])
+
+
+COMPARED = ("frames", "bytes_skipped", "crc_errors", "bad_lengths", "resyncs", "unknown_tags", "truncated_packets")
+
+
+def assert_same_stats(a, b) -> None:
+    for name in COMPARED:
+        assert getattr(a, name) == getattr(b, name), name
+
+
+@settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=3000), st.lists(st.integers(0, 3000), max_size=20))
+def test_random_bytes_never_raise_and_both_decoders_agree(data, cuts):
+    bulk, bulk_stats = decode_capture(data)
+    streamed, stream_stats = stream_decode(data, cuts)
+    assert_same_samples(bulk, streamed)
+    assert_same_stats(bulk_stats, stream_stats)
+    assert bulk_stats.bytes_skipped + 82 * bulk_stats.frames <= len(data)
+
+
+garbage_without_sync = st.binary(max_size=60).map(lambda b: b.replace(b"\x5a", b"\x00"))
+
+
+@settings(max_examples=200, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.lists(garbage_without_sync, min_size=1, max_size=30),
+    st.lists(st.integers(0, 5000), max_size=40),
+    st.integers(0, 2**31),
+)
+def test_frames_buried_in_garbage_are_all_recovered(garbage, cuts, seed):
+    n = len(garbage)
+    clean = frames(n, seed=seed % 1000)
+    data = b"".join(g + clean[82 * i : 82 * (i + 1)] for i, g in enumerate(garbage))
+    expected, _ = decode_capture(clean)
+    streamed, stats = stream_decode(data, cuts)
+    assert_same_samples(streamed, expected)
+    assert stats.bytes_skipped == sum(len(g) for g in garbage)
+    assert stats.crc_errors == 0
+    bulk, bulk_stats = decode_capture(data)
+    assert_same_samples(bulk, expected)
+    assert_same_stats(bulk_stats, stats)
+
+
+@settings(max_examples=150)
+@given(st.integers(0, 40 * 82 - 1), st.integers(1, 255), st.lists(st.integers(0, 4000), max_size=10))
+def test_a_corrupted_byte_costs_exactly_its_frame(position, flip, cuts):
+    clean = frames(40, seed=3)
+    damaged = bytearray(clean)
+    damaged[position] ^= flip
+    streamed, stats = stream_decode(bytes(damaged), cuts)
+    expected, _ = decode_capture(clean)
+    keep = np.ones(40, dtype=bool)
+    keep[position // 82] = False
+    assert_same_samples(streamed, expected[keep])
+    assert stats.frames == 39
+
+
+def test_bad_length_and_crc_are_counted_separately():
+    good = frames(3)
+    bad_len = b"\x5a\xa5\xff\x7f\x00\x00"  # 32767 bytes claimed: impossible
+    bad_crc = bytearray(frames(1, start_ms=99))
+    bad_crc[10] ^= 0x55
+    samples, stats = decode_capture(good[:82] + bad_len + bytes(bad_crc) + good[82:])
+    assert stats.frames == 3
+    assert stats.bad_lengths == 1 and stats.crc_errors == 1
+    assert stats.bytes_skipped == len(bad_len) + 82
+    assert stats.resyncs == 1
+
+
+def test_time_unwraps_across_the_u32_wrap_and_counts_drops():
+    start = 2**32 - 12  # wraps after a few samples
+    data = frames(10, start_ms=start)
+    _, _ = decode_capture(data)
+    # drop frames 4 and 5
+    data = data[: 4 * 82] + data[6 * 82 :]
+    decoder = StreamDecoder(rate_hz=200)
+    samples = np.concatenate([decoder.feed(data[i : i + 100]) for i in range(0, len(data), 100)])
+    t_ms = np.rint(samples["t_s"] * 1000).astype(np.int64)
+    np.testing.assert_array_equal(np.diff(t_ms), [5, 5, 5, 15, 5, 5, 5])
+    assert t_ms[-1] == start + 45
+    assert decoder.stats.time_wraps == 1
+    assert decoder.stats.dropped_samples == 2
+
+
+def test_device_reset_is_reported():
+    data = frames(3, start_ms=100_000) + frames(3, start_ms=0)
+    samples, stats = decode_capture(data, rate_hz=200)
+    assert stats.time_resets == 1 and stats.time_wraps == 0
+
+
+def test_multi_packet_frame_with_0x91_and_user_id():
+    one = frames(1, start_ms=1234)
+    payload = one[6:] + bytes([0x90, 42])
+    samples, stats = decode_capture(encode_frame(payload))
+    assert stats.frames == 1
+    assert samples[0]["user_id"] == 42
+    assert samples[0]["t_s"] == 1.234

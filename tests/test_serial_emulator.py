@@ -1,0 +1,191 @@
+"""End to end through a real pseudo-terminal and pyserial against the CH110 emulator."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from conftest import synthetic_recording
+from firmware_io.decoder import StreamDecoder, decode_capture
+from firmware_io.protocol import encode_imusol_frames
+from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
+from firmware_io.emulator import Ch110Emulator, FaultSpec, FaultSpecError
+from firmware_io.link import SerialLink, check_baud
+from firmware_io.recording import to_samples, write_recording
+
+
+class Running:
+    """An emulator on a thread, stopped and joined on exit."""
+
+    def __init__(self, emulator: Ch110Emulator) -> None:
+        self.emulator = emulator
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=emulator.run, args=(self.stop,), daemon=True)
+
+    def __enter__(self) -> Ch110Emulator:
+        self.thread.start()
+        assert self.emulator.ready.wait(5)
+        return self.emulator
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join(10)
+        assert not self.thread.is_alive()
+
+
+def read_all(link: SerialLink, emulator: Ch110Emulator, decoder: StreamDecoder, timeout_s: float = 20.0) -> np.ndarray:
+    parts = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        chunk = link.read()
+        if chunk:
+            parts.append(decoder.feed(chunk, time.monotonic()))
+        elif emulator.finished.is_set():
+            break
+    parts.append(decoder.flush())
+    return np.concatenate(parts)
+
+
+def test_clean_stream_delivers_every_sample(tmp_path):
+    recording = synthetic_recording(seconds=3)
+    link_path = str(tmp_path / "ch110")
+    with Running(Ch110Emulator(recording, link_path, speed=None)) as emulator:
+        with SerialLink(link_path) as link:
+            samples = read_all(link, emulator, StreamDecoder(rate_hz=200))
+    expected, _ = decode_capture(encode_imusol_frames(to_samples(recording), np.rint(recording.t_s * 1000)))
+    assert len(samples) == len(expected)
+    np.testing.assert_allclose(samples["t_s"], recording.t_s, atol=1e-9)
+    for field in ("acc_mps2", "gyro_radps", "mag_uT", "quat_wxyz"):
+        np.testing.assert_array_equal(samples[field], expected[field])
+    assert not os.path.lexists(link_path)  # the emulator cleans up its symlink
+
+
+def test_faults_are_detected_and_nothing_good_is_lost(tmp_path):
+    recording = synthetic_recording(seconds=4)
+    link_path = str(tmp_path / "ch110")
+    faults = FaultSpec.parse("garbage=0.05,crc=0.03,drop=0.03,stall=1.5:0.5,disconnect=2.5:0.3,seed=4")
+    decoder = StreamDecoder(rate_hz=200)
+    with Running(Ch110Emulator(recording, link_path, speed=5.0, faults=faults)) as emulator:
+        with SerialLink(link_path, backoff_initial_s=0.02) as link:
+            samples = read_all(link, emulator, decoder)
+            reconnects = link.reconnects
+    stats = emulator.stats
+    assert stats.disconnects == 1 and reconnects >= 1
+    assert decoder.stats.crc_errors >= 1 and decoder.stats.bytes_skipped >= stats.garbage_bytes
+    # Every sample is either decoded or counted as dropped against the rate.
+    first = int(round(samples["t_s"][0] * 200))
+    assert len(samples) + decoder.stats.dropped_samples == len(recording) - first
+    # Whatever arrived is correct, and the stall is a gap in device time.
+    index = np.rint(samples["t_s"] * 200).astype(int)
+    np.testing.assert_allclose(samples["acc_mps2"], recording.acc_mps2[index], rtol=1e-6)
+    assert np.diff(samples["t_s"]).max() >= 0.3
+    assert not ((samples["t_s"] >= 1.5) & (samples["t_s"] < 2.0)).any()
+
+
+def test_configuration_commands_on_both_firmware_generations(tmp_path):
+    for firmware in ("log", "at"):
+        recording = synthetic_recording(seconds=30)
+        link_path = str(tmp_path / f"ch110-{firmware}")
+        with Running(Ch110Emulator(recording, link_path, speed=1.0, firmware=firmware)) as emulator:
+            with SerialLink(link_path) as link:
+                configurator = DeviceConfigurator(link, settle_s=0.05)
+                assert configurator.detect_generation() == firmware
+                assert "CH110" in configurator.version()
+                configurator.configure(rate_hz=100)
+                decoder = StreamDecoder()
+                parts = []
+                deadline = time.monotonic() + 1.0
+                while time.monotonic() < deadline:
+                    parts.append(decoder.feed(link.read(), time.monotonic()))
+                samples = np.concatenate(parts)
+        assert len(samples) > 20
+        steps_ms = np.rint(np.diff(samples["t_s"]) * 1000)
+        assert np.median(steps_ms) == 10  # 100 Hz after the change
+        expected = {"log": "LOG HI91 ONTIME 0.01", "at": "AT+ODR=100"}[firmware]
+        assert expected in emulator.stats.commands
+
+
+def test_a_silent_device_gets_a_clear_error(tmp_path):
+    master, slave = os.openpty()
+    try:
+        with SerialLink(os.ttyname(slave)) as link:
+            configurator = DeviceConfigurator(link, reply_timeout_s=0.1, settle_s=0.0)
+            with pytest.raises(DeviceNotAnswering, match="answered neither LOG nor AT"):
+                configurator.configure(rate_hz=200)
+            configurator = DeviceConfigurator(link, generation="log", reply_timeout_s=0.1)
+            with pytest.raises(DeviceNotAnswering, match="'LOG DISABLE'"):
+                configurator.configure(rate_hz=200)
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_link_waits_for_a_missing_device_without_raising(tmp_path):
+    link = SerialLink(str(tmp_path / "nothing"), backoff_initial_s=0.01, backoff_max_s=0.02)
+    start = time.monotonic()
+    assert link.read() == b"" and link.read() == b""
+    assert not link.connected
+    assert time.monotonic() - start < 1.0
+
+
+def test_baud_warning():
+    assert "115200" in check_baud(200, 115200)
+    assert check_baud(200, 921600) is None
+
+
+def test_fault_spec_errors_name_the_problem():
+    with pytest.raises(FaultSpecError, match="unknown fault 'glitch'"):
+        FaultSpec.parse("glitch=1")
+    with pytest.raises(FaultSpecError, match="probability"):
+        FaultSpec.parse("drop=2")
+    with pytest.raises(FaultSpecError, match="AT:DURATION"):
+        FaultSpec.parse("stall=5")
+    spec = FaultSpec.parse("stall=5:1,stall=2:1,seed=3")
+    assert spec.stalls == ((2.0, 1.0), (5.0, 1.0)) and spec.seed == 3
+
+
+def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "firmware_io.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_cli_emulate_record_and_decode(tmp_path):
+    seq = write_recording(tmp_path / "seq", synthetic_recording(seconds=8))
+    link_path = str(tmp_path / "ch110")
+    capture = tmp_path / "capture.bin"
+    emulate = subprocess.Popen(
+        [sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(seq), "--link", link_path,
+         "--speed", "4", "--faults", "crc=0.05,seed=2"],
+        stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 10
+        while not os.path.lexists(link_path) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        record = run_cli("record", "--port", link_path, "--out", str(capture), "--duration", "1.0")
+        assert record.returncode == 0, record.stderr
+    finally:
+        emulate.terminate()
+        _, err = emulate.communicate(timeout=10)
+    assert emulate.returncode == 0, err
+    summary = run_cli("decode", str(capture), "--format", "summary", "--rate", "200")
+    result = json.loads(summary.stdout)
+    assert result["frames"] > 400 and result["crc_errors"] >= 1
+    assert {"frames", "crc_errors", "bytes_skipped"} <= result.keys()
+    csv_out = run_cli("decode", str(capture), "--format", "csv").stdout.splitlines()
+    assert csv_out[0].startswith("t_s,host_t_s,acc_mps2_x") and len(csv_out) == result["frames"] + 1
+    jsonl = run_cli("decode", str(capture), "--format", "jsonl").stdout.splitlines()
+    assert json.loads(jsonl[0])["host_t_s"] is None
+    again = run_cli("record", "--port", link_path, "--out", str(capture), "--duration", "0.1")
+    assert again.returncode == 2 and "refusing to overwrite" in again.stderr
+    assert capture.stat().st_size > 0
+
+
+def test_cli_emulate_rejects_bad_input(tmp_path):
+    result = run_cli("emulate", "--recording", str(tmp_path / "missing"), "--link", str(tmp_path / "x"))
+    assert result.returncode == 2 and "rawdata.npy is missing" in result.stderr
