@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_io.rotations import quat_to_euler
 from firmware_io.schema import SAMPLE_DTYPE, STANDARD_GRAVITY_MPS2, empty_samples
 
 SYNC = b"\x5a\xa5"
@@ -228,7 +229,7 @@ def encode_imusol_frames(
     packets["gyro_dps"] = samples["gyro_radps"] / _DEG
     packets["mag_uT"] = samples["mag_uT"]
     euler = np.where(
-        np.isfinite(samples["euler_rad"]), samples["euler_rad"], quat_to_euler_rad(samples["quat_wxyz"])
+        np.isfinite(samples["euler_rad"]), samples["euler_rad"], quat_to_euler(samples["quat_wxyz"])
     )
     packets["rpy_deg"] = euler / _DEG
     packets["quat_wxyz"] = samples["quat_wxyz"]
@@ -241,13 +242,3 @@ def encode_imusol_frames(
     frames[:, 4] = crc & 0xFF
     frames[:, 5] = crc >> 8
     return frames.tobytes()
-
-
-def quat_to_euler_rad(quat_wxyz: np.ndarray) -> np.ndarray:
-    """Roll, pitch, yaw (rad, ZYX aerospace sequence) of (..., 4) unit quaternions."""
-    q = np.asarray(quat_wxyz, dtype=np.float64)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], axis=-1)

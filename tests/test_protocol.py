@@ -12,8 +12,8 @@ from firmware_io.protocol import (
     crc16_rows,
     encode_frame,
     encode_imusol_frames,
-    quat_to_euler_rad,
 )
+from firmware_io.rotations import quat_to_euler
 from firmware_io.schema import STANDARD_GRAVITY_MPS2, empty_samples
 
 VECTOR_91 = bytes.fromhex(
@@ -120,7 +120,7 @@ def test_encode_decode_round_trip():
     np.testing.assert_allclose(decoded["t_s"], time_ms / 1000.0)
     for field in ("acc_mps2", "gyro_radps", "mag_uT", "quat_wxyz"):
         np.testing.assert_allclose(decoded[field], samples[field], rtol=2e-6, atol=1e-6)
-    np.testing.assert_allclose(decoded["euler_rad"], quat_to_euler_rad(samples["quat_wxyz"]), atol=1e-5)
+    np.testing.assert_allclose(decoded["euler_rad"], quat_to_euler(samples["quat_wxyz"]), atol=1e-5)
     assert (decoded["temperature_c"] == 31).all()
 
 

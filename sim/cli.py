@@ -1,0 +1,60 @@
+"""``neurit-sim``: generate datasets of a simulated robot and IMU; plot a sequence."""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+from firmware_io.recording import RecordingError, read_recording
+from sim.generate import PRESETS, generate_dataset
+
+log = logging.getLogger("neurit-sim")
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    start = time.monotonic()
+    try:
+        names = generate_dataset(args.preset, args.out, args.seed, jobs=args.jobs, overwrite=args.overwrite)
+    except (FileExistsError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    log.info("%d sequences in %s (%.1f s)", len(names), args.out, time.monotonic() - start)
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from sim.plot import plot_sequence
+
+    try:
+        recording = read_recording(args.sequence)
+    except RecordingError as exc:
+        log.error("%s", exc)
+        return 2
+    log.info("wrote %s", plot_sequence(recording, args.out, title=str(args.sequence)))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="neurit-sim", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    gen = sub.add_parser("generate", help="write a dataset in the reference layout")
+    gen.add_argument("--preset", choices=tuple(PRESETS), required=True)
+    gen.add_argument("--out", type=Path, required=True)
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    gen.add_argument("--overwrite", action="store_true", help="replace sequences that exist")
+    gen.set_defaults(func=cmd_generate)
+    plot = sub.add_parser("plot", help="plot one sequence: plan, path, field, yaw drift")
+    plot.add_argument("sequence", type=Path)
+    plot.add_argument("--out", type=Path, required=True)
+    plot.set_defaults(func=cmd_plot)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,361 @@
+"""Bring recordings from elsewhere into the reference layout: ``neurit-import``.
+
+Formats
+-------
+``neurit``  the NeurIT layout: a sequence directory (``rawdata.npy``, validated and copied)
+            or a raw HDF5 recording with ``synced/{time, gyro, acce, magnet, rv}`` and
+            ``pose/{time, fastlio_pos, fastlio_ori}``.
+``ronin``   RoNIN ``data.hdf5``: ``synced/{time, gyro, acce, magnet, game_rv}`` and
+            ``pose/{tango_pos, tango_ori}``.
+``ridi``    RIDI ``processed/data.csv`` (or a directory holding it): ``time`` (ns), then
+            ``gyro``, ``acce``, ``linacce``, ``grav``, ``magnet``, ``pos``, ``ori``, ``rv``.
+``generic`` any IMU, documented below.
+
+Generic layout
+--------------
+A directory holding ``imu.csv`` (header row) or ``imu.npy`` (with ``columns.json``, a JSON
+list of column names), and optionally ``groundtruth.csv`` / ``groundtruth.npy`` likewise.
+Column names carry their unit, and values are converted on the way in:
+
+=============== ===================================================== ===========
+quantity        columns                                               required
+=============== ===================================================== ===========
+time            ``t_s`` | ``t_ms`` | ``t_us`` | ``t_ns``              yes
+gyroscope       ``gyro_{x,y,z}_radps`` | ``gyro_{x,y,z}_dps``         yes
+accelerometer   ``acc_{x,y,z}_mps2`` | ``acc_{x,y,z}_g``              yes
+magnetometer    ``mag_{x,y,z}_uT`` | ``_nT`` | ``_mT`` | ``_gauss``  no (6-axis)
+orientation     ``quat_{w,x,y,z}`` (sensor to navigation)             no
+ground truth    ``t_*``, ``pos_{x,y,z}_m`` | ``_mm``, ``quat_{w,x,y,z}`` (optional)
+=============== ===================================================== ===========
+
+Accelerometer values are specific force (gravity included), in the sensor frame, as are
+the gyroscope and magnetometer. Any sample rate: everything is resampled to ``--rate``
+(200 Hz by default), low-passed first when the source is faster. Without an orientation
+the standard complementary filter (``sim.fusion.mahony``, 6-axis, or 9-axis with
+``--fusion 9axis``) computes one. Ground truth at a lower rate is interpolated (linear
+positions, spherical-linear orientation) and cropped to the span both cover.
+
+Frames: the navigation frame is the onboard orientation's. When the ground truth has
+an orientation, its positions are turned about the vertical so that its yaw agrees with
+the onboard yaw at the first sample (as RoNIN's own tools do), and start at zero;
+without one they are taken to be in the navigation frame already.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from firmware_io.recording import GroundTruth, Recording, RecordingError, read_recording, write_recording
+from firmware_io.rotations import quat_about_z, quat_multiply, quat_rotate, quat_yaw
+from sim.fusion import mahony
+from sim.resample import interpolate, interpolate_quat, resample_imu, uniform_grid
+
+log = logging.getLogger(__name__)
+
+FORMATS = ("neurit", "ronin", "ridi", "generic")
+
+
+class ImportFormatError(ValueError):
+    """A source file is not what its format says; the message names the file, column or value."""
+
+
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+GYRO_UNITS = {"radps": 1.0, "dps": np.pi / 180.0}
+ACC_UNITS = {"mps2": 1.0, "g": 9.80665}
+MAG_UNITS = {"uT": 1.0, "nT": 1e-3, "mT": 1e3, "gauss": 100.0}
+POS_UNITS = {"m": 1.0, "mm": 1e-3}
+
+
+@dataclass
+class RawImu:
+    """A recording as read, before resampling; SI units, any rate."""
+
+    t_s: np.ndarray
+    gyro_radps: np.ndarray
+    acc_mps2: np.ndarray
+    mag_uT: np.ndarray | None
+    quat_wxyz: np.ndarray | None
+    gt_t_s: np.ndarray | None = None
+    gt_pos_m: np.ndarray | None = None
+    gt_quat_wxyz: np.ndarray | None = None
+
+
+# -- table reading ------------------------------------------------------------------------
+def read_table(path: Path) -> dict[str, np.ndarray]:
+    """Columns of a CSV (header row) or NPY (+ columns.json) file, as float arrays."""
+    if path.suffix == ".npy":
+        names_path = path.parent / "columns.json"
+        if not names_path.exists():
+            raise ImportFormatError(f"{path}: an .npy table needs {names_path.name} beside it, a JSON list of column names")
+        names = json.loads(names_path.read_text())
+        if isinstance(names, dict):
+            names = names.get(path.stem)
+        data = np.load(path, allow_pickle=False)
+        if data.ndim != 2 or not isinstance(names, list) or data.shape[1] != len(names):
+            raise ImportFormatError(f"{path}: shape {data.shape} does not match the {len(names or [])} names in {names_path.name}")
+        return {str(name): data[:, i].astype(np.float64) for i, name in enumerate(names)}
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        try:
+            header = [h.strip() for h in next(reader)]
+        except StopIteration:
+            raise ImportFormatError(f"{path}: empty file") from None
+        rows = list(reader)
+    if not rows:
+        raise ImportFormatError(f"{path}: no data rows under the header")
+    columns: dict[str, np.ndarray] = {}
+    for c, name in enumerate(header):
+        values = np.empty(len(rows))
+        for r, row in enumerate(rows):
+            try:
+                values[r] = float(row[c])
+            except (ValueError, IndexError):
+                text = row[c] if c < len(row) else "<missing>"
+                raise ImportFormatError(f"{path}: row {r + 2}, column {name!r}: {text!r} is not a number") from None
+        columns[name] = values
+    return columns
+
+
+def _pick(columns: dict[str, np.ndarray], path: Path, what: str, prefix: str, axes: str, units: dict[str, float], required: bool = True):
+    """Stack ``prefix_<axis>_<unit>`` columns in SI; the unit is whichever is present."""
+    for unit, scale in units.items():
+        names = [f"{prefix}_{axis}_{unit}" if unit else f"{prefix}_{axis}" for axis in axes]
+        if names[0] in columns:
+            missing = [n for n in names if n not in columns]
+            if missing:
+                raise ImportFormatError(f"{path}: has {names[0]} but no {missing[0]}")
+            return np.column_stack([columns[n] for n in names]) * scale
+    if required:
+        choices = " or ".join(f"{prefix}_{axes[0]}_{u}" if u else f"{prefix}_{axes[0]}" for u in units)
+        raise ImportFormatError(f"{path}: no {what} columns (expected {choices}, ...)")
+    return None
+
+
+def _time(columns: dict[str, np.ndarray], path: Path) -> np.ndarray:
+    for unit, scale in TIME_UNITS.items():
+        if f"t_{unit}" in columns:
+            t = columns[f"t_{unit}"] * scale
+            back = np.flatnonzero(np.diff(t) <= 0)
+            if back.size:
+                raise ImportFormatError(f"{path}: column t_{unit}: time does not increase at row {back[0] + 3}")
+            return t
+    raise ImportFormatError(f"{path}: no time column (expected one of {', '.join('t_' + u for u in TIME_UNITS)})")
+
+
+def _check_finite(path: Path, **arrays) -> None:
+    for name, a in arrays.items():
+        if a is not None and not np.isfinite(a).all():
+            row = int(np.argwhere(~np.isfinite(a))[0][0])
+            raise ImportFormatError(f"{path}: {name} is not finite at row {row + 2}")
+
+
+def _find(src: Path, stem: str) -> Path | None:
+    for suffix in (".csv", ".npy"):
+        if (src / f"{stem}{suffix}").exists():
+            return src / f"{stem}{suffix}"
+    return None
+
+
+def read_generic(src: Path) -> RawImu:
+    imu_path = _find(src, "imu")
+    if imu_path is None:
+        raise ImportFormatError(f"{src}: no imu.csv or imu.npy")
+    cols = read_table(imu_path)
+    t = _time(cols, imu_path)
+    gyro = _pick(cols, imu_path, "gyroscope", "gyro", "xyz", GYRO_UNITS)
+    acc = _pick(cols, imu_path, "accelerometer", "acc", "xyz", ACC_UNITS)
+    mag = _pick(cols, imu_path, "magnetometer", "mag", "xyz", MAG_UNITS, required=False)
+    quat = _pick(cols, imu_path, "orientation", "quat", "wxyz", {"": 1.0}, required=False)
+    _check_finite(imu_path, gyroscope=gyro, accelerometer=acc, magnetometer=mag, orientation=quat)
+    raw = RawImu(t, gyro, acc, mag, quat)
+    gt_path = _find(src, "groundtruth")
+    if gt_path is not None:
+        gcols = read_table(gt_path)
+        raw.gt_t_s = _time(gcols, gt_path)
+        raw.gt_pos_m = _pick(gcols, gt_path, "position", "pos", "xyz", POS_UNITS)
+        raw.gt_quat_wxyz = _pick(gcols, gt_path, "orientation", "quat", "wxyz", {"": 1.0}, required=False)
+        _check_finite(gt_path, position=raw.gt_pos_m, orientation=raw.gt_quat_wxyz)
+    return raw
+
+
+def _h5(path: Path):
+    try:
+        import h5py
+    except ModuleNotFoundError:
+        raise ImportFormatError("reading HDF5 recordings needs h5py: pip install 'neurit-edge[formats]'") from None
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise ImportFormatError(f"{path}: not a readable HDF5 file ({exc})") from None
+
+
+def _dataset(f, path: Path, key: str, width: int | None) -> np.ndarray:
+    if key not in f:
+        raise ImportFormatError(f"{path}: no dataset {key!r}")
+    data = np.asarray(f[key], dtype=np.float64)
+    if width is not None and (data.ndim != 2 or data.shape[1] != width):
+        raise ImportFormatError(f"{path}: {key} has shape {data.shape}, expected (N, {width})")
+    return data
+
+
+def read_ronin(path: Path) -> RawImu:
+    if path.is_dir():
+        path = path / "data.hdf5"
+    with _h5(path) as f:
+        t = _dataset(f, path, "synced/time", None).reshape(-1)
+        raw = RawImu(
+            t_s=t,
+            gyro_radps=_dataset(f, path, "synced/gyro", 3),
+            acc_mps2=_dataset(f, path, "synced/acce", 3),
+            mag_uT=_dataset(f, path, "synced/magnet", 3) if "synced/magnet" in f else None,
+            quat_wxyz=_dataset(f, path, "synced/game_rv", 4),
+            gt_t_s=t,
+            gt_pos_m=_dataset(f, path, "pose/tango_pos", 3),
+            gt_quat_wxyz=_dataset(f, path, "pose/tango_ori", 4),
+        )
+    return raw
+
+
+def read_neurit_hdf5(path: Path) -> RawImu:
+    with _h5(path) as f:
+        return RawImu(
+            t_s=_dataset(f, path, "synced/time", None).reshape(-1),
+            gyro_radps=_dataset(f, path, "synced/gyro", 3),
+            acc_mps2=_dataset(f, path, "synced/acce", 3),
+            mag_uT=_dataset(f, path, "synced/magnet", 3) if "synced/magnet" in f else None,
+            quat_wxyz=_dataset(f, path, "synced/rv", 4),
+            gt_t_s=_dataset(f, path, "pose/time", None).reshape(-1),
+            gt_pos_m=_dataset(f, path, "pose/fastlio_pos", 3),
+            gt_quat_wxyz=_dataset(f, path, "pose/fastlio_ori", 4),
+        )
+
+
+RIDI_GROUPS = {"gyro": "xyz", "acce": "xyz", "magnet": "xyz", "pos": "xyz", "ori": "wxyz", "rv": "wxyz"}
+
+
+def read_ridi(path: Path) -> RawImu:
+    if path.is_dir():
+        path = path / "processed" / "data.csv" if (path / "processed" / "data.csv").exists() else path / "data.csv"
+    if not path.exists():
+        raise ImportFormatError(f"{path}: no RIDI data.csv")
+    cols = read_table(path)
+    if "time" not in cols:
+        raise ImportFormatError(f"{path}: no 'time' column (RIDI stores nanoseconds)")
+    t = cols["time"] * 1e-9
+    back = np.flatnonzero(np.diff(t) <= 0)
+    if back.size:
+        raise ImportFormatError(f"{path}: column 'time': time does not increase at row {back[0] + 3}")
+    groups = {}
+    for group, axes in RIDI_GROUPS.items():
+        names = [f"{group}_{axis}" for axis in axes]
+        missing = [n for n in names if n not in cols]
+        if missing:
+            raise ImportFormatError(f"{path}: no column {missing[0]!r}")
+        groups[group] = np.column_stack([cols[n] for n in names])
+    _check_finite(path, **groups)
+    return RawImu(t, groups["gyro"], groups["acce"], groups["magnet"], groups["rv"], t, groups["pos"], groups["ori"])
+
+
+# -- to the reference layout --------------------------------------------------------------
+def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", source: str = "") -> Recording:
+    """Resample to ``rate_hz``, fill in a missing orientation, align the ground truth."""
+    t_start, t_end = raw.t_s[0], raw.t_s[-1]
+    if raw.gt_t_s is not None:
+        t_start, t_end = max(t_start, raw.gt_t_s[0]), min(t_end, raw.gt_t_s[-1])
+        if t_end <= t_start:
+            raise ImportFormatError("the ground truth does not overlap the IMU recording in time")
+    t = uniform_grid(t_start, t_end, rate_hz)
+    if len(t) < 2:
+        raise ImportFormatError(f"recording spans {t_end - t_start:.3f} s: too short to resample at {rate_hz:g} Hz")
+    gyro = resample_imu(raw.t_s, raw.gyro_radps, t)
+    acc = resample_imu(raw.t_s, raw.acc_mps2, t)
+    mag = resample_imu(raw.t_s, raw.mag_uT, t) if raw.mag_uT is not None else np.full((len(t), 3), np.nan)
+    if raw.quat_wxyz is not None:
+        quat = interpolate_quat(raw.t_s, raw.quat_wxyz, t)
+        orientation = "recorded"
+    else:
+        if fusion == "9axis" and raw.mag_uT is None:
+            raise ImportFormatError("--fusion 9axis needs a magnetometer, and this recording has none")
+        quat = mahony(t, gyro, acc, mag if fusion == "9axis" else None)
+        orientation = f"computed: mahony {fusion}"
+    groundtruth = None
+    aligned = None
+    if raw.gt_t_s is not None:
+        pos = interpolate(raw.gt_t_s, raw.gt_pos_m, t)
+        gt_quat = interpolate_quat(raw.gt_t_s, raw.gt_quat_wxyz, t) if raw.gt_quat_wxyz is not None else np.tile([1.0, 0, 0, 0], (len(t), 1))
+        pos = pos - pos[0]
+        if raw.gt_quat_wxyz is not None:
+            aligned = float(quat_yaw(gt_quat[0]) - quat_yaw(quat[0]))
+            turn = quat_about_z(-aligned)
+            pos = quat_rotate(turn, pos)
+            gt_quat = quat_multiply(np.broadcast_to(turn, gt_quat.shape), gt_quat)
+        groundtruth = GroundTruth(t_s=t, pos_m=pos, quat_wxyz=gt_quat)
+    info = {
+        "source": source,
+        "rate_hz": rate_hz,
+        "source_rate_hz": float(1.0 / np.median(np.diff(raw.t_s))),
+        "orientation": orientation,
+        "magnetometer": raw.mag_uT is not None,
+        "groundtruth_yaw_alignment_rad": aligned,
+    }
+    return Recording(t, gyro, acc, mag, quat, groundtruth, info)
+
+
+def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = "6axis") -> Recording:
+    src = Path(src)
+    if not src.exists():
+        raise ImportFormatError(f"{src}: no such file or directory")
+    if fmt == "neurit":
+        if src.is_dir():
+            try:
+                return read_recording(src)
+            except RecordingError as exc:
+                raise ImportFormatError(str(exc)) from None
+        raw = read_neurit_hdf5(src)
+    elif fmt == "ronin":
+        raw = read_ronin(src)
+    elif fmt == "ridi":
+        raw = read_ridi(src)
+    elif fmt == "generic":
+        if not src.is_dir():
+            raise ImportFormatError(f"{src}: the generic format is a directory holding imu.csv or imu.npy")
+        raw = read_generic(src)
+    else:
+        raise ImportFormatError(f"unknown format {fmt!r}; known: {', '.join(FORMATS)}")
+    return to_recording(raw, rate_hz, fusion, source=f"{fmt}:{src}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="neurit-import", description="Convert a recording into the reference layout.")
+    parser.add_argument("--format", choices=FORMATS, required=True)
+    parser.add_argument("src", type=Path)
+    parser.add_argument("--out", type=Path, required=True, help="sequence directory to write")
+    parser.add_argument("--rate", type=float, default=200.0, help="target sample rate, Hz")
+    parser.add_argument("--fusion", choices=("6axis", "9axis"), default="6axis", help="filter for a missing orientation")
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
+    try:
+        recording = import_recording(args.format, args.src, args.rate, args.fusion)
+        if args.format == "neurit" and args.src.is_dir():
+            if args.out.resolve() != args.src.resolve():
+                write_recording(args.out, recording, overwrite=args.overwrite)
+        else:
+            write_recording(args.out, recording, overwrite=args.overwrite)
+    except (ImportFormatError, FileExistsError) as exc:
+        log.error("%s", exc)
+        return 2
+    log.info("wrote %s: %d samples at %g Hz, %s", args.out, len(recording), recording.rate_hz,
+             "with ground truth" if recording.groundtruth is not None else "no ground truth")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
