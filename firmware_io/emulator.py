@@ -133,7 +133,7 @@ class Ch110Emulator:
         speed: float | None = 1.0,
         faults: FaultSpec = FaultSpec(),
         firmware: str = "log",
-        time_offset_ms: int = 0,
+        time_offset_ms: int | None = None,
     ) -> None:
         if firmware not in ("log", "at"):
             raise ValueError(f"firmware {firmware!r}: expected log or at")
@@ -147,7 +147,8 @@ class Ch110Emulator:
         self.speed = speed
         self.faults = faults
         self.firmware = firmware
-        self.time_offset_ms = int(time_offset_ms)
+        # By default the device clock reads the recording's own times.
+        self.time_offset_ms = int(round(recording.t_s[0] * 1000)) if time_offset_ms is None else int(time_offset_ms)
         self.stats = EmulatorStats()
         self.streaming = True
         self.ready = threading.Event()

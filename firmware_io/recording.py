@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_io.decoder import decode_capture
+from firmware_io.protocol import encode_imusol_frames
 from firmware_io.schema import empty_samples
 
 SPLITS = ("train", "val", "test-seen", "test-unseen")
@@ -163,3 +165,17 @@ def _json_default(value):
     if isinstance(value, Path):
         return str(value)
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def wire_samples(recording: Recording) -> np.ndarray:
+    """The recording as a CH110 would deliver it: encoded as 0x91 frames and decoded.
+
+    Replay, training and the benchmarks read recordings through this, so they see the same
+    float32 values, unit conversions and millisecond timestamps as the live daemon reading
+    the emulator streaming the same recording.
+    """
+    time_ms = np.rint(recording.t_s * 1000.0).astype(np.int64)
+    samples, _ = decode_capture(encode_imusol_frames(to_samples(recording), time_ms))
+    if not recording.has_magnetometer:
+        samples["mag_uT"] = np.nan  # the wire has no "absent"; the recording knows
+    return samples

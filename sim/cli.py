@@ -25,6 +25,22 @@ def cmd_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sequence(args: argparse.Namespace) -> int:
+    from firmware_io.recording import write_recording
+    from sim.generate import SequenceSpec, robot_constants, simulate
+
+    split = "test-unseen" if args.building != "A" else "test-seen"
+    recording = simulate(SequenceSpec(args.building, args.duration, args.seed), robot_constants(args.robot_seed))
+    recording.info.update({"split": split, "dataset_seed": args.robot_seed})
+    try:
+        write_recording(args.out, recording, overwrite=args.overwrite)
+    except FileExistsError as exc:
+        log.error("%s", exc)
+        return 2
+    log.info("wrote %s: building %s (%s), %.0f s, %.0f m", args.out, args.building, split, args.duration, recording.info["distance_m"])
+    return 0
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from sim.plot import plot_sequence
 
@@ -47,6 +63,14 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     gen.add_argument("--overwrite", action="store_true", help="replace sequences that exist")
     gen.set_defaults(func=cmd_generate)
+    seq = sub.add_parser("sequence", help="write one sequence")
+    seq.add_argument("--building", choices=("A", "B", "C"), default="B")
+    seq.add_argument("--duration", type=float, default=120.0, help="seconds")
+    seq.add_argument("--seed", type=int, default=0, help="route and power-up seed")
+    seq.add_argument("--robot-seed", type=int, default=0, help="the robot's dataset seed (its IMU unit and mounting)")
+    seq.add_argument("--out", type=Path, required=True)
+    seq.add_argument("--overwrite", action="store_true")
+    seq.set_defaults(func=cmd_sequence)
     plot = sub.add_parser("plot", help="plot one sequence: plan, path, field, yaw drift")
     plot.add_argument("sequence", type=Path)
     plot.add_argument("--out", type=Path, required=True)

@@ -1,0 +1,131 @@
+"""``neurit-edge``: the tracking daemon and its tools.
+
+    neurit-edge run [--config edge.toml] [--port P] [--bundle B] [--robot-id ID] [--listen EP] [--connect EP] [--log-dir D] [--mode cpu|gpu]
+    neurit-edge replay --bundle B --recording SEQ_DIR --out DIR [--mode cpu|gpu]
+    neurit-edge watch [--robot ID] [--connect EP] [--json]
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from importlib import metadata
+from pathlib import Path
+
+from edge.bundle import BundleError, load_bundle
+from edge.config import ConfigError, apply_overrides, check_paths, load_config
+
+log = logging.getLogger("neurit-edge")
+
+
+def version() -> str:
+    try:
+        return metadata.version("neurit-edge")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from edge.daemon import EXIT_CONFIG, Daemon
+    from edge.runtime import GpuUnavailable
+
+    try:
+        config = load_config(args.config)
+        apply_overrides(config, {
+            "serial.port": args.port, "model.bundle": args.bundle, "zenoh.robot_id": args.robot_id,
+            "zenoh.listen": args.listen, "zenoh.connect": args.connect, "records.log_dir": args.log_dir,
+            "model.mode": args.mode, "zenoh.mode": args.zenoh_mode,
+        })
+        check_paths(config)
+        daemon = Daemon(config)
+    except (ConfigError, BundleError, GpuUnavailable) as exc:
+        log.error("%s", exc)
+        return EXIT_CONFIG
+    daemon.install_signal_handlers()
+    return daemon.run()
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from edge.replay import evaluate, write_outputs
+    from edge.runtime import GpuUnavailable, VelocityModel
+    from firmware_io.recording import RecordingError, read_recording
+
+    out = Path(args.out)
+    if (out / "trajectory.tum").exists() and not args.overwrite:
+        log.error("%s already holds a replay; pass --overwrite or choose another --out", out)
+        return 2
+    try:
+        model = VelocityModel(load_bundle(args.bundle), mode=args.mode)
+        recording = read_recording(args.recording)
+    except (BundleError, GpuUnavailable, RecordingError) as exc:
+        log.error("%s", exc)
+        return 2
+    traj, metrics = evaluate(model, recording)
+    written = write_outputs(out, recording, traj, metrics, Path(args.recording).name)
+    if metrics:
+        log.info("ATE %.3f m, RTE %.3f m, PDE %.4f, AYE %.1f deg over %.0f m", metrics["ate_m"], metrics["rte_m"],
+                 metrics["pde"], metrics["aye_deg"], metrics["length_m"])
+    log.info("wrote %s", ", ".join(str(p) for p in written))
+    return 0
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    from edge.watch import watch
+
+    stop = threading.Event()
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, lambda *_: stop.set())
+    return watch(args.robot, args.zenoh_mode, args.listen or [], args.connect or [], not args.no_multicast,
+                 args.duration, args.json, args.tracks, stop)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="neurit-edge", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"neurit-edge {version()}")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="track from the serial IMU and publish over Zenoh")
+    run.add_argument("--config", type=Path, help="edge.toml (defaults apply without one)")
+    run.add_argument("--port")
+    run.add_argument("--bundle")
+    run.add_argument("--robot-id")
+    run.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
+    run.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
+    run.add_argument("--zenoh-mode", choices=("peer", "client"))
+    run.add_argument("--log-dir")
+    run.add_argument("--mode", choices=("cpu", "gpu"))
+    run.set_defaults(func=cmd_run)
+
+    replay = sub.add_parser("replay", help="the same pipeline over a recording, offline")
+    replay.add_argument("--bundle", required=True)
+    replay.add_argument("--recording", required=True)
+    replay.add_argument("--out", required=True)
+    replay.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
+    replay.add_argument("--overwrite", action="store_true")
+    replay.set_defaults(func=cmd_replay)
+
+    watch = sub.add_parser("watch", help="print live poses and status")
+    watch.add_argument("--robot", help="robot id (default: all)")
+    watch.add_argument("--listen", action="append")
+    watch.add_argument("--connect", action="append")
+    watch.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
+    watch.add_argument("--no-multicast", action="store_true")
+    watch.add_argument("--duration", type=float, help="stop after this many seconds")
+    watch.add_argument("--json", action="store_true", help="one JSON message per line")
+    watch.add_argument("--tracks", action="store_true", help="also the per-sample tracks")
+    watch.set_defaults(func=cmd_watch)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,187 @@
+"""The ``neurit-edge run`` daemon: serial in, poses out.
+
+    read -> decode -> preprocess and step (Tracker) -> integrate -> publish and record
+
+It starts only with a valid configuration, a loadable bundle and an existing port; it
+checks the stream against the bundle before the first window; it survives the serial
+device going away; SIGTERM or SIGINT ends it cleanly (the partial window is dropped with
+a note, logs flushed, serial and Zenoh closed, exit code 0).
+"""
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+from edge.bundle import load_bundle
+from edge.config import EdgeConfig
+from edge.pipeline import StreamMismatch, Tracker, WindowResult
+from edge.power import open_power
+from edge.publish import Publisher, zenoh_config
+from edge.records import AppendOnlyFile, tum_lines
+from edge.runtime import VelocityModel
+from edge.sdnotify import Notifier
+from firmware_io.decoder import StreamDecoder
+from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
+from firmware_io.link import SerialLink, check_baud
+
+log = logging.getLogger("neurit-edge")
+
+EXIT_OK, EXIT_CONFIG, EXIT_STREAM = 0, 2, 3
+
+
+class LatencyWindow:
+    """Rolling percentiles of the last ``size`` values."""
+
+    def __init__(self, size: int = 600) -> None:
+        self.values: deque[float] = deque(maxlen=size)
+
+    def add(self, value: float) -> None:
+        self.values.append(value)
+
+    def percentiles(self) -> dict[str, float | None]:
+        if not self.values:
+            return {"p50": None, "p99": None}
+        p50, p99 = np.percentile(np.asarray(self.values), [50, 99])
+        return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
+
+
+class Records:
+    """Append-only pose log (JSON lines), TUM trajectory and per-window telemetry."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.poses = AppendOnlyFile(log_dir / "poses.jsonl")
+        self.tum = AppendOnlyFile(log_dir / "trajectory.tum")
+        self.telemetry = AppendOnlyFile(log_dir / "telemetry.jsonl")
+
+    def write(self, result: WindowResult, telemetry: dict) -> None:
+        for t, (x, y), h in zip(result.t_s, result.pos_m, result.heading_rad):
+            self.poses.write_json({"seq": result.seq, "t": round(float(t), 6), "x": round(float(x), 5), "y": round(float(y), 5),
+                                   "heading": round(float(h), 5), "flags": list(result.flags)})
+        self.tum.write(tum_lines(result.t_s, result.pos_m, result.heading_rad))
+        self.telemetry.write_json(telemetry)
+
+    def note(self, event: dict) -> None:
+        self.telemetry.write_json(event)
+
+    def close(self) -> None:
+        for f in (self.poses, self.tum, self.telemetry):
+            f.close()
+
+
+class Daemon:
+    def __init__(self, config: EdgeConfig) -> None:
+        self.config = config
+        self.stop = threading.Event()
+        self.bundle = load_bundle(config.model.bundle)
+        self.model = VelocityModel(
+            self.bundle, mode=config.model.mode, threads=config.model.threads,
+            allow_cpu_fallback=config.model.allow_cpu_fallback, trt_cache_dir=config.model.trt_cache_dir or None,
+        )
+        if warning := check_baud(config.serial.rate_hz, config.serial.baud):
+            log.warning("%s", warning)
+        if config.serial.rate_hz != self.bundle.rate_hz:
+            log.warning("serial.rate_hz %d differs from the bundle's %g Hz; the stream check will decide",
+                        config.serial.rate_hz, self.bundle.rate_hz)
+        self.started = time.monotonic()
+        self.model_ms, self.e2e_ms = LatencyWindow(), LatencyWindow()
+        self.windows = 0
+
+    def install_signal_handlers(self) -> None:
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(signum, self._on_signal)
+
+    def _on_signal(self, signum, _frame) -> None:
+        log.info("%s: stopping", signal.Signals(signum).name)
+        self.stop.set()
+
+    def run(self) -> int:
+        cfg = self.config
+        notifier = Notifier()
+        link = SerialLink(cfg.serial.port, baud=cfg.serial.baud, stop=self.stop)
+        decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
+        tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s)
+        power = open_power(cfg.power.source, cfg.power.sysfs_root, cfg.power.tegrastats)
+        records = Records(Path(cfg.records.log_dir))
+        publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect, cfg.zenoh.multicast_scouting))
+        exit_code = EXIT_OK
+        try:
+            if cfg.serial.configure:
+                self._configure_device(link)
+            records.note({"event": "start", "utc": time.time(), "bundle": str(self.bundle.path), "mode": self.model.mode,
+                          "providers": self.model.providers, "port": cfg.serial.port})
+            notifier.ready(f"tracking on {cfg.serial.port} ({self.model.mode})")
+            log.info("tracking on %s with %s (%s, providers %s), publishing under neurit/%s/",
+                     cfg.serial.port, self.bundle.path, self.model.mode, ",".join(self.model.providers), cfg.zenoh.robot_id)
+            next_status = time.monotonic()
+            while not self.stop.is_set():
+                chunk = link.read()
+                samples = decoder.feed(chunk, time.monotonic()) if chunk else None
+                if samples is not None and len(samples):
+                    for result in tracker.push(samples):
+                        self._emit(result, publisher, records, power)
+                notifier.watchdog()
+                if time.monotonic() >= next_status:
+                    publisher.publish_status(self._status(decoder, tracker, link, power))
+                    next_status = time.monotonic() + cfg.zenoh.status_interval_s
+        except StreamMismatch as exc:
+            log.error("stream does not match the bundle: %s", exc)
+            exit_code = EXIT_STREAM
+        finally:
+            notifier.stopping()
+            dropped = tracker.drop_partial()
+            log.info("stopped: %d windows published; partial window of %d samples dropped", self.windows, dropped)
+            records.note({"event": "stop", "utc": time.time(), "windows": self.windows, "partial_window_dropped_samples": dropped,
+                          "decoder": decoder.stats.as_dict()})
+            records.close()
+            link.close()
+            publisher.close()
+            power.close()
+            notifier.close()
+        return exit_code
+
+    def _configure_device(self, link: SerialLink) -> None:
+        try:
+            link.open()
+            DeviceConfigurator(link).configure(rate_hz=self.config.serial.rate_hz)
+        except (DeviceNotAnswering, OSError) as exc:
+            log.warning("device configuration failed, streaming as it is: %s", exc)
+
+    def _emit(self, result: WindowResult, publisher: Publisher, records: Records, power) -> None:
+        started = time.perf_counter()
+        publisher.publish_window(result)
+        publish_ms = (time.perf_counter() - started) * 1000.0
+        e2e_ms = (time.monotonic() - result.last_arrival_s) * 1000.0
+        self.windows += 1
+        self.model_ms.add(result.model_ms)
+        self.e2e_ms.add(e2e_ms)
+        records.write(result, {
+            "seq": result.seq, "t": float(result.t_s[-1]), "preprocess_ms": round(result.preprocess_ms, 3),
+            "model_ms": round(result.model_ms, 3), "publish_ms": round(publish_ms, 3), "e2e_ms": round(e2e_ms, 3),
+            "flags": list(result.flags), "power": power.read() or {"source": "pending"},
+        })
+
+    def _status(self, decoder: StreamDecoder, tracker: Tracker, link: SerialLink, power) -> dict:
+        stats = decoder.stats
+        p = tracker.stats
+        return {
+            "uptime_s": round(time.monotonic() - self.started, 3),
+            "mode": self.model.mode,
+            "providers": self.model.providers,
+            "bundle": str(self.bundle.path),
+            "sample_rate_hz": self.bundle.rate_hz,
+            "windows": self.windows,
+            "serial": {"port": self.config.serial.port, "connected": link.connected, "reconnects": link.reconnects,
+                       "disconnects": link.disconnects},
+            "decoder": {"frames": stats.frames, "crc_errors": stats.crc_errors, "resyncs": stats.resyncs,
+                        "bytes_skipped": stats.bytes_skipped, "bad_lengths": stats.bad_lengths, "dropped_samples": stats.dropped_samples},
+            "pipeline": {"gaps_filled": p.gaps_filled, "samples_filled": p.samples_filled, "state_resets": p.state_resets,
+                         "partial_dropped": p.partial_dropped, "invalid_dropped": p.invalid_dropped},
+            "latency_ms": {"model": self.model_ms.percentiles(), "end_to_end": self.e2e_ms.percentiles()},
+            "power": power.read() or {"source": "pending"},
+        }

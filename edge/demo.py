@@ -1,0 +1,172 @@
+"""``make demo``: the whole product on one machine, each part its own process.
+
+A CH110 emulator streams a recording over a pseudo-terminal; ``neurit-edge run`` tracks it
+with the shipped bundle and publishes over Zenoh on loopback; ``neurit-edge watch``
+subscribes from another process. At the end: poses received, ATE and RTE against the
+recording's ground truth, latency, power, and the path of the trajectory picture.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from edge.metrics import trajectory_metrics
+from edge.replay import plot_paths
+from firmware_io.recording import read_recording
+
+log = logging.getLogger("neurit-demo")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def spawn(args: list[str], log_path: Path, stdout=None) -> subprocess.Popen:
+    err = open(log_path, "w")
+    return subprocess.Popen([sys.executable, "-m", *args], stdout=stdout or err, stderr=err, text=True)
+
+
+def stop(process: subprocess.Popen, timeout_s: float = 15.0) -> int:
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+    try:
+        return process.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        return process.wait()
+
+
+def read_messages(path: Path) -> list[dict]:
+    messages = []
+    for line in path.read_text().splitlines():
+        try:
+            messages.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return messages
+
+
+def summarise(recording_dir: Path, work: Path, messages: list[dict]) -> dict:
+    recording = read_recording(recording_dir)
+    poses = [m for m in messages if m.get("schema", "").startswith("neurit.pose/")]
+    tracks = sorted((m for m in messages if m.get("schema", "").startswith("neurit.track/")), key=lambda m: m["seq"])
+    statuses = [m for m in messages if m.get("schema", "").startswith("neurit.status/")]
+    summary: dict = {"poses_received": len(poses), "tracks_received": len(tracks)}
+    if tracks:
+        t = np.concatenate([m["t"] for m in tracks])
+        est = np.column_stack([np.concatenate([m["x"] for m in tracks]), np.concatenate([m["y"] for m in tracks])])
+        gt_track = recording.groundtruth
+        gt = np.column_stack([np.interp(t, gt_track.t_s, gt_track.pos_m[:, i]) for i in range(2)])
+        gt = gt - gt[0] + est[0]  # the daemon starts counting where its first sample finds the robot
+        metrics = trajectory_metrics(t, est, gt, 200.0)
+        summary |= {k: round(metrics[k], 3) for k in ("ate_m", "rte_m", "pde", "aye_deg", "length_m", "duration_s")}
+        summary["trajectory_png"] = str(plot_paths(work / "trajectory.png", est, gt, metrics, f"demo: {recording_dir.name}"))
+    telemetry = [json.loads(line) for line in (work / "logs" / "telemetry.jsonl").read_text().splitlines()
+                 if '"e2e_ms"' in line] if (work / "logs" / "telemetry.jsonl").exists() else []
+    if telemetry:
+        for key in ("model_ms", "e2e_ms", "preprocess_ms"):
+            values = np.array([row[key] for row in telemetry])
+            summary[f"{key.removesuffix('_ms')}_latency_ms"] = {"p50": round(float(np.percentile(values, 50)), 2),
+                                                               "p99": round(float(np.percentile(values, 99)), 2)}
+        power = telemetry[-1].get("power", {})
+        summary["power"] = f"{power['total_mw'] / 1000:.2f} W ({power['source']})" if "total_mw" in power else power.get("source", "unavailable")
+    if statuses:
+        summary["mode"] = statuses[-1].get("mode")
+        summary["decoder"] = statuses[-1].get("decoder")
+    return summary
+
+
+def run_demo(recording: Path, bundle: Path, work: Path, speed: float, faults: str | None) -> dict:
+    work.mkdir(parents=True, exist_ok=True)
+    link = work / "ch110"
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    config = work / "edge.toml"
+    config.write_text(
+        f'[serial]\nport = "{link}"\n\n[model]\nbundle = "{bundle}"\n\n'
+        f'[zenoh]\nrobot_id = "demo"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\nstatus_interval_s = 1.0\n\n'
+        f'[records]\nlog_dir = "{work / "logs"}"\n'
+    )
+    emulate = ["firmware_io.cli", "emulate", "--recording", str(recording), "--link", str(link), "--speed", str(speed)]
+    if faults:
+        emulate += ["--faults", faults]
+    emulator = spawn(emulate, work / "emulator.log")
+    processes = [emulator]
+    try:
+        deadline = time.monotonic() + 20
+        while not os.path.lexists(link) and time.monotonic() < deadline and emulator.poll() is None:
+            time.sleep(0.05)
+        if not os.path.lexists(link):
+            raise RuntimeError(f"the emulator did not come up; see {work / 'emulator.log'}")
+        watch_out = open(work / "watch.jsonl", "w")
+        watcher = spawn(["edge.cli", "watch", "--robot", "demo", "--connect", endpoint, "--no-multicast", "--json", "--tracks"],
+                        work / "watch.log", stdout=watch_out)
+        daemon = spawn(["edge.cli", "run", "--config", str(config)], work / "daemon.log")
+        processes += [watcher, daemon]
+        log.info("emulator, daemon and watcher running; streaming %s at %gx", recording, speed)
+        while emulator.poll() is None:
+            if daemon.poll() is not None:
+                raise RuntimeError(f"the daemon exited early ({daemon.returncode}); see {work / 'daemon.log'}")
+            time.sleep(0.2)
+        time.sleep(1.5)  # the last window's poses on their way
+        daemon_rc = stop(daemon)
+        time.sleep(0.5)
+        stop(watcher)
+        watch_out.close()
+        if daemon_rc != 0:
+            raise RuntimeError(f"the daemon stopped with exit code {daemon_rc}; see {work / 'daemon.log'}")
+    finally:
+        for process in processes:
+            stop(process)
+    summary = summarise(recording, work, read_messages(work / "watch.jsonl"))
+    (work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="neurit-demo", description=__doc__)
+    parser.add_argument("--recording", type=Path, required=True)
+    parser.add_argument("--bundle", type=Path, default=Path("models/default"))
+    parser.add_argument("--work", type=Path, default=Path("out/demo"))
+    parser.add_argument("--speed", type=float, default=4.0, help="emulator time scale")
+    parser.add_argument("--faults", help="emulator fault spec, e.g. garbage=0.01,crc=0.005")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    started = time.monotonic()
+    try:
+        summary = run_demo(args.recording, args.bundle.resolve(), args.work.resolve(), args.speed, args.faults)
+    except RuntimeError as exc:
+        log.error("%s", exc)
+        return 1
+    lines = [
+        "",
+        "NeurIT Edge demo",
+        f"  recording        {args.recording} ({summary.get('length_m', 0):.0f} m in {summary.get('duration_s', 0):.0f} s)",
+        f"  poses received   {summary['poses_received']} (over Zenoh, in another process)",
+    ]
+    if "ate_m" in summary:
+        lines += [f"  ATE / RTE        {summary['ate_m']:.2f} m / {summary['rte_m']:.2f} m  (AYE {summary['aye_deg']:.1f} deg, PDE {summary['pde']:.3f})"]
+    if "e2e_latency_ms" in summary:
+        e2e, model = summary["e2e_latency_ms"], summary["model_latency_ms"]
+        lines += [f"  latency p50/p99  end-to-end {e2e['p50']:.1f}/{e2e['p99']:.1f} ms, model {model['p50']:.1f}/{model['p99']:.1f} ms"]
+    lines += [f"  power            {summary.get('power', 'unavailable')}",
+              f"  trajectory       {summary.get('trajectory_png', 'none')}",
+              f"  (took {time.monotonic() - started:.0f} s; details in {args.work}/summary.json)", ""]
+    sys.stdout.write("\n".join(lines) + "\n")
+    return 0 if summary["poses_received"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""The tracking pipeline, shared by the live daemon and offline replay.
+
+    samples -> stream check -> gap handling -> features -> windows -> model step -> poses
+
+- Stream check: before the first window, the stream's rate and channels must match the
+  bundle (rate within 5 %, a magnetometer if the model reads one, an orientation).
+- Gaps (in device time): a short one (up to ``fill_max_s``) is filled by interpolating
+  between the samples either side, and the window is flagged ``gap_filled``; a longer
+  one, or time going backwards, drops the partial window, resets the features and the
+  model's state, and flags the next window ``state_reset``. Dead reckoning cannot know
+  how the robot moved meanwhile: the pose carries on from where it was.
+- Poses: velocity integrated with the real timestamps from the last pose; heading from
+  the direction of motion.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from edge.features import FeatureSpec, FeatureStream
+from edge.runtime import VelocityModel
+from edge.trajectory import heading_from_motion, integrate_velocity
+from edge.windowing import WindowAssembler
+from firmware_io.rotations import quat_normalize
+from firmware_io.schema import SAMPLE_DTYPE
+
+log = logging.getLogger(__name__)
+
+CHECK_SAMPLES = 100
+
+
+class StreamMismatch(RuntimeError):
+    """The sensor stream is not what the bundle was trained on."""
+
+
+@dataclass
+class WindowResult:
+    seq: int
+    t_s: np.ndarray  # (L,)
+    vel_mps: np.ndarray  # (L, 2)
+    pos_m: np.ndarray  # (L, 2)
+    heading_rad: np.ndarray  # (L,)
+    flags: tuple[str, ...]
+    last_arrival_s: float  # host receive time (monotonic) of the window's last sample
+    preprocess_ms: float
+    model_ms: float
+
+    @property
+    def speed_mps(self) -> float:
+        return float(np.linalg.norm(self.vel_mps[-1]))
+
+
+@dataclass
+class PipelineStats:
+    samples: int = 0
+    windows: int = 0
+    gaps_filled: int = 0
+    samples_filled: int = 0
+    state_resets: int = 0
+    duplicates_dropped: int = 0
+    invalid_dropped: int = 0
+    partial_dropped: int = 0
+    last_gap_s: float = 0.0
+    resets_by_reason: dict = field(default_factory=dict)
+
+
+def check_stream(samples: np.ndarray, spec: FeatureSpec) -> None:
+    """Raise ``StreamMismatch`` naming what differs between the stream and the bundle."""
+    dt = np.diff(samples["t_s"])
+    dt = dt[dt > 0]
+    if dt.size:
+        rate = 1.0 / float(np.median(dt))
+        if abs(rate / spec.rate_hz - 1.0) > 0.05:
+            raise StreamMismatch(
+                f"the IMU streams at {rate:.0f} Hz but the bundle expects {spec.rate_hz:g} Hz; "
+                f"set the device rate (neurit-ch110 configure --rate {spec.rate_hz:g}) or use a bundle trained at {rate:.0f} Hz"
+            )
+    if spec.magnetometer and not np.isfinite(samples["mag_uT"]).all():
+        raise StreamMismatch("the bundle reads the magnetometer but the stream carries none (a 6-axis packet set?)")
+    if not np.isfinite(samples["quat_wxyz"]).all():
+        raise StreamMismatch("the stream carries no orientation quaternion; the device must send 0x91 (or 0xD1) packets")
+
+
+def _fill(prev: np.void, nxt: np.void, count: int, rate_hz: float) -> np.ndarray:
+    """``count`` samples interpolated between two neighbours at the nominal rate."""
+    out = np.repeat(np.asarray(prev).reshape(1), count)
+    frac = (np.arange(1, count + 1) / (count + 1))[:, None]
+    for name in ("acc_mps2", "gyro_radps", "mag_uT", "quat_wxyz"):
+        out[name] = (1 - frac) * prev[name] + frac * nxt[name]
+    out["quat_wxyz"] = quat_normalize(out["quat_wxyz"])
+    out["t_s"] = prev["t_s"] + np.arange(1, count + 1) / rate_hz
+    out["host_t_s"] = nxt["host_t_s"]
+    return out
+
+
+class Tracker:
+    """Turns sample blocks into per-window poses; holds every piece of streaming state."""
+
+    def __init__(self, model: VelocityModel, fill_max_s: float = 0.05, check: bool = True) -> None:
+        self.model = model
+        self.spec = model.bundle.features
+        self.fill_max = int(round(fill_max_s * self.spec.rate_hz))
+        self.stats = PipelineStats()
+        self._features = FeatureStream(self.spec)
+        self._windows = WindowAssembler(self.spec.window)
+        self._check_pending: list[np.ndarray] | None = [] if check else None
+        self._last: np.void | None = None
+        self._pos = np.zeros(2)
+        self._heading = 0.0
+        self._t_prev: float | None = None
+        self._flags: set[str] = set()
+        self._preprocess_s = 0.0
+        self._seq = 0
+
+    def reset(self, reason: str) -> int:
+        """Drop the partial window and start the stream afresh (the pose carries on)."""
+        dropped = self._windows.drop()
+        self.stats.partial_dropped += dropped
+        self._features.reset()
+        self.model.reset()
+        self._t_prev = None
+        self._flags.add("state_reset")
+        self.stats.state_resets += 1
+        self.stats.resets_by_reason[reason] = self.stats.resets_by_reason.get(reason, 0) + 1
+        log.info("stream reset (%s): dropped %d samples of the partial window", reason, dropped)
+        return dropped
+
+    def push(self, samples: np.ndarray) -> list[WindowResult]:
+        if self._check_pending is not None:
+            self._check_pending.append(samples)
+            if sum(len(s) for s in self._check_pending) < CHECK_SAMPLES:
+                return []
+            samples = np.concatenate(self._check_pending)
+            self._check_pending = None
+            check_stream(samples, self.spec)
+        started = time.perf_counter()
+        results = []
+        for segment in self._segments(samples):
+            for window_samples in self._windows.push(segment):
+                self._preprocess_s += time.perf_counter() - started
+                results.append(self._step(window_samples))
+                started = time.perf_counter()
+        self._preprocess_s += time.perf_counter() - started
+        return results
+
+    def _segments(self, samples: np.ndarray):
+        """Split at long gaps (resetting between), fill short ones, drop bad samples."""
+        valid = np.isfinite(samples["t_s"]) & np.isfinite(samples["acc_mps2"]).all(axis=1) & np.isfinite(samples["gyro_radps"]).all(axis=1)
+        valid &= np.isfinite(samples["quat_wxyz"]).all(axis=1)
+        if self.spec.magnetometer:
+            valid &= np.isfinite(samples["mag_uT"]).all(axis=1)
+        self.stats.invalid_dropped += int((~valid).sum())
+        samples = samples[valid]
+        nominal = 1.0 / self.spec.rate_hz
+        t = samples["t_s"]
+        prev_t = np.concatenate([[self._last["t_s"] if self._last is not None else (t[0] - nominal if len(t) else 0.0)], t[:-1]])
+        dt = t - prev_t
+        pieces: list[np.ndarray] = []
+        start = 0
+        for i in np.flatnonzero((dt <= 0.5 * nominal) | (dt >= 1.5 * nominal)):
+            prev = self._last if i == 0 else samples[i - 1]
+            pieces.append(samples[start:i])
+            start = i
+            if 0 <= dt[i] <= 0.5 * nominal:
+                self.stats.duplicates_dropped += 1
+                start = i + 1
+                continue
+            missing = int(round(dt[i] / nominal)) - 1
+            if 0 < missing <= self.fill_max:
+                pieces.append(_fill(prev, samples[i], missing, self.spec.rate_hz))
+                self.stats.gaps_filled += 1
+                self.stats.samples_filled += missing
+                self._flags.add("gap_filled")
+            else:
+                self.stats.last_gap_s = float(dt[i])
+                yield from pieces
+                pieces = []
+                self.reset("time went backwards" if dt[i] < 0 else f"gap of {dt[i]:.3f} s")
+        pieces.append(samples[start:])
+        self.stats.samples += len(samples)
+        if len(samples):
+            self._last = samples[-1].copy()
+        yield from pieces
+
+    def _step(self, samples: np.ndarray) -> WindowResult:
+        started = time.perf_counter()
+        window = self._features.push(samples)  # features a window at a time: one numpy pass
+        self._preprocess_s += time.perf_counter() - started
+        started = time.perf_counter()
+        vel = self.model.step(window)
+        model_ms = (time.perf_counter() - started) * 1000.0
+        t = samples["t_s"].astype(np.float64)
+        pos = integrate_velocity(t, vel, self._pos, self._t_prev)
+        heading = heading_from_motion(vel, self._heading)
+        self._pos, self._heading, self._t_prev = pos[-1], float(heading[-1]), float(t[-1])
+        result = WindowResult(
+            seq=self._seq,
+            t_s=t,
+            vel_mps=vel,
+            pos_m=pos,
+            heading_rad=heading,
+            flags=tuple(sorted(self._flags)),
+            last_arrival_s=float(samples["host_t_s"][-1]),
+            preprocess_ms=self._preprocess_s * 1000.0,
+            model_ms=model_ms,
+        )
+        self._seq += 1
+        self._flags = set()
+        self._preprocess_s = 0.0
+        self.stats.windows += 1
+        return result
+
+    def drop_partial(self) -> int:
+        """At shutdown: the partial window cannot be stepped; say how much is dropped."""
+        dropped = self._windows.drop()
+        self.stats.partial_dropped += dropped
+        return dropped
+
+
+def empty_block() -> np.ndarray:
+    return np.zeros(0, dtype=SAMPLE_DTYPE)

@@ -1,0 +1,129 @@
+"""Training data: recordings in the reference layout turned into features and targets.
+
+Features come from ``edge.features`` on the samples a CH110 would deliver for the
+recording (``firmware_io.recording.wire_samples``): the daemon computes the same numbers.
+Targets are the ground-truth velocity (central differences of the measured positions)
+and the positions themselves, in the navigation frame.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from edge.features import FeatureSpec, raw_features
+from edge.trajectory import velocity_from_positions
+from firmware_io.recording import list_sequences, read_recording, wire_samples
+
+log = logging.getLogger(__name__)
+
+
+class DataError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Sequence:
+    name: str
+    t_s: np.ndarray  # (N,)
+    features: np.ndarray  # (N, C) float32, not normalised
+    vel_mps: np.ndarray  # (N, 2) float32, navigation frame
+    pos_m: np.ndarray  # (N, 2) float64, relative to the first sample
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+
+def load_sequence(seq_dir: Path, magnetometer: bool) -> Sequence:
+    recording = read_recording(seq_dir)
+    if recording.groundtruth is None:
+        raise DataError(f"{seq_dir}: no groundtruth.npy; training and validation need ground truth")
+    if magnetometer and not recording.has_magnetometer:
+        raise DataError(f"{seq_dir}: has no magnetometer, unlike the rest of the data; train with --no-magnetometer")
+    samples = wire_samples(recording)
+    features, _ = raw_features(
+        samples["t_s"], samples["acc_mps2"], samples["gyro_radps"], samples["mag_uT"], samples["quat_wxyz"], magnetometer
+    )
+    pos = recording.groundtruth.pos_m[:, :2]
+    pos = pos - pos[0]
+    vel = velocity_from_positions(samples["t_s"], pos)
+    return Sequence(str(seq_dir), samples["t_s"], features.astype(np.float32), vel.astype(np.float32), pos)
+
+
+def load_split(root: Path | str, split: str, magnetometer: bool | None = None) -> tuple[list[Sequence], bool]:
+    """All sequences of a split; ``magnetometer=None`` decides from the first one."""
+    paths = list_sequences(root, split)
+    if not paths:
+        raise DataError(f"{root}: no sequences in split {split!r} (expected {Path(root) / split}/<sequence>/rawdata.npy)")
+    if magnetometer is None:
+        magnetometer = read_recording(paths[0]).has_magnetometer
+    sequences = [load_sequence(p, magnetometer) for p in paths]
+    log.info("%s/%s: %d sequences, %.1f min", root, split, len(sequences), sum(len(s) for s in sequences) / 200 / 60)
+    return sequences, magnetometer
+
+
+def fit_feature_spec(sequences: list[Sequence], rate_hz: float, window: int, magnetometer: bool) -> FeatureSpec:
+    stacked = np.concatenate([s.features for s in sequences]).astype(np.float64)
+    return FeatureSpec(rate_hz=rate_hz, window=window, magnetometer=magnetometer).fitted(stacked)
+
+
+class StreamBatcher:
+    """``batch`` streams, each walking one training sequence window after window.
+
+    Every call gives each stream its next ``windows`` consecutive windows, so the
+    recurrent state carried from call to call ages as it does at test time. A stream that
+    reaches the end of its sequence starts over on a random sequence at a random offset,
+    with a fresh state and a fresh random rotation about the vertical (the augmentation,
+    constant along a stream so the state sees one consistent frame).
+    """
+
+    def __init__(self, sequences: list[Sequence], batch: int, windows: int, window: int, rng: np.random.Generator, augment: bool = True) -> None:
+        usable = [s for s in sequences if len(s) >= windows * window + window]
+        if not usable:
+            raise DataError(f"no training sequence holds {windows * window + window} samples ({windows} windows of {window})")
+        self.sequences, self.batch, self.windows, self.window = usable, batch, windows, window
+        self.rng, self.augment = rng, augment
+        lengths = np.array([len(s) for s in usable], dtype=np.float64)
+        self._weights = lengths / lengths.sum()
+        self._streams = [self._new_stream() for _ in range(batch)]
+
+    @property
+    def samples_per_call(self) -> int:
+        return self.batch * self.windows * self.window
+
+    def _new_stream(self) -> list:
+        seq = int(self.rng.choice(len(self.sequences), p=self._weights))
+        angle = float(self.rng.uniform(0, 2 * np.pi)) if self.augment else 0.0
+        return [seq, int(self.rng.integers(0, self.window)), angle, True]
+
+    def next(self) -> dict[str, np.ndarray]:
+        span = self.windows * self.window
+        x = np.empty((self.batch, span, self.sequences[0].features.shape[1]), dtype=np.float32)
+        vel = np.empty((self.batch, span, 2), dtype=np.float32)
+        pos = np.empty((self.batch, span, 2), dtype=np.float32)
+        dt = np.empty((self.batch, span), dtype=np.float32)
+        fresh = np.zeros(self.batch, dtype=bool)
+        angles = np.empty(self.batch, dtype=np.float32)
+        for b, stream in enumerate(self._streams):
+            if stream[1] + span > len(self.sequences[stream[0]]):
+                stream[:] = self._new_stream()
+            seq_index, start, angle, is_new = stream
+            seq = self.sequences[seq_index]
+            sl = slice(start, start + span)
+            x[b], vel[b] = seq.features[sl], seq.vel_mps[sl]
+            pos[b] = seq.pos_m[sl] - seq.pos_m[start]
+            t = seq.t_s[max(start - 1, 0) : start + span]
+            dt[b] = np.diff(t) if start > 0 else np.concatenate([[np.median(np.diff(t))], np.diff(t)])
+            fresh[b], angles[b] = is_new, angle
+            stream[1], stream[3] = start + span, False
+        shape = (self.batch, self.windows, self.window)
+        return {
+            "x": x.reshape(*shape, -1),
+            "vel": vel.reshape(*shape, 2),
+            "pos": pos.reshape(*shape, 2),
+            "dt": dt.reshape(shape),
+            "fresh": fresh,
+            "angle": angles,
+        }

@@ -1,0 +1,281 @@
+"""TF-BRT: the time-frequency block-recurrent transformer of the NeurIT paper.
+
+One window X (B, L, D) of IMU features and the recurrent state S (B, Ls, d) go in; the
+per-sample velocity V (B, L, 2) and the next state come out:
+
+    M     = Linear(0.5 f_t(X) + 0.5 f_f(DCT X))          time-frequency input projection
+    E     = LayerNorm(M)
+    E', S' = BlockRecurrentLayer(E, S)                    tokens and state attend each other
+    E''   = E' + ConvModule(E') ; + MHSA(.) ; + FFN(.)    conformer-style, pre-norm residuals
+    V     = OutputMLP(LayerNorm(E''))
+
+Everything is plain tensor algebra (no ``nn.MultiheadAttention``, no ``torch.fft``), so it
+exports to ONNX with the state as an explicit input and output.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass(frozen=True)
+class TFBRTConfig:
+    window: int = 200
+    channels: int = 9
+    d_model: int = 128
+    heads: int = 8
+    head_dim: int = 64
+    state_len: int = 200
+    input_hidden: int = 64
+    conv_kernel: int = 21
+    ff_hidden: int = 512
+    dropout: float = 0.1
+    out_hidden: tuple[int, int] = (32, 16)
+
+    def with_channels(self, channels: int) -> "TFBRTConfig":
+        return replace(self, channels=channels)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TFBRTConfig":
+        d = dict(d)
+        d["out_hidden"] = tuple(d["out_hidden"])
+        return cls(**d)
+
+
+CONFIGS = {
+    "paper": TFBRTConfig(),
+    "small": TFBRTConfig(d_model=64, heads=4, head_dim=32, state_len=64, input_hidden=32, conv_kernel=15, ff_hidden=256),
+    "tiny": TFBRTConfig(d_model=32, heads=2, head_dim=16, state_len=16, input_hidden=16, conv_kernel=9, ff_hidden=64, out_hidden=(16, 8)),
+}
+
+
+def dct_matrix(n: int) -> torch.Tensor:
+    """Orthonormal DCT-II as an (n, n) matrix: DCT(x) = C @ x along time."""
+    k = torch.arange(n, dtype=torch.float64)[:, None]
+    i = torch.arange(n, dtype=torch.float64)[None, :]
+    c = torch.cos(math.pi * (i + 0.5) * k / n) * math.sqrt(2.0 / n)
+    c[0] /= math.sqrt(2.0)
+    return c.float()
+
+
+class TimeFrequencyProjection(nn.Module):
+    """M = W (0.5 f_t(X) + 0.5 f_f(DCT X)) + b."""
+
+    def __init__(self, cfg: TFBRTConfig) -> None:
+        super().__init__()
+
+        def mlp() -> nn.Sequential:
+            return nn.Sequential(nn.Linear(cfg.channels, cfg.input_hidden), nn.ReLU(), nn.Linear(cfg.input_hidden, cfg.d_model), nn.ReLU())
+
+        self.time, self.freq = mlp(), mlp()
+        self.merge = nn.Linear(cfg.d_model, cfg.d_model)
+        self.register_buffer("dct", dct_matrix(cfg.window), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, L, D)
+        spectrum = torch.matmul(self.dct, x)  # (B, L, D), DCT along time
+        return self.merge(0.5 * self.time(x) + 0.5 * self.freq(spectrum))
+
+
+class Rotary(nn.Module):
+    """Rotary position encoding for sequences of a fixed length."""
+
+    def __init__(self, length: int, head_dim: int) -> None:
+        super().__init__()
+        inv_freq = 1.0 / (10000 ** (torch.arange(0, head_dim, 2, dtype=torch.float64) / head_dim))
+        angles = torch.arange(length, dtype=torch.float64)[:, None] * inv_freq[None, :]  # (n, hd/2)
+        self.register_buffer("cos", angles.cos().repeat_interleave(2, dim=-1).float(), persistent=False)
+        self.register_buffer("sin", angles.sin().repeat_interleave(2, dim=-1).float(), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, H, n, hd)
+        pairs = x.unflatten(-1, (-1, 2))
+        rotated = torch.stack([-pairs[..., 1], pairs[..., 0]], dim=-1).flatten(-2)
+        return x * self.cos + rotated * self.sin
+
+
+def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d) + bias) v over (B, H, n, hd) tensors."""
+    scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
+    if bias is not None:
+        scores = scores + bias
+    return torch.matmul(torch.softmax(scores, dim=-1), v)
+
+
+class BlockRecurrentLayer(nn.Module):
+    """Tokens attend to themselves and to the state; the state attends to itself and to the
+    tokens and is updated through LSTM-style gates (Hutchins et al., 2022).
+
+        H_e  = Cat(SelfAttn(RoPE(E)), CrossAttn(E -> S)) ; E' = E + Proj_e(H_e) ; E' = E' + MLP(E')
+        H_s  = Cat(SelfAttn(RoPE(S)), CrossAttn(S -> E)) ; h = Proj_s(H_s)
+        S~   = Gate(S, h)       ;  S' = Gate(S~, MLP_s(S~))
+        Gate(S, h) = sigmoid(W_f h + 1) * S + sigmoid(W_i h - 1) * tanh(W_z h)
+    In the horizontal direction gates take the place of the residual connections, after the
+    attention and after the MLP, as in the block-recurrent transformer. Keys and values of tokens and of the state are computed once and shared by both
+    directions; each direction has its own queries.
+    """
+
+    def __init__(self, cfg: TFBRTConfig) -> None:
+        super().__init__()
+        inner = cfg.heads * cfg.head_dim
+        self.heads = cfg.heads
+        self.norm_state = nn.LayerNorm(cfg.d_model)
+        self.kv_tokens = nn.Linear(cfg.d_model, 2 * inner, bias=False)
+        self.kv_state = nn.Linear(cfg.d_model, 2 * inner, bias=False)
+        self.q_tokens = nn.Linear(cfg.d_model, 2 * inner, bias=False)  # self and cross queries
+        self.q_state = nn.Linear(cfg.d_model, 2 * inner, bias=False)
+        self.rope_tokens = Rotary(cfg.window, cfg.head_dim)
+        self.rope_state = Rotary(cfg.state_len, cfg.head_dim)
+        self.proj_tokens = nn.Linear(2 * inner, cfg.d_model)
+        self.proj_state = nn.Linear(2 * inner, cfg.d_model)
+        self.mlp = nn.Sequential(nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, cfg.ff_hidden), nn.GELU(), nn.Linear(cfg.ff_hidden, cfg.d_model))
+        self.state_mlp = nn.Sequential(nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, cfg.ff_hidden), nn.GELU(), nn.Linear(cfg.ff_hidden, cfg.d_model))
+        self.gate_attention = nn.Linear(cfg.d_model, 3 * cfg.d_model)
+        self.gate_mlp = nn.Linear(cfg.d_model, 3 * cfg.d_model)
+        self.dropout = nn.Dropout(cfg.dropout)
+        causal = torch.full((cfg.window, cfg.window), float("-inf")).triu(1)
+        self.register_buffer("causal", causal, persistent=False)
+
+    @staticmethod
+    def _gate(gates: nn.Linear, s: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """LSTM-style: forget gate biased open (+1), input gate biased shut (-1)."""
+        z, i, f = gates(h).chunk(3, dim=-1)
+        return torch.sigmoid(f + 1.0) * s + torch.sigmoid(i - 1.0) * torch.tanh(z)
+
+    def _split(self, x: torch.Tensor) -> torch.Tensor:  # (B, n, H*hd) -> (B, H, n, hd)
+        return x.unflatten(-1, (self.heads, -1)).transpose(1, 2)
+
+    def _merge(self, x: torch.Tensor) -> torch.Tensor:  # (B, H, n, hd) -> (B, n, H*hd)
+        return x.transpose(1, 2).flatten(-2)
+
+    def forward(self, e: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # e: (B, L, d) tokens; s: (B, Ls, d) state
+        s_norm = self.norm_state(s)
+        k_e, v_e = (self._split(t) for t in self.kv_tokens(e).chunk(2, dim=-1))
+        k_s, v_s = (self._split(t) for t in self.kv_state(s_norm).chunk(2, dim=-1))
+        q_ee, q_es = (self._split(t) for t in self.q_tokens(e).chunk(2, dim=-1))
+        q_ss, q_se = (self._split(t) for t in self.q_state(s_norm).chunk(2, dim=-1))
+
+        token_self = attend(self.rope_tokens(q_ee), self.rope_tokens(k_e), v_e, self.causal)
+        token_cross = attend(q_es, k_s, v_s)
+        h_e = torch.cat([self._merge(token_self), self._merge(token_cross)], dim=-1)
+        e = e + self.dropout(self.proj_tokens(h_e))
+        e = e + self.dropout(self.mlp(e))
+
+        state_self = attend(self.rope_state(q_ss), self.rope_state(k_s), v_s)
+        state_cross = attend(q_se, k_e, v_e)
+        h = self.proj_state(torch.cat([self._merge(state_self), self._merge(state_cross)], dim=-1))
+        s = self._gate(self.gate_attention, s, h)
+        s = self._gate(self.gate_mlp, s, self.state_mlp(s))
+        return e, s
+
+
+class ConvModule(nn.Module):
+    """LayerNorm, pointwise conv + GLU, depthwise conv, BatchNorm, Swish, pointwise conv."""
+
+    def __init__(self, cfg: TFBRTConfig) -> None:
+        super().__init__()
+        d = cfg.d_model
+        self.norm = nn.LayerNorm(d)
+        self.pointwise_in = nn.Conv1d(d, 2 * d, 1)
+        self.depthwise = nn.Conv1d(d, d, cfg.conv_kernel, padding=cfg.conv_kernel // 2, groups=d)
+        self.batch_norm = nn.BatchNorm1d(d)
+        self.pointwise_out = nn.Conv1d(d, d, 1)
+        self.dropout = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, L, d)
+        y = self.norm(x).transpose(1, 2)  # (B, d, L)
+        y = F.glu(self.pointwise_in(y), dim=1)
+        y = F.silu(self.batch_norm(self.depthwise(y)))
+        return self.dropout(self.pointwise_out(y).transpose(1, 2))
+
+
+class RelativeSelfAttention(nn.Module):
+    """LayerNorm, then multi-head self-attention with a learned bias per head and relative offset."""
+
+    def __init__(self, cfg: TFBRTConfig) -> None:
+        super().__init__()
+        self.heads = cfg.heads
+        inner = cfg.heads * cfg.head_dim
+        self.norm = nn.LayerNorm(cfg.d_model)
+        self.qkv = nn.Linear(cfg.d_model, 3 * inner, bias=False)
+        self.out = nn.Linear(inner, cfg.d_model)
+        self.rel_bias = nn.Parameter(torch.zeros(cfg.heads, 2 * cfg.window - 1))
+        offsets = torch.arange(cfg.window)[None, :] - torch.arange(cfg.window)[:, None] + cfg.window - 1
+        self.register_buffer("offsets", offsets, persistent=False)
+        self.dropout = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, L, d)
+        q, k, v = (t.unflatten(-1, (self.heads, -1)).transpose(1, 2) for t in self.qkv(self.norm(x)).chunk(3, dim=-1))
+        bias = self.rel_bias[:, self.offsets]  # (H, L, L)
+        return self.dropout(self.out(attend(q, k, v, bias).transpose(1, 2).flatten(-2)))
+
+
+class FeedForward(nn.Module):
+    def __init__(self, cfg: TFBRTConfig) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, cfg.ff_hidden), nn.SiLU(), nn.Dropout(cfg.dropout),
+            nn.Linear(cfg.ff_hidden, cfg.d_model), nn.Dropout(cfg.dropout),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class TFBRT(nn.Module):
+    def __init__(self, cfg: TFBRTConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.input = TimeFrequencyProjection(cfg)
+        self.norm_in = nn.LayerNorm(cfg.d_model)
+        self.recurrent = BlockRecurrentLayer(cfg)
+        self.conv = ConvModule(cfg)
+        self.attention = RelativeSelfAttention(cfg)
+        self.feed_forward = FeedForward(cfg)
+        self.norm_out = nn.LayerNorm(cfg.d_model)
+        h1, h2 = cfg.out_hidden
+        self.output = nn.Sequential(nn.Linear(cfg.d_model, h1), nn.GELU(), nn.Linear(h1, h2), nn.GELU(), nn.Linear(h2, 2))
+
+    def initial_state(self, batch: int, device=None) -> torch.Tensor:
+        return torch.zeros(batch, self.cfg.state_len, self.cfg.d_model, device=device)
+
+    def step(self, x: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One window: x (B, L, D), state (B, Ls, d) -> velocity (B, L, 2), next state."""
+        e = self.norm_in(self.input(x))
+        e, state = self.recurrent(e, state)
+        e = e + self.conv(e)
+        e = e + self.attention(e)
+        e = e + self.feed_forward(e)
+        return self.output(self.norm_out(e)), state
+
+    def forward(self, windows: torch.Tensor, state: torch.Tensor, detach_every: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+        """Consecutive windows (B, K, L, D) with the state carried through them; the gradient
+        flows back through ``detach_every`` windows of state (truncated backpropagation)."""
+        velocities = []
+        for k in range(windows.shape[1]):
+            if k and detach_every and k % detach_every == 0:
+                state = state.detach()
+            v, state = self.step(windows[:, k], state)
+            velocities.append(v)
+        return torch.stack(velocities, dim=1), state
+
+
+class StepModule(nn.Module):
+    """The graph that is exported: one window and the state in, velocity and next state out."""
+
+    def __init__(self, model: TFBRT) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, imu: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.model.step(imu, state)
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,271 @@
+"""``neurit-export``: a training checkpoint to a self-contained, verified model bundle.
+
+    neurit-export CHECKPOINT --out BUNDLE_DIR [--int8] [--ir-version N] [--data DIR]
+
+Writes ``model.onnx`` (one file, weights inside, metadata in the model) with inputs
+``imu`` (1, L, C) and ``state`` and outputs ``velocity`` (1, L, 2) and ``next_state``,
+and ``manifest.json``. Every export is verified: at least 30 consecutive windows of a
+real recording stream through PyTorch and onnxruntime with the state fed back each time;
+the largest absolute difference goes into the manifest and fp32 must stay under 1e-4.
+With ``--int8`` (dynamic quantisation) the change against fp32 is recorded instead.
+With the dataset at hand, the bundle is also replayed on its test splits through the
+runtime and the metrics recorded.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import logging
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from edge.bundle import BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, load_bundle, sha256_file
+from edge.features import FeatureSpec, sample_features
+from edge.replay import evaluate
+from edge.runtime import VelocityModel, session_options
+from edge.windowing import window_starts
+from export.model import TFBRT, StepModule, TFBRTConfig, parameter_count
+from firmware_io.recording import list_sequences, read_recording, wire_samples
+
+log = logging.getLogger("neurit-export")
+
+FP32_TOLERANCE = 1e-4
+MIN_VERIFY_WINDOWS = 30
+OPSET = 17
+
+
+class ExportError(RuntimeError):
+    pass
+
+
+def load_checkpoint(path: Path) -> tuple[TFBRT, FeatureSpec, dict]:
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    model = TFBRT(TFBRTConfig.from_dict(ckpt["model_config"]))
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    return model, FeatureSpec.from_dict(ckpt["feature_spec"]), ckpt
+
+
+def export_onnx(model: TFBRT, path: Path, ir_version: int | None) -> None:
+    cfg = model.cfg
+    imu = torch.zeros(1, cfg.window, cfg.channels)
+    state = model.initial_state(1)
+    # The exporter restores the wrapper's training flag afterwards, recursively: a fresh
+    # wrapper would switch dropout back on in the model. Keep it in eval mode throughout.
+    step = StepModule(model).eval()
+    with torch.no_grad():
+        torch.onnx.export(
+            step, (imu, state), str(path), input_names=["imu", "state"], output_names=["velocity", "next_state"],
+            opset_version=OPSET, dynamo=False,
+        )
+    proto = onnx.load(str(path))
+    if ir_version is not None:
+        if ir_version > proto.ir_version:
+            raise ExportError(f"--ir-version {ir_version} is above the exported IR {proto.ir_version}; it only lowers")
+        proto.ir_version = ir_version
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(path))
+
+
+def set_metadata(path: Path, metadata: dict[str, str]) -> None:
+    proto = onnx.load(str(path))
+    del proto.metadata_props[:]
+    for key, value in metadata.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.save(proto, str(path))
+
+
+def quantise_int8(src: Path, dst: Path) -> None:
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8)
+
+
+def verification_windows(recording_dir: Path, spec: FeatureSpec, count: int) -> np.ndarray:
+    """``count`` consecutive normalised windows (W, L, C) from a real recording."""
+    features, _ = sample_features(wire_samples(read_recording(recording_dir)), spec)
+    starts = window_starts(len(features), spec.window)
+    if len(starts) < count:
+        raise ExportError(f"{recording_dir} holds {len(starts)} windows; verification needs {count}")
+    return np.stack([features[s : s + spec.window] for s in starts[:count]])
+
+
+def stream_torch(model: TFBRT, windows: np.ndarray) -> np.ndarray:
+    state = model.initial_state(1)
+    out = []
+    with torch.no_grad():
+        for w in windows:
+            v, state = model.step(torch.from_numpy(w[None]), state)
+            out.append(v[0].numpy())
+    return np.stack(out)
+
+
+def stream_onnx(path: Path, windows: np.ndarray, state_shape: tuple[int, ...]) -> np.ndarray:
+    session = ort.InferenceSession(str(path), session_options(1), providers=["CPUExecutionProvider"])
+    state = np.zeros(state_shape, dtype=np.float32)
+    out = []
+    for w in windows:
+        v, state = session.run(["velocity", "next_state"], {"imu": w[None].astype(np.float32), "state": state})
+        out.append(v[0])
+    return np.stack(out)
+
+
+def find_verify_recording(data: Path | None, ckpt: dict) -> Path:
+    roots = [p for p in (data, Path(ckpt.get("data", {}).get("root", ""))) if p]
+    for root in roots:
+        for split in ("val", "test-seen", "train"):
+            sequences = list_sequences(root, split)
+            if sequences:
+                return sequences[0]
+    raise ExportError("no recording to verify the export against: pass --verify-recording SEQ_DIR or --data DIR")
+
+
+def manifest_for(model: TFBRT, spec: FeatureSpec, ckpt: dict, checkpoint: Path) -> dict:
+    cfg = model.cfg
+    state_shape = [1, cfg.state_len, cfg.d_model]
+    return {
+        "format": BUNDLE_FORMAT,
+        "model": {"file": MODEL_FILE, "sha256": None, "bytes": None, "opset": OPSET, "ir_version": None, "precision": "fp32"},
+        "window": cfg.window,
+        "rate_hz": spec.rate_hz,
+        "channels": list(spec.channels),
+        "features": spec.to_dict(),
+        "imu_input": "imu",
+        "velocity_output": "velocity",
+        "inputs": {"imu": {"shape": [1, cfg.window, cfg.channels], "dtype": "float32"}, "state": {"shape": state_shape, "dtype": "float32"}},
+        "outputs": {"velocity": {"shape": [1, cfg.window, 2], "dtype": "float32", "unit": "m/s, navigation frame"},
+                    "next_state": {"shape": state_shape, "dtype": "float32"}},
+        "state": [{"input": "state", "output": "next_state", "shape": state_shape, "initial": "zeros"}],
+        "model_config": cfg.to_dict(),
+        "parameters": parameter_count(model),
+        "training": {
+            "command": ckpt.get("command"),
+            "checkpoint": checkpoint.name,
+            "epoch": ckpt.get("epoch"),
+            "train_config": ckpt.get("train_config"),
+            "data": ckpt.get("data"),
+        },
+        "metrics": {"val": ckpt.get("val_metrics")},
+        "exported": {
+            "utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "torch": torch.__version__, "onnx": onnx.__version__, "onnxruntime": ort.__version__,
+        },
+    }
+
+
+def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: int | None = None, data: Path | None = None,
+                  verify_recording: Path | None = None, verify_windows: int = MIN_VERIFY_WINDOWS, test_metrics: bool = True) -> dict:
+    if out.exists() and any(out.iterdir()):
+        raise ExportError(f"{out} is not empty; refusing to overwrite a bundle")
+    if verify_windows < MIN_VERIFY_WINDOWS:
+        raise ExportError(f"verification needs at least {MIN_VERIFY_WINDOWS} windows")
+    model, spec, ckpt = load_checkpoint(checkpoint)
+    manifest = manifest_for(model, spec, ckpt, checkpoint)
+    recording = verify_recording or find_verify_recording(data, ckpt)
+    windows = verification_windows(recording, spec, verify_windows)
+    state_shape = tuple(manifest["state"][0]["shape"])
+    with tempfile.TemporaryDirectory() as tmp:
+        fp32 = Path(tmp) / "fp32.onnx"
+        export_onnx(model, fp32, ir_version)
+        reference = stream_torch(model, windows)
+        fp32_out = stream_onnx(fp32, windows, state_shape)
+        diff = float(np.max(np.abs(fp32_out - reference)))
+        verification = {"recording": str(recording), "windows": int(len(windows)), "fp32_max_abs_diff": diff, "tolerance": FP32_TOLERANCE}
+        if not diff < FP32_TOLERANCE:
+            raise ExportError(f"ONNX and PyTorch differ by {diff:.2e} over {len(windows)} streamed windows (limit {FP32_TOLERANCE:g})")
+        final = fp32
+        if int8:
+            final = Path(tmp) / "int8.onnx"
+            quantise_int8(fp32, final)
+            int8_out = stream_onnx(final, windows, state_shape)
+            verification["int8_max_abs_diff_vs_fp32"] = float(np.max(np.abs(int8_out - fp32_out)))
+            verification["int8_rms_diff_vs_fp32_mps"] = float(np.sqrt(np.mean((int8_out - fp32_out) ** 2)))
+            manifest["model"]["precision"] = "int8-dynamic"
+        manifest["verification"] = verification
+        proto = onnx.load(str(final))
+        manifest["model"]["ir_version"] = proto.ir_version
+        set_metadata(final, {
+            "neurit.format": BUNDLE_FORMAT,
+            "neurit.features": json.dumps(spec.to_dict()),
+            "neurit.state": json.dumps(manifest["state"]),
+            "neurit.window": str(spec.window),
+            "neurit.rate_hz": str(spec.rate_hz),
+        })
+        staging = Path(tempfile.mkdtemp(dir=out.parent if out.parent.exists() else None, prefix=".bundle-"))
+        try:
+            shutil.copy(final, staging / MODEL_FILE)
+            manifest["model"]["sha256"] = sha256_file(staging / MODEL_FILE)
+            manifest["model"]["bytes"] = (staging / MODEL_FILE).stat().st_size
+            (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
+            if test_metrics:
+                manifest["metrics"].update(replay_test_splits(staging, data or Path(ckpt.get("data", {}).get("root", ""))))
+                (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
+            load_bundle(staging)
+            if out.exists():
+                out.rmdir()
+            out.parent.mkdir(parents=True, exist_ok=True)
+            staging.rename(out)
+        finally:
+            if staging.exists():
+                shutil.rmtree(staging)
+    log.info("bundle %s: %s, max |onnx - torch| = %.2e over %d windows", out, manifest["model"]["precision"], diff, len(windows))
+    return manifest
+
+
+def replay_test_splits(bundle_dir: Path, data: Path) -> dict:
+    """Mean metrics of the bundle on each test split, replayed through the runtime."""
+    metrics = {}
+    if not data or not data.is_dir():
+        return metrics
+    model = None
+    for split in ("test-seen", "test-unseen"):
+        sequences = list_sequences(data, split)
+        if not sequences:
+            continue
+        model = model or VelocityModel(load_bundle(bundle_dir))
+        rows = []
+        for seq in sequences:
+            _, m = evaluate(model, read_recording(seq))
+            m["sequence"] = seq.name
+            rows.append(m)
+        keys = [k for k in rows[0] if k != "sequence"]
+        metrics[split] = {k: float(np.mean([r[k] for r in rows])) for k in keys} | {"sequences": rows}
+        log.info("%s: ATE %.2f m, RTE %.2f m over %d sequences", split, metrics[split]["ate_m"], metrics[split]["rte_m"], len(rows))
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="neurit-export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--int8", action="store_true", help="dynamic int8 quantisation of the weights")
+    parser.add_argument("--ir-version", type=int, help="lower the ONNX IR version for older onnxruntime builds")
+    parser.add_argument("--data", type=Path, help="dataset root (default: the one the checkpoint was trained on)")
+    parser.add_argument("--verify-recording", type=Path, help="sequence directory to verify the export with")
+    parser.add_argument("--verify-windows", type=int, default=MIN_VERIFY_WINDOWS)
+    parser.add_argument("--no-test-metrics", action="store_true", help="skip replaying the test splits")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    if not args.checkpoint.is_file():
+        log.error("checkpoint %s does not exist", args.checkpoint)
+        return 2
+    try:
+        export_bundle(args.checkpoint, args.out, args.int8, args.ir_version, args.data, args.verify_recording,
+                      args.verify_windows, not args.no_test_metrics)
+    except ExportError as exc:
+        log.error("%s", exc)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
