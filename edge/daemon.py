@@ -69,6 +69,10 @@ class Records:
     def note(self, event: dict) -> None:
         self.telemetry.write_json(event)
 
+    def flush(self) -> None:
+        for f in (self.poses, self.tum, self.telemetry):
+            f.flush()
+
     def close(self) -> None:
         for f in (self.poses, self.tum, self.telemetry):
             f.close()
@@ -112,7 +116,10 @@ class Daemon:
         exit_code = EXIT_OK
         try:
             if cfg.serial.configure:
-                self._configure_device(link)
+                first_bytes = self._configure_device(link)
+                if first_bytes:
+                    for result in tracker.push(decoder.feed(first_bytes, time.monotonic())):
+                        self._emit(result, publisher, records, power)
             records.note({"event": "start", "utc": time.time(), "bundle": str(self.bundle.path), "mode": self.model.mode,
                           "providers": self.model.providers, "port": cfg.serial.port})
             notifier.ready(f"tracking on {cfg.serial.port} ({self.model.mode})")
@@ -125,9 +132,12 @@ class Daemon:
                 if samples is not None and len(samples):
                     for result in tracker.push(samples):
                         self._emit(result, publisher, records, power)
+                publisher.answer_queries()
                 notifier.watchdog()
                 if time.monotonic() >= next_status:
                     publisher.publish_status(self._status(decoder, tracker, link, power))
+                    # A power cut loses at most one status interval of records.
+                    records.flush()
                     next_status = time.monotonic() + cfg.zenoh.status_interval_s
         except StreamMismatch as exc:
             log.error("stream does not match the bundle: %s", exc)
@@ -145,12 +155,14 @@ class Daemon:
             notifier.close()
         return exit_code
 
-    def _configure_device(self, link: SerialLink) -> None:
+    def _configure_device(self, link: SerialLink) -> bytes:
+        """Set the device's rate; returns the stream's first bytes, read with the last reply."""
         try:
             link.open()
-            DeviceConfigurator(link).configure(rate_hz=self.config.serial.rate_hz)
+            return DeviceConfigurator(link).configure(rate_hz=self.config.serial.rate_hz)
         except (DeviceNotAnswering, OSError) as exc:
             log.warning("device configuration failed, streaming as it is: %s", exc)
+            return b""
 
     def _emit(self, result: WindowResult, publisher: Publisher, records: Records, power) -> None:
         started = time.perf_counter()

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import logging
-import threading
 
 import zenoh
 
@@ -94,21 +93,24 @@ class Publisher:
         self._track = self.session.declare_publisher(key(robot_id, "track"), encoding=self._encodings[TRACK_SCHEMA], congestion_control=drop)
         self._status = self.session.declare_publisher(key(robot_id, "status"), encoding=self._encodings[STATUS_SCHEMA], congestion_control=drop)
         self._latest: bytes | None = None
-        self._lock = threading.Lock()
-        self._queryable = self.session.declare_queryable(key(robot_id, "pose"), self._answer)
+        # Queries wait in a channel and are answered from the daemon's loop: Zenoh's own
+        # threads must not call back into the Zenoh API.
+        self._queryable = self.session.declare_queryable(key(robot_id, "pose"), zenoh.handlers.FifoChannel(64))
         self._token = self.session.liveliness().declare_token(key(robot_id, "alive"))
 
-    def _answer(self, query: zenoh.Query) -> None:
-        # Runs on a Zenoh thread: no blocking, only a reply with what is already encoded.
-        with self._lock:
-            latest = self._latest
-        if latest is not None:
-            query.reply(key(self.robot_id, "pose"), latest, encoding=self._encodings[POSE_SCHEMA])
+    def answer_queries(self) -> int:
+        """Reply to the pose queries waiting now, with the latest pose; returns how many."""
+        answered = 0
+        while (query := self._queryable.try_recv()) is not None:
+            with query:
+                if self._latest is not None:
+                    query.reply(key(self.robot_id, "pose"), self._latest, encoding=self._encodings[POSE_SCHEMA])
+            answered += 1
+        return answered
 
     def publish_window(self, result: WindowResult) -> None:
         pose = encode(pose_message(self.robot_id, result))
-        with self._lock:
-            self._latest = pose
+        self._latest = pose
         self._pose.put(pose)
         self._track.put(encode(track_message(self.robot_id, result)))
 

@@ -1,6 +1,8 @@
 """systemd notification (``Type=notify``): READY=1 once, WATCHDOG=1 from the processing loop.
 
-Without ``$NOTIFY_SOCKET`` (not under systemd) every call does nothing.
+Without ``$NOTIFY_SOCKET`` (not under systemd) every call does nothing. Sends never block:
+a notification that finds the socket's queue full is dropped, because the tracking loop
+must not wait on its supervisor.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ class Notifier:
         if address:
             self._address = "\0" + address[1:] if address.startswith("@") else address
             self._socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            self._socket.setblocking(False)
         usec = int(os.environ.get("WATCHDOG_USEC", "0") or 0)
         self.watchdog_interval_s = usec / 1e6 / 2 if usec else None
         self._last_ping = 0.0

@@ -99,9 +99,9 @@ class Rotary(nn.Module):
         return x * self.cos + rotated * self.sin
 
 
-def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """softmax(q k^T / sqrt(d) + bias) v over (B, H, n, hd) tensors."""
-    scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
+def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """softmax(q k^T * scale + bias) v over (B, H, n, hd) tensors; scale is 1 / sqrt(hd)."""
+    scores = torch.matmul(q, k.transpose(-1, -2)) * scale
     if bias is not None:
         scores = scores + bias
     return torch.matmul(torch.softmax(scores, dim=-1), v)
@@ -124,6 +124,7 @@ class BlockRecurrentLayer(nn.Module):
         super().__init__()
         inner = cfg.heads * cfg.head_dim
         self.heads = cfg.heads
+        self.scale = 1.0 / math.sqrt(cfg.head_dim)
         self.norm_state = nn.LayerNorm(cfg.d_model)
         self.kv_tokens = nn.Linear(cfg.d_model, 2 * inner, bias=False)
         self.kv_state = nn.Linear(cfg.d_model, 2 * inner, bias=False)
@@ -161,14 +162,14 @@ class BlockRecurrentLayer(nn.Module):
         q_ee, q_es = (self._split(t) for t in self.q_tokens(e).chunk(2, dim=-1))
         q_ss, q_se = (self._split(t) for t in self.q_state(s_norm).chunk(2, dim=-1))
 
-        token_self = attend(self.rope_tokens(q_ee), self.rope_tokens(k_e), v_e, self.causal)
-        token_cross = attend(q_es, k_s, v_s)
+        token_self = attend(self.rope_tokens(q_ee), self.rope_tokens(k_e), v_e, self.scale, self.causal)
+        token_cross = attend(q_es, k_s, v_s, self.scale)
         h_e = torch.cat([self._merge(token_self), self._merge(token_cross)], dim=-1)
         e = e + self.dropout(self.proj_tokens(h_e))
         e = e + self.dropout(self.mlp(e))
 
-        state_self = attend(self.rope_state(q_ss), self.rope_state(k_s), v_s)
-        state_cross = attend(q_se, k_e, v_e)
+        state_self = attend(self.rope_state(q_ss), self.rope_state(k_s), v_s, self.scale)
+        state_cross = attend(q_se, k_e, v_e, self.scale)
         h = self.proj_state(torch.cat([self._merge(state_self), self._merge(state_cross)], dim=-1))
         s = self._gate(self.gate_attention, s, h)
         s = self._gate(self.gate_mlp, s, self.state_mlp(s))
@@ -201,6 +202,7 @@ class RelativeSelfAttention(nn.Module):
     def __init__(self, cfg: TFBRTConfig) -> None:
         super().__init__()
         self.heads = cfg.heads
+        self.scale = 1.0 / math.sqrt(cfg.head_dim)
         inner = cfg.heads * cfg.head_dim
         self.norm = nn.LayerNorm(cfg.d_model)
         self.qkv = nn.Linear(cfg.d_model, 3 * inner, bias=False)
@@ -213,7 +215,7 @@ class RelativeSelfAttention(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, L, d)
         q, k, v = (t.unflatten(-1, (self.heads, -1)).transpose(1, 2) for t in self.qkv(self.norm(x)).chunk(3, dim=-1))
         bias = self.rel_bias[:, self.offsets]  # (H, L, L)
-        return self.dropout(self.out(attend(q, k, v, bias).transpose(1, 2).flatten(-2)))
+        return self.dropout(self.out(attend(q, k, v, self.scale, bias).transpose(1, 2).flatten(-2)))
 
 
 class FeedForward(nn.Module):
@@ -254,9 +256,9 @@ class TFBRT(nn.Module):
         e = e + self.feed_forward(e)
         return self.output(self.norm_out(e)), state
 
-    def forward(self, windows: torch.Tensor, state: torch.Tensor, detach_every: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, windows: torch.Tensor, state: torch.Tensor, detach_every: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
         """Consecutive windows (B, K, L, D) with the state carried through them; the gradient
-        flows back through ``detach_every`` windows of state (truncated backpropagation)."""
+        flows back through ``detach_every`` windows of state (0: through all K)."""
         velocities = []
         for k in range(windows.shape[1]):
             if k and detach_every and k % detach_every == 0:

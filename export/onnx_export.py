@@ -54,18 +54,25 @@ def load_checkpoint(path: Path) -> tuple[TFBRT, FeatureSpec, dict]:
     return model, FeatureSpec.from_dict(ckpt["feature_spec"]), ckpt
 
 
-def export_onnx(model: TFBRT, path: Path, ir_version: int | None) -> None:
+def export_onnx(model: TFBRT, path: Path, ir_version: int | None, exporter: str = "torchscript") -> None:
+    """Write the step graph. The TorchScript exporter gives opset 17 / IR 8, which older
+    board images load; the dynamo exporter (opset 18, IR 10) is there for torch releases
+    that drop the former. Either way the caller verifies the result numerically."""
     cfg = model.cfg
     imu = torch.zeros(1, cfg.window, cfg.channels)
     state = model.initial_state(1)
     # The exporter restores the wrapper's training flag afterwards, recursively: a fresh
     # wrapper would switch dropout back on in the model. Keep it in eval mode throughout.
     step = StepModule(model).eval()
+    names = {"input_names": ["imu", "state"], "output_names": ["velocity", "next_state"]}
     with torch.no_grad():
-        torch.onnx.export(
-            step, (imu, state), str(path), input_names=["imu", "state"], output_names=["velocity", "next_state"],
-            opset_version=OPSET, dynamo=False,
-        )
+        if exporter == "torchscript":
+            torch.onnx.export(step, (imu, state), str(path), opset_version=OPSET, dynamo=False, **names)
+        elif exporter == "dynamo":
+            torch.onnx.export(step, (imu, state), str(path), dynamo=True, external_data=False, **names)
+        else:
+            raise ExportError(f"exporter {exporter!r}: expected torchscript or dynamo")
+    model.eval()
     proto = onnx.load(str(path))
     if ir_version is not None:
         if ir_version > proto.ir_version:
@@ -134,7 +141,7 @@ def manifest_for(model: TFBRT, spec: FeatureSpec, ckpt: dict, checkpoint: Path) 
     state_shape = [1, cfg.state_len, cfg.d_model]
     return {
         "format": BUNDLE_FORMAT,
-        "model": {"file": MODEL_FILE, "sha256": None, "bytes": None, "opset": OPSET, "ir_version": None, "precision": "fp32"},
+        "model": {"file": MODEL_FILE, "sha256": None, "bytes": None, "opset": None, "ir_version": None, "precision": "fp32"},
         "window": cfg.window,
         "rate_hz": spec.rate_hz,
         "channels": list(spec.channels),
@@ -163,7 +170,8 @@ def manifest_for(model: TFBRT, spec: FeatureSpec, ckpt: dict, checkpoint: Path) 
 
 
 def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: int | None = None, data: Path | None = None,
-                  verify_recording: Path | None = None, verify_windows: int = MIN_VERIFY_WINDOWS, test_metrics: bool = True) -> dict:
+                  verify_recording: Path | None = None, verify_windows: int = MIN_VERIFY_WINDOWS, test_metrics: bool = True,
+                  exporter: str = "torchscript") -> dict:
     if out.exists() and any(out.iterdir()):
         raise ExportError(f"{out} is not empty; refusing to overwrite a bundle")
     if verify_windows < MIN_VERIFY_WINDOWS:
@@ -175,7 +183,7 @@ def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: i
     state_shape = tuple(manifest["state"][0]["shape"])
     with tempfile.TemporaryDirectory() as tmp:
         fp32 = Path(tmp) / "fp32.onnx"
-        export_onnx(model, fp32, ir_version)
+        export_onnx(model, fp32, ir_version, exporter)
         reference = stream_torch(model, windows)
         fp32_out = stream_onnx(fp32, windows, state_shape)
         diff = float(np.max(np.abs(fp32_out - reference)))
@@ -193,6 +201,7 @@ def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: i
         manifest["verification"] = verification
         proto = onnx.load(str(final))
         manifest["model"]["ir_version"] = proto.ir_version
+        manifest["model"]["opset"] = max(o.version for o in proto.opset_import if o.domain in ("", "ai.onnx"))
         set_metadata(final, {
             "neurit.format": BUNDLE_FORMAT,
             "neurit.features": json.dumps(spec.to_dict()),
@@ -253,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--verify-recording", type=Path, help="sequence directory to verify the export with")
     parser.add_argument("--verify-windows", type=int, default=MIN_VERIFY_WINDOWS)
     parser.add_argument("--no-test-metrics", action="store_true", help="skip replaying the test splits")
+    parser.add_argument("--exporter", choices=("torchscript", "dynamo"), default="torchscript")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     if not args.checkpoint.is_file():
@@ -260,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         export_bundle(args.checkpoint, args.out, args.int8, args.ir_version, args.data, args.verify_recording,
-                      args.verify_windows, not args.no_test_metrics)
+                      args.verify_windows, not args.no_test_metrics, args.exporter)
     except ExportError as exc:
         log.error("%s", exc)
         return 2

@@ -38,7 +38,10 @@ class TrainConfig:
     epochs: int
     batch: int
     windows_per_step: int = 15  # consecutive windows per stream per optimiser step
-    detach_every: int = 1  # truncated backpropagation horizon, in windows
+    # Truncated backpropagation horizon, in windows (0: all the windows of a step). The state
+    # update only learns from gradients that cross at least one window boundary, so a
+    # horizon of 1 would leave it untrained.
+    detach_every: int = 0
     lr: float = 3e-4
     plateau_patience: int = 10
     plateau_factor: float = 0.75
@@ -88,6 +91,9 @@ class Trainer:
         names = ("epochs", "batch", "lr", "seed", "windows_per_step")
         overrides = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
         self.train_cfg = replace(base, **overrides)
+        horizon = self.train_cfg.detach_every or self.train_cfg.windows_per_step
+        if horizon < 2:
+            raise DataError("the backpropagation horizon must span at least 2 windows for the state update to learn")
         torch.manual_seed(self.train_cfg.seed + self.rank)
         self.rng = np.random.default_rng(self.train_cfg.seed + 1000 * self.rank)
 

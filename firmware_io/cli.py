@@ -66,7 +66,8 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     speed = None if args.max_speed else args.speed
     try:
         emulator = Ch110Emulator(
-            recording, args.link, rate_hz=args.rate, speed=speed, faults=faults, firmware=args.firmware
+            recording, args.link, rate_hz=args.rate, speed=speed, faults=faults, firmware=args.firmware,
+            start_disabled=args.start_disabled,
         )
     except (ValueError, FileExistsError) as exc:
         log.error("%s", exc)
@@ -158,6 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     pace.add_argument("--max-speed", action="store_true", help="as fast as the reader takes the frames")
     emulate.add_argument("--faults", help="e.g. garbage=0.01,crc=0.005,drop=0.01,stall=20:1.5,disconnect=40:2,seed=7")
     emulate.add_argument("--firmware", choices=("log", "at"), default="log", help="command set to answer")
+    emulate.add_argument("--start-disabled", action="store_true", help="send nothing until a host enables the stream")
     emulate.set_defaults(func=cmd_emulate)
 
     decode = sub.add_parser("decode", help="decode a raw capture file")

@@ -75,6 +75,7 @@ class DeviceConfigurator:
         self.reply_timeout_s = reply_timeout_s
         self.retries = retries
         self.settle_s = settle_s
+        self.last_raw = b""  # every byte read while waiting for the last reply
 
     def command(self, text: str, retries: int | None = None) -> str:
         """Send one command line and return the reply text; raises if no "OK" comes."""
@@ -103,8 +104,12 @@ class DeviceConfigurator:
             f"device on {self.link.path} answered neither LOG nor AT commands: check the port, baud and power"
         )
 
-    def configure(self, rate_hz: int | None = None, baud: int | None = None, packets: str | None = None) -> None:
-        """Apply the requested settings with the stream off, then switch it back on."""
+    def configure(self, rate_hz: int | None = None, baud: int | None = None, packets: str | None = None) -> bytes:
+        """Apply the requested settings with the stream off, then switch it back on.
+
+        Returns the bytes that came with the reply to the final stream-on: the first frames
+        of the stream, which a reader feeds its decoder before reading on.
+        """
         commands = COMMANDS[self.detect_generation()]
         self.command(commands.stream_off)
         time.sleep(self.settle_s)
@@ -125,6 +130,7 @@ class DeviceConfigurator:
             self.link.close()
             self.link.baud = int(baud)
         self.command(commands.stream_on)
+        return self.last_raw
 
     def version(self) -> str:
         commands = COMMANDS[self.detect_generation()]
@@ -148,5 +154,7 @@ class DeviceConfigurator:
             if "OK" in text or "ERR" in text:
                 # Take what follows on the same line too.
                 time.sleep(0.01)
-                return printable(received + self.link.read())
+                received += self.link.read()
+                break
+        self.last_raw = received
         return printable(received)

@@ -134,6 +134,7 @@ class Ch110Emulator:
         faults: FaultSpec = FaultSpec(),
         firmware: str = "log",
         time_offset_ms: int | None = None,
+        start_disabled: bool = False,
     ) -> None:
         if firmware not in ("log", "at"):
             raise ValueError(f"firmware {firmware!r}: expected log or at")
@@ -150,7 +151,9 @@ class Ch110Emulator:
         # By default the device clock reads the recording's own times.
         self.time_offset_ms = int(round(recording.t_s[0] * 1000)) if time_offset_ms is None else int(time_offset_ms)
         self.stats = EmulatorStats()
-        self.streaming = True
+        # A device whose output was saved disabled starts sending, from the recording's
+        # beginning, when a host enables it.
+        self.streaming = not start_disabled
         self.ready = threading.Event()
         self.finished = threading.Event()
         self._samples = to_samples(recording)
@@ -185,6 +188,9 @@ class Ch110Emulator:
         device_origin = 0.0
         outgoing = b""
         disconnects = list(self.faults.disconnects)
+        while not stop.is_set() and not self.streaming and self.stats.frames_sent == 0:
+            self._serve_commands(0.02)
+            wall_origin = time.monotonic()
         while not stop.is_set() and device_t_s <= self.duration_s:
             if disconnects and device_t_s >= disconnects[0][0]:
                 at, duration = disconnects.pop(0)

@@ -36,3 +36,32 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory):
+    """The simulator's tiny preset, generated once per test session."""
+    from sim.generate import generate_dataset
+
+    root = tmp_path_factory.mktemp("tiny-dataset")
+    generate_dataset("tiny", root, seed=5, jobs=2)
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_dataset, tmp_path_factory):
+    """A tiny TF-BRT trained for a few seconds on it."""
+    from export.train import main as train_main
+
+    out = tmp_path_factory.mktemp("tiny-run") / "run"
+    assert train_main(["--data", str(tiny_dataset), "--config", "tiny", "--out", str(out), "--epochs", "3", "--seed", "1"]) == 0
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(tiny_run, tiny_dataset, tmp_path_factory):
+    from export.onnx_export import export_bundle
+
+    out = tmp_path_factory.mktemp("tiny-bundle") / "bundle"
+    export_bundle(tiny_run / "best.pt", out, data=tiny_dataset)
+    return out

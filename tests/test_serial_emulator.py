@@ -111,6 +111,25 @@ def test_configuration_commands_on_both_firmware_generations(tmp_path):
         assert expected in emulator.stats.commands
 
 
+def test_a_device_saved_disabled_streams_from_the_first_sample_once_enabled(tmp_path):
+    recording = synthetic_recording(seconds=10)
+    link_path = str(tmp_path / "ch110")
+    with Running(Ch110Emulator(recording, link_path, speed=1.0, start_disabled=True)) as emulator:
+        with SerialLink(link_path) as link:
+            time.sleep(0.3)
+            assert link.read() == b""  # silent until enabled
+            first = DeviceConfigurator(link, settle_s=0.05).configure(rate_hz=200)
+            decoder = StreamDecoder()
+            parts = [decoder.feed(first, time.monotonic())]
+            while sum(map(len, parts)) < 100:
+                parts.append(decoder.feed(link.read(), time.monotonic()))
+    samples = np.concatenate(parts)
+    # The bytes read with the last reply carry the stream's start: nothing is lost.
+    assert samples["t_s"][0] == pytest.approx(recording.t_s[0], abs=1e-3)
+    assert np.allclose(np.diff(samples["t_s"]), 0.005, atol=1e-4)
+    assert emulator.stats.frames_sent >= 100
+
+
 def test_a_silent_device_gets_a_clear_error(tmp_path):
     master, slave = os.openpty()
     try:

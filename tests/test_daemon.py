@@ -1,0 +1,244 @@
+"""The daemon end to end: a real pty, a real Zenoh subscriber in another process, signals,
+systemd notification, and configuration errors."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from conftest import free_port
+from edge.bundle import load_bundle
+from edge.publish import Publisher, zenoh_config
+from edge.replay import run_tracker
+from edge.runtime import VelocityModel
+from firmware_io.recording import list_sequences, read_recording, wire_samples
+
+
+def python(*args: str) -> list[str]:
+    return [sys.executable, "-m", *args]
+
+
+def wait_for(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def messages(path: Path, schema: str) -> list[dict]:
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            m = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if m.get("schema", "").startswith(schema):
+            out.append(m)
+    return out
+
+
+@pytest.fixture
+def notify_socket(tmp_path):
+    """A stand-in for systemd's notification socket: (path, the notes received so far)."""
+    path = tmp_path / "notify.sock"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(path))
+    sock.settimeout(0.1)
+    notes: list[str] = []
+    done = threading.Event()
+
+    def receive():
+        while not done.is_set():
+            try:
+                notes.append(sock.recv(4096).decode())
+            except socket.timeout:
+                continue
+
+    reader = threading.Thread(target=receive, daemon=True)
+    reader.start()
+    yield path, notes
+    done.set()
+    reader.join()
+    sock.close()
+
+
+def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
+    recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
+    link = tmp_path / "ch110"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    logs = tmp_path / "logs"
+    config = tmp_path / "edge.toml"
+    config.write_text(
+        f'[serial]\nport = "{link}"\nconfigure = true\n\n[model]\nbundle = "{tiny_bundle}"\n\n'
+        f'[zenoh]\nrobot_id = "r7"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\nstatus_interval_s = 0.5\n\n'
+        f'[records]\nlog_dir = "{logs}"\n'
+    )
+    sock_path, notes = notify_socket
+    # The device starts silent and the daemon enables it, so the daemon sees the recording from
+    # its first sample. A 2 s stall at 20 s is a long gap.
+    emulator_log = open(tmp_path / "emulator.log", "w")
+    emulator = subprocess.Popen(python("firmware_io.cli", "emulate", "--recording", str(recording_dir), "--link", str(link),
+                                       "--speed", "4", "--start-disabled", "--faults", "stall=20:2"), stderr=emulator_log)
+    wait_for(lambda: os.path.lexists(link), 20, "the emulator's pty")
+    watch_out = open(tmp_path / "watch.jsonl", "w")
+    watcher = subprocess.Popen(python("edge.cli", "watch", "--robot", "r7", "--connect", endpoint, "--no-multicast", "--json", "--tracks"),
+                               stdout=watch_out, stderr=subprocess.DEVNULL)
+    env = dict(os.environ, NOTIFY_SOCKET=str(sock_path), WATCHDOG_USEC="2000000")
+    daemon_log = open(tmp_path / "daemon.log", "w")
+    daemon = subprocess.Popen(python("edge.cli", "run", "--config", str(config)), stderr=daemon_log, env=env)
+    try:
+        wait_for(lambda: len(messages(tmp_path / "watch.jsonl", "neurit.pose/")) >= 3, 60, "poses over Zenoh")
+        maps = Path(f"/proc/{daemon.pid}/maps").read_text()
+        assert "onnxruntime" in maps and "torch" not in maps  # the daemon never loads torch
+
+        with zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
+            time.sleep(0.5)
+            alive = [str(r.ok.key_expr) for r in session.liveliness().get("neurit/*/alive", timeout=3.0) if r.ok]
+            assert alive == ["neurit/r7/alive"]
+            replies = [json.loads(r.ok.payload.to_bytes()) for r in session.get("neurit/r7/pose", timeout=3.0) if r.ok]
+            assert replies and replies[0]["schema"] == "neurit.pose/1" and replies[0]["robot"] == "r7"
+
+        wait_for(lambda: any("state_reset" in m["flags"] for m in messages(tmp_path / "watch.jsonl", "neurit.pose/")), 30,
+                 "the window after the stall")
+        time.sleep(0.3)  # somewhere in the next window
+        daemon.send_signal(signal.SIGTERM)
+        assert daemon.wait(20) == 0
+    finally:
+        for process in (daemon, emulator, watcher):
+            if process.poll() is None:
+                process.terminate()
+                try:
+                    process.wait(10)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+        for f in (watch_out, emulator_log, daemon_log):
+            f.close()
+    stderr = (tmp_path / "daemon.log").read_text()
+
+    assert "partial window of" in stderr and "dropped" in stderr
+    poses = messages(tmp_path / "watch.jsonl", "neurit.pose/")
+    tracks = sorted(messages(tmp_path / "watch.jsonl", "neurit.track/"), key=lambda m: m["seq"])
+    statuses = messages(tmp_path / "watch.jsonl", "neurit.status/")
+    seqs = [p["seq"] for p in poses]
+    assert seqs == sorted(seqs)  # the first may go out before the watcher's route is up
+    assert len(tracks) >= 20 and all(len(t["x"]) == 200 for t in tracks)
+    reset_seq = next(p["seq"] for p in poses if "state_reset" in p["flags"])
+    assert statuses[-1]["pipeline"]["state_resets"] == 1
+    assert {"crc_errors", "resyncs", "dropped_samples"} <= statuses[-1]["decoder"].keys()
+    assert statuses[-1]["power"] == {"source": "unavailable"}
+    assert statuses[-1]["latency_ms"]["model"]["p50"] > 0
+
+    # Live and replay agree on every window before the gap.
+    model = VelocityModel(load_bundle(tiny_bundle))
+    replay = run_tracker(model, wire_samples(read_recording(recording_dir)))
+    live = [t for t in tracks if t["seq"] < reset_seq]
+    assert len(live) >= 15
+    for track in live:
+        window = replay.windows[track["seq"]]
+        np.testing.assert_allclose(track["t"], window.t_s, atol=1e-6)
+        np.testing.assert_allclose(np.column_stack([track["x"], track["y"]]), window.pos_m, atol=1e-4)
+
+    # Records on disk: one pose line per sample, a TUM file evo reads, telemetry with a stop note.
+    windows = len(tracks)
+    pose_lines = (logs / "poses.jsonl").read_text().splitlines()
+    assert json.loads(pose_lines[0])["seq"] == 0 and len(pose_lines) >= 200 * windows
+    tum = np.loadtxt(logs / "trajectory.tum")
+    assert tum.shape[1] == 8 and len(tum) == len(pose_lines)
+    telemetry = [json.loads(line) for line in (logs / "telemetry.jsonl").read_text().splitlines()]
+    assert telemetry[0]["event"] == "start" and telemetry[-1]["event"] == "stop"
+    per_window = [t for t in telemetry if "e2e_ms" in t]
+    assert all(t["e2e_ms"] >= t["model_ms"] for t in per_window)
+    assert {"preprocess_ms", "model_ms", "publish_ms", "e2e_ms", "power"} <= per_window[0].keys()
+
+    assert notes[0].startswith("READY=1")
+    assert "WATCHDOG=1" in notes and "STOPPING=1" in notes
+
+    # After a clean stop the liveliness token is gone.
+    with zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
+        time.sleep(0.3)
+        assert not [r for r in session.liveliness().get("neurit/*/alive", timeout=1.0) if r.ok]
+
+
+def run_daemon(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(python("edge.cli", "run", *args), capture_output=True, text=True, timeout=60, cwd=cwd)
+
+
+@pytest.mark.parametrize(
+    "toml,message",
+    [
+        ('[serial]\nbawd = 9600\n', "unknown key serial.bawd"),
+        ('[serial]\nbaud = "fast"\n', "serial.baud must be an integer"),
+        ('[model]\nmode = "tpu"\n', "model.mode must be one of cpu, gpu"),
+        ('[radio]\nx = 1\n', "unknown section [radio]"),
+        ('[serial\n', "not valid TOML"),
+    ],
+)
+def test_config_errors_name_the_key(tmp_path, toml, message):
+    (tmp_path / "edge.toml").write_text(toml)
+    result = run_daemon(["--config", "edge.toml"], tmp_path)
+    assert result.returncode == 2
+    errors = [line for line in result.stderr.splitlines() if "ERROR" in line]
+    assert len(errors) == 1 and message in errors[0]
+    assert not (tmp_path / "neurit-logs").exists()  # nothing started
+
+
+def test_missing_bundle_and_port_are_refused_before_starting(tmp_path, tiny_bundle):
+    result = run_daemon(["--bundle", str(tmp_path / "nope"), "--port", "/dev/null"], tmp_path)
+    assert result.returncode == 2 and "model.bundle" in result.stderr and "does not exist" in result.stderr
+    result = run_daemon(["--bundle", str(tiny_bundle), "--port", str(tmp_path / "ttyUSB9")], tmp_path)
+    assert result.returncode == 2 and "serial.port" in result.stderr
+    assert not (tmp_path / "neurit-logs").exists()
+
+
+def test_gpu_mode_without_gpu_is_a_clear_error(tmp_path, tiny_bundle):
+    result = run_daemon(["--bundle", str(tiny_bundle), "--port", "/dev/null", "--mode", "gpu"], tmp_path)
+    assert result.returncode == 2 and "neither TensorRT nor CUDA" in result.stderr
+
+
+def test_replay_cli(tiny_bundle, tiny_dataset, tmp_path):
+    seq = list_sequences(tiny_dataset, "test-seen")[0]
+    cmd = python("edge.cli", "replay", "--bundle", str(tiny_bundle), "--recording", str(seq), "--out", str(tmp_path / "out"))
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert {"ate_m", "rte_m", "pde", "aye_deg"} <= metrics.keys()
+    assert (tmp_path / "out" / "trajectory.png").read_bytes()[:4] == b"\x89PNG"
+    assert np.loadtxt(tmp_path / "out" / "trajectory.tum").shape[1] == 8
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert again.returncode == 2 and "already holds a replay" in again.stderr
+
+
+def test_publishing_does_not_wait_for_a_slow_subscriber(tiny_bundle, tiny_dataset):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    model = VelocityModel(load_bundle(tiny_bundle))
+    windows = run_tracker(model, wire_samples(read_recording(list_sequences(tiny_dataset, "val")[0]))).windows
+    received = []
+
+    def slow(sample):
+        received.append(1)
+        time.sleep(0.2)  # a subscriber far slower than the publisher
+
+    with Publisher("slow", zenoh_config("peer", [endpoint], [], False)) as publisher:
+        with zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
+            sub = session.declare_subscriber("neurit/slow/track", slow)
+            time.sleep(0.5)
+            for _ in range(5):
+                for window in windows:
+                    publisher.publish_window(window)
+            published_all = len(received)
+            sub.undeclare()
+    # 5 x 40 windows went out while the slow subscriber had taken only a few of them.
+    assert len(windows) * 5 >= 150 and published_all < 20

@@ -1,0 +1,140 @@
+"""Export to ONNX with explicit state, and the bundle contract the runtime enforces."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from edge.bundle import BundleError, load_bundle
+from edge.features import sample_features
+from edge.runtime import GpuUnavailable, VelocityModel
+from edge.windowing import window_starts
+from export.onnx_export import ExportError, export_bundle, load_checkpoint
+from firmware_io.recording import list_sequences, read_recording, wire_samples
+
+
+def test_bundle_is_self_contained_and_described(tiny_bundle):
+    files = sorted(p.name for p in tiny_bundle.iterdir())
+    assert files == ["manifest.json", "model.onnx"]
+    manifest = json.loads((tiny_bundle / "manifest.json").read_text())
+    assert manifest["inputs"]["imu"]["shape"] == [1, 200, 9]
+    assert manifest["outputs"]["velocity"]["shape"] == [1, 200, 2]
+    assert manifest["state"] == [{"input": "state", "output": "next_state", "shape": [1, 16, 32], "initial": "zeros"}]
+    assert manifest["verification"]["windows"] >= 30
+    assert manifest["verification"]["fp32_max_abs_diff"] < 1e-4
+    assert {"val", "test-seen", "test-unseen"} <= manifest["metrics"].keys()
+    assert manifest["training"]["data"]["seed"] == 5 and manifest["training"]["command"]
+    assert len(manifest["features"]["normalisation"]["mean"]) == 9
+    model = onnx.load(str(tiny_bundle / "model.onnx"))
+    assert not any(t.data_location == onnx.TensorProto.EXTERNAL for t in model.graph.initializer)
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert json.loads(meta["neurit.features"]) == manifest["features"]
+    # loads on onnxruntime 1.18 and newer: IR <= 10, opset <= 21
+    assert model.ir_version <= 10 and max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) <= 21
+
+
+def test_streaming_parity_of_the_export(tiny_bundle, tiny_run, tiny_dataset):
+    """The runtime, state fed back, against PyTorch over 40 consecutive windows."""
+    model, spec, _ = load_checkpoint(tiny_run / "best.pt")
+    runtime = VelocityModel(load_bundle(tiny_bundle))
+    seq = list_sequences(tiny_dataset, "train")[0]
+    features, _ = sample_features(wire_samples(read_recording(seq)), spec)
+    starts = window_starts(len(features), 200)[:40]
+    state = model.initial_state(1)
+    worst = 0.0
+    with torch.no_grad():
+        for s in starts:
+            window = features[s : s + 200]
+            expected, state = model.step(torch.from_numpy(window[None]), state)
+            worst = max(worst, float(np.abs(runtime.step(window) - expected[0].numpy()).max()))
+    assert len(starts) == 40 and worst < 1e-4
+
+
+def test_runtime_state_and_reset(tiny_bundle):
+    runtime = VelocityModel(load_bundle(tiny_bundle))
+    window = np.random.default_rng(0).standard_normal((200, 9)).astype(np.float32)
+    first = runtime.step(window)
+    second = runtime.step(window)
+    assert np.abs(second - first).max() > 1e-5  # the state carried over changes the output
+    runtime.reset()
+    np.testing.assert_array_equal(runtime.step(window), first)  # a reset is a fresh start
+    fresh = VelocityModel(load_bundle(tiny_bundle))
+    np.testing.assert_array_equal(fresh.step(window), first)
+
+
+def test_int8_export_loads_and_runs(tiny_run, tiny_dataset, tmp_path):
+    manifest = export_bundle(tiny_run / "best.pt", tmp_path / "int8", int8=True, data=tiny_dataset, test_metrics=False)
+    assert manifest["model"]["precision"] == "int8-dynamic"
+    assert "int8_max_abs_diff_vs_fp32" in manifest["verification"]
+    runtime = VelocityModel(load_bundle(tmp_path / "int8"))
+    out = runtime.step(np.zeros((200, 9), dtype=np.float32))
+    assert out.shape == (200, 2) and np.isfinite(out).all()
+
+
+def test_ir_version_only_lowers(tiny_run, tiny_dataset, tmp_path):
+    manifest = export_bundle(tiny_run / "best.pt", tmp_path / "ir8", ir_version=8, data=tiny_dataset, test_metrics=False)
+    assert manifest["model"]["ir_version"] == 8
+    with pytest.raises(ExportError, match="only lowers"):
+        export_bundle(tiny_run / "best.pt", tmp_path / "ir99", ir_version=99, data=tiny_dataset, test_metrics=False)
+
+
+def test_export_refuses_a_non_empty_output(tiny_run, tiny_bundle):
+    with pytest.raises(ExportError, match="not empty"):
+        export_bundle(tiny_run / "best.pt", tiny_bundle)
+
+
+def tampered(tiny_bundle, tmp_path, edit):
+    copy = tmp_path / "bundle"
+    shutil.copytree(tiny_bundle, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    edit(copy, manifest)
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    return copy
+
+
+def test_a_changed_model_file_is_refused(tiny_bundle, tmp_path):
+    def flip(copy, manifest):
+        data = bytearray((copy / "model.onnx").read_bytes())
+        data[-10] ^= 0xFF
+        (copy / "model.onnx").write_bytes(bytes(data))
+
+    with pytest.raises(BundleError, match="sha256"):
+        load_bundle(tampered(tiny_bundle, tmp_path, flip))
+
+
+def test_manifest_shapes_that_disagree_are_refused(tiny_bundle, tmp_path):
+    def channels(copy, manifest):
+        manifest["inputs"]["imu"]["shape"] = [1, 200, 6]
+
+    with pytest.raises(BundleError, match="input 'imu' has shape"):
+        load_bundle(tampered(tiny_bundle, tmp_path / "a", channels))
+
+    def state(copy, manifest):
+        manifest["inputs"]["state"]["shape"] = manifest["outputs"]["next_state"]["shape"] = [1, 8, 32]
+        manifest["state"][0]["shape"] = [1, 8, 32]
+
+    bundle = load_bundle(tampered(tiny_bundle, tmp_path / "b", state))  # consistent in itself...
+    with pytest.raises(BundleError, match="in the graph"):  # ...but not with the graph
+        VelocityModel(bundle)
+
+
+def test_a_bundle_without_a_model_or_with_another_format_is_refused(tiny_bundle, tmp_path):
+    with pytest.raises(BundleError, match="no model.onnx"):
+        load_bundle(tampered(tiny_bundle, tmp_path / "a", lambda copy, m: (copy / "model.onnx").unlink()))
+
+    def future(copy, manifest):
+        manifest["format"] = "neurit-bundle/9"
+
+    with pytest.raises(BundleError, match="neurit-bundle/9"):
+        load_bundle(tampered(tiny_bundle, tmp_path / "b", future))
+
+
+def test_gpu_mode_without_a_gpu_fails_clearly_unless_fallback_is_allowed(tiny_bundle):
+    with pytest.raises(GpuUnavailable, match="neither TensorRT nor CUDA"):
+        VelocityModel(load_bundle(tiny_bundle), mode="gpu")
+    fallback = VelocityModel(load_bundle(tiny_bundle), mode="gpu", allow_cpu_fallback=True)
+    assert fallback.mode == "cpu" and fallback.providers == ["CPUExecutionProvider"]

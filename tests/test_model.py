@@ -1,0 +1,133 @@
+"""TF-BRT in PyTorch: shapes, parameters, the recurrent state, and training."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from export.losses import CoVWeighting, orientation_loss, position_loss, velocity_loss, window_positions
+from export.model import CONFIGS, TFBRT, dct_matrix, parameter_count
+
+
+def test_dct_matrix_is_orthonormal_dct_ii():
+    c = dct_matrix(200).double()
+    torch.testing.assert_close(c @ c.T, torch.eye(200, dtype=torch.float64), atol=1e-5, rtol=0)
+    x = torch.randn(200, dtype=torch.float64)
+    n = torch.arange(200, dtype=torch.float64)
+    k = 7
+    expected = np.sqrt(2 / 200) * torch.sum(x * torch.cos(np.pi * (n + 0.5) * k / 200))
+    torch.testing.assert_close((c @ x)[k], expected, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("name,params", [("paper", 1_640_138), ("small", 283_406), ("tiny", 43_400)])
+def test_shapes_and_parameter_counts(name, params):
+    cfg = CONFIGS[name]
+    model = TFBRT(cfg)
+    assert parameter_count(model) == params
+    x = torch.randn(2, 3, cfg.window, cfg.channels)
+    vel, state = model(x, model.initial_state(2))
+    assert vel.shape == (2, 3, cfg.window, 2)
+    assert state.shape == (2, cfg.state_len, cfg.d_model)
+
+
+def test_paper_configuration_is_the_papers():
+    cfg = CONFIGS["paper"]
+    assert (cfg.d_model, cfg.heads, cfg.head_dim, cfg.state_len, cfg.conv_kernel, cfg.window, cfg.channels) == (128, 8, 64, 200, 21, 200, 9)
+    # within 10 % of the paper's ~1.78 M
+    assert abs(parameter_count(TFBRT(cfg)) / 1.78e6 - 1) < 0.1
+
+
+def test_state_changes_the_output_and_zero_state_is_a_fresh_start():
+    torch.manual_seed(0)
+    model = TFBRT(CONFIGS["tiny"]).eval()
+    x = torch.randn(1, 200, 9)
+    with torch.no_grad():
+        fresh, next_state = model.step(x, model.initial_state(1))
+        again, _ = model.step(x, torch.zeros_like(next_state))
+        carried, _ = model.step(x, next_state)
+    torch.testing.assert_close(fresh, again)
+    assert (carried - fresh).abs().max() > 1e-4
+    assert next_state.abs().max() > 0
+
+
+def test_forward_carries_the_state_like_repeated_steps():
+    torch.manual_seed(1)
+    model = TFBRT(CONFIGS["tiny"]).eval()
+    x = torch.randn(1, 4, 200, 9)
+    with torch.no_grad():
+        vel, final = model(x, model.initial_state(1))
+        state = model.initial_state(1)
+        for k in range(4):
+            v, state = model.step(x[:, k], state)
+            torch.testing.assert_close(vel[:, k], v)
+    torch.testing.assert_close(final, state)
+
+
+def test_losses():
+    vel_gt = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [0.0, 0.0]]])
+    dt = torch.full((1, 3), 0.5)
+    pos_gt = torch.tensor([[[0.0, 0.0], [0.5, 0.0], [0.5, 0.0]]])
+    assert velocity_loss(vel_gt, vel_gt) < 1e-5
+    assert position_loss(vel_gt, pos_gt, dt) < 1e-5
+    torch.testing.assert_close(window_positions(vel_gt, dt), pos_gt)
+    opposite = -vel_gt
+    assert orientation_loss(vel_gt, vel_gt) < 1e-2
+    # two moving samples pointing backwards: |u - u_gt| = 2; the sample at rest does not count
+    assert orientation_loss(opposite, vel_gt).item() == pytest.approx(2.0, rel=1e-2)
+    assert torch.isfinite(orientation_loss(torch.zeros_like(vel_gt), vel_gt))
+
+
+def test_cov_weighting_keeps_a_floor_and_favours_the_loss_that_moves():
+    weighting = CoVWeighting(3, floor=0.2)
+    rng = np.random.default_rng(0)
+    for step in range(200):
+        losses = torch.tensor([1.0 + 0.01 * rng.standard_normal(), 1.0 + 0.01 * rng.standard_normal(), 2.0 * 0.97**step])
+        w = weighting.weights(losses)
+    assert float(w.sum()) == pytest.approx(1.0)
+    assert w[2] > w[0] and w[2] > w[1]
+    assert float(w.min()) >= 0.2 - 1e-6
+
+
+def test_a_tiny_run_learns(tiny_run):
+    records = [json.loads(line) for line in (tiny_run / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in records] == [1, 2, 3]
+    assert records[-1]["train"]["velocity"] < records[0]["train"]["velocity"]
+    assert (tiny_run / "best.pt").exists() and (tiny_run / "last.pt").exists()
+    for key in ("ate_m", "rte_m", "pde", "aye_deg"):
+        assert np.isfinite(records[-1]["val"][key])
+
+
+def test_resume_continues_the_run(tiny_run, tiny_dataset, tmp_path):
+    import shutil
+
+    from export.train import main as train_main
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    assert train_main(["--data", str(tiny_dataset), "--config", "tiny", "--out", str(run), "--epochs", "4"]) == 2  # exists
+    assert train_main(["--data", str(tiny_dataset), "--config", "tiny", "--out", str(run), "--epochs", "4", "--resume"]) == 0
+    epochs = [json.loads(line)["epoch"] for line in (run / "log.jsonl").read_text().splitlines()]
+    assert epochs == [1, 2, 3, 4]
+
+
+def test_training_data_errors_are_clear(tmp_path):
+    from export.train import main as train_main
+
+    assert train_main(["--data", str(tmp_path), "--config", "tiny", "--out", str(tmp_path / "run")]) == 2
+
+
+def test_distributed_training_under_torchrun(tiny_dataset, tmp_path):
+    out = tmp_path / "ddp"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "export.train",
+           "--data", str(tiny_dataset), "--config", "tiny", "--out", str(out), "--epochs", "1"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    assert result.returncode == 0, result.stderr[-2000:]
+    run = json.loads((out / "run.json").read_text())
+    assert run["world_size"] == 2
+    assert (out / "best.pt").exists()

@@ -1,0 +1,211 @@
+"""The tracking pipeline's streaming behaviour: gaps, resets, stream checks, records, power."""
+from __future__ import annotations
+
+import json
+import os
+import stat
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from edge.bundle import load_bundle
+from edge.features import FeatureSpec, FeatureStream, raw_features, sample_features
+from edge.metrics import aye_deg, pde, rte_m, trajectory_metrics
+from edge.pipeline import StreamMismatch, Tracker
+from edge.power import Ina3221, Rapl, Unavailable, open_power, parse_tegrastats
+from edge.records import AppendOnlyFile, read_tum, tum_lines
+from edge.runtime import VelocityModel
+from edge.trajectory import heading_from_motion, integrate_velocity
+from firmware_io.recording import list_sequences, read_recording, wire_samples
+
+
+@pytest.fixture(scope="module")
+def model(tiny_bundle):
+    return VelocityModel(load_bundle(tiny_bundle))
+
+
+@pytest.fixture(scope="module")
+def samples(tiny_dataset):
+    return wire_samples(read_recording(list_sequences(tiny_dataset, "test-seen")[0]))
+
+
+def test_streamed_features_equal_the_whole_sequence_at_once(samples):
+    spec = FeatureSpec(magnetometer=True)
+    whole, _ = sample_features(samples, spec)
+    stream = FeatureStream(spec)
+    cuts = np.sort(np.random.default_rng(0).choice(len(samples), 40, replace=False))
+    parts = [stream.push(block) for block in np.split(samples, cuts)]
+    np.testing.assert_array_equal(np.concatenate(parts), whole)
+
+
+def test_magnetometer_derivative_uses_the_real_timestamps():
+    t = np.array([0.0, 0.005, 0.015, 0.020])
+    mag = np.array([[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0], [3.0, 0, 0]])
+    quat = np.tile([1.0, 0, 0, 0], (4, 1))
+    features, _ = raw_features(t, np.zeros((4, 3)), np.zeros((4, 3)), mag, quat, magnetometer=True)
+    np.testing.assert_allclose(features[:, 6], [0.0, 200.0, 200.0, 0.0])
+
+
+def test_features_rotate_into_the_navigation_frame():
+    yaw = np.pi / 2
+    quat = np.array([[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]])
+    features, _ = raw_features(np.array([0.0]), np.array([[1.0, 0, 9.8]]), np.array([[0.0, 0, 0.3]]), np.zeros((1, 3)), quat, False)
+    np.testing.assert_allclose(features[0], [0, 1, 9.8, 0, 0, 0.3], atol=1e-12)
+
+
+def run(model, blocks):
+    model.reset()
+    tracker = Tracker(model)
+    results = []
+    for block in blocks:
+        results += tracker.push(block)
+    return tracker, results
+
+
+def test_a_short_gap_is_filled_and_flagged(model, samples):
+    gap = np.concatenate([samples[:1000], samples[1004:3000]])  # 4 samples (20 ms) missing
+    tracker, results = run(model, [gap])
+    assert tracker.stats.gaps_filled == 1 and tracker.stats.samples_filled == 4
+    assert tracker.stats.state_resets == 0
+    assert [r.flags for r in results if r.flags] == [("gap_filled",)]
+    assert len(results) == 3000 // 200  # the filled samples complete the windows as if nothing was lost
+
+
+def test_a_long_gap_resets_the_state_and_is_flagged(model, samples):
+    clean_tracker, clean = run(model, [samples[:4000]])
+    gapped = np.concatenate([samples[:1100], samples[1500:4000]])  # 2 s gap
+    tracker, results = run(model, [gapped[:1000], gapped[1000:]])
+    assert tracker.stats.state_resets == 1 and tracker.stats.partial_dropped == 100
+    flagged = [r for r in results if "state_reset" in r.flags]
+    assert len(flagged) == 1
+    # after the reset the stream is tracked as a fresh start from sample 1500
+    model.reset()
+    fresh = Tracker(model).push(samples[1500:4000])
+    np.testing.assert_allclose(flagged[0].vel_mps, fresh[0].vel_mps, atol=1e-6)
+    # and before it, exactly as without the gap
+    np.testing.assert_array_equal(results[0].vel_mps, clean[0].vel_mps)
+
+
+def test_time_going_backwards_resets_and_duplicates_are_dropped(model, samples):
+    block = np.concatenate([samples[:600], samples[599:601], samples[100:900]])
+    tracker, _ = run(model, [block])
+    assert tracker.stats.duplicates_dropped == 1
+    assert tracker.stats.resets_by_reason == {"time went backwards": 1}
+
+
+def test_the_stream_is_checked_against_the_bundle(model, samples):
+    slow = samples[::2]  # 100 Hz
+    with pytest.raises(StreamMismatch, match="100 Hz but the bundle expects 200 Hz"):
+        run(model, [slow[:300]])
+    six_axis = samples[:300].copy()
+    six_axis["mag_uT"] = np.nan
+    with pytest.raises(StreamMismatch, match="magnetometer"):
+        run(model, [six_axis])
+
+
+def test_integration_and_heading():
+    t = np.array([0.0, 0.5, 1.0, 1.5])
+    vel = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 2.0]])
+    pos = integrate_velocity(t, vel, np.array([10.0, 0.0]), t_prev_s=-0.5)
+    np.testing.assert_allclose(pos, [[10.5, 0], [11.0, 0], [11.0, 0], [11.0, 1.0]])
+    np.testing.assert_allclose(heading_from_motion(vel, previous_rad=3.0), [0, 0, 0, np.pi / 2])
+    np.testing.assert_allclose(heading_from_motion(np.zeros((2, 2)), previous_rad=3.0), [3.0, 3.0])
+
+
+def test_metrics_follow_their_definitions():
+    t = np.arange(0, 10, 0.005)
+    gt = np.column_stack([t, np.zeros_like(t)])
+    est = gt + np.array([0.3, 0.4])
+    m = trajectory_metrics(t, est, gt, 200.0)
+    assert m["ate_m"] == pytest.approx(0.5) and m["ate_per_axis_m"] == pytest.approx(0.5 / np.sqrt(2))
+    assert m["rte_m"] == pytest.approx(0.0, abs=1e-9)
+    assert pde(est, gt) == pytest.approx(0.5 / gt[-1, 0])
+    assert aye_deg(est, gt, t) == pytest.approx(0.0, abs=1e-6)
+    turned = np.column_stack([np.zeros_like(t), -t])  # moving along -y instead of +x: 90 degrees off
+    assert aye_deg(turned, gt, t) == pytest.approx(90.0)
+    backwards = np.column_stack([-t, np.zeros_like(t)])  # 180 degrees, wrapped, not 360
+    assert aye_deg(backwards, gt, t) == pytest.approx(180.0)
+    assert rte_m(est, gt, delta=10**9) == pytest.approx(0.0, abs=1e-9)  # shorter than delta: the whole sequence
+
+
+def test_records_append_across_runs(tmp_path):
+    for run_index in range(2):
+        f = AppendOnlyFile(tmp_path / "trajectory.tum")
+        f.write(tum_lines(np.array([run_index, run_index + 0.5]), np.ones((2, 2)), np.array([0.0, np.pi / 2])))
+        f.close()
+    tum = read_tum(tmp_path / "trajectory.tum")
+    assert tum.shape == (4, 8)
+    np.testing.assert_allclose(tum[:, 0], [0, 0.5, 1, 1.5])
+    np.testing.assert_allclose(tum[1, 6:], [np.sin(np.pi / 4), np.cos(np.pi / 4)])
+
+
+def fake_hwmon(root, rails):
+    device = root / "bus/i2c/devices/1-0040"
+    hwmon = device / "hwmon/hwmon3"
+    hwmon.mkdir(parents=True)
+    (device / "name").write_text("ina3221\n")
+    for n, (label, mv, ma) in enumerate(rails, start=1):
+        (hwmon / f"in{n}_label").write_text(label + "\n")
+        (hwmon / f"in{n}_input").write_text(f"{mv}\n")
+        (hwmon / f"curr{n}_input").write_text(f"{ma}\n")
+
+
+def test_ina3221_from_a_fake_sysfs(tmp_path):
+    fake_hwmon(tmp_path, [("VDD_IN", 5000, 1400), ("VDD_CPU_GPU_CV", 5000, 300), ("VDD_SOC", 5000, 200)])
+    reading = Ina3221(str(tmp_path)).read()
+    assert reading["total_mw"] == pytest.approx(7000.0)
+    assert reading["rails_mw"]["VDD_SOC"] == pytest.approx(1000.0)
+    assert open_power("auto", str(tmp_path)).read()["source"] == "ina3221"
+
+
+def test_ina3221_jetpack4_iio_layout(tmp_path):
+    device = tmp_path / "bus/i2c/devices/7-0040"
+    iio = device / "iio:device0"
+    iio.mkdir(parents=True)
+    (device / "name").write_text("ina3221")
+    (iio / "rail_name_0").write_text("POM_5V_IN")
+    (iio / "in_power0_input").write_text("4200")
+    assert Ina3221(str(tmp_path)).read()["total_mw"] == pytest.approx(4200.0)
+
+
+def test_tegrastats_lines():
+    jp5 = "RAM 2431/7620MB (lfb 1x4MB) CPU [12%@1510,5%@1510] GR3D_FREQ 34% VDD_IN 5021mW/4980mW VDD_CPU_GPU_CV 812mW/790mW VDD_SOC 1400mW/1380mW"
+    reading = parse_tegrastats(jp5)
+    assert reading["total_mw"] == 5021 and reading["rails_mw"]["VDD_SOC"] == 1400
+    assert reading["ram_used_mb"] == 2431 and reading["gpu_percent"] == 34
+    jp7 = "RAM 3000/7620MB CPU [1%@729] VDD_IN 4500mW/4400mW/5000mW VDD_SOC 1000mW/990mW/1100mW"
+    assert parse_tegrastats(jp7)["total_mw"] == 4500
+    assert parse_tegrastats("RAM 1/2MB CPU [1%@1]") is None
+
+
+def test_tegrastats_process(tmp_path):
+    script = tmp_path / "tegrastats"
+    script.write_text("#!/bin/sh\nwhile true; do echo 'RAM 1/2MB VDD_IN 3000mW/3000mW VDD_SOC 900mW/900mW'; sleep 0.05; done\n")
+    script.chmod(script.stat().st_mode | stat.S_IEXEC)
+    reader = open_power("tegrastats", str(tmp_path / "nosys"), str(script))
+    try:
+        deadline = time.monotonic() + 5
+        while reader.read() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert reader.read()["total_mw"] == 3000
+    finally:
+        reader.close()
+
+
+def test_rapl_wraps(tmp_path):
+    rapl = tmp_path / "class/powercap/intel-rapl:0"
+    rapl.mkdir(parents=True)
+    (rapl / "max_energy_range_uj").write_text("1000000\n")
+    (rapl / "energy_uj").write_text("999000\n")
+    reader = Rapl(str(tmp_path))
+    time.sleep(0.1)
+    (rapl / "energy_uj").write_text("1000\n")  # wrapped: 2000 uJ used
+    reading = reader.read()
+    assert reading["source"] == "rapl" and 0 < reading["total_mw"] < 2000 / 0.1 / 1000 * 1.01
+
+
+def test_power_is_unavailable_here(tmp_path):
+    reader = open_power("auto", str(tmp_path), "no-such-tegrastats")
+    assert isinstance(reader, Unavailable) and reader.read() == {"source": "unavailable"}
