@@ -4,7 +4,22 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: setup test demo bench clean
+# make demo: a test-unseen sequence streamed by an emulated CH110 through the daemon.
+DEMO_BUILDING ?= B
+DEMO_DURATION ?= 120
+DEMO_SPEED ?= 4
+DEMO_DIR ?= out/demo
+DEMO_BUNDLE ?= models/default
+
+# make deploy / rollback
+BOARD ?=
+SSH_PORT ?= 22
+SSH_OPTS ?=
+PREFIX ?= /opt/neurit
+BUNDLE ?= models/default
+CONFIG ?= deploy/edge.toml
+
+.PHONY: setup system-deps test demo bench deploy rollback clean
 
 setup: $(STAMP)
 
@@ -15,14 +30,30 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[edge,export,dev]'
 	touch $(STAMP)
 
-test: setup
+# The deploy tests talk to a real sshd on loopback and copy with rsync.
+system-deps:
+	@if ! command -v rsync >/dev/null || ! [ -x /usr/sbin/sshd ]; then \
+		if [ "$$(id -u)" -eq 0 ]; then S=; else S="sudo -n"; fi; \
+		$$S apt-get install -y -qq openssh-server rsync >/dev/null || \
+		{ $$S apt-get update -qq && $$S apt-get install -y -qq openssh-server rsync >/dev/null; }; \
+	fi
+
+test: setup system-deps
 	$(PY) -m pytest -q
 
 demo: setup
-	$(PY) -m edge.demo $(DEMO_ARGS)
+	$(PY) -m sim.cli sequence --building $(DEMO_BUILDING) --duration $(DEMO_DURATION) --seed 7 --out $(DEMO_DIR)/sequence --overwrite
+	$(PY) -m edge.demo --recording $(DEMO_DIR)/sequence --bundle $(DEMO_BUNDLE) --speed $(DEMO_SPEED) --work $(DEMO_DIR)
 
 bench: setup
 	$(PY) -m benchmarks.decode_throughput
+	$(PY) -m benchmarks.step_latency --bundle $(BUNDLE)
+
+deploy: setup
+	$(PY) -m deploy.ship deploy --board '$(BOARD)' --ssh-port $(SSH_PORT) --ssh-opts '$(SSH_OPTS)' --prefix '$(PREFIX)' --bundle '$(BUNDLE)' --config '$(CONFIG)'
+
+rollback: setup
+	$(PY) -m deploy.ship rollback --board '$(BOARD)' --ssh-port $(SSH_PORT) --ssh-opts '$(SSH_OPTS)' --prefix '$(PREFIX)'
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache
+	rm -rf $(VENV) build dist *.egg-info .pytest_cache

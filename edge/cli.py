@@ -3,10 +3,12 @@
     neurit-edge run [--config edge.toml] [--port P] [--bundle B] [--robot-id ID] [--listen EP] [--connect EP] [--log-dir D] [--mode cpu|gpu]
     neurit-edge replay --bundle B --recording SEQ_DIR --out DIR [--mode cpu|gpu]
     neurit-edge watch [--robot ID] [--connect EP] [--json]
+    neurit-edge check [--config edge.toml] [--bundle B] [--mode cpu|gpu]
 """
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import signal
 import sys
@@ -15,7 +17,7 @@ from importlib import metadata
 from pathlib import Path
 
 from edge.bundle import BundleError, load_bundle
-from edge.config import ConfigError, apply_overrides, check_paths, load_config
+from edge.config import ConfigError, EdgeConfig, apply_overrides, check_paths, load_config
 
 log = logging.getLogger("neurit-edge")
 
@@ -27,24 +29,52 @@ def version() -> str:
         return "unknown"
 
 
+def daemon_config(args: argparse.Namespace) -> EdgeConfig:
+    """The configuration ``run`` would start with: the file, the flags over it, paths checked."""
+    config = load_config(args.config)
+    apply_overrides(config, {
+        "serial.port": args.port, "model.bundle": args.bundle, "zenoh.robot_id": args.robot_id,
+        "zenoh.listen": args.listen, "zenoh.connect": args.connect, "records.log_dir": args.log_dir,
+        "model.mode": args.mode, "zenoh.mode": args.zenoh_mode,
+    })
+    check_paths(config)
+    return config
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from edge.daemon import EXIT_CONFIG, Daemon
     from edge.runtime import GpuUnavailable
 
     try:
-        config = load_config(args.config)
-        apply_overrides(config, {
-            "serial.port": args.port, "model.bundle": args.bundle, "zenoh.robot_id": args.robot_id,
-            "zenoh.listen": args.listen, "zenoh.connect": args.connect, "records.log_dir": args.log_dir,
-            "model.mode": args.mode, "zenoh.mode": args.zenoh_mode,
-        })
-        check_paths(config)
-        daemon = Daemon(config)
+        daemon = Daemon(daemon_config(args))
     except (ConfigError, BundleError, GpuUnavailable) as exc:
         log.error("%s", exc)
         return EXIT_CONFIG
     daemon.install_signal_handlers()
     return daemon.run()
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    """Would ``run`` start here? The same checks, then one model step on the chosen providers."""
+    import numpy as np
+
+    from edge.runtime import GpuUnavailable, VelocityModel
+
+    try:
+        config = daemon_config(args)
+        bundle = load_bundle(config.model.bundle)
+        model = VelocityModel(bundle, mode=config.model.mode, threads=config.model.threads,
+                              allow_cpu_fallback=config.model.allow_cpu_fallback)
+        velocity = model.step(np.zeros((bundle.window, bundle.features.num_channels), np.float32))
+    except (ConfigError, BundleError, GpuUnavailable) as exc:
+        log.error("%s", exc)
+        return 2
+    if not np.isfinite(velocity).all():
+        log.error("%s: the model's first step gave non-finite velocities", bundle.path)
+        return 2
+    sys.stdout.write(json.dumps({"ok": True, "version": version(), "bundle": str(bundle.path), "sha256": bundle.manifest["model"]["sha256"],
+                                 "mode": model.mode, "providers": model.providers, "port": config.serial.port}) + "\n")
+    return 0
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -88,16 +118,19 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="track from the serial IMU and publish over Zenoh")
-    run.add_argument("--config", type=Path, help="edge.toml (defaults apply without one)")
-    run.add_argument("--port")
-    run.add_argument("--bundle")
-    run.add_argument("--robot-id")
-    run.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
-    run.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
-    run.add_argument("--zenoh-mode", choices=("peer", "client"))
-    run.add_argument("--log-dir")
-    run.add_argument("--mode", choices=("cpu", "gpu"))
+    check = sub.add_parser("check", help="check that run would start: config, paths, bundle, one model step")
+    for command in (run, check):
+        command.add_argument("--config", type=Path, help="edge.toml (defaults apply without one)")
+        command.add_argument("--port")
+        command.add_argument("--bundle")
+        command.add_argument("--robot-id")
+        command.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
+        command.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
+        command.add_argument("--zenoh-mode", choices=("peer", "client"))
+        command.add_argument("--log-dir")
+        command.add_argument("--mode", choices=("cpu", "gpu"))
     run.set_defaults(func=cmd_run)
+    check.set_defaults(func=cmd_check)
 
     replay = sub.add_parser("replay", help="the same pipeline over a recording, offline")
     replay.add_argument("--bundle", required=True)

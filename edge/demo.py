@@ -95,11 +95,14 @@ def run_demo(recording: Path, bundle: Path, work: Path, speed: float, faults: st
     endpoint = f"tcp/127.0.0.1:{port}"
     config = work / "edge.toml"
     config.write_text(
-        f'[serial]\nport = "{link}"\n\n[model]\nbundle = "{bundle}"\n\n'
+        f'[serial]\nport = "{link}"\nconfigure = true\n\n[model]\nbundle = "{bundle}"\n\n'
         f'[zenoh]\nrobot_id = "demo"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\nstatus_interval_s = 1.0\n\n'
         f'[records]\nlog_dir = "{work / "logs"}"\n'
     )
-    emulate = ["firmware_io.cli", "emulate", "--recording", str(recording), "--link", str(link), "--speed", str(speed)]
+    # Like a CH110 saved with its output off: the stream starts when the daemon configures and
+    # enables it, so the daemon sees the recording from its first sample.
+    emulate = ["firmware_io.cli", "emulate", "--recording", str(recording), "--link", str(link), "--speed", str(speed),
+               "--start-disabled"]
     if faults:
         emulate += ["--faults", faults]
     emulator = spawn(emulate, work / "emulator.log")

@@ -1,0 +1,175 @@
+"""Ship neurit-edge and a model bundle to a board over ssh, or roll the board back.
+
+    python -m deploy.ship deploy --board user@host [--ssh-port 22] [--prefix /opt/neurit]
+                                 [--bundle models/default] [--config deploy/edge.toml] [--ssh-opts "..."]
+    python -m deploy.ship rollback --board user@host [--ssh-port 22] [--prefix /opt/neurit]
+
+(``make deploy`` and ``make rollback`` call these.) Everything that can be checked here is
+checked before the board is touched: the bundle loads (checksum, shapes), the config parses.
+The release carries the wheel, the bundle, the config, the unit file and ``release.json``;
+nothing from the user's environment or ssh setup goes into it. The board side is
+``deploy/neurit-release``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from edge.bundle import BundleError, load_bundle
+from edge.cli import version
+from edge.config import ConfigError, load_config
+
+log = logging.getLogger("neurit-deploy")
+
+REPO = Path(__file__).resolve().parent.parent
+DEPLOY = REPO / "deploy"
+UNIT = "neurit-edge.service"
+
+
+class DeployError(RuntimeError):
+    pass
+
+
+def run(cmd: list[str], what: str, capture: bool = False) -> str:
+    try:
+        result = subprocess.run(cmd, check=False, text=True, stdout=subprocess.PIPE if capture else None)
+    except FileNotFoundError:
+        raise DeployError(f"{what}: {cmd[0]} is not installed here") from None
+    if result.returncode != 0:
+        raise DeployError(f"{what} failed (exit {result.returncode})")
+    return result.stdout or ""
+
+
+def git_revision() -> str:
+    try:
+        rev = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "nogit"
+    return rev + ("-dirty" if dirty else "")
+
+
+def release_name(version: str, revision: str) -> str:
+    """Sortable by time: ``20261214T101502123Z-0.1.0-81a2914``."""
+    now = time.time()
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(now)) + f"{int(now * 1000) % 1000:03d}Z"
+    return f"{stamp}-{version}-{revision}"
+
+
+def build_wheel(out: Path) -> Path:
+    run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation", "-w", str(out), str(REPO)], "building the wheel")
+    wheels = sorted(out.glob("neurit_edge-*.whl"))
+    if len(wheels) != 1:
+        raise DeployError(f"building the wheel left {len(wheels)} wheels in {out}")
+    return wheels[0]
+
+
+def stage(staging: Path, bundle_dir: Path, config: Path) -> dict:
+    """The release directory as it will travel; refuses a bundle or config that would not run."""
+    try:
+        bundle = load_bundle(bundle_dir)
+    except BundleError as exc:
+        raise DeployError(f"refusing to deploy: {exc}") from None
+    try:
+        load_config(config)
+    except ConfigError as exc:
+        raise DeployError(f"refusing to deploy: {exc}") from None
+    staging.mkdir(parents=True)
+    wheel = build_wheel(staging)
+    shutil.copytree(bundle_dir, staging / "bundle")
+    shutil.copy2(config, staging / "edge.toml")
+    shutil.copy2(DEPLOY / UNIT, staging / UNIT)
+    shutil.copy2(DEPLOY / "neurit-release", staging / "neurit-release")
+    info = {
+        "release": staging.name,
+        "wheel": wheel.name,
+        "revision": git_revision(),
+        "built_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "bundle_sha256": bundle.manifest["model"]["sha256"],
+        "bundle_source": str(bundle_dir),
+        "config_source": str(config),
+    }
+    (staging / "release.json").write_text(json.dumps(info, indent=2) + "\n")
+    return info
+
+
+class Board:
+    def __init__(self, host: str, port: int, ssh_opts: str, prefix: str) -> None:
+        if not host:
+            raise DeployError("no board: pass BOARD=user@host")
+        self.host = host
+        self.ssh = ["ssh", "-p", str(port), *shlex.split(ssh_opts)]
+        self.prefix = prefix
+
+    def shell(self, script: str, what: str) -> None:
+        run([*self.ssh, self.host, script], what)
+
+    def release_tool(self, args: str, tool: str) -> str:
+        """A neurit-release call, as root where the prefix is not the ssh user's to write."""
+        prefix = shlex.quote(self.prefix)
+        return (f'if [ "$(id -u)" -eq 0 ] || [ -w {prefix} ] || {{ [ ! -e {prefix} ] && [ -w "$(dirname {prefix})" ]; }}; '
+                f'then S=; else S="sudo -n"; fi; $S env NEURIT_PREFIX={prefix} bash {tool} {args}')
+
+    def upload(self, staging: Path, remote: str) -> None:
+        run(["rsync", "-a", "--delete", "-e", shlex.join(self.ssh), f"{staging}/", f"{self.host}:{remote}/"], f"copying the release to {self.host}")
+
+
+def deploy(board: Board, bundle_dir: Path, config: Path) -> None:
+    with tempfile.TemporaryDirectory(prefix="neurit-deploy-") as tmp:
+        name = release_name(version(), git_revision())
+        staging = Path(tmp) / name
+        info = stage(staging, bundle_dir, config)
+        log.info("release %s: %s, bundle %s (sha256 %s...)", name, info["wheel"], bundle_dir, info["bundle_sha256"][:12])
+        remote = f"/tmp/neurit-deploy-{name}"
+        board.upload(staging, remote)
+        try:
+            board.shell(board.release_tool(f"install {remote}", f"{remote}/neurit-release"), f"installing {name} on {board.host}")
+        finally:
+            board.shell(f"rm -rf {shlex.quote(remote)}", f"removing the staged copy on {board.host}")
+    log.info("deployed %s to %s:%s", name, board.host, board.prefix)
+
+
+def rollback(board: Board) -> None:
+    board.shell(board.release_tool("rollback", f"{shlex.quote(board.prefix)}/bin/neurit-release"), f"rolling back {board.host}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="deploy.ship", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in ("deploy", "rollback"):
+        cmd = sub.add_parser(name)
+        cmd.add_argument("--board", required=True, help="user@host")
+        cmd.add_argument("--ssh-port", type=int, default=22)
+        cmd.add_argument("--ssh-opts", default="", help="extra ssh options, e.g. \"-i ~/.ssh/robot\"")
+        cmd.add_argument("--prefix", default="/opt/neurit")
+        if name == "deploy":
+            cmd.add_argument("--bundle", type=Path, default=REPO / "models" / "default")
+            cmd.add_argument("--config", type=Path, default=DEPLOY / "edge.toml")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s", stream=sys.stderr)
+    try:
+        board = Board(args.board, args.ssh_port, args.ssh_opts, args.prefix)
+        if args.command == "deploy":
+            deploy(board, args.bundle, args.config)
+        else:
+            rollback(board)
+    except DeployError as exc:
+        log.error("%s", exc)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

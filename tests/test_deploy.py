@@ -1,0 +1,151 @@
+"""make deploy and make rollback against a real sshd on 127.0.0.1, started with throwaway keys.
+
+The "board" is this machine: its python3 builds the release venv, and it has no systemd, so
+the deploy installs the release and says the service was not installed.
+"""
+from __future__ import annotations
+
+import getpass
+import json
+import os
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import free_port
+
+REPO = Path(__file__).resolve().parent.parent
+SSHD = "/usr/sbin/sshd"
+
+
+@pytest.fixture(scope="module")
+def board(tmp_path_factory):
+    """(ssh target, port, ssh options) of an sshd that lets in one throwaway key."""
+    if not os.path.exists(SSHD) or shutil.which("rsync") is None:
+        pytest.fail("the deploy tests need openssh-server and rsync: `make test` installs them")
+    d = tmp_path_factory.mktemp("sshd")
+    subprocess.run(["ssh-keygen", "-q", "-t", "ed25519", "-N", "", "-f", str(d / "host_key")], check=True)
+    subprocess.run(["ssh-keygen", "-q", "-t", "ed25519", "-N", "", "-C", "throwaway", "-f", str(d / "user_key")], check=True)
+    shutil.copy(d / "user_key.pub", d / "authorized_keys")
+    port = free_port()
+    (d / "sshd_config").write_text(
+        f"Port {port}\nListenAddress 127.0.0.1\nHostKey {d / 'host_key'}\nAuthorizedKeysFile {d / 'authorized_keys'}\n"
+        f"PidFile {d / 'sshd.pid'}\nPasswordAuthentication no\nKbdInteractiveAuthentication no\nPubkeyAuthentication yes\n"
+        "PermitRootLogin prohibit-password\nStrictModes no\nUsePAM no\n"
+    )
+    Path("/run/sshd").mkdir(exist_ok=True)  # sshd's privilege-separation directory
+    sshd = subprocess.Popen([SSHD, "-D", "-e", "-f", str(d / "sshd_config")], stderr=open(d / "sshd.log", "w"))
+    opts = (f"-i {d / 'user_key'} -o IdentitiesOnly=yes -o BatchMode=yes -o UserKnownHostsFile={d / 'known_hosts'} "
+            "-o StrictHostKeyChecking=accept-new -o ConnectTimeout=5")
+    target = f"{getpass.getuser()}@127.0.0.1"
+    deadline = time.monotonic() + 15
+    while subprocess.run(["ssh", "-p", str(port), *opts.split(), target, "true"], capture_output=True).returncode != 0:
+        assert time.monotonic() < deadline, (d / "sshd.log").read_text()
+        time.sleep(0.2)
+    yield target, port, opts, d
+    sshd.terminate()
+    sshd.wait(10)
+
+
+def make(target: str, args: list[str], timeout_s: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run(["make", "--no-print-directory", "-C", str(REPO), target, *args], capture_output=True, text=True, timeout=timeout_s)
+
+
+def on_board(board, command: str) -> subprocess.CompletedProcess:
+    target, port, opts, _ = board
+    return subprocess.run(["ssh", "-p", str(port), *opts.split(), target, command], capture_output=True, text=True, timeout=60)
+
+
+def board_args(board, prefix: Path) -> list[str]:
+    target, port, opts, _ = board
+    return [f"BOARD={target}", f"SSH_PORT={port}", f"SSH_OPTS={opts}", f"PREFIX={prefix}"]
+
+
+@pytest.fixture
+def board_config(tmp_path) -> Path:
+    config = tmp_path / "edge.toml"
+    # /dev/null stands in for the IMU's port: the board's health check wants a port that exists.
+    config.write_text('[serial]\nport = "/dev/null"\n\n[zenoh]\nrobot_id = "r1"\nmulticast_scouting = false\n')
+    return config
+
+
+def releases(prefix: Path) -> list[str]:
+    return sorted(p.name for p in (prefix / "releases").iterdir()) if (prefix / "releases").exists() else []
+
+
+def test_deploy_second_deploy_and_rollback(board, tiny_bundle, board_config, tmp_path):
+    prefix = tmp_path / "opt" / "neurit"
+    args = board_args(board, prefix) + [f"BUNDLE={tiny_bundle}", f"CONFIG={board_config}"]
+
+    first = make("deploy", args)
+    assert first.returncode == 0, first.stderr
+    assert "service was NOT installed" in first.stderr  # no systemd on this "board"
+    [release] = releases(prefix)
+    assert os.readlink(prefix / "current") == f"releases/{release}"
+    version = on_board(board, f"{prefix}/current/venv/bin/neurit-edge --version")
+    assert version.returncode == 0 and version.stdout.startswith("neurit-edge ")
+    info = json.loads((prefix / "current" / "release.json").read_text())
+    manifest = json.loads((tiny_bundle / "manifest.json").read_text())
+    assert info["bundle_sha256"] == manifest["model"]["sha256"]
+    assert (prefix / "current" / "bundle" / "model.onnx").read_bytes() == (tiny_bundle / "model.onnx").read_bytes()
+    # The release runs: the same check the daemon's start makes, on the board.
+    check = on_board(board, f"{prefix}/current/venv/bin/neurit-edge check --config {prefix}/current/edge.toml --bundle {prefix}/current/bundle")
+    assert check.returncode == 0 and json.loads(check.stdout)["ok"]
+    # Nothing secret travelled: no key material in what was shipped (the venv is built on the board).
+    private_key = (board[3] / "user_key").read_text().splitlines()[1]
+    shipped = [p for p in (prefix / "releases" / release).rglob("*") if p.is_file() and "venv" not in p.parts]
+    assert {p.name for p in shipped} >= {"edge.toml", "release.json", "manifest.json", "model.onnx", "neurit-edge.service"}
+    for path in shipped:
+        assert private_key not in path.read_text(errors="ignore") and "PRIVATE KEY" not in path.read_text(errors="ignore")
+    assert not on_board(board, "ls -d /tmp/neurit-deploy-* 2>/dev/null").stdout  # the staged copy is gone
+    # The unit it would install under systemd is one systemd accepts, running this release's daemon.
+    unit = on_board(board, f"NEURIT_PREFIX={prefix} {prefix}/bin/neurit-release unit")
+    assert f"ExecStart={prefix}/current/venv/bin/neurit-edge run" in unit.stdout and "Type=notify" in unit.stdout
+    (tmp_path / "neurit-edge.service").write_text(unit.stdout)
+    verify = subprocess.run(["systemd-analyze", "verify", str(tmp_path / "neurit-edge.service")], capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+
+    second = make("deploy", args)
+    assert second.returncode == 0, second.stderr
+    old, new = releases(prefix)
+    assert old == release and os.readlink(prefix / "current") == f"releases/{new}"
+
+    back = make("rollback", board_args(board, prefix))
+    assert back.returncode == 0, back.stderr
+    assert os.readlink(prefix / "current") == f"releases/{old}" and f"current -> {old}" in back.stderr
+    again = make("rollback", board_args(board, prefix))
+    assert again.returncode != 0 and "no release before" in again.stderr
+    assert os.readlink(prefix / "current") == f"releases/{old}"
+
+
+def test_a_broken_bundle_is_refused_before_the_board_changes(board, tiny_bundle, board_config, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_bundle, broken)
+    with open(broken / "model.onnx", "r+b") as f:  # one flipped byte: the checksum no longer matches
+        f.seek(100)
+        byte = f.read(1)
+        f.seek(100)
+        f.write(bytes([byte[0] ^ 0xFF]))
+    prefix = tmp_path / "opt" / "neurit"
+    result = make("deploy", board_args(board, prefix) + [f"BUNDLE={broken}", f"CONFIG={board_config}"])
+    assert result.returncode != 0
+    assert "refusing to deploy" in result.stderr and "sha256" in result.stderr
+    assert not prefix.exists()
+    assert not on_board(board, "ls -d /tmp/neurit-deploy-* 2>/dev/null").stdout
+
+
+def test_a_release_that_fails_on_the_board_leaves_current_alone(board, tiny_bundle, board_config, tmp_path):
+    prefix = tmp_path / "opt" / "neurit"
+    good = make("deploy", board_args(board, prefix) + [f"BUNDLE={tiny_bundle}", f"CONFIG={board_config}"])
+    assert good.returncode == 0, good.stderr
+    [release] = releases(prefix)
+    # Valid TOML that parses here, but this board has no GPU: the board's health check fails.
+    gpu = tmp_path / "gpu.toml"
+    gpu.write_text(board_config.read_text() + '\n[model]\nmode = "gpu"\n')
+    bad = make("deploy", board_args(board, prefix) + [f"BUNDLE={tiny_bundle}", f"CONFIG={gpu}"])
+    assert bad.returncode != 0
+    assert "neither TensorRT nor CUDA" in bad.stderr and "failed its health check" in bad.stderr
+    assert releases(prefix) == [release] and os.readlink(prefix / "current") == f"releases/{release}"
