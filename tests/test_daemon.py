@@ -242,3 +242,15 @@ def test_publishing_does_not_wait_for_a_slow_subscriber(tiny_bundle, tiny_datase
             sub.undeclare()
     # 5 x 40 windows went out while the slow subscriber had taken only a few of them.
     assert len(windows) * 5 >= 150 and published_all < 20
+
+
+def test_check_says_whether_run_would_start(tmp_path, tiny_bundle):
+    ok = subprocess.run(python("edge.cli", "check", "--bundle", str(tiny_bundle), "--port", "/dev/null"),
+                        capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert ok.returncode == 0, ok.stderr
+    report = json.loads(ok.stdout)
+    assert report["ok"] and report["providers"] == ["CPUExecutionProvider"]
+    assert report["sha256"] == json.loads((tiny_bundle / "manifest.json").read_text())["model"]["sha256"]
+    missing = subprocess.run(python("edge.cli", "check", "--bundle", str(tiny_bundle), "--port", str(tmp_path / "ttyUSB7")),
+                             capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert missing.returncode == 2 and "serial.port" in missing.stderr and not missing.stdout
