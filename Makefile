@@ -45,9 +45,14 @@ demo: setup
 	$(PY) -m sim.cli sequence --building $(DEMO_BUILDING) --duration $(DEMO_DURATION) --seed 7 --out $(DEMO_DIR)/sequence --overwrite
 	$(PY) -m edge.demo --recording $(DEMO_DIR)/sequence --bundle $(DEMO_BUNDLE) --speed $(DEMO_SPEED) --work $(DEMO_DIR)
 
-bench: setup
+# The shipped model was trained on the bench preset with seed 0; its test splits score it.
+data/bench/dataset.json: | setup
+	$(PY) -m sim.cli generate --preset bench --out data/bench --seed 0
+
+bench: setup data/bench/dataset.json
 	$(PY) -m benchmarks.decode_throughput
 	$(PY) -m benchmarks.step_latency --bundle $(BUNDLE)
+	$(PY) -m benchmarks.accuracy --bundle $(BUNDLE) --data data/bench
 
 deploy: setup
 	$(PY) -m deploy.ship deploy --board '$(BOARD)' --ssh-port $(SSH_PORT) --ssh-opts '$(SSH_OPTS)' --prefix '$(PREFIX)' --bundle '$(BUNDLE)' --config '$(CONFIG)'

@@ -47,10 +47,10 @@ def strapdown_positions(recording: Recording) -> np.ndarray:
 def score_sequence(model: VelocityModel, recording: Recording) -> dict[str, dict[str, float]]:
     traj, tfbrt = evaluate(model, recording)
     # Baselines are scored at the tracker's sample times, so every method sees the same span.
-    index = np.searchsorted(recording.t_s, traj.t_s)
     gt = groundtruth_at(recording, traj.t_s)
     rate = model.bundle.rate_hz
-    strapdown = strapdown_positions(recording)[index]
+    full = strapdown_positions(recording)
+    strapdown = np.column_stack([np.interp(traj.t_s, recording.t_s, full[:, i]) for i in range(2)])
     return {
         "tfbrt": tfbrt,
         "strapdown": trajectory_metrics(traj.t_s, strapdown - strapdown[0], gt - gt[0], rate),

@@ -3,7 +3,9 @@
 Times ``VelocityModel.step`` (the daemon's session: 1 or 2 intra-op threads, sequential,
 full graph optimisation, no spinning) against a baseline measured in the same run: an
 onnxruntime session with its defaults (a thread per core, spinning allowed). Each case
-streams the same windows with the state fed back, after a warm-up. Also times the
+streams the same windows with the state fed back, after a warm-up, and reports the CPU
+time it spends per step besides the wall time, because spinning threads buy latency
+with cycles the rest of the daemon (and the battery) would use. Also times the
 streaming preprocessing of a window, and reports the process's peak resident memory.
 A window is 1 s of data, so a step must finish well inside 1000 ms; the goal on a 2-core
 board is p99 under 50 ms.
@@ -34,15 +36,22 @@ def percentiles_ms(times_s: list[float]) -> dict[str, float]:
             "mean": round(float(ms.mean()), 3), "max": round(float(ms.max()), 3)}
 
 
-def time_steps(step, windows: np.ndarray, warmup: int) -> list[float]:
+def time_steps(step, windows: np.ndarray, warmup: int) -> tuple[list[float], float]:
+    """Wall time of each step, and the process's CPU time per step (all threads, spinning included)."""
     for window in windows[:warmup]:
         step(window)
     times = []
+    cpu_start = time.process_time()
     for window in windows[warmup:]:
         start = time.perf_counter()
         step(window)
         times.append(time.perf_counter() - start)
-    return times
+    return times, (time.process_time() - cpu_start) / len(times)
+
+
+def summarise(step, windows: np.ndarray, warmup: int) -> dict[str, float]:
+    times, cpu_s = time_steps(step, windows, warmup)
+    return percentiles_ms(times) | {"cpu_ms_per_step": round(cpu_s * 1000.0, 3)}
 
 
 def default_session_step(model: VelocityModel):
@@ -90,13 +99,13 @@ def main(argv: list[str] | None = None) -> int:
     cases = {}
     for threads in (1, 2):
         model = VelocityModel(bundle, threads=threads)
-        cases[f"daemon_session_{threads}_thread{'s' if threads > 1 else ''}"] = percentiles_ms(time_steps(model.step, windows, args.warmup))
-    cases["baseline_onnxruntime_defaults"] = percentiles_ms(time_steps(default_session_step(model), windows, args.warmup))
+        cases[f"daemon_session_{threads}_thread{'s' if threads > 1 else ''}"] = summarise(model.step, windows, args.warmup)
+    cases["baseline_onnxruntime_defaults"] = summarise(default_session_step(model), windows, args.warmup)
 
     samples = synthetic_samples(L * (args.warmup + args.windows), bundle.rate_hz, args.seed)
     stream = FeatureStream(bundle.features)
     chunks = samples.reshape(-1, L)
-    preprocess = percentiles_ms(time_steps(stream.push, chunks, args.warmup))
+    preprocess = summarise(stream.push, chunks, args.warmup)
 
     window_ms = 1000.0 * L / bundle.rate_hz
     result = {
@@ -114,8 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         "goal": "daemon session p99 < 50 ms per 1000 ms window on 2 cores",
     }
     for name, stats in cases.items():
-        log.info("%-34s p50 %7.2f ms  p99 %7.2f ms  (%.1f%% of the window period)", name, stats["p50"], stats["p99"],
-                 100 * stats["p50"] / window_ms)
+        log.info("%-34s p50 %7.2f ms  p99 %7.2f ms  CPU %6.2f ms/step  (p50 %.1f%% of the window period)", name, stats["p50"],
+                 stats["p99"], stats["cpu_ms_per_step"], 100 * stats["p50"] / window_ms)
     log.info("%-34s p50 %7.2f ms  p99 %7.2f ms", "preprocessing per window", preprocess["p50"], preprocess["p99"])
     log.info("peak RSS %.0f MB", result["peak_rss_mb"])
     if not args.no_write:
