@@ -28,6 +28,8 @@ from firmware_io.recording import Recording, to_samples
 log = logging.getLogger(__name__)
 
 BLOCK_FRAMES = 32
+READER_SETTLE_S = 0.1
+DRAINED_QUIET_S = 0.15
 
 
 class FaultSpecError(ValueError):
@@ -108,6 +110,8 @@ class _Pty:
     def __init__(self, link_path: str) -> None:
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)  # no echo, no CR/LF translation: a byte pipe like a UART
+        # Taken before the link exists, so before any reader can have configured the port.
+        self.attrs_as_created = termios.tcgetattr(self.slave)
         os.set_blocking(self.master, False)
         self.device = os.ttyname(self.slave)
         tmp = f"{link_path}.{os.getpid()}.tmp"
@@ -191,7 +195,8 @@ class Ch110Emulator:
         while not stop.is_set() and not self.streaming and self.stats.frames_sent == 0:
             self._serve_commands(0.02)
             wall_origin = time.monotonic()
-        while not stop.is_set() and device_t_s <= self.duration_s:
+        self._wait_for_reader(stop)
+        while not stop.is_set() and (device_t_s <= self.duration_s or outgoing):
             if disconnects and device_t_s >= disconnects[0][0]:
                 at, duration = disconnects.pop(0)
                 self._disconnect(duration, stop)
@@ -212,6 +217,16 @@ class Ch110Emulator:
             if self._pending_rate_hz and self.firmware == "log":
                 self.rate_hz, self._pending_rate_hz = self._pending_rate_hz, None
 
+    def _wait_for_reader(self, stop: threading.Event) -> None:
+        """At max speed the reader sets the pace, so wait for one: opening the port (pyserial,
+        like any serial reader, sets its baud and timings) flushes what was sent before."""
+        if self.speed is not None:
+            return
+        while not stop.is_set() and termios.tcgetattr(self._pty.slave) == self._pty.attrs_as_created:
+            self._serve_commands(0.01)
+        # pyserial flushes the input right after configuring; let its open() finish first.
+        stop.wait(READER_SETTLE_S)
+
     def _wait_s(self, next_t_s: float, due_t_s: float, blocked: bool) -> float:
         if self.speed is None:
             return 0.05 if blocked else 0.0
@@ -221,9 +236,17 @@ class Ch110Emulator:
         """Let the reader take the last frames before the device goes away."""
         deadline = time.monotonic() + timeout_s
         queued = array.array("i", [0])
+        empty_since = None
         while not stop.is_set() and time.monotonic() < deadline:
             fcntl.ioctl(self._pty.slave, termios.TIOCINQ, queued)
-            if queued[0] == 0:
+            now = time.monotonic()
+            # TIOCINQ counts only the line discipline's buffer; the kernel refills it from the
+            # pty's own buffer as the reader takes bytes, so empty must last to mean drained.
+            if queued[0] != 0:
+                empty_since = None
+            elif empty_since is None:
+                empty_since = now
+            elif now - empty_since >= DRAINED_QUIET_S:
                 return
             time.sleep(0.01)
 
@@ -293,6 +316,7 @@ class Ch110Emulator:
         stop.wait(duration_s / (self.speed or 1.0))
         self._pty = _Pty(self.link_path)
         log.info("emulator: %s back -> %s", self.link_path, self._pty.device)
+        self._wait_for_reader(stop)
 
     def _serve_commands(self, timeout_s: float, want_write: bool = False) -> None:
         """Answer command lines that arrive within ``timeout_s`` (sooner if the pty drains)."""
