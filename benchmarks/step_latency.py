@@ -54,23 +54,6 @@ def summarise(step, windows: np.ndarray, warmup: int) -> dict[str, float]:
     return percentiles_ms(times) | {"cpu_ms_per_step": round(cpu_s * 1000.0, 3)}
 
 
-def default_session_step(model: VelocityModel):
-    """The same graph in a session with onnxruntime's default options, state fed back alike."""
-    session = ort.InferenceSession(str(model.bundle.model_path), providers=["CPUExecutionProvider"])
-    bundle = model.bundle
-    outputs = [bundle.velocity_output] + [s.output for s in bundle.states]
-    state = {s.input: np.zeros(s.shape, np.float32) for s in bundle.states}
-
-    def step(window: np.ndarray) -> np.ndarray:
-        feed = {bundle.imu_input: window.reshape(bundle.inputs[bundle.imu_input])} | state
-        velocity, *next_state = session.run(outputs, feed)
-        for pair, value in zip(bundle.states, next_state):
-            state[pair.input] = value
-        return velocity
-
-    return step
-
-
 def synthetic_samples(n: int, rate_hz: float, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     samples = empty_samples(n)
@@ -100,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     for threads in (1, 2):
         model = VelocityModel(bundle, threads=threads)
         cases[f"daemon_session_{threads}_thread{'s' if threads > 1 else ''}"] = summarise(model.step, windows, args.warmup)
-    cases["baseline_onnxruntime_defaults"] = summarise(default_session_step(model), windows, args.warmup)
+    baseline = VelocityModel(bundle, options=ort.SessionOptions())  # onnxruntime's own defaults
+    cases["baseline_onnxruntime_defaults"] = summarise(baseline.step, windows, args.warmup)
 
     samples = synthetic_samples(L * (args.warmup + args.windows), bundle.rate_hz, args.seed)
     stream = FeatureStream(bundle.features)

@@ -55,25 +55,19 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    """Would ``run`` start here? The same checks, then one model step on the chosen providers."""
-    import numpy as np
-
-    from edge.runtime import GpuUnavailable, VelocityModel
+    """Would ``run`` start here? Everything it does before opening the port and Zenoh: the
+    config, the paths, the bundle, and the model session proven by a first step."""
+    from edge.daemon import EXIT_CONFIG, Daemon
+    from edge.runtime import GpuUnavailable
 
     try:
-        config = daemon_config(args)
-        bundle = load_bundle(config.model.bundle)
-        model = VelocityModel(bundle, mode=config.model.mode, threads=config.model.threads,
-                              allow_cpu_fallback=config.model.allow_cpu_fallback)
-        velocity = model.step(np.zeros((bundle.window, bundle.features.num_channels), np.float32))
+        daemon = Daemon(daemon_config(args))
     except (ConfigError, BundleError, GpuUnavailable) as exc:
         log.error("%s", exc)
-        return 2
-    if not np.isfinite(velocity).all():
-        log.error("%s: the model's first step gave non-finite velocities", bundle.path)
-        return 2
+        return EXIT_CONFIG
+    bundle, model = daemon.bundle, daemon.model
     sys.stdout.write(json.dumps({"ok": True, "version": version(), "bundle": str(bundle.path), "sha256": bundle.manifest["model"]["sha256"],
-                                 "mode": model.mode, "providers": model.providers, "port": config.serial.port}) + "\n")
+                                 "mode": model.mode, "providers": model.providers, "port": daemon.config.serial.port}) + "\n")
     return 0
 
 

@@ -115,11 +115,8 @@ class Daemon:
         publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect, cfg.zenoh.multicast_scouting))
         exit_code = EXIT_OK
         try:
-            if cfg.serial.configure:
-                first_bytes = self._configure_device(link)
-                if first_bytes:
-                    for result in tracker.push(decoder.feed(first_bytes, time.monotonic())):
-                        self._emit(result, publisher, records, power)
+            # The stream's first frames arrive with the device's last reply.
+            pending = self._configure_device(link) if cfg.serial.configure else b""
             records.note({"event": "start", "utc": time.time(), "bundle": str(self.bundle.path), "mode": self.model.mode,
                           "providers": self.model.providers, "port": cfg.serial.port})
             notifier.ready(f"tracking on {cfg.serial.port} ({self.model.mode})")
@@ -127,7 +124,7 @@ class Daemon:
                      cfg.serial.port, self.bundle.path, self.model.mode, ",".join(self.model.providers), cfg.zenoh.robot_id)
             next_status = time.monotonic()
             while not self.stop.is_set():
-                chunk = link.read()
+                chunk, pending = pending or link.read(), b""
                 samples = decoder.feed(chunk, time.monotonic()) if chunk else None
                 if samples is not None and len(samples):
                     for result in tracker.push(samples):

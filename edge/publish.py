@@ -98,15 +98,12 @@ class Publisher:
         self._queryable = self.session.declare_queryable(key(robot_id, "pose"), zenoh.handlers.FifoChannel(64))
         self._token = self.session.liveliness().declare_token(key(robot_id, "alive"))
 
-    def answer_queries(self) -> int:
-        """Reply to the pose queries waiting now, with the latest pose; returns how many."""
-        answered = 0
+    def answer_queries(self) -> None:
+        """Reply to the pose queries waiting now, with the latest pose."""
         while (query := self._queryable.try_recv()) is not None:
             with query:
                 if self._latest is not None:
                     query.reply(key(self.robot_id, "pose"), self._latest, encoding=self._encodings[POSE_SCHEMA])
-            answered += 1
-        return answered
 
     def publish_window(self, result: WindowResult) -> None:
         pose = encode(pose_message(self.robot_id, result))

@@ -55,7 +55,9 @@ class VelocityModel:
         threads: int = 1,
         allow_cpu_fallback: bool = False,
         trt_cache_dir: str | None = None,
+        options: ort.SessionOptions | None = None,
     ) -> None:
+        """``options`` replaces the daemon's low-latency session options (``session_options``)."""
         self.bundle = bundle
         providers = providers_for(mode, trt_cache_dir)
         if mode == "gpu":
@@ -69,7 +71,7 @@ class VelocityModel:
             if allow_cpu_fallback:
                 providers.append("CPUExecutionProvider")
         try:
-            self.session = ort.InferenceSession(str(bundle.model_path), session_options(threads), providers=providers)
+            self.session = ort.InferenceSession(str(bundle.model_path), options or session_options(threads), providers=providers)
         except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
             if mode == "gpu" and not allow_cpu_fallback:
                 raise GpuUnavailable(f"GPU mode: the GPU providers failed to start ({exc})") from exc
@@ -78,7 +80,9 @@ class VelocityModel:
         self._outputs = [bundle.velocity_output] + [s.output for s in bundle.states]
         self.state = {}
         self.reset()
-        self.step(np.zeros((bundle.window, bundle.features.num_channels), dtype=np.float32))  # prove the providers run
+        # Prove the providers run, and that the graph computes something usable.
+        if not np.isfinite(self.step(np.zeros((bundle.window, bundle.features.num_channels), dtype=np.float32))).all():
+            raise BundleError(f"{bundle.model_path}: the first step on a zero window gave non-finite velocities")
         self.reset()
         self.providers = self.session.get_providers()
         if mode == "gpu" and not set(self.providers) & set(GPU_PROVIDERS):
