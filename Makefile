@@ -27,7 +27,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[edge,export,dev]'
+	$(PY) -m pip install --quiet -e '.[edge,export,bench,dev]'
 	touch $(STAMP)
 
 # The deploy tests talk to a real sshd on loopback and copy with rsync.

@@ -1,7 +1,7 @@
 """``neurit-edge``: the tracking daemon and its tools.
 
     neurit-edge run [--config edge.toml] [--port P] [--bundle B] [--robot-id ID] [--listen EP] [--connect EP] [--log-dir D] [--mode cpu|gpu]
-    neurit-edge replay --bundle B --recording SEQ_DIR --out DIR [--mode cpu|gpu]
+    neurit-edge replay --bundle B --recording SEQ_DIR --out DIR [--mode cpu|gpu] [--align anchor|se2]
     neurit-edge watch [--robot ID] [--connect EP] [--json]
     neurit-edge check [--config edge.toml] [--bundle B] [--mode cpu|gpu]
 """
@@ -72,7 +72,9 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from edge.replay import evaluate, write_outputs
+    from edge.evaluation import EvaluationError
+    from edge.pipeline import StreamMismatch
+    from edge.replay import metrics_line, replay, write_outputs
     from edge.runtime import GpuUnavailable, VelocityModel
     from firmware_io.recording import RecordingError, read_recording
 
@@ -86,11 +88,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except (BundleError, GpuUnavailable, RecordingError) as exc:
         log.error("%s", exc)
         return 2
-    traj, metrics = evaluate(model, recording)
-    written = write_outputs(out, recording, traj, metrics, Path(args.recording).name)
-    if metrics:
-        log.info("ATE %.3f m, RTE %.3f m, PDE %.4f, AYE %.1f deg over %.0f m", metrics["ate_m"], metrics["rte_m"],
-                 metrics["pde"], metrics["aye_deg"], metrics["length_m"])
+    name = Path(args.recording).name
+    try:
+        trajectory, result = replay(model, recording, name, args.align)
+    except (StreamMismatch, EvaluationError) as exc:
+        log.error("%s: %s", args.recording, exc)
+        return 2
+    written = write_outputs(out, trajectory, result, name)
+    if result is not None:
+        log.info("%s over %.0f m (%s)", metrics_line(result.metrics), result.metrics["length_m"], result.alignment)
     log.info("wrote %s", ", ".join(str(p) for p in written))
     return 0
 
@@ -132,6 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--out", required=True)
     replay.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
     replay.add_argument("--overwrite", action="store_true")
+    replay.add_argument("--align", choices=("anchor", "se2"), default="anchor",
+                        help="anchor: ground truth from the same start (default); se2: also fit rotation and shift")
     replay.set_defaults(func=cmd_replay)
 
     watch = sub.add_parser("watch", help="print live poses and status")

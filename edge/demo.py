@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.metrics import trajectory_metrics
-from edge.replay import plot_paths
+from edge.evaluation import evaluate_trajectory
+from edge.replay import metrics_line, plot_paths
+from edge.trajectory import Trajectory
 from firmware_io.recording import read_recording
 
 log = logging.getLogger("neurit-demo")
@@ -65,14 +66,16 @@ def summarise(recording_dir: Path, work: Path, messages: list[dict]) -> dict:
     statuses = [m for m in messages if m.get("schema", "").startswith("neurit.status/")]
     summary: dict = {"poses_received": len(poses), "tracks_received": len(tracks)}
     if tracks:
-        t = np.concatenate([m["t"] for m in tracks])
-        est = np.column_stack([np.concatenate([m["x"] for m in tracks]), np.concatenate([m["y"] for m in tracks])])
-        gt_track = recording.groundtruth
-        gt = np.column_stack([np.interp(t, gt_track.t_s, gt_track.pos_m[:, i]) for i in range(2)])
-        gt = gt - gt[0] + est[0]  # the daemon starts counting where its first sample finds the robot
-        metrics = trajectory_metrics(t, est, gt, 200.0)
-        summary |= {k: round(metrics[k], 3) for k in ("ate_m", "rte_m", "pde", "aye_deg", "length_m", "duration_s")}
-        summary["trajectory_png"] = str(plot_paths(work / "trajectory.png", est, gt, metrics, f"demo: {recording_dir.name}"))
+        # What arrived over Zenoh, scored exactly as replay and the benchmarks score a trajectory.
+        received = Trajectory.from_positions(
+            np.concatenate([m["t"] for m in tracks]),
+            np.column_stack([np.concatenate([m["x"] for m in tracks]), np.concatenate([m["y"] for m in tracks])]),
+            np.concatenate([m["heading"] for m in tracks]),
+        )
+        result = evaluate_trajectory(received, recording, recording_dir.name)
+        summary |= {k: round(v, 3) for k, v in result.metrics.items()} | {"alignment": result.alignment}
+        summary["trajectory_png"] = str(plot_paths(work / "trajectory.png", result.estimate.pos_m, result.groundtruth.pos_m,
+                                                   result.metrics, f"demo: {recording_dir.name}"))
     telemetry = [json.loads(line) for line in (work / "logs" / "telemetry.jsonl").read_text().splitlines()
                  if '"e2e_ms"' in line] if (work / "logs" / "telemetry.jsonl").exists() else []
     if telemetry:
@@ -160,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         f"  poses received   {summary['poses_received']} (over Zenoh, in another process)",
     ]
     if "ate_m" in summary:
-        lines += [f"  ATE / RTE        {summary['ate_m']:.2f} m / {summary['rte_m']:.2f} m  (AYE {summary['aye_deg']:.1f} deg, PDE {summary['pde']:.3f})"]
+        lines += [f"  accuracy         {metrics_line(summary)}"]
     if "e2e_latency_ms" in summary:
         e2e, model = summary["e2e_latency_ms"], summary["model_latency_ms"]
         lines += [f"  latency p50/p99  end-to-end {e2e['p50']:.1f}/{e2e['p99']:.1f} ms, model {model['p50']:.1f}/{model['p99']:.1f} ms"]

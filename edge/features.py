@@ -1,18 +1,23 @@
 """The model's input features: written once, used by training, the daemon and replay.
 
-Per sample, following the paper's data preparation:
+Per sample, following the paper's data preparation (``frame = "navigation"``):
 
 - ``a^g``: specific force rotated into the navigation frame by the onboard quaternion,
   ``q a^b q*`` (m/s^2);
 - ``w^g``: angular rate rotated the same way (rad/s);
 - ``m-dot^b``: the magnetometer kept in the sensor (body) frame and differentiated in
-  time with the real timestamps, ``(m_k - m_{k-1}) / (t_k - t_{k-1})`` (uT/s).
+  time with the real timestamps, ``(m_k - m_{k-1}) / (t_k - t_{k-1})`` (uT/s); or, for the
+  paper's magnetometer study, the field itself (``magnetometer_input = "raw"``, uT).
 
 That is 9 channels, or 6 for an IMU without a magnetometer. The derivative looks one
 sample back only, so the computation is causal and streaming: ``FeatureStream`` carries
 the last sample across calls and produces exactly the numbers a single call over the
 whole sequence produces. Normalisation (per channel, fitted on training data) is part of
 the spec and travels in the model bundle.
+
+``frame = "sensor"`` passes the samples through as the CH110 reports them, for models
+that do their own attitude estimation (the classical baselines): specific force, angular
+rate, the field when read, and the onboard quaternion, all unrotated.
 """
 from __future__ import annotations
 
@@ -23,7 +28,13 @@ import numpy as np
 from firmware_io.rotations import quat_rotate
 
 CHANNELS_6 = ("acc_nav_x_mps2", "acc_nav_y_mps2", "acc_nav_z_mps2", "gyro_nav_x_radps", "gyro_nav_y_radps", "gyro_nav_z_radps")
-CHANNELS_9 = CHANNELS_6 + ("mag_dot_x_uTps", "mag_dot_y_uTps", "mag_dot_z_uTps")
+MAG_DOT_CHANNELS = ("mag_dot_x_uTps", "mag_dot_y_uTps", "mag_dot_z_uTps")
+CHANNELS_9 = CHANNELS_6 + MAG_DOT_CHANNELS
+MAG_CHANNELS = ("mag_x_uT", "mag_y_uT", "mag_z_uT")
+SENSOR_CHANNELS = ("acc_x_mps2", "acc_y_mps2", "acc_z_mps2", "gyro_x_radps", "gyro_y_radps", "gyro_z_radps")
+QUAT_CHANNELS = ("quat_w", "quat_x", "quat_y", "quat_z")
+FRAMES = ("navigation", "sensor")
+MAGNETOMETER_INPUTS = ("derivative", "raw")
 FEATURE_VERSION = 1
 
 
@@ -34,10 +45,22 @@ class FeatureSpec:
     magnetometer: bool = True
     mean: tuple[float, ...] = field(default=())
     std: tuple[float, ...] = field(default=())
+    magnetometer_input: str = "derivative"
+    frame: str = "navigation"
+
+    def __post_init__(self) -> None:
+        if self.frame not in FRAMES:
+            raise ValueError(f"feature frame {self.frame!r}: expected one of {', '.join(FRAMES)}")
+        if self.magnetometer_input not in MAGNETOMETER_INPUTS:
+            raise ValueError(f"magnetometer input {self.magnetometer_input!r}: expected one of {', '.join(MAGNETOMETER_INPUTS)}")
 
     @property
     def channels(self) -> tuple[str, ...]:
-        return CHANNELS_9 if self.magnetometer else CHANNELS_6
+        if self.frame == "sensor":
+            return SENSOR_CHANNELS + (MAG_CHANNELS if self.magnetometer else ()) + QUAT_CHANNELS
+        if not self.magnetometer:
+            return CHANNELS_6
+        return CHANNELS_6 + (MAG_DOT_CHANNELS if self.magnetometer_input == "derivative" else MAG_CHANNELS)
 
     @property
     def num_channels(self) -> int:
@@ -59,6 +82,8 @@ class FeatureSpec:
             "rate_hz": self.rate_hz,
             "window": self.window,
             "magnetometer": self.magnetometer,
+            "magnetometer_input": self.magnetometer_input,
+            "frame": self.frame,
             "channels": list(self.channels),
             "normalisation": {"mean": list(self.mean), "std": list(self.std)},
         }
@@ -73,6 +98,8 @@ class FeatureSpec:
             magnetometer=bool(d["magnetometer"]),
             mean=tuple(d["normalisation"]["mean"]),
             std=tuple(d["normalisation"]["std"]),
+            magnetometer_input=str(d.get("magnetometer_input", "derivative")),
+            frame=str(d.get("frame", "navigation")),
         )
         if list(spec.channels) != list(d["channels"]):
             raise ValueError(f"feature channels {d['channels']} are not the ones this runtime computes: {list(spec.channels)}")
@@ -95,33 +122,37 @@ def raw_features(
     gyro_radps: np.ndarray,
     mag_uT: np.ndarray,
     quat_wxyz: np.ndarray,
-    magnetometer: bool,
+    spec: FeatureSpec,
     tail: StreamTail | None = None,
 ) -> tuple[np.ndarray, StreamTail]:
-    """Unnormalised (N, C) float64 features and the tail for the next call.
+    """Unnormalised (N, C) float64 features in the spec's channels, and the tail for the next call.
 
     The first sample of a stream has no predecessor; its field derivative is zero. A
     non-increasing timestamp also gives zero rather than a division by zero.
     """
     t_s = np.asarray(t_s, dtype=np.float64)
-    acc_nav = quat_rotate(quat_wxyz, acc_mps2)
-    gyro_nav = quat_rotate(quat_wxyz, gyro_radps)
-    parts = [acc_nav, gyro_nav]
     mag = np.asarray(mag_uT, dtype=np.float64)
-    if magnetometer:
+    next_tail = StreamTail(float(t_s[-1]), mag[-1].copy())
+    if spec.frame == "sensor":
+        parts = [acc_mps2, gyro_radps] + ([mag] if spec.magnetometer else []) + [quat_wxyz]
+        return np.concatenate([np.asarray(p, dtype=np.float64) for p in parts], axis=1), next_tail
+    parts = [quat_rotate(quat_wxyz, acc_mps2), quat_rotate(quat_wxyz, gyro_radps)]
+    if spec.magnetometer and spec.magnetometer_input == "raw":
+        parts.append(mag)
+    elif spec.magnetometer:
         prev_t = np.concatenate([[tail.t_s if tail else t_s[0]], t_s[:-1]])
         prev_m = np.concatenate([[tail.mag_uT if tail else mag[0]], mag[:-1]])
         dt = t_s - prev_t
         with np.errstate(divide="ignore", invalid="ignore"):
             mag_dot = np.where(dt[:, None] > 0, (mag - prev_m) / dt[:, None], 0.0)
         parts.append(mag_dot)
-    return np.concatenate(parts, axis=1), StreamTail(float(t_s[-1]), mag[-1].copy())
+    return np.concatenate(parts, axis=1), next_tail
 
 
 def sample_features(samples: np.ndarray, spec: FeatureSpec, tail: StreamTail | None = None) -> tuple[np.ndarray, StreamTail]:
     """Normalised float32 features of a block of samples (the schema's structured array)."""
     raw, tail = raw_features(
-        samples["t_s"], samples["acc_mps2"], samples["gyro_radps"], samples["mag_uT"], samples["quat_wxyz"], spec.magnetometer, tail
+        samples["t_s"], samples["acc_mps2"], samples["gyro_radps"], samples["mag_uT"], samples["quat_wxyz"], spec, tail
     )
     return spec.normalise(raw), tail
 

@@ -17,11 +17,11 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 from edge.features import FeatureSpec, FeatureStream
-from edge.runtime import VelocityModel
 from edge.trajectory import heading_from_motion, integrate_velocity
 from edge.windowing import WindowAssembler
 from firmware_io.rotations import quat_normalize
@@ -30,6 +30,19 @@ from firmware_io.schema import SAMPLE_DTYPE
 log = logging.getLogger(__name__)
 
 CHECK_SAMPLES = 100
+
+
+class StepModel(Protocol):
+    """The runtime's model contract: the features it reads, one window in, velocity out."""
+
+    @property
+    def features(self) -> FeatureSpec: ...
+
+    def step(self, window: np.ndarray) -> np.ndarray:
+        """Velocity (L, 2) in m/s for one feature window (L, C); advances the state."""
+
+    def reset(self) -> None:
+        """Back to the initial state, as at the start of a stream."""
 
 
 class StreamMismatch(RuntimeError):
@@ -99,9 +112,9 @@ def _fill(prev: np.void, nxt: np.void, count: int, rate_hz: float) -> np.ndarray
 class Tracker:
     """Turns sample blocks into per-window poses; holds every piece of streaming state."""
 
-    def __init__(self, model: VelocityModel, fill_max_s: float = 0.05, check: bool = True) -> None:
+    def __init__(self, model: StepModel, fill_max_s: float = 0.05, check: bool = True) -> None:
         self.model = model
-        self.spec = model.bundle.features
+        self.spec = model.features
         self.fill_max = int(round(fill_max_s * self.spec.rate_hz))
         self.stats = PipelineStats()
         self._features = FeatureStream(self.spec)

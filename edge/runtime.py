@@ -14,6 +14,7 @@ import numpy as np
 import onnxruntime as ort
 
 from edge.bundle import Bundle, BundleError
+from edge.features import FeatureSpec
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,10 @@ class VelocityModel:
                 raise GpuUnavailable("GPU mode: onnxruntime placed the model on the CPU; no GPU provider runs here")
             log.warning("GPU mode: falling back to the CPU provider, as the configuration allows")
         self.mode = "gpu" if set(self.providers) & set(GPU_PROVIDERS) else "cpu"
+
+    @property
+    def features(self) -> FeatureSpec:
+        return self.bundle.features
 
     def _check_graph(self) -> None:
         """The graph must declare exactly the manifest's inputs and outputs."""

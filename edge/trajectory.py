@@ -1,16 +1,53 @@
-"""From per-sample velocity to positions and heading.
+"""The planar trajectory type, and from per-sample velocity to positions and heading.
 
-Conventions: navigation frame, x and y horizontal (m), velocity in m/s, time in s.
-Position integrates each sample's velocity over the interval that ends at that sample,
-``p_k = p_{k-1} + v_k (t_k - t_{k-1})``, with the real timestamps. Heading is the
-direction of motion, ``atan2(v_y, v_x)``, held at its last value when the speed is below
-a threshold (a robot at rest has no direction of motion).
+Conventions: navigation frame, x and y horizontal (m), velocity in m/s, time in s (the
+device clock). Position integrates each sample's velocity over the interval that ends at
+that sample, ``p_k = p_{k-1} + v_k (t_k - t_{k-1})``, with the real timestamps. Heading is
+the direction of motion, ``atan2(v_y, v_x)``, held at its last value when the speed is
+below a threshold (a robot at rest has no direction of motion).
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 MIN_SPEED_FOR_HEADING_MPS = 0.05
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Samples of a planar trajectory: an estimate, or ground truth at the same times.
+
+    ``t_s`` (N,) device time; ``pos_m`` (N, 2) and ``vel_mps`` (N, 2) in the navigation
+    frame; ``heading_rad`` (N,) about the vertical, counter-clockwise from x.
+    """
+
+    t_s: np.ndarray
+    pos_m: np.ndarray
+    vel_mps: np.ndarray
+    heading_rad: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    @classmethod
+    def from_positions(cls, t_s: np.ndarray, pos_m: np.ndarray, heading_rad: np.ndarray | None = None) -> "Trajectory":
+        """Velocity by central differences of the positions; heading from it unless given."""
+        t_s = np.asarray(t_s, dtype=np.float64)
+        pos_m = np.asarray(pos_m, dtype=np.float64)[:, :2]
+        vel = velocity_from_positions(t_s, pos_m) if len(t_s) > 1 else np.zeros_like(pos_m)
+        return cls(t_s, pos_m, vel, heading_from_motion(vel) if heading_rad is None else np.asarray(heading_rad, dtype=np.float64))
+
+    def select(self, index: np.ndarray | slice) -> "Trajectory":
+        return Trajectory(self.t_s[index], self.pos_m[index], self.vel_mps[index], self.heading_rad[index])
+
+    def transformed(self, rotation_rad: float, translation_m: np.ndarray) -> "Trajectory":
+        """Turned about the vertical through the origin by ``rotation_rad``, then shifted."""
+        c, s = np.cos(rotation_rad), np.sin(rotation_rad)
+        rot = np.array([[c, -s], [s, c]])
+        return Trajectory(self.t_s, self.pos_m @ rot.T + np.asarray(translation_m), self.vel_mps @ rot.T,
+                          self.heading_rad + rotation_rad)
 
 
 def integrate_velocity(t_s: np.ndarray, vel_mps: np.ndarray, pos0_m: np.ndarray, t_prev_s: float | None = None) -> np.ndarray:

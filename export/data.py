@@ -15,7 +15,7 @@ import numpy as np
 
 from edge.features import FeatureSpec, raw_features
 from edge.trajectory import velocity_from_positions
-from firmware_io.recording import list_sequences, read_recording, wire_samples
+from firmware_io.recording import Recording, read_split, wire_samples
 
 log = logging.getLogger(__name__)
 
@@ -36,37 +36,35 @@ class Sequence:
         return len(self.t_s)
 
 
-def load_sequence(seq_dir: Path, magnetometer: bool) -> Sequence:
-    recording = read_recording(seq_dir)
+def load_sequence(name: str, recording: Recording, spec: FeatureSpec) -> Sequence:
+    """Unnormalised features in ``spec``'s channels and the ground-truth targets."""
     if recording.groundtruth is None:
-        raise DataError(f"{seq_dir}: no groundtruth.npy; training and validation need ground truth")
-    if magnetometer and not recording.has_magnetometer:
-        raise DataError(f"{seq_dir}: has no magnetometer, unlike the rest of the data; train with --no-magnetometer")
+        raise DataError(f"{name}: no groundtruth.npy; training and validation need ground truth")
+    if spec.magnetometer and not recording.has_magnetometer:
+        raise DataError(f"{name}: has no magnetometer, unlike the rest of the data; train with --no-magnetometer")
     samples = wire_samples(recording)
     features, _ = raw_features(
-        samples["t_s"], samples["acc_mps2"], samples["gyro_radps"], samples["mag_uT"], samples["quat_wxyz"], magnetometer
+        samples["t_s"], samples["acc_mps2"], samples["gyro_radps"], samples["mag_uT"], samples["quat_wxyz"], spec
     )
     pos = recording.groundtruth.pos_m[:, :2]
     pos = pos - pos[0]
     vel = velocity_from_positions(samples["t_s"], pos)
-    return Sequence(str(seq_dir), samples["t_s"], features.astype(np.float32), vel.astype(np.float32), pos)
+    return Sequence(name, samples["t_s"], features.astype(np.float32), vel.astype(np.float32), pos)
 
 
-def load_split(root: Path | str, split: str, magnetometer: bool | None = None) -> tuple[list[Sequence], bool]:
-    """All sequences of a split; ``magnetometer=None`` decides from the first one."""
-    paths = list_sequences(root, split)
-    if not paths:
+def read_training_split(root: Path | str, split: str) -> dict[str, Recording]:
+    """A split's recordings; a split without any is an error naming the expected layout."""
+    recordings = read_split(root, split)
+    if not recordings:
         raise DataError(f"{root}: no sequences in split {split!r} (expected {Path(root) / split}/<sequence>/rawdata.npy)")
-    if magnetometer is None:
-        magnetometer = read_recording(paths[0]).has_magnetometer
-    sequences = [load_sequence(p, magnetometer) for p in paths]
-    log.info("%s/%s: %d sequences, %.1f min", root, split, len(sequences), sum(len(s) for s in sequences) / 200 / 60)
-    return sequences, magnetometer
+    log.info("%s/%s: %d sequences, %.1f min", root, split, len(recordings),
+             sum(len(r) / r.rate_hz for r in recordings.values()) / 60)
+    return recordings
 
 
-def fit_feature_spec(sequences: list[Sequence], rate_hz: float, window: int, magnetometer: bool) -> FeatureSpec:
-    stacked = np.concatenate([s.features for s in sequences]).astype(np.float64)
-    return FeatureSpec(rate_hz=rate_hz, window=window, magnetometer=magnetometer).fitted(stacked)
+def fit_feature_spec(sequences: list[Sequence], spec: FeatureSpec) -> FeatureSpec:
+    """The spec with its normalisation fitted to the sequences' raw features."""
+    return spec.fitted(np.concatenate([s.features for s in sequences]).astype(np.float64))
 
 
 class StreamBatcher:
@@ -127,3 +125,39 @@ class StreamBatcher:
             "fresh": fresh,
             "angle": angles,
         }
+
+
+class RandomWindowBatcher:
+    """``batch`` windows from random places in the training sequences, for networks that
+    carry no state from window to window (RoNIN's training draws windows the same way,
+    at a stride of 10 with a random shift). Each window gets its own random rotation about
+    the vertical; the arrays have the layout of ``StreamBatcher``'s with one window per stream.
+    """
+
+    def __init__(self, sequences: list[Sequence], batch: int, window: int, rng: np.random.Generator, augment: bool = True) -> None:
+        usable = [s for s in sequences if len(s) > window]
+        if not usable:
+            raise DataError(f"no training sequence holds more than one window of {window} samples")
+        self.sequences, self.batch, self.window, self.rng, self.augment = usable, batch, window, rng, augment
+        lengths = np.array([len(s) - window for s in usable], dtype=np.float64)
+        self._weights = lengths / lengths.sum()
+        self.windows = 1
+
+    @property
+    def samples_per_call(self) -> int:
+        return self.batch * self.window
+
+    def next(self) -> dict[str, np.ndarray]:
+        L = self.window
+        x = np.empty((self.batch, 1, L, self.sequences[0].features.shape[1]), dtype=np.float32)
+        vel = np.empty((self.batch, 1, L, 2), dtype=np.float32)
+        pos = np.empty((self.batch, 1, L, 2), dtype=np.float32)
+        dt = np.empty((self.batch, 1, L), dtype=np.float32)
+        for b, k in enumerate(self.rng.choice(len(self.sequences), size=self.batch, p=self._weights)):
+            seq = self.sequences[k]
+            start = int(self.rng.integers(1, len(seq) - L + 1))
+            x[b, 0], vel[b, 0] = seq.features[start : start + L], seq.vel_mps[start : start + L]
+            pos[b, 0] = seq.pos_m[start : start + L] - seq.pos_m[start]
+            dt[b, 0] = np.diff(seq.t_s[start - 1 : start + L])
+        angles = self.rng.uniform(0, 2 * np.pi, self.batch) if self.augment else np.zeros(self.batch)
+        return {"x": x, "vel": vel, "pos": pos, "dt": dt, "fresh": np.ones(self.batch, dtype=bool), "angle": angles.astype(np.float32)}

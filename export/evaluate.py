@@ -1,44 +1,45 @@
-"""Streaming evaluation in PyTorch: a sequence's windows in order, the state carried across
-all of them, exactly as the daemon steps the exported model."""
+"""A PyTorch velocity network behind the runtime's step/reset contract, so that training
+validation runs the one evaluation path (``edge.evaluation``) the bundles are scored by."""
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 import numpy as np
 import torch
+from torch import nn
 
+from edge.evaluation import DatasetResult, evaluate_dataset
 from edge.features import FeatureSpec
-from edge.metrics import trajectory_metrics
-from edge.trajectory import integrate_velocity
-from edge.windowing import window_starts
-from export.data import Sequence
-from export.model import TFBRT
+from firmware_io.recording import Recording
 
 
-@torch.no_grad()
-def stream_velocity(model: TFBRT, features: np.ndarray, window: int, device: torch.device) -> np.ndarray:
-    """Velocity (W * L, 2) for the complete windows of a normalised (N, C) feature array."""
+class TorchStepModel:
+    """``step(window) -> velocity`` and ``reset()`` over a network's ``step(x, state)``."""
+
+    def __init__(self, model: nn.Module, spec: FeatureSpec, device: torch.device) -> None:
+        self.model, self._features, self.device = model, spec, device
+        self.state = None
+        self.reset()
+
+    @property
+    def features(self) -> FeatureSpec:
+        return self._features
+
+    def reset(self) -> None:
+        self.state = self.model.initial_state(1, self.device)
+
+    @torch.no_grad()
+    def step(self, window: np.ndarray) -> np.ndarray:
+        x = torch.from_numpy(np.ascontiguousarray(window, dtype=np.float32)[None]).to(self.device)
+        velocity, self.state = self.model.step(x, self.state)
+        return velocity[0].cpu().numpy()
+
+
+def validate(model: nn.Module, spec: FeatureSpec, recordings: Mapping[str, Recording], device: torch.device) -> DatasetResult:
+    """The network in eval mode over whole recordings, the state carried across each."""
+    was_training = model.training
     model.eval()
-    starts = window_starts(len(features), window)
-    state = model.initial_state(1, device)
-    out = np.empty((len(starts) * window, 2), dtype=np.float32)
-    for k, start in enumerate(starts):
-        x = torch.from_numpy(features[start : start + window][None]).to(device)
-        v, state = model.step(x, state)
-        out[k * window : (k + 1) * window] = v[0].cpu().numpy()
-    return out
-
-
-def evaluate_sequences(model: TFBRT, sequences: list[Sequence], spec: FeatureSpec, device: torch.device) -> dict[str, float]:
-    """Mean trajectory metrics over sequences, and the per-sequence ones."""
-    per_sequence = []
-    for seq in sequences:
-        vel = stream_velocity(model, spec.normalise(seq.features), spec.window, device)
-        n = len(vel)
-        pos = integrate_velocity(seq.t_s[:n], vel, seq.pos_m[0])
-        metrics = trajectory_metrics(seq.t_s[:n], pos, seq.pos_m[:n], spec.rate_hz)
-        metrics["velocity_rmse_mps"] = float(np.sqrt(np.mean(np.sum((vel - seq.vel_mps[:n]) ** 2, axis=1))))
-        metrics["sequence"] = seq.name
-        per_sequence.append(metrics)
-    keys = [k for k in per_sequence[0] if k != "sequence"]
-    mean = {k: float(np.mean([m[k] for m in per_sequence])) for k in keys}
-    mean["sequences"] = per_sequence
-    return mean
+    try:
+        return evaluate_dataset(TorchStepModel(model, spec, device), recordings)
+    finally:
+        model.train(was_training)

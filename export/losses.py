@@ -1,4 +1,5 @@
-"""The paper's three losses and their coefficient-of-variation weighting."""
+"""The paper's three losses, the baselines' displacement loss, and the
+coefficient-of-variation weighting that combines several."""
 from __future__ import annotations
 
 import math
@@ -27,6 +28,14 @@ def position_loss(vel: torch.Tensor, pos_gt: torch.Tensor, dt: torch.Tensor) -> 
     return torch.sqrt(torch.mean(torch.sum((pos - rel_gt) ** 2, dim=-1)) + 1e-12)
 
 
+def displacement_loss(vel: torch.Tensor, pos_gt: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
+    """L_d = sqrt(mean |d - d^g|^2) of each window's displacement, first to last sample
+    (what IONet and LLIO regress)."""
+    moved = window_positions(vel, dt)[..., -1, :]
+    moved_gt = pos_gt[..., -1, :] - pos_gt[..., 0, :]
+    return torch.sqrt(torch.mean(torch.sum((moved - moved_gt) ** 2, dim=-1)) + 1e-12)
+
+
 def orientation_loss(vel: torch.Tensor, vel_gt: torch.Tensor) -> torch.Tensor:
     """L_o = sqrt(mean |v/|v| - v^g/|v^g||^2) over samples where the truth moves.
 
@@ -40,6 +49,20 @@ def orientation_loss(vel: torch.Tensor, vel_gt: torch.Tensor) -> torch.Tensor:
     err = torch.sum((unit - unit_gt) ** 2, dim=-1)
     count = moving.sum().clamp_min(1)
     return torch.sqrt(torch.sum(err * moving) / count + 1e-12)
+
+
+LOSSES = ("velocity", "position", "orientation", "displacement")
+
+
+def training_losses(names: tuple[str, ...], vel: torch.Tensor, vel_gt: torch.Tensor, pos_gt: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
+    """The named losses of a batch, stacked in the order given."""
+    compute = {
+        "velocity": lambda: velocity_loss(vel, vel_gt),
+        "position": lambda: position_loss(vel, pos_gt, dt),
+        "orientation": lambda: orientation_loss(vel, vel_gt),
+        "displacement": lambda: displacement_loss(vel, pos_gt, dt),
+    }
+    return torch.stack([compute[name]() for name in names])
 
 
 class CoVWeighting:

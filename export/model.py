@@ -16,14 +16,39 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, replace
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 
+class NetworkConfig:
+    """What every network configuration has: a window, a channel count, and a dict form
+    for checkpoints and manifests. Subclasses are frozen dataclasses naming their
+    ``architecture``."""
+
+    architecture: ClassVar[str]
+
+    def with_channels(self, channels: int):
+        return replace(self, channels=channels)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        defaults = cls()
+        return cls(**{k: tuple(v) if isinstance(getattr(defaults, k, None), tuple) else v for k, v in d.items()})
+
+
 @dataclass(frozen=True)
-class TFBRTConfig:
+class TFBRTConfig(NetworkConfig):
+    """The paper's TF-BRT; ``frequency`` and ``recurrent`` off are its ablations: two
+    time-domain input branches instead of time and DCT, and plain self-attention (no
+    state) instead of the block-recurrent layer."""
+
+    architecture: ClassVar[str] = "tfbrt"
     window: int = 200
     channels: int = 9
     d_model: int = 128
@@ -35,22 +60,14 @@ class TFBRTConfig:
     ff_hidden: int = 512
     dropout: float = 0.1
     out_hidden: tuple[int, int] = (32, 16)
-
-    def with_channels(self, channels: int) -> "TFBRTConfig":
-        return replace(self, channels=channels)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "TFBRTConfig":
-        d = dict(d)
-        d["out_hidden"] = tuple(d["out_hidden"])
-        return cls(**d)
+    frequency: bool = True
+    recurrent: bool = True
 
 
 CONFIGS = {
     "paper": TFBRTConfig(),
+    "paper-time-only": TFBRTConfig(frequency=False),
+    "paper-self-attention": TFBRTConfig(recurrent=False),
     "small": TFBRTConfig(d_model=64, heads=4, head_dim=32, state_len=64, input_hidden=32, conv_kernel=15, ff_hidden=256),
     "tiny": TFBRTConfig(d_model=32, heads=2, head_dim=16, state_len=16, input_hidden=16, conv_kernel=9, ff_hidden=64, out_hidden=(16, 8)),
 }
@@ -66,7 +83,7 @@ def dct_matrix(n: int) -> torch.Tensor:
 
 
 class TimeFrequencyProjection(nn.Module):
-    """M = W (0.5 f_t(X) + 0.5 f_f(DCT X)) + b."""
+    """M = W (0.5 f_t(X) + 0.5 f_f(DCT X)) + b; without ``frequency``, f_f reads X too."""
 
     def __init__(self, cfg: TFBRTConfig) -> None:
         super().__init__()
@@ -76,11 +93,12 @@ class TimeFrequencyProjection(nn.Module):
 
         self.time, self.freq = mlp(), mlp()
         self.merge = nn.Linear(cfg.d_model, cfg.d_model)
+        self.frequency = cfg.frequency
         self.register_buffer("dct", dct_matrix(cfg.window), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, L, D)
-        spectrum = torch.matmul(self.dct, x)  # (B, L, D), DCT along time
-        return self.merge(0.5 * self.time(x) + 0.5 * self.freq(spectrum))
+        second = torch.matmul(self.dct, x) if self.frequency else x  # (B, L, D), DCT along time
+        return self.merge(0.5 * self.time(x) + 0.5 * self.freq(second))
 
 
 class Rotary(nn.Module):
@@ -176,6 +194,29 @@ class BlockRecurrentLayer(nn.Module):
         return e, s
 
 
+class SelfAttentionLayer(nn.Module):
+    """The ablation of the block-recurrent layer: the same token path without the state,
+    E' = E + Proj(SelfAttn(RoPE(E))) ; E' = E' + MLP(E')."""
+
+    def __init__(self, cfg: TFBRTConfig) -> None:
+        super().__init__()
+        inner = cfg.heads * cfg.head_dim
+        self.heads = cfg.heads
+        self.scale = 1.0 / math.sqrt(cfg.head_dim)
+        self.qkv = nn.Linear(cfg.d_model, 3 * inner, bias=False)
+        self.rope = Rotary(cfg.window, cfg.head_dim)
+        self.proj = nn.Linear(inner, cfg.d_model)
+        self.mlp = nn.Sequential(nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, cfg.ff_hidden), nn.GELU(), nn.Linear(cfg.ff_hidden, cfg.d_model))
+        self.dropout = nn.Dropout(cfg.dropout)
+        self.register_buffer("causal", torch.full((cfg.window, cfg.window), float("-inf")).triu(1), persistent=False)
+
+    def forward(self, e: torch.Tensor) -> torch.Tensor:  # (B, L, d)
+        q, k, v = (t.unflatten(-1, (self.heads, -1)).transpose(1, 2) for t in self.qkv(e).chunk(3, dim=-1))
+        h = attend(self.rope(q), self.rope(k), v, self.scale, self.causal).transpose(1, 2).flatten(-2)
+        e = e + self.dropout(self.proj(h))
+        return e + self.dropout(self.mlp(e))
+
+
 class ConvModule(nn.Module):
     """LayerNorm, pointwise conv + GLU, depthwise conv, BatchNorm, Swish, pointwise conv."""
 
@@ -236,7 +277,7 @@ class TFBRT(nn.Module):
         self.cfg = cfg
         self.input = TimeFrequencyProjection(cfg)
         self.norm_in = nn.LayerNorm(cfg.d_model)
-        self.recurrent = BlockRecurrentLayer(cfg)
+        self.recurrent = BlockRecurrentLayer(cfg) if cfg.recurrent else SelfAttentionLayer(cfg)
         self.conv = ConvModule(cfg)
         self.attention = RelativeSelfAttention(cfg)
         self.feed_forward = FeedForward(cfg)
@@ -244,39 +285,51 @@ class TFBRT(nn.Module):
         h1, h2 = cfg.out_hidden
         self.output = nn.Sequential(nn.Linear(cfg.d_model, h1), nn.GELU(), nn.Linear(h1, h2), nn.GELU(), nn.Linear(h2, 2))
 
-    def initial_state(self, batch: int, device=None) -> torch.Tensor:
+    def initial_state(self, batch: int, device=None) -> torch.Tensor | None:
+        """Zeros (B, Ls, d); None for the stateless ablation."""
+        if not self.cfg.recurrent:
+            return None
         return torch.zeros(batch, self.cfg.state_len, self.cfg.d_model, device=device)
 
-    def step(self, x: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def step(self, x: torch.Tensor, state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """One window: x (B, L, D), state (B, Ls, d) -> velocity (B, L, 2), next state."""
         e = self.norm_in(self.input(x))
-        e, state = self.recurrent(e, state)
+        if self.cfg.recurrent:
+            e, state = self.recurrent(e, state)
+        else:
+            e = self.recurrent(e)
         e = e + self.conv(e)
         e = e + self.attention(e)
         e = e + self.feed_forward(e)
         return self.output(self.norm_out(e)), state
 
-    def forward(self, windows: torch.Tensor, state: torch.Tensor, detach_every: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-        """Consecutive windows (B, K, L, D) with the state carried through them; the gradient
-        flows back through ``detach_every`` windows of state (0: through all K)."""
-        velocities = []
-        for k in range(windows.shape[1]):
-            if k and detach_every and k % detach_every == 0:
-                state = state.detach()
-            v, state = self.step(windows[:, k], state)
-            velocities.append(v)
-        return torch.stack(velocities, dim=1), state
+    def forward(self, windows: torch.Tensor, state: torch.Tensor | None, detach_every: int = 0):
+        return stream_windows(self, windows, state, detach_every)
+
+
+def stream_windows(model: nn.Module, windows: torch.Tensor, state: torch.Tensor | None, detach_every: int = 0):
+    """Consecutive windows (B, K, L, D) through ``model.step`` with the state carried through
+    them -> velocities (B, K, L, 2) and the last state; the gradient flows back through
+    ``detach_every`` windows of state (0: through all K). Every network here trains this way."""
+    velocities = []
+    for k in range(windows.shape[1]):
+        if k and detach_every and state is not None and k % detach_every == 0:
+            state = state.detach()
+        v, state = model.step(windows[:, k], state)
+        velocities.append(v)
+    return torch.stack(velocities, dim=1), state
 
 
 class StepModule(nn.Module):
-    """The graph that is exported: one window and the state in, velocity and next state out."""
+    """The graph that is exported: one window (and the state) in, velocity (and the next state) out."""
 
-    def __init__(self, model: TFBRT) -> None:
+    def __init__(self, model: nn.Module) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, imu: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.model.step(imu, state)
+    def forward(self, imu: torch.Tensor, *state: torch.Tensor):
+        velocity, next_state = self.model.step(imu, state[0] if state else None)
+        return (velocity, next_state) if state else velocity
 
 
 def parameter_count(model: nn.Module) -> int:

@@ -1,15 +1,18 @@
 """``neurit-export``: a training checkpoint to a self-contained, verified model bundle.
 
     neurit-export CHECKPOINT --out BUNDLE_DIR [--int8] [--ir-version N] [--data DIR]
+    neurit-export --rescore BUNDLE_DIR --data DIR
 
 Writes ``model.onnx`` (one file, weights inside, metadata in the model) with inputs
-``imu`` (1, L, C) and ``state`` and outputs ``velocity`` (1, L, 2) and ``next_state``,
-and ``manifest.json``. Every export is verified: at least 30 consecutive windows of a
-real recording stream through PyTorch and onnxruntime with the state fed back each time;
-the largest absolute difference goes into the manifest and fp32 must stay under 1e-4.
-With ``--int8`` (dynamic quantisation) the change against fp32 is recorded instead.
-With the dataset at hand, the bundle is also replayed on its test splits through the
-runtime and the metrics recorded.
+``imu`` (1, L, C) and ``state`` and outputs ``velocity`` (1, L, 2) and ``next_state``
+(a network without a state has ``imu`` and ``velocity`` only), and ``manifest.json``.
+Every export is verified: at least 30 consecutive windows of a real recording stream
+through PyTorch and onnxruntime with the state fed back each time; the largest absolute
+difference goes into the manifest and fp32 must stay under 1e-4. With ``--int8`` (dynamic
+quantisation) the change against fp32 is recorded instead. With the dataset at hand, the
+bundle is scored on its validation and test splits through the runtime and the one
+evaluation path (``edge.evaluation``), and the metrics recorded; ``--rescore`` does only
+that, for a bundle made before the evaluation changed (``model.onnx`` is untouched).
 """
 from __future__ import annotations
 
@@ -26,17 +29,20 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import torch
+from torch import nn
 
-from edge.bundle import BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, load_bundle, sha256_file
+from edge.bundle import BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, BundleError, load_bundle, sha256_file
+from edge.evaluation import evaluate_dataset
 from edge.features import FeatureSpec, sample_features
-from edge.replay import evaluate
 from edge.runtime import VelocityModel, session_options
 from edge.windowing import window_starts
-from export.model import TFBRT, StepModule, TFBRTConfig, parameter_count
-from firmware_io.recording import list_sequences, read_recording, wire_samples
+from export.architectures import build_network, config_from_dict
+from export.model import StepModule, parameter_count
+from firmware_io.recording import list_sequences, read_recording, read_split, wire_samples
 
 log = logging.getLogger("neurit-export")
 
+EVALUATED_SPLITS = ("val", "test-seen", "test-unseen")
 FP32_TOLERANCE = 1e-4
 MIN_VERIFY_WINDOWS = 30
 OPSET = 17
@@ -46,15 +52,15 @@ class ExportError(RuntimeError):
     pass
 
 
-def load_checkpoint(path: Path) -> tuple[TFBRT, FeatureSpec, dict]:
+def load_checkpoint(path: Path) -> tuple[nn.Module, FeatureSpec, dict]:
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    model = TFBRT(TFBRTConfig.from_dict(ckpt["model_config"]))
+    model = build_network(config_from_dict(ckpt.get("architecture", "tfbrt"), ckpt["model_config"]))
     model.load_state_dict(ckpt["model"])
     model.eval()
     return model, FeatureSpec.from_dict(ckpt["feature_spec"]), ckpt
 
 
-def export_onnx(model: TFBRT, path: Path, ir_version: int | None, exporter: str = "torchscript") -> None:
+def export_onnx(model: nn.Module, path: Path, ir_version: int | None, exporter: str = "torchscript") -> None:
     """Write the step graph. The TorchScript exporter gives opset 17 / IR 8, which older
     board images load; the dynamo exporter (opset 18, IR 10) is there for torch releases
     that drop the former. Either way the caller verifies the result numerically."""
@@ -64,12 +70,15 @@ def export_onnx(model: TFBRT, path: Path, ir_version: int | None, exporter: str 
     # The exporter restores the wrapper's training flag afterwards, recursively: a fresh
     # wrapper would switch dropout back on in the model. Keep it in eval mode throughout.
     step = StepModule(model).eval()
-    names = {"input_names": ["imu", "state"], "output_names": ["velocity", "next_state"]}
+    if state is None:
+        inputs, names = (imu,), {"input_names": ["imu"], "output_names": ["velocity"]}
+    else:
+        inputs, names = (imu, state), {"input_names": ["imu", "state"], "output_names": ["velocity", "next_state"]}
     with torch.no_grad():
         if exporter == "torchscript":
-            torch.onnx.export(step, (imu, state), str(path), opset_version=OPSET, dynamo=False, **names)
+            torch.onnx.export(step, inputs, str(path), opset_version=OPSET, dynamo=False, **names)
         elif exporter == "dynamo":
-            torch.onnx.export(step, (imu, state), str(path), dynamo=True, external_data=False, **names)
+            torch.onnx.export(step, inputs, str(path), dynamo=True, external_data=False, **names)
         else:
             raise ExportError(f"exporter {exporter!r}: expected torchscript or dynamo")
     model.eval()
@@ -106,7 +115,7 @@ def verification_windows(recording_dir: Path, spec: FeatureSpec, count: int) -> 
     return np.stack([features[s : s + spec.window] for s in starts[:count]])
 
 
-def stream_torch(model: TFBRT, windows: np.ndarray) -> np.ndarray:
+def stream_torch(model: nn.Module, windows: np.ndarray) -> np.ndarray:
     state = model.initial_state(1)
     out = []
     with torch.no_grad():
@@ -116,12 +125,17 @@ def stream_torch(model: TFBRT, windows: np.ndarray) -> np.ndarray:
     return np.stack(out)
 
 
-def stream_onnx(path: Path, windows: np.ndarray, state_shape: tuple[int, ...]) -> np.ndarray:
+def stream_onnx(path: Path, windows: np.ndarray, state_shape: tuple[int, ...] | None) -> np.ndarray:
+    """The graph stepped window by window, the state fed back (when it has one)."""
     session = ort.InferenceSession(str(path), session_options(1), providers=["CPUExecutionProvider"])
-    state = np.zeros(state_shape, dtype=np.float32)
+    state = np.zeros(state_shape, dtype=np.float32) if state_shape else None
     out = []
     for w in windows:
-        v, state = session.run(["velocity", "next_state"], {"imu": w[None].astype(np.float32), "state": state})
+        feed = {"imu": w[None].astype(np.float32)}
+        if state is None:
+            (v,) = session.run(["velocity"], feed)
+        else:
+            v, state = session.run(["velocity", "next_state"], feed | {"state": state})
         out.append(v[0])
     return np.stack(out)
 
@@ -136,9 +150,17 @@ def find_verify_recording(data: Path | None, ckpt: dict) -> Path:
     raise ExportError("no recording to verify the export against: pass --verify-recording SEQ_DIR or --data DIR")
 
 
-def manifest_for(model: TFBRT, spec: FeatureSpec, ckpt: dict, checkpoint: Path) -> dict:
+def manifest_for(model: nn.Module, spec: FeatureSpec, ckpt: dict, checkpoint: Path) -> dict:
     cfg = model.cfg
-    state_shape = [1, cfg.state_len, cfg.d_model]
+    state = model.initial_state(1)
+    state_shape = list(state.shape) if state is not None else None
+    inputs = {"imu": {"shape": [1, cfg.window, cfg.channels], "dtype": "float32"}}
+    outputs = {"velocity": {"shape": [1, cfg.window, 2], "dtype": "float32", "unit": "m/s, navigation frame"}}
+    states = []
+    if state_shape:
+        inputs["state"] = {"shape": state_shape, "dtype": "float32"}
+        outputs["next_state"] = {"shape": state_shape, "dtype": "float32"}
+        states = [{"input": "state", "output": "next_state", "shape": state_shape, "initial": "zeros"}]
     return {
         "format": BUNDLE_FORMAT,
         "model": {"file": MODEL_FILE, "sha256": None, "bytes": None, "opset": None, "ir_version": None, "precision": "fp32"},
@@ -148,18 +170,21 @@ def manifest_for(model: TFBRT, spec: FeatureSpec, ckpt: dict, checkpoint: Path) 
         "features": spec.to_dict(),
         "imu_input": "imu",
         "velocity_output": "velocity",
-        "inputs": {"imu": {"shape": [1, cfg.window, cfg.channels], "dtype": "float32"}, "state": {"shape": state_shape, "dtype": "float32"}},
-        "outputs": {"velocity": {"shape": [1, cfg.window, 2], "dtype": "float32", "unit": "m/s, navigation frame"},
-                    "next_state": {"shape": state_shape, "dtype": "float32"}},
-        "state": [{"input": "state", "output": "next_state", "shape": state_shape, "initial": "zeros"}],
+        "inputs": inputs,
+        "outputs": outputs,
+        "state": states,
+        "architecture": cfg.architecture,
         "model_config": cfg.to_dict(),
         "parameters": parameter_count(model),
         "training": {
             "command": ckpt.get("command"),
             "checkpoint": checkpoint.name,
+            "config": ckpt.get("config_name"),
             "epoch": ckpt.get("epoch"),
+            "train_seconds": ckpt.get("train_seconds"),
             "train_config": ckpt.get("train_config"),
             "data": ckpt.get("data"),
+            "val_metrics": ckpt.get("val_metrics"),
         },
         "metrics": {"val": ckpt.get("val_metrics")},
         "exported": {
@@ -180,7 +205,7 @@ def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: i
     manifest = manifest_for(model, spec, ckpt, checkpoint)
     recording = verify_recording or find_verify_recording(data, ckpt)
     windows = verification_windows(recording, spec, verify_windows)
-    state_shape = tuple(manifest["state"][0]["shape"])
+    state_shape = tuple(manifest["state"][0]["shape"]) if manifest["state"] else None
     with tempfile.TemporaryDirectory() as tmp:
         fp32 = Path(tmp) / "fp32.onnx"
         export_onnx(model, fp32, ir_version, exporter)
@@ -216,7 +241,7 @@ def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: i
             manifest["model"]["bytes"] = (staging / MODEL_FILE).stat().st_size
             (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
             if test_metrics:
-                manifest["metrics"].update(replay_test_splits(staging, data or Path(ckpt.get("data", {}).get("root", ""))))
+                manifest["metrics"] = score_bundle(staging, data or Path(ckpt.get("data", {}).get("root", ""))) or manifest["metrics"]
                 (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
             load_bundle(staging)
             if out.exists():
@@ -230,41 +255,65 @@ def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: i
     return manifest
 
 
-def replay_test_splits(bundle_dir: Path, data: Path) -> dict:
-    """Mean metrics of the bundle on each test split, replayed through the runtime."""
+def score_bundle(bundle_dir: Path, data: Path) -> dict:
+    """Mean and per-sequence metrics of the bundle on each split of ``data`` it was not
+    trained on, through the runtime and ``edge.evaluation``: the numbers the README shows."""
     metrics = {}
     if not data or not data.is_dir():
         return metrics
     model = None
-    for split in ("test-seen", "test-unseen"):
-        sequences = list_sequences(data, split)
-        if not sequences:
+    for split in EVALUATED_SPLITS:
+        recordings = read_split(data, split)
+        if not recordings:
             continue
         model = model or VelocityModel(load_bundle(bundle_dir))
-        rows = []
-        for seq in sequences:
-            _, m = evaluate(model, read_recording(seq))
-            m["sequence"] = seq.name
-            rows.append(m)
-        keys = [k for k in rows[0] if k != "sequence"]
-        metrics[split] = {k: float(np.mean([r[k] for r in rows])) for k in keys} | {"sequences": rows}
-        log.info("%s: ATE %.2f m, RTE %.2f m over %d sequences", split, metrics[split]["ate_m"], metrics[split]["rte_m"], len(rows))
+        result = evaluate_dataset(model, recordings)
+        metrics[split] = result.to_dict()
+        log.info("%s: ATE %.2f m, RTE %.2f m over %d sequences", split, result.mean["ate_m"], result.mean["rte_m"], len(recordings))
+    return metrics
+
+
+def rescore(bundle_dir: Path, data: Path) -> dict:
+    """Replace a bundle's manifest metrics with a fresh evaluation; the model is not touched."""
+    load_bundle(bundle_dir)
+    metrics = score_bundle(bundle_dir, data)
+    if not metrics:
+        raise ExportError(f"{data} holds none of the splits {', '.join(EVALUATED_SPLITS)}")
+    manifest_path = bundle_dir / MANIFEST_FILE
+    manifest = json.loads(manifest_path.read_text())
+    manifest["metrics"] = metrics
+    manifest["metrics_scored"] = {"utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "data": str(data)}
+    staging = manifest_path.with_suffix(".json.tmp")
+    staging.write_text(json.dumps(manifest, indent=2) + "\n")
+    staging.replace(manifest_path)
     return metrics
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="neurit-export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("checkpoint", type=Path)
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("checkpoint", type=Path, nargs="?")
+    parser.add_argument("--out", type=Path)
+    parser.add_argument("--rescore", type=Path, metavar="BUNDLE_DIR", help="only score an existing bundle on --data")
     parser.add_argument("--int8", action="store_true", help="dynamic int8 quantisation of the weights")
     parser.add_argument("--ir-version", type=int, help="lower the ONNX IR version for older onnxruntime builds")
     parser.add_argument("--data", type=Path, help="dataset root (default: the one the checkpoint was trained on)")
     parser.add_argument("--verify-recording", type=Path, help="sequence directory to verify the export with")
     parser.add_argument("--verify-windows", type=int, default=MIN_VERIFY_WINDOWS)
-    parser.add_argument("--no-test-metrics", action="store_true", help="skip replaying the test splits")
+    parser.add_argument("--no-test-metrics", action="store_true", help="skip scoring the bundle on the dataset's splits")
     parser.add_argument("--exporter", choices=("torchscript", "dynamo"), default="torchscript")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    if args.rescore:
+        if args.checkpoint or args.out or not args.data:
+            parser.error("--rescore BUNDLE_DIR takes --data DIR and no checkpoint or --out")
+        try:
+            rescore(args.rescore, args.data)
+        except (ExportError, BundleError) as exc:
+            log.error("%s", exc)
+            return 2
+        return 0
+    if not args.checkpoint or not args.out:
+        parser.error("a CHECKPOINT and --out BUNDLE_DIR are required")
     if not args.checkpoint.is_file():
         log.error("checkpoint %s does not exist", args.checkpoint)
         return 2

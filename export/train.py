@@ -1,12 +1,23 @@
-"""``neurit-train``: train TF-BRT on recordings in the reference layout.
+"""``neurit-train``: train TF-BRT (or a baseline) on recordings in the reference layout.
 
-    neurit-train --data DIR --config paper|small|tiny --out RUN_DIR [--epochs N] [--resume]
+    neurit-train --data DIR --config NAME --out RUN_DIR [--epochs N | --budget-min M] [--resume]
 
 ``DIR`` holds ``train/`` and ``val/`` sequences (the simulator's datasets, or your own
-recordings brought in with ``neurit-import``). The run directory gets ``best.pt`` (by
-validation ATE), ``last.pt``, ``log.jsonl`` (one JSON object per epoch) and
-``run.json``. Uses a GPU when there is one; under ``torchrun`` it trains with
-DistributedDataParallel, one process per GPU (or CPU process with gloo).
+recordings brought in with ``neurit-import``). ``NAME`` is a network configuration of
+``export.architectures``: ``paper``, ``small``, ``tiny`` (TF-BRT) or a baseline
+(``ionet``, ``ronin-lstm``, ``ronin-resnet``, ``llio``, ``units``, ``rfnet``), each with its
+own training recipe (``TRAIN_CONFIGS``). The run ends after ``--epochs`` passes over the
+training data, or with ``--budget-min`` after that many minutes of optimiser steps,
+validated every tenth of it. The budget is the process's CPU time on a CPU (so two runs
+sharing a machine each get their full share; ``--threads 1`` makes it one core's minutes)
+and wall-clock time on a GPU; validation is not counted, so every network gets the same
+time to learn. Validation runs the network over whole ``val/`` recordings through
+the daemon's pipeline (``edge.evaluation``); the best validation ATE picks ``best.pt``.
+
+The run directory gets ``best.pt``, ``last.pt``, ``log.jsonl`` (one JSON object per
+validation round), ``run.json``, and ``progress.json`` (training time and steps so far,
+rewritten every few seconds, for a supervisor such as ``neurit-bench``). Uses a GPU when there is one; under ``torchrun`` it
+trains with DistributedDataParallel, one process per GPU (or CPU process with gloo).
 """
 from __future__ import annotations
 
@@ -24,20 +35,27 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
 
-from export.data import DataError, StreamBatcher, fit_feature_spec, load_split
-from export.evaluate import evaluate_sequences
-from export.losses import CoVWeighting, orientation_loss, position_loss, velocity_loss
-from export.model import CONFIGS, TFBRT, TFBRTConfig, parameter_count
+from edge.features import FeatureSpec
+from export.architectures import MODEL_CONFIGS, build_network, config_from_dict, is_stateful
+from export.data import DataError, RandomWindowBatcher, StreamBatcher, fit_feature_spec, load_sequence, read_training_split
+from export.evaluate import validate
+from export.losses import LOSSES, CoVWeighting, training_losses
+from export.model import parameter_count
 
 log = logging.getLogger("neurit-train")
+
+VALIDATIONS_PER_BUDGET = 10
+PROGRESS_EVERY_S = 5.0
+PAPER_LOSSES = ("velocity", "position", "orientation")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     epochs: int
     batch: int
-    windows_per_step: int = 15  # consecutive windows per stream per optimiser step
+    windows_per_step: int = 15  # consecutive windows per stream per optimiser step (stateful networks)
     # Truncated backpropagation horizon, in windows (0: all the windows of a step). The state
     # update only learns from gradients that cross at least one window boundary, so a
     # horizon of 1 would leave it untrained.
@@ -48,18 +66,35 @@ class TrainConfig:
     grad_clip: float = 1.0
     augment: bool = True
     seed: int = 0
+    losses: tuple[str, ...] = PAPER_LOSSES  # combined by coefficient-of-variation weighting
+    budget_min: float | None = None
 
 
+# The paper's recipe for TF-BRT (Adam 3e-4, batch 72, 300 epochs, plateau 10 / 0.75, chunks of
+# 15 windows); each baseline's from its original code where it states one.
+PAPER_RECIPE = TrainConfig(epochs=300, batch=72)
 TRAIN_CONFIGS = {
-    "paper": TrainConfig(epochs=300, batch=72),
+    "paper": PAPER_RECIPE,
+    "paper-time-only": PAPER_RECIPE,
+    "paper-self-attention": PAPER_RECIPE,
     "small": TrainConfig(epochs=60, batch=16, plateau_patience=5),
     "tiny": TrainConfig(epochs=4, batch=4, windows_per_step=3, lr=2e-3, plateau_patience=2),
+    # IONet: Adam, displacement loss (Chen et al. 2018); batch and rate are ours.
+    "ionet": TrainConfig(epochs=300, batch=128, windows_per_step=1, lr=1e-3, losses=("displacement",)),
+    # RoNIN temporal models: config/temporal_model_defaults.json (batch 72, lr 3e-4), MSE on velocity.
+    "ronin-lstm": TrainConfig(epochs=300, batch=72, windows_per_step=1, lr=3e-4, losses=("velocity",)),
+    # RoNIN ResNet: source/ronin_resnet.py defaults (batch 128, lr 1e-4, plateau factor 0.1), MSE on velocity.
+    "ronin-resnet": TrainConfig(epochs=300, batch=128, windows_per_step=1, lr=1e-4, plateau_factor=0.1, losses=("velocity",)),
+    # LLIO, UniTS, RF-Net: no public training code for this task; Adam 1e-3, batch 128.
+    "llio": TrainConfig(epochs=300, batch=128, windows_per_step=1, lr=1e-3, losses=("displacement",)),
+    "units": TrainConfig(epochs=300, batch=128, windows_per_step=1, lr=1e-3, losses=("velocity",)),
+    "rfnet": TrainConfig(epochs=300, batch=128, windows_per_step=1, lr=1e-3, losses=("velocity",)),
 }
 
 
 def rotate_about_vertical(x: torch.Tensor, vel: torch.Tensor, pos: torch.Tensor, angle: torch.Tensor):
     """Turn the navigation-frame channels (a^g, w^g), the velocity and the positions about z
-    by one angle per stream; the body-frame field derivative does not turn."""
+    by one angle per stream; the body-frame magnetometer channels do not turn."""
     c = torch.cos(angle).view(-1, 1, 1, 1)
     s = torch.sin(angle).view(-1, 1, 1, 1)
 
@@ -68,6 +103,17 @@ def rotate_about_vertical(x: torch.Tensor, vel: torch.Tensor, pos: torch.Tensor,
 
     x = torch.cat([turn(x[..., 0:2]), x[..., 2:3], turn(x[..., 3:5]), x[..., 5:]], dim=-1)
     return x, turn(vel), turn(pos)
+
+
+def recipe(args: argparse.Namespace) -> TrainConfig:
+    """The configuration's recipe with the command line's overrides."""
+    overrides = {k: getattr(args, k) for k in ("epochs", "batch", "lr", "seed", "windows_per_step", "budget_min")
+                 if getattr(args, k) is not None}
+    if args.losses:
+        overrides["losses"] = tuple(args.losses)
+    if not args.augment:
+        overrides["augment"] = False
+    return replace(TRAIN_CONFIGS[args.config], **overrides)
 
 
 class Trainer:
@@ -86,36 +132,47 @@ class Trainer:
             self.device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
         self.main = self.rank == 0
         self.out = Path(args.out)
+        self.clock = time.process_time if self.device.type == "cpu" else time.monotonic
+        self._progress_at = 0.0
 
-        base = TRAIN_CONFIGS[args.config]
-        names = ("epochs", "batch", "lr", "seed", "windows_per_step")
-        overrides = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
-        self.train_cfg = replace(base, **overrides)
-        horizon = self.train_cfg.detach_every or self.train_cfg.windows_per_step
-        if horizon < 2:
-            raise DataError("the backpropagation horizon must span at least 2 windows for the state update to learn")
+        self.train_cfg = recipe(args)
         torch.manual_seed(self.train_cfg.seed + self.rank)
         self.rng = np.random.default_rng(self.train_cfg.seed + 1000 * self.rank)
 
-        magnetometer = None if args.magnetometer else False
-        self.train_seqs, magnetometer = load_split(args.data, "train", magnetometer)
-        self.val_seqs, _ = load_split(args.data, "val", magnetometer)
-        model_cfg = CONFIGS[args.config]
-        self.spec = fit_feature_spec(self.train_seqs, rate_hz=200.0, window=model_cfg.window, magnetometer=magnetometer)
-        self.model_cfg = model_cfg.with_channels(self.spec.num_channels)
-        self.model = TFBRT(self.model_cfg).to(self.device)
+        train_recordings = read_training_split(args.data, "train")
+        self.val_recordings = read_training_split(args.data, "val")
+        first = next(iter(train_recordings.values()))
+        rates = {round(r.rate_hz) for r in train_recordings.values()}
+        if len(rates) > 1:
+            raise DataError(f"{args.data}/train: the recordings have different rates ({sorted(rates)} Hz); resample them to one")
+        magnetometer = first.has_magnetometer if args.magnetometer else False
+        base_cfg = MODEL_CONFIGS[args.config]
+        spec = FeatureSpec(rate_hz=float(rates.pop()), window=base_cfg.window, magnetometer=magnetometer,
+                           magnetometer_input=args.magnetometer_input)
+        self.train_seqs = [load_sequence(name, rec, spec) for name, rec in train_recordings.items()]
+        for name, rec in self.val_recordings.items():
+            load_sequence(name, rec, spec)  # the same checks on validation data, before hours of training
+        self.spec = fit_feature_spec(self.train_seqs, spec)
+        self.model_cfg = base_cfg.with_channels(self.spec.num_channels)
+        self.model = build_network(self.model_cfg).to(self.device)
+        self.stateful = is_stateful(self.model)
+        if self.stateful and (self.train_cfg.detach_every or self.train_cfg.windows_per_step) < 2:
+            raise DataError("the backpropagation horizon must span at least 2 windows for the state update to learn")
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.train_cfg.lr)
         self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             self.optimizer, factor=self.train_cfg.plateau_factor, patience=self.train_cfg.plateau_patience
         )
-        self.weighting = CoVWeighting(3)
-        self.epoch, self.best_ate = 0, float("inf")
+        self.weighting = CoVWeighting(len(self.train_cfg.losses))
+        self.epoch, self.steps, self.rounds, self.train_seconds, self.best_ate = 0, 0, 0, 0.0, float("inf")
         if args.resume:
             self._resume()
         self.net = DistributedDataParallel(self.model) if self.distributed else self.model
-        self.batcher = StreamBatcher(
-            self.train_seqs, self.train_cfg.batch, self.train_cfg.windows_per_step, self.model_cfg.window, self.rng, self.train_cfg.augment
-        )
+        if self.stateful:
+            self.batcher = StreamBatcher(self.train_seqs, self.train_cfg.batch, self.train_cfg.windows_per_step,
+                                         self.model_cfg.window, self.rng, self.train_cfg.augment)
+        else:
+            self.batcher = RandomWindowBatcher(self.train_seqs, self.train_cfg.batch, self.model_cfg.window, self.rng,
+                                               self.train_cfg.augment)
         self.state = self.model.initial_state(self.train_cfg.batch, self.device)
         self.mean = torch.tensor(self.spec.mean, device=self.device)
         self.std = torch.tensor(self.spec.std, device=self.device)
@@ -124,13 +181,18 @@ class Trainer:
     def _checkpoint(self) -> dict:
         return {
             "model": self.model.state_dict(),
+            "architecture": self.model_cfg.architecture,
             "model_config": self.model_cfg.to_dict(),
+            "config_name": self.args.config,
             "train_config": asdict(self.train_cfg),
             "feature_spec": self.spec.to_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "weighting": self.weighting.state_dict(),
             "epoch": self.epoch,
+            "steps": self.steps,
+            "rounds": self.rounds,
+            "train_seconds": self.train_seconds,
             "best_val_ate_m": self.best_ate,
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()},
             "data": self.data_description(),
@@ -144,8 +206,8 @@ class Trainer:
             "root": str(self.args.data),
             "preset": meta.get("preset"),
             "seed": meta.get("seed"),
-            "train_sequences": [Path(s.name).name for s in self.train_seqs],
-            "val_sequences": [Path(s.name).name for s in self.val_seqs],
+            "train_sequences": [s.name for s in self.train_seqs],
+            "val_sequences": list(self.val_recordings),
             "train_minutes": round(sum(len(s) for s in self.train_seqs) / self.spec.rate_hz / 60, 2),
         }
 
@@ -154,18 +216,20 @@ class Trainer:
         if not path.exists():
             raise DataError(f"--resume: {path} does not exist")
         ckpt = torch.load(path, map_location=self.device, weights_only=False)
-        if TFBRTConfig.from_dict(ckpt["model_config"]) != self.model_cfg:
+        if config_from_dict(ckpt.get("architecture", "tfbrt"), ckpt["model_config"]) != self.model_cfg:
             raise DataError(f"--resume: {path} was trained with another model configuration")
         self.model.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
         self.weighting.load_state_dict(ckpt["weighting"])
         self.epoch, self.best_ate = ckpt["epoch"], ckpt["best_val_ate_m"]
+        self.steps, self.rounds = ckpt.get("steps", 0), ckpt.get("rounds", ckpt["epoch"])
+        self.train_seconds = ckpt.get("train_seconds", 0.0)
         self.rng.bit_generator.state = ckpt["rng"]["numpy"]
         torch.set_rng_state(ckpt["rng"]["torch"])
         log.info("resumed from %s at epoch %d", path, self.epoch)
 
-    # -- one step and one epoch ----------------------------------------------------------
+    # -- one step and one round ----------------------------------------------------------
     def _step(self) -> np.ndarray:
         batch = self.batcher.next()
         t = {k: torch.from_numpy(v).to(self.device) for k, v in batch.items()}
@@ -173,10 +237,12 @@ class Trainer:
         if self.train_cfg.augment:
             x, vel, pos = rotate_about_vertical(x, vel, pos, t["angle"])
         x = (x - self.mean) / self.std
-        state = self.state.detach()
-        state = torch.where(t["fresh"].view(-1, 1, 1), torch.zeros_like(state), state)
+        state = self.state
+        if state is not None:
+            state = state.detach()
+            state = torch.where(t["fresh"].view(-1, 1, 1), torch.zeros_like(state), state)
         pred, self.state = self.net(x, state, self.train_cfg.detach_every)
-        losses = torch.stack([velocity_loss(pred, vel), position_loss(pred, pos, t["dt"]), orientation_loss(pred, vel)])
+        losses = training_losses(self.train_cfg.losses, pred, vel, pos, t["dt"])
         weights = self.weighting.weights(losses)
         total = torch.sum(weights * losses)
         self.optimizer.zero_grad(set_to_none=True)
@@ -190,44 +256,94 @@ class Trainer:
         world = dist.get_world_size() if self.distributed else 1
         return max(1, int(round(total / (self.batcher.samples_per_call * world))))
 
+    def _stop_together(self, stop: bool) -> bool:
+        """Every process stops at the same step: rank 0's clock decides."""
+        if not self.distributed:
+            return stop
+        flag = torch.tensor([1.0 if stop else 0.0], device=self.device)
+        dist.broadcast(flag, 0)
+        return bool(flag.item())
+
     def run(self) -> dict:
+        cfg = self.train_cfg
         if self.main:
             self.out.mkdir(parents=True, exist_ok=True)
             (self.out / "run.json").write_text(json.dumps({
-                "model_config": self.model_cfg.to_dict(), "train_config": asdict(self.train_cfg),
-                "parameters": parameter_count(self.model), "device": str(self.device),
+                "config": self.args.config, "architecture": self.model_cfg.architecture,
+                "model_config": self.model_cfg.to_dict(), "train_config": asdict(cfg),
+                "parameters": parameter_count(self.model), "device": str(self.device), "threads": torch.get_num_threads(),
+                "budget_clock": "process CPU time" if self.device.type == "cpu" else "wall clock",
                 "world_size": dist.get_world_size() if self.distributed else 1, "data": self.data_description(),
             }, indent=2) + "\n")
-            log.info("TF-BRT %s: %d parameters on %s", self.args.config, parameter_count(self.model), self.device)
+            log.info("%s (%s): %d parameters on %s", self.args.config, self.model_cfg.architecture, parameter_count(self.model),
+                     self.device)
         steps = self.steps_per_epoch()
+        budget_s = cfg.budget_min * 60.0 if cfg.budget_min is not None else None
         record = {}
-        while self.epoch < self.train_cfg.epochs:
-            started = time.monotonic()
+        while (self.train_seconds < budget_s) if budget_s is not None else (self.epoch < cfg.epochs):
             self.model.train()
             rows = []
-            progress = _Progress(steps, f"epoch {self.epoch + 1}/{self.train_cfg.epochs}", enabled=self.main)
-            for _ in range(steps):
-                rows.append(self._step())
-                progress.update(rows[-1][3])
-            progress.close()
-            self.epoch += 1
-            mean = np.mean(rows, axis=0)
-            record = self._end_of_epoch(mean, time.monotonic() - started)
+            if budget_s is not None:
+                round_start = self.train_seconds
+                round_end = min(budget_s, (self.rounds + 1) * budget_s / VALIDATIONS_PER_BUDGET)
+                total, unit = max(1, round(round_end - round_start)), "s"
+                label = f"{self.args.config} {self.train_seconds / 60:.1f}-{round_end / 60:.1f}/{cfg.budget_min:g} min"
+            else:
+                round_start, round_end, total, unit = 0.0, None, steps, "step"
+                label = f"{self.args.config} epoch {self.epoch + 1}/{cfg.epochs}"
+            with tqdm(total=total, desc=label, unit=unit, disable=not self.main, leave=False, file=sys.stderr) as progress:
+                while True:
+                    started = self.clock()
+                    rows.append(self._step())
+                    spent = self.clock() - started
+                    self.train_seconds += spent
+                    self.steps += 1
+                    # whole seconds of the round's training time, or steps of the epoch
+                    done = min(total, round(self.train_seconds - round_start)) if round_end is not None else len(rows)
+                    progress.update(done - progress.n)
+                    self._report_progress(budget_s)
+                    progress.set_postfix(loss=f"{rows[-1][len(cfg.losses)]:.4f}", refresh=False)
+                    if round_end is not None:
+                        if self._stop_together(self.train_seconds >= round_end):
+                            break
+                    elif len(rows) == steps:
+                        break
+            self.epoch = self.steps / steps if budget_s is not None else self.epoch + 1
+            self.rounds += 1
+            record = self._end_of_round(np.mean(rows, axis=0))
+            self._report_progress(budget_s, force=True)
         if self.distributed:
             dist.destroy_process_group()
         return record
 
-    def _end_of_epoch(self, mean: np.ndarray, seconds: float) -> dict:
+    def _report_progress(self, budget_s: float | None, force: bool = False) -> None:
+        now = time.monotonic()
+        if not self.main or (not force and now - self._progress_at < PROGRESS_EVERY_S):
+            return
+        self._progress_at = now
+        path = self.out / "progress.json"
+        path.with_suffix(".tmp").write_text(json.dumps({
+            "train_seconds": round(self.train_seconds, 2), "budget_seconds": budget_s, "steps": self.steps,
+            "rounds": self.rounds, "epoch": round(float(self.epoch), 3),
+        }) + "\n")
+        path.with_suffix(".tmp").replace(path)
+
+    def _end_of_round(self, mean: np.ndarray) -> dict:
         record = {}
+        names = self.train_cfg.losses
         if self.main:
-            val = evaluate_sequences(self.model, self.val_seqs, self.spec, self.device)
+            started = time.monotonic()
+            val = validate(self.model, self.spec, self.val_recordings, self.device).mean
             record = {
-                "epoch": self.epoch,
-                "train": {"velocity": mean[0], "position": mean[1], "orientation": mean[2], "total": mean[3]},
-                "weights": {"velocity": mean[4], "position": mean[5], "orientation": mean[6]},
-                "val": {k: v for k, v in val.items() if k != "sequences"},
+                "round": self.rounds,
+                "epoch": round(self.epoch, 3) if isinstance(self.epoch, float) else self.epoch,
+                "steps": self.steps,
+                "train_seconds": round(self.train_seconds, 2),
+                "train": {name: mean[i] for i, name in enumerate(names)} | {"total": mean[len(names)]},
+                "weights": {name: mean[len(names) + 1 + i] for i, name in enumerate(names)},
+                "val": val,
                 "lr": self.optimizer.param_groups[0]["lr"],
-                "seconds": round(seconds, 2),
+                "validation_seconds": round(time.monotonic() - started, 2),
             }
             record = json.loads(json.dumps(record, default=float))
             improved = val["ate_m"] < self.best_ate
@@ -240,11 +356,10 @@ class Trainer:
                 torch.save(ckpt, self.out / "best.pt")
             with open(self.out / "log.jsonl", "a") as f:
                 f.write(json.dumps(record) + "\n")
-            log.info(
-                "epoch %d: train loss %.4f (v %.3f p %.3f o %.3f) | val ATE %.2f m RTE %.2f m AYE %.1f deg%s (%.0f s)",
-                self.epoch, mean[3], mean[0], mean[1], mean[2], val["ate_m"], val["rte_m"], val["aye_deg"],
-                " best" if improved else "", seconds,
-            )
+            losses = " ".join(f"{name[0]} {mean[i]:.3f}" for i, name in enumerate(names))
+            log.info("%s round %d (epoch %.1f, %.1f min): train loss %.4f (%s) | val ATE %.2f m RTE %.2f m AYE %.3f%s",
+                     self.args.config, self.rounds, self.epoch, self.train_seconds / 60, mean[len(names)], losses,
+                     val["ate_m"], val["rte_m"], val["aye"], " best" if improved else "")
             self.scheduler.step(val["ate_m"])
         if self.distributed:
             lr = torch.tensor([self.optimizer.param_groups[0]["lr"]], device=self.device)
@@ -254,47 +369,38 @@ class Trainer:
         return record
 
 
-class _Progress:
-    """A one-line progress bar on stderr (only where stderr is a terminal, else a log line)."""
-
-    def __init__(self, total: int, label: str, enabled: bool) -> None:
-        self.total, self.label, self.enabled, self.done = total, label, enabled, 0
-        self.tty = enabled and sys.stderr.isatty()
-        self.started = time.monotonic()
-
-    def update(self, loss: float) -> None:
-        self.done += 1
-        if self.tty:
-            width = 30
-            filled = int(width * self.done / self.total)
-            rate = (time.monotonic() - self.started) / self.done
-            sys.stderr.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} "
-                             f"loss {loss:.4f} eta {rate * (self.total - self.done):.0f}s")
-            sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.tty:
-            sys.stderr.write("\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="neurit-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", type=Path, required=True, help="dataset root with train/ and val/")
-    parser.add_argument("--config", choices=tuple(CONFIGS), default="paper")
+    parser.add_argument("--config", choices=tuple(MODEL_CONFIGS), default="paper")
     parser.add_argument("--out", type=Path, required=True, help="run directory")
     parser.add_argument("--epochs", type=int)
+    parser.add_argument("--budget-min", type=float, help="train for this many minutes of optimiser steps instead of --epochs")
     parser.add_argument("--batch", type=int, help="streams per step (per process)")
     parser.add_argument("--windows-per-step", type=int, help="consecutive windows per stream per optimiser step")
     parser.add_argument("--lr", type=float)
     parser.add_argument("--seed", type=int)
+    parser.add_argument("--losses", nargs="+", choices=LOSSES, help="the losses to combine (default: the configuration's)")
+    parser.add_argument("--no-augment", dest="augment", action="store_false", help="no random rotation about the vertical")
+    parser.add_argument("--threads", type=int, help="torch's intra-op threads (default: torch's choice)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
     parser.add_argument("--no-magnetometer", dest="magnetometer", action="store_false", help="6 channels, no field derivative")
+    parser.add_argument("--magnetometer-input", choices=("derivative", "raw"), default="derivative",
+                        help="the body-frame field's time derivative (the paper's) or the field itself")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    if args.budget_min is not None and not args.budget_min > 0:
+        log.error("--budget-min must be a positive number of minutes, not %s", args.budget_min)
+        return 2
+    if args.threads is not None:
+        if args.threads < 1:
+            log.error("--threads must be at least 1, not %d", args.threads)
+            return 2
+        torch.set_num_threads(args.threads)
     if not args.resume and (args.out / "last.pt").exists():
         log.error("%s already holds a run; pass --resume to continue it or choose another --out", args.out)
         return 2

@@ -138,6 +138,11 @@ def list_sequences(root: Path | str, split: str) -> list[Path]:
     return sorted(p for p in split_dir.iterdir() if (p / RAWDATA_FILE).is_file())
 
 
+def read_split(root: Path | str, split: str) -> dict[str, Recording]:
+    """Every recording of one split, by sequence name, in name order."""
+    return {path.name: read_recording(path) for path in list_sequences(root, split)}
+
+
 def _load_matrix(path: Path, columns: int, nan_columns: slice | None = None) -> np.ndarray:
     try:
         data = np.load(path, allow_pickle=False)

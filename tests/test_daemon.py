@@ -19,7 +19,7 @@ import zenoh
 from conftest import free_port
 from edge.bundle import load_bundle
 from edge.publish import Publisher, zenoh_config
-from edge.replay import run_tracker
+from edge.evaluation import track_windows
 from edge.runtime import VelocityModel
 from firmware_io.recording import list_sequences, read_recording, wire_samples
 
@@ -143,11 +143,11 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
 
     # Live and replay agree on every window before the gap.
     model = VelocityModel(load_bundle(tiny_bundle))
-    replay = run_tracker(model, wire_samples(read_recording(recording_dir)))
+    replay = track_windows(model, wire_samples(read_recording(recording_dir)))
     live = [t for t in tracks if t["seq"] < reset_seq]
     assert len(live) >= 15
     for track in live:
-        window = replay.windows[track["seq"]]
+        window = replay[track["seq"]]
         np.testing.assert_allclose(track["t"], window.t_s, atol=1e-6)
         np.testing.assert_allclose(np.column_stack([track["x"], track["y"]]), window.pos_m, atol=1e-4)
 
@@ -214,7 +214,7 @@ def test_replay_cli(tiny_bundle, tiny_dataset, tmp_path):
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
-    assert {"ate_m", "rte_m", "pde", "aye_deg"} <= metrics.keys()
+    assert {"ate_m", "rte_m", "pde", "aye", "course_rmse_deg"} <= metrics.keys() and metrics["alignment"] == "anchor"
     assert (tmp_path / "out" / "trajectory.png").read_bytes()[:4] == b"\x89PNG"
     assert np.loadtxt(tmp_path / "out" / "trajectory.tum").shape[1] == 8
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
@@ -224,7 +224,7 @@ def test_replay_cli(tiny_bundle, tiny_dataset, tmp_path):
 def test_publishing_does_not_wait_for_a_slow_subscriber(tiny_bundle, tiny_dataset):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     model = VelocityModel(load_bundle(tiny_bundle))
-    windows = run_tracker(model, wire_samples(read_recording(list_sequences(tiny_dataset, "val")[0]))).windows
+    windows = track_windows(model, wire_samples(read_recording(list_sequences(tiny_dataset, "val")[0])))
     received = []
 
     def slow(sample):

@@ -98,7 +98,7 @@ def test_a_tiny_run_learns(tiny_run):
     assert [r["epoch"] for r in records] == [1, 2, 3]
     assert records[-1]["train"]["velocity"] < records[0]["train"]["velocity"]
     assert (tiny_run / "best.pt").exists() and (tiny_run / "last.pt").exists()
-    for key in ("ate_m", "rte_m", "pde", "aye_deg"):
+    for key in ("ate_m", "rte_m", "pde", "aye"):
         assert np.isfinite(records[-1]["val"][key])
 
 

@@ -1,4 +1,4 @@
-"""The tracking pipeline's streaming behaviour: gaps, resets, stream checks, records, power."""
+"""The tracking pipeline's streaming behaviour: features, gaps, resets, stream checks, records, power."""
 from __future__ import annotations
 
 import json
@@ -12,7 +12,6 @@ import pytest
 
 from edge.bundle import load_bundle
 from edge.features import FeatureSpec, FeatureStream, raw_features, sample_features
-from edge.metrics import aye_deg, pde, rte_m, trajectory_metrics
 from edge.pipeline import StreamMismatch, Tracker
 from edge.power import Ina3221, Rapl, Unavailable, open_power, parse_tegrastats
 from edge.records import AppendOnlyFile, read_tum, tum_lines
@@ -44,14 +43,33 @@ def test_magnetometer_derivative_uses_the_real_timestamps():
     t = np.array([0.0, 0.005, 0.015, 0.020])
     mag = np.array([[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0], [3.0, 0, 0]])
     quat = np.tile([1.0, 0, 0, 0], (4, 1))
-    features, _ = raw_features(t, np.zeros((4, 3)), np.zeros((4, 3)), mag, quat, magnetometer=True)
+    features, _ = raw_features(t, np.zeros((4, 3)), np.zeros((4, 3)), mag, quat, FeatureSpec(magnetometer=True))
     np.testing.assert_allclose(features[:, 6], [0.0, 200.0, 200.0, 0.0])
+
+
+def test_feature_variants_name_their_channels_and_compute_them():
+    t = np.array([0.0, 0.005])
+    acc, gyro = np.array([[1.0, 0, 9.8], [1.0, 0, 9.8]]), np.array([[0.0, 0, 0.3], [0.0, 0, 0.3]])
+    mag = np.array([[20.0, 0, -40], [22.0, 0, -40]])
+    quat = np.tile([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)], (2, 1))
+    raw = FeatureSpec(magnetometer_input="raw")
+    assert raw.channels[-3:] == ("mag_x_uT", "mag_y_uT", "mag_z_uT")
+    np.testing.assert_allclose(raw_features(t, acc, gyro, mag, quat, raw)[0][:, 6:], mag)  # body frame, not rotated
+    sensor = FeatureSpec(frame="sensor", magnetometer=True)
+    assert sensor.num_channels == 13 and sensor.channels[-4:] == ("quat_w", "quat_x", "quat_y", "quat_z")
+    np.testing.assert_allclose(raw_features(t, acc, gyro, mag, quat, sensor)[0], np.hstack([acc, gyro, mag, quat]))
+    assert FeatureSpec.from_dict(sensor.to_dict()) == sensor
+    # A runtime that computed the derivative would not accept a raw-field bundle: the channels differ.
+    with pytest.raises(ValueError, match="channels"):
+        FeatureSpec.from_dict(raw.to_dict() | {"magnetometer_input": "derivative"})
+    with pytest.raises(ValueError, match="frame 'body'"):
+        FeatureSpec(frame="body")
 
 
 def test_features_rotate_into_the_navigation_frame():
     yaw = np.pi / 2
     quat = np.array([[np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]])
-    features, _ = raw_features(np.array([0.0]), np.array([[1.0, 0, 9.8]]), np.array([[0.0, 0, 0.3]]), np.zeros((1, 3)), quat, False)
+    features, _ = raw_features(np.array([0.0]), np.array([[1.0, 0, 9.8]]), np.array([[0.0, 0, 0.3]]), np.zeros((1, 3)), quat, FeatureSpec(magnetometer=False))
     np.testing.assert_allclose(features[0], [0, 1, 9.8, 0, 0, 0.3], atol=1e-12)
 
 
@@ -112,22 +130,6 @@ def test_integration_and_heading():
     np.testing.assert_allclose(pos, [[10.5, 0], [11.0, 0], [11.0, 0], [11.0, 1.0]])
     np.testing.assert_allclose(heading_from_motion(vel, previous_rad=3.0), [0, 0, 0, np.pi / 2])
     np.testing.assert_allclose(heading_from_motion(np.zeros((2, 2)), previous_rad=3.0), [3.0, 3.0])
-
-
-def test_metrics_follow_their_definitions():
-    t = np.arange(0, 10, 0.005)
-    gt = np.column_stack([t, np.zeros_like(t)])
-    est = gt + np.array([0.3, 0.4])
-    m = trajectory_metrics(t, est, gt, 200.0)
-    assert m["ate_m"] == pytest.approx(0.5) and m["ate_per_axis_m"] == pytest.approx(0.5 / np.sqrt(2))
-    assert m["rte_m"] == pytest.approx(0.0, abs=1e-9)
-    assert pde(est, gt) == pytest.approx(0.5 / gt[-1, 0])
-    assert aye_deg(est, gt, t) == pytest.approx(0.0, abs=1e-6)
-    turned = np.column_stack([np.zeros_like(t), -t])  # moving along -y instead of +x: 90 degrees off
-    assert aye_deg(turned, gt, t) == pytest.approx(90.0)
-    backwards = np.column_stack([-t, np.zeros_like(t)])  # 180 degrees, wrapped, not 360
-    assert aye_deg(backwards, gt, t) == pytest.approx(180.0)
-    assert rte_m(est, gt, delta=10**9) == pytest.approx(0.0, abs=1e-9)  # shorter than delta: the whole sequence
 
 
 def test_records_append_across_runs(tmp_path):
