@@ -19,7 +19,10 @@ PREFIX ?= /opt/neurit
 BUNDLE ?= models/default
 CONFIG ?= deploy/edge.toml
 
-.PHONY: setup system-deps test demo bench deploy rollback clean
+# make bench-accuracy: every system trained for BENCH_BUDGET CPU-minutes (about 2.5 hours on 2 cores)
+BENCH_BUDGET ?= 20
+
+.PHONY: setup system-deps test demo bench bench-accuracy deploy rollback clean
 
 setup: $(STAMP)
 
@@ -49,10 +52,12 @@ demo: setup
 data/bench/dataset.json: | setup
 	$(PY) -m sim.cli generate --preset bench --out data/bench --seed 0
 
-bench: setup data/bench/dataset.json
+bench: setup
 	$(PY) -m benchmarks.decode_throughput
 	$(PY) -m benchmarks.step_latency --bundle $(BUNDLE)
-	$(PY) -m benchmarks.accuracy --bundle $(BUNDLE) --data data/bench
+
+bench-accuracy: setup data/bench/dataset.json
+	$(VENV)/bin/neurit-bench accuracy --data data/bench --out benchmarks/results/accuracy --budget-min $(BENCH_BUDGET) --bundles $(BUNDLE)
 
 deploy: setup
 	$(PY) -m deploy.ship deploy --board '$(BOARD)' --ssh-port $(SSH_PORT) --ssh-opts '$(SSH_OPTS)' --prefix '$(PREFIX)' --bundle '$(BUNDLE)' --config '$(CONFIG)'

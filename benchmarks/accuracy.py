@@ -1,103 +1,364 @@
-"""Accuracy of a bundle on a dataset's test splits, against IMU-only baselines, in one run.
+"""``neurit-bench accuracy``: NeurIT against the paper's baselines on one dataset, in one run.
 
-Every method is scored by the same metrics (``edge.metrics``: ATE, RTE over 60 s, PDE,
-AYE) on the same sequences and times, ground truth relative to the first sample:
+    neurit-bench accuracy --data DIR --out RESULTS_DIR [--systems ...] [--budget-min N]
+                          [--jobs 2] [--bundles B ...] [--cache DIR] [--seed S]
 
-- ``tfbrt``: the bundle through the daemon's pipeline (``edge.replay``), from the
-  samples as the wire carries them.
-- ``strapdown``: the classical IMU-only answer: specific force rotated into the navigation
-  frame by the device quaternion, gravity removed, integrated twice from rest.
-- ``stationary``: the robot never moves; the floor any method must beat.
+Every learned system (``benchmarks.systems``) trains on ``DIR/train`` with ``DIR/val`` for
+model selection, for the same budget: N minutes of one core's CPU time (``neurit-train
+--budget-min N --threads 1``; ``--jobs`` trainings share the machine, one core each). It is
+exported through the one bundle path (``neurit-export``, numerically verified), so what is
+scored is what a board would run. A checkpoint made from the same data, configuration,
+budget, seed and code is reused from the cache instead of trained again. The classical
+systems need no training. ``--bundles`` adds existing bundles (the shipped model, say)
+as extra rows, trained however their manifests say.
 
-The paper's learned baselines (RoNIN-ResNet, UniTS, ...) are not retrained here; their
-published numbers on the paper's own robot data are recorded beside ours for scale only,
-since this is simulated data.
+Every system is then scored on ``test-seen`` and ``test-unseen`` through the daemon's
+pipeline and ``edge.evaluation`` (ATE, RTE over 60 s, PDE, AYE; ground truth anchored at
+the start, no alignment), and its cost per window measured on this CPU: the step of its
+onnxruntime session with the daemon's options on one thread (or of its numpy filter),
+over real windows, after everything else has finished. ``RESULTS_DIR`` gets
+``accuracy.json`` (everything, per sequence), ``accuracy.md`` (the tables) and the
+figures (``benchmarks.plots``).
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import logging
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from benchmarks.report import write_result
+from benchmarks import plots
+from benchmarks.report import stamp
+from benchmarks.systems import SYSTEMS, System, select
 from edge.bundle import load_bundle
-from edge.metrics import trajectory_metrics
-from edge.replay import evaluate, groundtruth_at
+from edge.evaluation import DatasetResult, evaluate_dataset
+from edge.features import sample_features
+from edge.pipeline import StepModel
 from edge.runtime import VelocityModel
-from firmware_io.recording import Recording, list_sequences, read_recording
-from firmware_io.rotations import quat_rotate
+from edge.windowing import window_starts
+from firmware_io.recording import read_split, wire_samples
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("neurit-bench")
 
-STANDARD_GRAVITY_MPS2 = 9.80665
-METRICS = ("ate_m", "rte_m", "pde", "aye_deg")
-PAPER_ANCHORS = {"source": "NeurIT paper, robot dataset, ATE m (seen / unseen)",
-                 "best_baseline_UniTS": [2.712, 2.904], "NeurIT": [1.010, 1.140]}
+ROOT = Path(__file__).resolve().parents[1]
+CODE_PACKAGES = ("firmware_io", "edge", "export")
+TEST_SPLITS = ("test-seen", "test-unseen")
+TABLE_METRICS = ("ate_m", "rte_m", "pde", "aye")
+COST_WINDOWS, COST_WARMUP = 100, 10
+# The paper's Table "Evaluation on NeurIT Dataset" (its robot data; per-axis ATE and RTE, m).
+PAPER_TABLE = {
+    "source": "NeurIT paper, Table 'Evaluation on NeurIT Dataset' (real robot data; its ATE/RTE follow the per-axis convention)",
+    "test-seen": {"ate_m": {"NDI": 7.926, "EKF": 7.651, "RoNIN": 3.590, "IONet": 3.262, "LLIO": 3.061, "UniTS": 2.712,
+                            "RF-Net": 5.353, "NeurIT w/o magn": 1.539, "NeurIT": 1.010}},
+    "test-unseen": {"ate_m": {"NDI": 9.238, "EKF": 8.958, "RoNIN": 4.260, "IONet": 3.446, "LLIO": 3.167, "UniTS": 2.904,
+                              "RF-Net": 4.125, "NeurIT w/o magn": 1.755, "NeurIT": 1.140}},
+}
 
 
-def strapdown_positions(recording: Recording) -> np.ndarray:
-    """(N, 2) positions from double integration of navigation-frame acceleration, from rest."""
-    acc_nav = quat_rotate(recording.quat_wxyz, recording.acc_mps2) - np.array([0.0, 0.0, STANDARD_GRAVITY_MPS2])
-    dt = np.diff(recording.t_s, prepend=recording.t_s[0])[:, None]
-    vel = np.cumsum(acc_nav[:, :2] * dt, axis=0)
-    return np.cumsum(vel * dt, axis=0)
+class BenchmarkError(RuntimeError):
+    pass
 
 
-def score_sequence(model: VelocityModel, recording: Recording) -> dict[str, dict[str, float]]:
-    traj, tfbrt = evaluate(model, recording)
-    # Baselines are scored at the tracker's sample times, so every method sees the same span.
-    gt = groundtruth_at(recording, traj.t_s)
-    rate = model.bundle.rate_hz
-    full = strapdown_positions(recording)
-    strapdown = np.column_stack([np.interp(traj.t_s, recording.t_s, full[:, i]) for i in range(2)])
-    return {
-        "tfbrt": tfbrt,
-        "strapdown": trajectory_metrics(traj.t_s, strapdown - strapdown[0], gt - gt[0], rate),
-        "stationary": trajectory_metrics(traj.t_s, np.zeros_like(gt), gt - gt[0], rate),
+# -- what a cached checkpoint must match -------------------------------------------------
+
+
+def files_digest(root: Path, paths: list[Path], digest) -> None:
+    """Every file's path (relative to ``root``) and bytes, in a fixed order."""
+    for path in sorted(paths):
+        digest.update(str(path.relative_to(root)).encode())
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+
+
+def data_fingerprint(data: Path) -> str:
+    """sha256 of the training and validation recordings (every file of every sequence)."""
+    digest = hashlib.sha256()
+    files_digest(data, [p for split in ("train", "val") for p in (data / split).rglob("*") if p.is_file()], digest)
+    return digest.hexdigest()
+
+
+def code_fingerprint() -> str:
+    """sha256 of the code a checkpoint comes from: features, evaluation, training, export."""
+    import torch
+
+    digest = hashlib.sha256(torch.__version__.encode())
+    files_digest(ROOT, [p for pkg in CODE_PACKAGES for p in (ROOT / pkg).rglob("*.py")], digest)
+    return digest.hexdigest()
+
+
+def cache_key(system: System, data_fp: str, code_fp: str, budget_min: float, seed: int) -> str:
+    spec = json.dumps({"config": system.config, "args": system.train_args, "budget_min": budget_min, "seed": seed,
+                       "threads": 1, "data": data_fp, "code": code_fp}, sort_keys=True)
+    return hashlib.sha256(spec.encode()).hexdigest()[:16]
+
+
+# -- training ------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainedSystem:
+    system: System
+    directory: Path
+    cached: bool = False
+    error: str | None = None
+
+    @property
+    def run_dir(self) -> Path:
+        return self.directory / "run"
+
+    @property
+    def bundle_dir(self) -> Path:
+        return self.directory / "bundle"
+
+    def training_summary(self) -> dict:
+        records = [json.loads(line) for line in (self.run_dir / "log.jsonl").read_text().splitlines()]
+        best = min(records, key=lambda r: r["val"]["ate_m"])
+        last = records[-1]
+        return {"cached": self.cached, "rounds": len(records), "steps": last["steps"], "epochs": last["epoch"],
+                "train_minutes": round(last["train_seconds"] / 60, 2), "best_round": best["round"],
+                "best_val": {k: best["val"][k] for k in TABLE_METRICS}, "run_dir": str(self.run_dir)}
+
+
+def train_command(system: System, data: Path, run_dir: Path, budget_min: float, seed: int) -> list[str]:
+    return [sys.executable, "-m", "export.train", "--data", str(data), "--config", system.config, "--out", str(run_dir),
+            "--budget-min", str(budget_min), "--seed", str(seed), "--threads", "1", *system.train_args]
+
+
+def export_trained(trained: TrainedSystem, data: Path) -> None:
+    from export.onnx_export import export_bundle  # torch is imported only when something is exported
+
+    export_bundle(trained.run_dir / "best.pt", trained.bundle_dir, data=data, test_metrics=False)
+
+
+def progress_seconds(run_dir: Path) -> float:
+    try:
+        return float(json.loads((run_dir / "progress.json").read_text())["train_seconds"])
+    except (OSError, ValueError, KeyError):
+        return 0.0
+
+
+def train_systems(systems: list[System], data: Path, cache: Path, budget_min: float, seed: int, jobs: int) -> dict[str, TrainedSystem]:
+    """Train (or find in the cache) every learned system, ``jobs`` at a time, then export each."""
+    data_fp, code_fp = data_fingerprint(data), code_fingerprint()
+    trained = {}
+    for system in systems:
+        directory = cache / f"{system.name}-{cache_key(system, data_fp, code_fp, budget_min, seed)}"
+        trained[system.name] = TrainedSystem(system, directory, cached=(directory / "bundle" / "manifest.json").is_file())
+    pending = [t for t in trained.values() if not t.cached]
+    for t in trained.values():
+        if t.cached:
+            log.info("%s: reusing %s (same data, configuration, budget, seed and code)", t.system.name, t.directory)
+    if not pending:
+        return trained
+    log.info("training %d systems for %g CPU-minutes each, %d at a time", len(pending), budget_min, jobs)
+    queue, running = list(pending), {}
+    with tqdm(total=round(len(pending) * budget_min * 60), desc="training", unit="s", file=sys.stderr) as bar:
+        while queue or running:
+            while queue and len(running) < jobs:
+                job = queue.pop(0)
+                if job.directory.exists():  # an interrupted earlier attempt
+                    shutil.rmtree(job.directory)
+                job.directory.mkdir(parents=True, exist_ok=True)
+                logfile = open(job.directory / "train.log", "w")
+                env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+                running[job.system.name] = (job, subprocess.Popen(train_command(job.system, data, job.run_dir, budget_min, seed),
+                                                                  stdout=logfile, stderr=subprocess.STDOUT, cwd=ROOT, env=env), logfile)
+                bar.set_postfix_str(", ".join(running))
+            time.sleep(2.0)
+            done_seconds = sum(min(budget_min * 60, progress_seconds(t.run_dir)) for t in pending if t.run_dir.exists())
+            bar.update(round(done_seconds) - bar.n)
+            for name, (job, process, logfile) in list(running.items()):
+                if process.poll() is None:
+                    continue
+                logfile.close()
+                del running[name]
+                bar.set_postfix_str(", ".join(running))
+                if process.returncode != 0:
+                    tail = (job.directory / "train.log").read_text(errors="replace").splitlines()[-5:]
+                    job.error = f"training failed (exit {process.returncode}): {' / '.join(tail)}"
+                    log.error("%s: %s", name, job.error)
+                    continue
+                try:
+                    export_trained(job, data)
+                except Exception as exc:  # an export failure is reported in the table, not fatal to the benchmark
+                    job.error = f"export failed: {exc}"
+                    log.error("%s: %s", name, job.error)
+    return trained
+
+
+# -- scoring -------------------------------------------------------------------------------
+
+
+def step_cost(model: StepModel, windows: np.ndarray, warmup: int = COST_WARMUP) -> dict:
+    """Wall and CPU time of ``model.step`` per window, the state carried, after a warm-up."""
+    model.reset()
+    for window in windows[:warmup]:
+        model.step(window)
+    times = []
+    cpu_started = time.process_time()
+    for window in windows[warmup:]:
+        started = time.perf_counter()
+        model.step(window)
+        times.append(time.perf_counter() - started)
+    cpu_ms = (time.process_time() - cpu_started) * 1000.0 / len(times)
+    ms = np.asarray(times) * 1000.0
+    return {"p50": round(float(np.percentile(ms, 50)), 3), "p99": round(float(np.percentile(ms, 99)), 3),
+            "cpu_ms": round(cpu_ms, 3), "windows": len(times)}
+
+
+def real_windows(model: StepModel, recording, count: int) -> np.ndarray:
+    """``count`` consecutive feature windows of a recording, as the model reads them."""
+    features, _ = sample_features(wire_samples(recording), model.features)
+    starts = window_starts(len(features), model.features.window)[:count]
+    return np.stack([features[s : s + model.features.window] for s in starts])
+
+
+def improvement(rows: dict, split: str, metric: str, system: str) -> dict | None:
+    """``system`` against the best baseline on one metric: (best - system) / best."""
+    baselines = {name: row["splits"][split]["mean"][metric] for name, row in rows.items()
+                 if row["group"] == "baseline" and split in row.get("splits", {})}
+    if system not in rows or split not in rows[system].get("splits", {}) or not baselines:
+        return None
+    best = min(baselines, key=baselines.get)
+    value = rows[system]["splits"][split]["mean"][metric]
+    return {"best_baseline": best, "best_baseline_value": baselines[best], "value": value,
+            "improvement": (baselines[best] - value) / baselines[best] if baselines[best] else None}
+
+
+def markdown(result: dict) -> str:
+    rows, splits = result["systems"], [s for s in TEST_SPLITS if s in result["splits"]]
+    lines = [f"# Accuracy on `{result['data']['root']}`", "",
+             f"{result['command']}  ", f"{result['date']}, {result['machine']['cpu']} ({result['machine']['cores']} cores)", "",
+             f"Learned systems: {result['budget']['minutes']:g} CPU-minutes of training each ({result['budget']['clock']}), "
+             f"seed {result['budget']['seed']}. ATE and RTE: {result['conventions']['ate']}; RTE over 60 s; PDE: final error "
+             f"over path length; AYE: RMS of the difference of unit velocity vectors (0 to 2). Mean over sequences; ground "
+             f"truth {result['conventions']['alignment']}. Step: one window (1 s of data) through the system on one thread.", ""]
+    header = "| system | params | step ms | " + " | ".join(f"{s} {m}" for s in splits for m in ("ATE", "RTE", "PDE", "AYE")) + " | unseen ATE vs best baseline |"
+    lines += [header, "|" + "---|" * (header.count("|") - 1)]
+    for name, row in rows.items():
+        if "error" in row:
+            lines.append(f"| {row['label']} | | | {row['error']} |")
+            continue
+        cells = [row["label"], f"{row['parameters']:,}" if row.get("parameters") else "-", f"{row['step_ms']['p50']:.2f}"]
+        for split in splits:
+            mean = row["splits"][split]["mean"]
+            cells += [f"{mean['ate_m']:.2f}", f"{mean['rte_m']:.2f}", f"{mean['pde']:.3f}", f"{mean['aye']:.3f}"]
+        gain = improvement(rows, "test-unseen", "ate_m", name) if row["group"] != "baseline" else None
+        cells.append(f"{100 * gain['improvement']:+.1f} %" if gain and gain["improvement"] is not None else "")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "Improvement of NeurIT over the best baseline of each column (positive: NeurIT is better):", "",
+              "| split | metric | best baseline | its value | NeurIT | improvement |", "|---|---|---|---|---|---|"]
+    for split in splits:
+        for metric in TABLE_METRICS:
+            gain = improvement(rows, split, metric, "neurit")
+            if gain:
+                lines.append(f"| {split} | {metric} | {rows[gain['best_baseline']]['label']} | {gain['best_baseline_value']:.3f} | "
+                             f"{gain['value']:.3f} | {100 * gain['improvement']:+.1f} % |")
+    if result["skipped"]:
+        lines += ["", "Not run: " + "; ".join(f"{name} ({why})" for name, why in result["skipped"].items())]
+    lines += ["", "Figures: " + ", ".join(f"[{Path(p).name}]({Path(p).name})" for p in result["figures"]), ""]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> dict:
+    data, out = args.data.resolve(), args.out.resolve()
+    for split in ("train", "val"):
+        if not read_split(data, split):
+            raise BenchmarkError(f"{data}/{split} holds no sequences; the benchmark trains on train/ and selects on val/")
+    tests = {split: read_split(data, split) for split in TEST_SPLITS}
+    tests = {split: recs for split, recs in tests.items() if recs}
+    if not tests:
+        raise BenchmarkError(f"{data} has neither test-seen/ nor test-unseen/ sequences to score")
+    first = next(iter(next(iter(tests.values())).values()))
+    magnetometer = first.has_magnetometer
+    systems, skipped = [], {}
+    for system in select(args.systems):
+        if system.needs_magnetometer and not magnetometer:
+            skipped[system.name] = "the data has no magnetometer"
+        else:
+            systems.append(system)
+
+    trained = train_systems([s for s in systems if s.learned], data, args.cache.resolve(), args.budget_min, args.seed, args.jobs)
+    rows, models = {}, {}
+    for system in systems:
+        row = {"label": system.label, "group": system.group, "config": system.config, "train_args": list(system.train_args)}
+        if system.learned:
+            job = trained[system.name]
+            if job.error:
+                rows[system.name] = row | {"error": job.error}
+                continue
+            row["training"] = job.training_summary()
+            models[system.name] = VelocityModel(load_bundle(job.bundle_dir), threads=1)
+            row["bundle"] = str(job.bundle_dir)
+            row["parameters"] = models[system.name].bundle.manifest["parameters"]
+        else:
+            models[system.name] = system.classical(first.rate_hz, 200, magnetometer)
+            row["parameters"] = 0
+        rows[system.name] = row
+    for path in args.bundles:
+        bundle = load_bundle(path)
+        name = f"bundle:{path.name}"
+        models[name] = VelocityModel(bundle, threads=1)
+        training = bundle.manifest.get("training", {})
+        rows[name] = {"label": f"{path.name} (bundle, {training.get('epoch')} epochs)", "group": "bundle", "bundle": str(path),
+                      "parameters": bundle.manifest.get("parameters"), "training": {"command": training.get("command")}}
+
+    evaluations: dict[str, dict[str, DatasetResult]] = {}
+    for name, model in tqdm(models.items(), desc="scoring", unit="system", file=sys.stderr):
+        evaluations[name] = {split: evaluate_dataset(model, recordings) for split, recordings in tests.items()}
+        rows[name]["splits"] = {split: result.to_dict() for split, result in evaluations[name].items()}
+        log.info("%-28s %s", rows[name]["label"], "  ".join(
+            f"{split} ATE {r.mean['ate_m']:.2f} m RTE {r.mean['rte_m']:.2f} m" for split, r in evaluations[name].items()))
+    cost_recording = next(iter(next(iter(tests.values())).values()))
+    for name, model in models.items():  # alone on the machine now: every training has finished
+        rows[name]["step_ms"] = step_cost(model, real_windows(model, cost_recording, COST_WINDOWS + COST_WARMUP))
+
+    out.mkdir(parents=True, exist_ok=True)
+    figures = plots.write_all(out, rows, evaluations, tests)
+    result = stamp("accuracy", "neurit-bench") | {
+        "data": {"root": str(args.data), **_dataset_meta(data), "test_sequences": {s: list(r) for s, r in tests.items()}},
+        "budget": {"minutes": args.budget_min, "clock": "process CPU time, one thread per training", "seed": args.seed,
+                   "jobs": args.jobs},
+        "conventions": {"ate": "Euclidean RMSE (the paper's formula; the per-axis values, /sqrt 2, are in accuracy.json)",
+                        "alignment": "anchored at the first sample, no rotation (edge.evaluation, alignment 'anchor')"},
+        "splits": list(tests),
+        "systems": rows,
+        "improvement": {split: {m: improvement(rows, split, m, "neurit") for m in TABLE_METRICS} for split in tests},
+        "skipped": skipped,
+        "figures": [str(p.relative_to(out)) for p in figures],
+        "paper": PAPER_TABLE,
     }
+    (out / "accuracy.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
+    (out / "accuracy.md").write_text(markdown(result))
+    log.info("wrote %s and %s", out / "accuracy.json", out / "accuracy.md")
+    return result
 
 
-def mean_metrics(per_sequence: list[dict[str, float]]) -> dict[str, float]:
-    return {k: round(float(np.mean([m[k] for m in per_sequence])), 4) for k in METRICS}
+def _dataset_meta(data: Path) -> dict:
+    meta = data / "dataset.json"
+    if not meta.exists():
+        return {}
+    d = json.loads(meta.read_text())
+    return {k: d[k] for k in ("preset", "seed") if k in d}
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--bundle", default="models/default")
-    parser.add_argument("--data", default="data/bench", help="dataset root with test-seen/ and test-unseen/")
-    parser.add_argument("--no-write", action="store_true")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-
-    model = VelocityModel(load_bundle(args.bundle))
-    splits = {}
-    for split in ("test-seen", "test-unseen"):
-        sequences = list_sequences(args.data, split)
-        if not sequences:
-            raise SystemExit(f"{args.data}/{split} holds no sequences: generate them with neurit-sim generate --preset bench")
-        scores = {seq.name: score_sequence(model, read_recording(seq)) for seq in sequences}
-        methods = next(iter(scores.values())).keys()
-        splits[split] = {
-            "sequences": len(scores),
-            "mean": {m: mean_metrics([s[m] for s in scores.values()]) for m in methods},
-            "per_sequence": {name: {m: {k: round(v[k], 4) for k in METRICS} for m, v in s.items()} for name, s in scores.items()},
-        }
-        for method, mean in splits[split]["mean"].items():
-            log.info("%-12s %-11s ATE %7.2f m  RTE %7.2f m  PDE %.4f  AYE %6.1f deg", split, method, mean["ate_m"], mean["rte_m"],
-                     mean["pde"], mean["aye_deg"])
-    result = {
-        "bundle": str(model.bundle.path),
-        "model_sha256": model.bundle.manifest["model"]["sha256"],
-        "data": args.data,
-        "training_data": model.bundle.manifest["training"]["data"],
-        "splits": splits,
-        "paper_anchors": PAPER_ANCHORS,
-    }
-    if not args.no_write:
-        log.info("wrote %s", write_result("accuracy", result))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", type=Path, required=True, help="dataset root with train/, val/, test-seen/ and/or test-unseen/")
+    parser.add_argument("--out", type=Path, required=True, help="results directory")
+    parser.add_argument("--systems", nargs="+", metavar="NAME", help=f"default: all of {', '.join(s.name for s in SYSTEMS)}")
+    parser.add_argument("--budget-min", type=float, default=20.0, help="CPU-minutes of training per learned system")
+    parser.add_argument("--jobs", type=int, default=2, help="trainings at a time, one core each")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--bundles", type=Path, nargs="*", default=[], help="existing bundles to score beside the systems")
+    parser.add_argument("--cache", type=Path, default=ROOT / ".cache" / "neurit-bench", help="trained checkpoints and bundles")

@@ -1,10 +1,11 @@
-"""Benchmark results: one JSON file per benchmark, stamped with command, machine and date."""
+"""Benchmark results: every result stamped with its command, machine and date."""
 from __future__ import annotations
 
 import datetime as dt
 import json
 import os
 import platform
+import shlex
 import sys
 from pathlib import Path
 
@@ -28,14 +29,18 @@ def machine() -> dict:
     }
 
 
-def write_result(name: str, result: dict) -> Path:
-    record = {
+def stamp(name: str, program: str) -> dict:
+    """What every result starts with: the benchmark, the command that made it, the date, the machine."""
+    return {
         "benchmark": name,
-        "command": " ".join([Path(sys.executable).name, "-m", f"benchmarks.{name}", *sys.argv[1:]]),
+        "command": " ".join([program, *(shlex.quote(a) for a in sys.argv[1:])]),
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
         "machine": machine(),
-        **result,
     }
+
+
+def write_result(name: str, result: dict) -> Path:
+    record = stamp(name, " ".join([Path(sys.executable).name, "-m", f"benchmarks.{name}"])) | result
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
     path = RESULTS_DIR / f"{name}.json"
     path.write_text(json.dumps(record, indent=2) + "\n")

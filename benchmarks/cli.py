@@ -1,0 +1,35 @@
+"""``neurit-bench``: the benchmarks a robot builder runs on their own data and machine.
+
+    neurit-bench accuracy --data DIR --out RESULTS_DIR [--systems ...] [--budget-min N]
+
+(``python -m benchmarks.step_latency`` and ``python -m benchmarks.decode_throughput``
+measure the runtime's step and the serial decoder.)
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from benchmarks import accuracy
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="neurit-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    accuracy.add_arguments(sub.add_parser("accuracy", help="NeurIT against the paper's baselines, trained and scored here",
+                                          description=accuracy.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    if args.budget_min <= 0 or args.jobs < 1:
+        parser.error("--budget-min must be positive and --jobs at least 1")
+    try:
+        accuracy.run(args)
+    except (accuracy.BenchmarkError, ValueError) as exc:
+        logging.getLogger("neurit-bench").error("%s", exc)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

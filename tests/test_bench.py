@@ -1,0 +1,69 @@
+"""``neurit-bench accuracy`` end to end on the tiny dataset: trains, exports, scores, plots,
+and reuses what it trained when nothing changed."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def bench(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "benchmarks.cli", "accuracy", *args], capture_output=True, text=True,
+                          timeout=600, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def first_run(tiny_dataset, tiny_bundle, tmp_path_factory):
+    root = tmp_path_factory.mktemp("bench")
+    args = ["--data", str(tiny_dataset), "--out", str(root / "results"), "--cache", str(root / "cache"),
+            "--systems", "ndi", "rfnet", "neurit", "--budget-min", "0.02", "--bundles", str(tiny_bundle)]
+    result = bench(*args)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return root, args, result
+
+
+def test_the_benchmark_writes_the_table_the_figures_and_everything_behind_them(first_run):
+    root, _, _ = first_run
+    out = root / "results"
+    result = json.loads((out / "accuracy.json").read_text())
+    assert list(result["systems"]) == ["ndi", "rfnet", "neurit", "bundle:bundle"]
+    assert result["command"].startswith("neurit-bench accuracy") and result["machine"]["cores"] and result["date"]
+    for name, row in result["systems"].items():
+        assert set(row["splits"]) == {"test-seen", "test-unseen"}, name
+        assert row["splits"]["test-unseen"]["sequences"] == 2 and row["step_ms"]["p50"] > 0
+    neurit = result["systems"]["neurit"]
+    assert neurit["parameters"] == 1_640_138 and neurit["training"]["train_minutes"] >= 0.02
+    assert result["systems"]["rfnet"]["training"]["rounds"] >= 1
+    gain = result["improvement"]["test-unseen"]["ate_m"]
+    assert gain["best_baseline"] in ("ndi", "rfnet")
+    assert gain["improvement"] == pytest.approx((gain["best_baseline_value"] - gain["value"]) / gain["best_baseline_value"])
+    table = (out / "accuracy.md").read_text()
+    assert "| NeurIT |" in table and "| RF-Net (small) |" in table and "Euclidean" in table
+    for figure in result["figures"]:
+        assert (out / figure).read_bytes()[:4] == b"\x89PNG"
+    assert {"pareto.png", "cdf.png", "error_growth.png"} <= set(result["figures"])
+    assert any(f.startswith("trajectories-") for f in result["figures"])
+
+
+def test_a_second_run_reuses_the_trained_systems(first_run):
+    root, args, _ = first_run
+    trained = sorted((root / "cache").glob("*/bundle/model.onnx"))
+    stamps = [p.stat().st_mtime_ns for p in trained]
+    again = bench(*args)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stderr.count("reusing") == 2 and "training 0 systems" not in again.stderr
+    assert [p.stat().st_mtime_ns for p in trained] == stamps
+
+
+def test_a_dataset_without_test_splits_is_refused(tiny_dataset, tmp_path):
+    (tmp_path / "train").symlink_to(tiny_dataset / "train")
+    (tmp_path / "val").symlink_to(tiny_dataset / "val")
+    result = bench("--data", str(tmp_path), "--out", str(tmp_path / "out"), "--systems", "ndi")
+    assert result.returncode == 2 and "neither test-seen/ nor test-unseen/" in result.stderr
+    unknown = bench("--data", str(tiny_dataset), "--out", str(tmp_path / "out"), "--systems", "kalman")
+    assert unknown.returncode == 2 and "unknown system(s) kalman" in unknown.stderr
