@@ -254,7 +254,7 @@ def markdown(result: dict) -> str:
         for split in splits:
             mean = row["splits"][split]["mean"]
             cells += [f"{mean['ate_m']:.2f}", f"{mean['rte_m']:.2f}", f"{mean['pde']:.3f}", f"{mean['aye']:.3f}"]
-        gain = improvement(rows, "test-unseen", "ate_m", name) if row["group"] != "baseline" else None
+        gain = improvement(rows, "test-unseen", "ate_m", name) if row["group"] not in ("baseline", "reference") else None
         cells.append(f"{100 * gain['improvement']:+.1f} %" if gain and gain["improvement"] is not None else "")
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Improvement of NeurIT over the best baseline of each column (positive: NeurIT is better):", "",

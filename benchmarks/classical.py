@@ -57,6 +57,19 @@ def split_sensor_window(window: np.ndarray, magnetometer: bool) -> tuple[np.ndar
     return window[:, 0:3], window[:, 3:6], mag, window[:, -4:]
 
 
+class Stationary(SensorFrameFilter):
+    """The robot never moves: the error every method must beat (not one of the paper's)."""
+
+    def __init__(self, rate_hz: float = 200.0, window: int = 200) -> None:
+        super().__init__(rate_hz, window, magnetometer=False)
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, window: np.ndarray) -> np.ndarray:
+        return np.zeros((len(window), 2), dtype=np.float32)
+
+
 class StrapdownNDI(SensorFrameFilter):
     """Naive double integration; the state is the attitude and the velocity."""
 

@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 from edge.evaluation import DatasetResult  # noqa: E402
 from edge.metrics import relative_errors_m  # noqa: E402
 
-GROUP_STYLE = {"baseline": dict(ls="--", lw=1.0), "neurit": dict(ls="-", lw=2.0), "ablation": dict(ls=":", lw=1.2),
+GROUP_STYLE = {"reference": dict(ls=(0, (1, 3)), lw=1.0), "baseline": dict(ls="--", lw=1.0), "neurit": dict(ls="-", lw=2.0), "ablation": dict(ls=":", lw=1.2),
                "bundle": dict(ls="-.", lw=1.5)}
 TIME_BIN_S, DISTANCE_BIN_M = 15.0, 10.0
 TRAJECTORY_SEQUENCES = 3

@@ -11,10 +11,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from benchmarks.classical import ConstrainedEKF, StrapdownNDI
+from benchmarks.classical import ConstrainedEKF, Stationary, StrapdownNDI
 from edge.pipeline import StepModel
 
-GROUPS = ("baseline", "neurit", "ablation", "bundle")
+GROUPS = ("reference", "baseline", "neurit", "ablation", "bundle")
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,7 @@ SIX_AXIS = ("--no-magnetometer",)
 NEURIT_CPU = ("--batch", "16", "--windows-per-step", "2", "--lr", "5e-4")
 
 SYSTEMS: tuple[System, ...] = (
+    System("stationary", "standing still", "reference", classical=lambda rate, window, _: Stationary(rate, window)),
     System("ndi", "NDI", "baseline", classical=lambda rate, window, _: StrapdownNDI(rate, window)),
     System("ekf", "EKF", "baseline", classical=lambda rate, window, mag: ConstrainedEKF(rate, window, mag)),
     System("ionet", "IONet", "baseline", "ionet", SIX_AXIS),
