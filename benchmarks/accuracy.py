@@ -243,14 +243,17 @@ def markdown(result: dict) -> str:
              f"Learned systems: {result['budget']['minutes']:g} CPU-minutes of training each ({result['budget']['clock']}), "
              f"seed {result['budget']['seed']}. ATE and RTE: {result['conventions']['ate']}; RTE over 60 s; PDE: final error "
              f"over path length; AYE: RMS of the difference of unit velocity vectors (0 to 2). Mean over sequences; ground "
-             f"truth {result['conventions']['alignment']}. Step: one window (1 s of data) through the system on one thread.", ""]
-    header = "| system | params | step ms | " + " | ".join(f"{s} {m}" for s in splits for m in ("ATE", "RTE", "PDE", "AYE")) + " | unseen ATE vs best baseline |"
+             f"truth {result['conventions']['alignment']}. Epochs: passes over the training windows the budget allowed. "
+             f"Step: one window (1 s of data) through the system on one thread.", ""]
+    header = "| system | params | epochs | step ms | " + " | ".join(f"{s} {m}" for s in splits for m in ("ATE", "RTE", "PDE", "AYE")) + " | unseen ATE vs best baseline |"
     lines += [header, "|" + "---|" * (header.count("|") - 1)]
     for name, row in rows.items():
         if "error" in row:
             lines.append(f"| {row['label']} | | | {row['error']} |")
             continue
-        cells = [row["label"], f"{row['parameters']:,}" if row.get("parameters") else "-", f"{row['step_ms']['p50']:.2f}"]
+        epochs = row.get("training", {}).get("epochs")
+        cells = [row["label"], f"{row['parameters']:,}" if row.get("parameters") else "-",
+                 f"{epochs:.1f}" if epochs is not None else "-", f"{row['step_ms']['p50']:.2f}"]
         for split in splits:
             mean = row["splits"][split]["mean"]
             cells += [f"{mean['ate_m']:.2f}", f"{mean['rte_m']:.2f}", f"{mean['pde']:.3f}", f"{mean['aye']:.3f}"]
@@ -312,7 +315,7 @@ def run(args: argparse.Namespace) -> dict:
         models[name] = VelocityModel(bundle, threads=1)
         training = bundle.manifest.get("training", {})
         rows[name] = {"label": f"{path.name} (bundle, {training.get('epoch')} epochs)", "group": "bundle", "bundle": str(path),
-                      "parameters": bundle.manifest.get("parameters"), "training": {"command": training.get("command")}}
+                      "parameters": bundle.manifest.get("parameters"), "training": {"command": training.get("command"), "epochs": training.get("epoch")}}
 
     evaluations: dict[str, dict[str, DatasetResult]] = {}
     for name, model in tqdm(models.items(), desc="scoring", unit="system", file=sys.stderr):

@@ -43,7 +43,9 @@ def test_the_benchmark_writes_the_table_the_figures_and_everything_behind_them(f
     assert gain["best_baseline"] in ("ndi", "rfnet")
     assert gain["improvement"] == pytest.approx((gain["best_baseline_value"] - gain["value"]) / gain["best_baseline_value"])
     table = (out / "accuracy.md").read_text()
-    assert "| NeurIT |" in table and "| RF-Net (small) |" in table and "Euclidean" in table
+    neurit_line = next(line for line in table.splitlines() if line.startswith("| NeurIT |"))
+    assert neurit_line.split(" | ")[2] == f"{neurit['training']['epochs']:.1f}"
+    assert "| RF-Net (small) |" in table and "Euclidean" in table
     for figure in result["figures"]:
         assert (out / figure).read_bytes()[:4] == b"\x89PNG"
     assert {"pareto.png", "cdf.png", "error_growth.png"} <= set(result["figures"])
