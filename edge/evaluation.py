@@ -32,7 +32,8 @@ from edge.metrics import METRIC_KEYS, trajectory_metrics
 from edge.pipeline import StepModel, Tracker, WindowResult
 from edge.trajectory import Trajectory, velocity_from_positions
 from firmware_io.recording import Recording, wire_samples
-from firmware_io.rotations import quat_yaw, wrap_angle
+from firmware_io.resample import interpolate
+from firmware_io.rotations import interpolate_angle, quat_yaw
 
 ALIGNMENTS = ("anchor", "se2")
 
@@ -106,11 +107,9 @@ def associate(estimate: Trajectory, groundtruth: Trajectory) -> tuple[Trajectory
         raise EvaluationError(f"the estimate ({len(estimate)} samples) and the ground truth share fewer than 2 sample times")
     est = estimate.select(inside)
 
-    def at(values: np.ndarray) -> np.ndarray:
-        return np.column_stack([np.interp(est.t_s, groundtruth.t_s, values[:, i]) for i in range(values.shape[1])])
-
-    heading = wrap_angle(np.interp(est.t_s, groundtruth.t_s, np.unwrap(groundtruth.heading_rad)))
-    return est, Trajectory(est.t_s, at(groundtruth.pos_m), at(groundtruth.vel_mps), heading)
+    gt = groundtruth
+    return est, Trajectory(est.t_s, interpolate(gt.t_s, gt.pos_m, est.t_s), interpolate(gt.t_s, gt.vel_mps, est.t_s),
+                           interpolate_angle(gt.t_s, gt.heading_rad, est.t_s))
 
 
 def anchor(estimate: Trajectory, groundtruth: Trajectory) -> Trajectory:

@@ -1,28 +1,36 @@
-"""Quaternion helpers over numpy arrays, shared by the simulator, the runtime and training.
+"""Rotation math for the whole project: quaternions, Euler angles, slerp, yaw and its wrap.
 
 Convention: unit quaternions ``q = (w, x, y, z)`` stored in the last axis, Hamilton
 product, active rotation. A quaternion ``q_ab`` rotates vectors from frame b into
 frame a: ``v_a = q_ab v_b q_ab*``. The onboard CH110 quaternion is ``q_nav_sensor``.
 Euler angles are the aerospace ZYX sequence: yaw about z, then pitch about y, then roll
-about x.
+about x. Angles are wrapped to [-pi, pi).
+
+The arithmetic is ``scipy.spatial.transform.Rotation`` and ``Slerp``; only the sign flip
+of a conjugate and the per-sample gyro recurrence are numpy or plain Python, where a
+Rotation object per step would cost more than the step.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+
+def _rotation(q: np.ndarray) -> Rotation:
+    # flat stacks: Rotation takes N-d arrays only from scipy 1.17, which needs Python 3.11
+    return Rotation.from_quat(np.asarray(q, dtype=np.float64).reshape(-1, 4), scalar_first=True)
+
+
+def _quat(rotation: Rotation, lead: tuple[int, ...]) -> np.ndarray:
+    return rotation.as_quat(scalar_first=True).reshape(lead + (4,))
 
 
 def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    pw, px, py, pz = np.moveaxis(np.asarray(p, dtype=np.float64), -1, 0)
-    qw, qx, qy, qz = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
-    return np.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ],
-        axis=-1,
-    )
+    """Hamilton product ``p q`` of (..., 4) quaternions that broadcast together."""
+    p, q = np.broadcast_arrays(np.asarray(p, dtype=np.float64), np.asarray(q, dtype=np.float64))
+    return _quat(_rotation(p) * _rotation(q), p.shape[:-1])
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
@@ -36,46 +44,28 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4): q v q*."""
-    q = np.asarray(q, dtype=np.float64)
-    v = np.asarray(v, dtype=np.float64)
-    w = q[..., :1]
-    u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    q, v = np.asarray(q, dtype=np.float64), np.asarray(v, dtype=np.float64)
+    lead = np.broadcast_shapes(q.shape[:-1], v.shape[:-1])
+    vectors = np.broadcast_to(v, lead + (3,)).reshape(-1, 3).copy()  # scipy wants a writable buffer
+    return _rotation(np.broadcast_to(q, lead + (4,))).apply(vectors).reshape(lead + (3,))
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) of unit quaternions."""
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-        ],
-        axis=-2,
-    )
+    q = np.asarray(q, dtype=np.float64)
+    return _rotation(q).as_matrix().reshape(q.shape[:-1] + (3, 3))
 
 
 def quat_from_euler(roll_rad, pitch_rad, yaw_rad) -> np.ndarray:
     """Quaternions from ZYX Euler angles (arrays broadcast together)."""
-    cr, sr = np.cos(np.asarray(roll_rad) / 2), np.sin(np.asarray(roll_rad) / 2)
-    cp, sp = np.cos(np.asarray(pitch_rad) / 2), np.sin(np.asarray(pitch_rad) / 2)
-    cy, sy = np.cos(np.asarray(yaw_rad) / 2), np.sin(np.asarray(yaw_rad) / 2)
-    return np.stack(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ],
-        axis=-1,
-    )
+    yaw, pitch, roll = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (yaw_rad, pitch_rad, roll_rad)))
+    return _quat(Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=-1).reshape(-1, 3)), yaw.shape)
 
 
 def quat_to_euler(q: np.ndarray) -> np.ndarray:
     """Roll, pitch, yaw (rad, ZYX) of (..., 4) unit quaternions, stacked in the last axis."""
     w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
+    # closed form rather than Rotation.as_euler, which warns at +-90 deg of pitch
     roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
     yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
@@ -83,13 +73,21 @@ def quat_to_euler(q: np.ndarray) -> np.ndarray:
 
 
 def quat_about_z(angle_rad) -> np.ndarray:
-    half = np.asarray(angle_rad, dtype=np.float64) / 2
-    zero = np.zeros_like(half)
-    return np.stack([np.cos(half), zero, zero, np.sin(half)], axis=-1)
+    angle = np.asarray(angle_rad, dtype=np.float64)
+    return _quat(Rotation.from_rotvec(angle.reshape(-1, 1) * np.array([0.0, 0.0, 1.0])), angle.shape)
 
 
 def quat_yaw(q: np.ndarray) -> np.ndarray:
     return quat_to_euler(q)[..., 2]
+
+
+def tilt_rad(q_estimate: np.ndarray, q_truth: np.ndarray) -> np.ndarray:
+    """Angle between the vertical axes the two orientations put in the sensor frame: the
+    tilt error, blind to any difference of yaw."""
+    up = np.array([0.0, 0.0, 1.0])
+    a = quat_rotate(quat_conjugate(q_estimate), up)
+    b = quat_rotate(quat_conjugate(q_truth), up)
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
 
 
 def wrap_angle(angle_rad) -> np.ndarray:
@@ -97,15 +95,28 @@ def wrap_angle(angle_rad) -> np.ndarray:
     return (np.asarray(angle_rad) + np.pi) % (2 * np.pi) - np.pi
 
 
+def interpolate_angle(t_src: np.ndarray, angle_rad: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
+    """Linear interpolation of an angle the short way round, wrapped."""
+    return wrap_angle(np.interp(t_dst, t_src, np.unwrap(angle_rad)))
+
+
+def slerp(t_src: np.ndarray, quat: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
+    """Spherical-linear interpolation of (N, 4) quaternions at ``t_dst``, held at the ends."""
+    t_src = np.asarray(t_src, dtype=np.float64)
+    t_dst = np.asarray(t_dst, dtype=np.float64)
+    return _quat(Slerp(t_src, _rotation(quat))(np.clip(t_dst, t_src[0], t_src[-1])), t_dst.shape)
+
+
 def integrate_gyro(q0: np.ndarray, gyro_radps: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
     """Attitude from body rates: q_{k+1} = q_k * exp(w_k dt_k / 2); returns (N+1, 4)."""
-    angle = np.linalg.norm(gyro_radps, axis=1) * dt_s
-    axis = gyro_radps / np.maximum(np.linalg.norm(gyro_radps, axis=1, keepdims=True), 1e-12)
-    steps = np.column_stack([np.cos(angle / 2), axis * np.sin(angle / 2)[:, None]])
+    steps = Rotation.from_rotvec(np.asarray(gyro_radps, dtype=np.float64) * np.asarray(dt_s)[:, None]).as_quat(scalar_first=True)
     out = np.empty((len(steps) + 1, 4))
-    out[0] = q0
-    q = np.asarray(q0, dtype=np.float64)
-    for k, dq in enumerate(steps):
-        q = quat_multiply(q, dq)
-        out[k + 1] = q
-    return quat_normalize(out)
+    w, x, y, z = (float(c) for c in quat_normalize(q0))
+    out[0] = w, x, y, z
+    for k, (sw, sx, sy, sz) in enumerate(steps.tolist()):
+        w, x, y, z = (w * sw - x * sx - y * sy - z * sz, w * sx + x * sw + y * sz - z * sy,
+                      w * sy - x * sz + y * sw + z * sx, w * sz + x * sy - y * sx + z * sw)
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        w, x, y, z = w / norm, x / norm, y / norm, z / norm
+        out[k + 1] = w, x, y, z
+    return out

@@ -12,6 +12,8 @@ import math
 
 import numpy as np
 
+from firmware_io.rotations import quat_from_euler
+
 
 def _normalise(x: float, y: float, z: float) -> tuple[float, float, float]:
     n = math.sqrt(x * x + y * y + z * z)
@@ -31,12 +33,7 @@ def initial_quaternion(acc: np.ndarray, mag: np.ndarray | None = None) -> np.nda
         hx = mx * cp + my * sr * sp + mz * cr * sp
         hy = my * cr - mz * sr
         yaw = math.atan2(-hy, hx)
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array(
-        [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
-    )
+    return quat_from_euler(roll, pitch, yaw)
 
 
 def mahony(

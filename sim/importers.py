@@ -53,9 +53,9 @@ from pathlib import Path
 import numpy as np
 
 from firmware_io.recording import GroundTruth, Recording, RecordingError, read_recording, write_recording
-from firmware_io.rotations import quat_about_z, quat_multiply, quat_rotate, quat_yaw
+from firmware_io.resample import interpolate, resample_imu, uniform_grid
+from firmware_io.rotations import quat_about_z, quat_multiply, quat_rotate, quat_yaw, slerp
 from sim.fusion import mahony
-from sim.resample import interpolate, interpolate_quat, resample_imu, uniform_grid
 
 log = logging.getLogger(__name__)
 
@@ -278,7 +278,7 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
     acc = resample_imu(raw.t_s, raw.acc_mps2, t)
     mag = resample_imu(raw.t_s, raw.mag_uT, t) if raw.mag_uT is not None else np.full((len(t), 3), np.nan)
     if raw.quat_wxyz is not None:
-        quat = interpolate_quat(raw.t_s, raw.quat_wxyz, t)
+        quat = slerp(raw.t_s, raw.quat_wxyz, t)
         orientation = "recorded"
     else:
         if fusion == "9axis" and raw.mag_uT is None:
@@ -289,7 +289,7 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
     aligned = None
     if raw.gt_t_s is not None:
         pos = interpolate(raw.gt_t_s, raw.gt_pos_m, t)
-        gt_quat = interpolate_quat(raw.gt_t_s, raw.gt_quat_wxyz, t) if raw.gt_quat_wxyz is not None else np.tile([1.0, 0, 0, 0], (len(t), 1))
+        gt_quat = slerp(raw.gt_t_s, raw.gt_quat_wxyz, t) if raw.gt_quat_wxyz is not None else np.tile([1.0, 0, 0, 0], (len(t), 1))
         pos = pos - pos[0]
         if raw.gt_quat_wxyz is not None:
             aligned = float(quat_yaw(gt_quat[0]) - quat_yaw(quat[0]))

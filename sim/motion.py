@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_io.rotations import wrap_angle
 from sim.floorplan import FloorPlan
 
 
@@ -120,10 +121,6 @@ class _Robot:
         return len(self.log)
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
 def _split_at_sharp_turns(points: list[tuple[float, float]], sharp: float) -> list[list[tuple[float, float]]]:
     pieces, current = [], [points[0]]
     for i in range(1, len(points)):
@@ -131,7 +128,7 @@ def _split_at_sharp_turns(points: list[tuple[float, float]], sharp: float) -> li
         if i < len(points) - 1:
             h0 = math.atan2(points[i][1] - points[i - 1][1], points[i][0] - points[i - 1][0])
             h1 = math.atan2(points[i + 1][1] - points[i][1], points[i + 1][0] - points[i][0])
-            if abs(_wrap(h1 - h0)) > sharp:
+            if abs(wrap_angle(h1 - h0)) > sharp:
                 pieces.append(current)
                 current = [points[i]]
     pieces.append(current)
@@ -222,7 +219,7 @@ class RouteDriver:
                 cruise = self._cruise()
             look = min(s.lookahead_m, remaining) if remaining > 0.02 else 0.02
             tx, ty, vertex_turn, vertex_dist = self._lookahead(piece, seg, px, py, look)
-            alpha = _wrap(math.atan2(ty - robot.y, tx - robot.x) - robot.yaw)
+            alpha = float(wrap_angle(math.atan2(ty - robot.y, tx - robot.x) - robot.yaw))
             dist = max(math.hypot(tx - robot.x, ty - robot.y), 0.05)
             kappa = 2.0 * math.sin(alpha) / dist
             v_cmd = min(cruise, math.sqrt(2.0 * 0.8 * max(remaining - 0.03, 0.0)))
@@ -271,7 +268,7 @@ class RouteDriver:
             if i + 2 < len(piece) and vertex_dist == math.inf:
                 h0 = math.atan2(by - piece[i][1], bx - piece[i][0])
                 h1 = math.atan2(piece[i + 2][1] - by, piece[i + 2][0] - bx)
-                vertex_turn, vertex_dist = abs(_wrap(h1 - h0)), travelled
+                vertex_turn, vertex_dist = abs(wrap_angle(h1 - h0)), travelled
             if target is None:
                 left -= step
             x, y = bx, by

@@ -1,9 +1,8 @@
-"""Resampling recordings onto a uniform time grid (imports from other IMUs and rates)."""
+"""Resampling onto other sample times: imports from other IMUs and rates, and ground truth
+at the estimate's times in evaluation. Orientations resample with ``rotations.slerp``."""
 from __future__ import annotations
 
 import numpy as np
-
-from firmware_io.rotations import quat_normalize
 
 
 def uniform_grid(t_start_s: float, t_end_s: float, rate_hz: float) -> np.ndarray:
@@ -31,25 +30,6 @@ def lowpass(values: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.ndarray:
 def interpolate(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
     """Linear interpolation of (N, C) values."""
     return np.column_stack([np.interp(t_dst, t_src, values[:, c]) for c in range(values.shape[1])])
-
-
-def interpolate_quat(t_src: np.ndarray, quat: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
-    """Spherical-linear interpolation of unit quaternions (w, x, y, z)."""
-    q = quat_normalize(quat).copy()
-    # one hemisphere, so neighbours interpolate the short way round
-    flips = np.cumsum(np.concatenate([[False], np.sum(q[1:] * q[:-1], axis=1) < 0])) % 2 == 1
-    q[flips] *= -1
-    i = np.clip(np.searchsorted(t_src, t_dst, side="right") - 1, 0, len(t_src) - 2)
-    span = t_src[i + 1] - t_src[i]
-    f = np.clip((t_dst - t_src[i]) / np.where(span > 0, span, 1.0), 0.0, 1.0)[:, None]
-    a, b = q[i], q[i + 1]
-    dot = np.clip(np.sum(a * b, axis=1, keepdims=True), -1.0, 1.0)
-    theta = np.arccos(dot)
-    sin = np.sin(theta)
-    small = sin < 1e-6
-    wa = np.where(small, 1.0 - f, np.sin((1.0 - f) * theta) / np.where(small, 1.0, sin))
-    wb = np.where(small, f, np.sin(f * theta) / np.where(small, 1.0, sin))
-    return quat_normalize(wa * a + wb * b)
 
 
 def resample_imu(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray) -> np.ndarray:

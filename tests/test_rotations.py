@@ -1,0 +1,68 @@
+"""The rotation module: conventions, shapes and the few closed forms it keeps."""
+import numpy as np
+import pytest
+
+from firmware_io.rotations import (
+    integrate_gyro,
+    interpolate_angle,
+    quat_about_z,
+    quat_from_euler,
+    quat_multiply,
+    quat_rotate,
+    quat_to_euler,
+    quat_to_matrix,
+    slerp,
+    tilt_rad,
+    wrap_angle,
+)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(7)
+
+
+def test_euler_angles_are_aerospace_zyx_and_round_trip(rng):
+    roll, pitch, yaw = rng.uniform(-1.4, 1.4, (3, 100))
+    q = quat_from_euler(roll, pitch, yaw)
+    np.testing.assert_allclose(quat_to_euler(q), np.column_stack([roll, pitch, yaw]), atol=1e-12)
+    # yaw alone turns the x axis towards y: a z-up, counter-clockwise convention
+    np.testing.assert_allclose(quat_rotate(quat_from_euler(0.0, 0.0, np.pi / 2), [1.0, 0.0, 0.0]), [0.0, 1.0, 0.0], atol=1e-12)
+
+
+def test_products_compose_as_matrices_and_broadcast(rng):
+    p = quat_from_euler(*rng.uniform(-1, 1, (3, 4, 5)))
+    q = quat_from_euler(*rng.uniform(-1, 1, (3, 4, 5)))
+    v = rng.standard_normal((4, 5, 3))
+    pq = quat_multiply(p, q)
+    assert pq.shape == (4, 5, 4)
+    np.testing.assert_allclose(quat_rotate(pq, v), quat_rotate(p, quat_rotate(q, v)), atol=1e-12)
+    np.testing.assert_allclose(quat_to_matrix(pq) @ v[..., None], quat_rotate(pq, v)[..., None], atol=1e-12)
+    assert quat_rotate(p[0, 0], v).shape == (4, 5, 3) and quat_rotate(p, v[0, 0]).shape == (4, 5, 3)
+
+
+def test_tilt_error_ignores_yaw_and_measures_a_tilt(rng):
+    q = quat_from_euler(*rng.uniform(-0.5, 0.5, (3, 50)))
+    assert np.abs(tilt_rad(quat_multiply(quat_about_z(rng.uniform(-3, 3, 50)), q), q)).max() < 1e-9
+    tilted = quat_multiply(quat_from_euler(np.deg2rad(3.0), 0.0, 0.0), q)
+    np.testing.assert_allclose(np.rad2deg(tilt_rad(tilted, q)), 3.0, atol=1e-9)
+
+
+def test_angles_wrap_and_interpolate_the_short_way(rng):
+    a = wrap_angle(rng.uniform(-20, 20, 1000))
+    assert a.min() >= -np.pi and a.max() < np.pi
+    mid = interpolate_angle(np.array([0.0, 1.0]), np.array([np.pi - 0.1, -np.pi + 0.1]), np.array([0.5]))
+    assert abs(abs(mid[0]) - np.pi) < 1e-9
+
+
+def test_slerp_moves_at_constant_rate_and_holds_at_the_ends():
+    q = quat_about_z(np.array([0.0, 1.0]))
+    out = slerp(np.array([0.0, 2.0]), q, np.array([-1.0, 0.5, 1.0, 3.0]))
+    np.testing.assert_allclose(quat_to_euler(out)[:, 2], [0.0, 0.25, 0.5, 1.0], atol=1e-12)
+
+
+def test_gyro_integration_of_a_constant_rate_matches_the_closed_form():
+    rate = np.array([0.0, 0.0, 0.3])
+    q = integrate_gyro(np.array([1.0, 0, 0, 0]), np.tile(rate, (1000, 1)), np.full(1000, 0.005))
+    np.testing.assert_allclose(quat_to_euler(q[-1])[2], 0.3 * 5.0, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
