@@ -30,7 +30,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[edge,export,bench,dev]'
+	$(PY) -m pip install --quiet -e '.[edge,export,sim,bench,dev]'
 	touch $(STAMP)
 
 # The deploy tests talk to a real sshd on loopback and copy with rsync.
@@ -55,6 +55,7 @@ data/bench/dataset.json: | setup
 bench: setup
 	$(PY) -m benchmarks.decode_throughput
 	$(PY) -m benchmarks.step_latency --bundle $(BUNDLE)
+	$(PY) -m benchmarks.orientation
 
 bench-accuracy: setup data/bench/dataset.json
 	$(VENV)/bin/neurit-bench accuracy --data data/bench --out benchmarks/results/accuracy --budget-min $(BENCH_BUDGET) --bundles $(BUNDLE)

@@ -30,13 +30,15 @@ from firmware_io.rotations import quat_about_z, quat_multiply, quat_rotate, quat
 from sim.body import BodySpec, body_kinematics
 from sim.buildings import get_building
 from sim.fusion import mahony
-from sim.imu import ImuSpec, RobotConstants, measure
+from sim.attitude import estimate_orientation
+from sim.imu import IMU_PROFILES, ImuReadings, ImuSpec, RobotConstants, measure
 from sim.motion import RobotSpec, RouteDriver
 from sim.noise import band_noise
 
 log = logging.getLogger(__name__)
 
 SIM_VERSION = 1
+FUSIONS = ("6axis", "9axis", "none")
 INTERNAL_RATE_HZ = 1000.0
 
 
@@ -78,7 +80,7 @@ class SequenceSpec:
     building: str
     duration_s: float
     seed: int
-    fusion: str = "6axis"  # or "9axis"
+    fusion: str = "6axis"  # the unit's onboard filter: "6axis", "9axis", or "none" (no onboard orientation)
     magnetometer: bool = True
 
 
@@ -89,21 +91,34 @@ def _seed(*parts) -> int:
 def simulate(spec: SequenceSpec, robot: RobotConstants, imu: ImuSpec = ImuSpec(), robot_spec: RobotSpec = RobotSpec(),
              body_spec: BodySpec = BodySpec(), gt_errors: GroundTruthErrors = GroundTruthErrors()) -> Recording:
     """One sequence, in the reference layout's terms."""
-    if spec.fusion not in ("6axis", "9axis"):
-        raise ValueError(f"fusion {spec.fusion!r}: expected 6axis or 9axis")
+    return simulate_with_sensor(spec, robot, imu, robot_spec, body_spec, gt_errors)[0]
+
+
+def simulate_with_sensor(spec: SequenceSpec, robot: RobotConstants, imu: ImuSpec = ImuSpec(), robot_spec: RobotSpec = RobotSpec(),
+                         body_spec: BodySpec = BodySpec(), gt_errors: GroundTruthErrors = GroundTruthErrors()) -> tuple[Recording, ImuReadings]:
+    """One sequence, and what its sensor truly did (true orientation and biases), for
+    checks that need more than the recording holds.
+
+    A unit with no onboard orientation (``fusion="none"``) gets the orientation an import
+    would compute for it (``sim.attitude``)."""
+    if spec.fusion not in FUSIONS:
+        raise ValueError(f"fusion {spec.fusion!r}: expected one of {', '.join(FUSIONS)}")
     rng = np.random.default_rng(spec.seed)
     building = get_building(spec.building)
     motion = RouteDriver(building.plan, robot_spec, rng, rate_hz=imu.rate_hz).drive(spec.duration_s)
     factor = int(INTERNAL_RATE_HZ / imu.rate_hz)
     fine = motion.upsample(factor)
     body = body_kinematics(fine, INTERNAL_RATE_HZ, building.gravity_mps2, building.floor_gradient, body_spec, rng)
-    readings = measure(body, building.field, imu, robot, fine["accel_mps2"], rng)
+    readings = measure(body, building.field, imu, robot, fine["accel_mps2"], rng, fine["speed_mps"])
 
     power_on_s = round(float(rng.uniform(5.0, 600.0)), 3)  # the device clock counts from power-up, in ms
     n = len(readings.index)
     t = power_on_s + (np.arange(n) + 1) / imu.rate_hz
-    quat_ns = mahony(t, readings.gyro_radps, readings.acc_mps2, readings.mag_uT if spec.fusion == "9axis" else None,
-                     gravity_mps2=building.gravity_mps2)
+    if spec.fusion == "none":
+        quat_ns, _ = estimate_orientation(t, readings.gyro_radps, readings.acc_mps2)
+    else:
+        quat_ns = mahony(t, readings.gyro_radps, readings.acc_mps2, readings.mag_uT if spec.fusion == "9axis" else None,
+                         gravity_mps2=building.gravity_mps2)
 
     # Navigation frame: rotate W so that the truth's sensor yaw matches the onboard yaw at t0.
     yaw_offset = float(quat_yaw(readings.quat_ws[0]) - quat_yaw(quat_ns[0]))
@@ -128,6 +143,7 @@ def simulate(spec: SequenceSpec, robot: RobotConstants, imu: ImuSpec = ImuSpec()
         "seed": spec.seed,
         "duration_s": spec.duration_s,
         "fusion": spec.fusion,
+        "orientation": "computed: sim.attitude (no onboard orientation)" if spec.fusion == "none" else f"onboard: mahony {spec.fusion}",
         "magnetometer": spec.magnetometer,
         "start_pose_w": {"x_m": float(start[0]), "y_m": float(start[1]), "nav_yaw_offset_rad": yaw_offset},
         "distance_m": float(np.sum(np.hypot(np.diff(body.pos_w_m[readings.index, 0]), np.diff(body.pos_w_m[readings.index, 1])))),
@@ -139,7 +155,7 @@ def simulate(spec: SequenceSpec, robot: RobotConstants, imu: ImuSpec = ImuSpec()
         "groundtruth_errors": asdict(gt_errors),
         "robot_constants": robot.as_dict(),
     }
-    return Recording(
+    recording = Recording(
         t_s=t,
         gyro_radps=readings.gyro_radps,
         acc_mps2=readings.acc_mps2,
@@ -148,6 +164,7 @@ def simulate(spec: SequenceSpec, robot: RobotConstants, imu: ImuSpec = ImuSpec()
         groundtruth=GroundTruth(t_s=t, pos_m=pos_n, quat_wxyz=quat_nb),
         info=info,
     )
+    return recording, readings
 
 
 def robot_constants(seed: int, imu: ImuSpec = ImuSpec()) -> RobotConstants:
@@ -155,7 +172,7 @@ def robot_constants(seed: int, imu: ImuSpec = ImuSpec()) -> RobotConstants:
     return RobotConstants.draw(imu, np.random.default_rng(_seed("robot", seed)))
 
 
-def dataset_plan(preset: str, seed: int) -> list[tuple[str, str, SequenceSpec]]:
+def dataset_plan(preset: str, seed: int, fusion: str = "6axis", magnetometer: bool = True) -> list[tuple[str, str, SequenceSpec]]:
     """(split, sequence name, spec) for every sequence of a preset."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
@@ -168,32 +185,42 @@ def dataset_plan(preset: str, seed: int) -> list[tuple[str, str, SequenceSpec]]:
                 seq_seed = _seed("sequence", seed, split, index)
                 lo, hi = p.duration_s
                 duration = lo if lo == hi else float(np.round(np.random.default_rng(seq_seed).uniform(lo, hi)))
-                plan.append((split, f"{building}-{index:03d}", SequenceSpec(building, duration, seq_seed)))
+                plan.append((split, f"{building}-{index:03d}", SequenceSpec(building, duration, seq_seed, fusion, magnetometer)))
                 index += 1
     return plan
 
 
-def _write_one(job: tuple[str, str, SequenceSpec, int, str, bool]) -> str:
-    split, name, spec, dataset_seed, out, overwrite = job
-    recording = simulate(spec, robot_constants(dataset_seed))
-    recording.info.update({"split": split, "dataset_seed": dataset_seed})
+def _write_one(job: tuple[str, str, SequenceSpec, int, str, bool, str]) -> str:
+    split, name, spec, dataset_seed, out, overwrite, profile = job
+    imu = IMU_PROFILES[profile]
+    recording = simulate(spec, robot_constants(dataset_seed, imu), imu)
+    recording.info.update({"split": split, "dataset_seed": dataset_seed, "imu_profile": profile})
     write_recording(Path(out) / split / name, recording, overwrite=overwrite)
     return f"{split}/{name}"
 
 
-def generate_dataset(preset: str, out: Path | str, seed: int, jobs: int = 2, overwrite: bool = False) -> list[str]:
-    """Write every sequence of a preset under ``out``; deterministic in ``seed``."""
+def generate_dataset(preset: str, out: Path | str, seed: int, jobs: int = 2, overwrite: bool = False,
+                     imu: str = "ch110", fusion: str = "6axis", magnetometer: bool = True) -> list[str]:
+    """Write every sequence of a preset under ``out``; deterministic in ``seed``.
+
+    ``imu`` names an ``IMU_PROFILES`` entry; ``fusion="none"`` simulates a unit without
+    onboard orientation, ``magnetometer=False`` one without a magnetometer."""
     out = Path(out)
-    plan = dataset_plan(preset, seed)
+    if imu not in IMU_PROFILES:
+        raise ValueError(f"unknown IMU profile {imu!r}; known: {', '.join(IMU_PROFILES)}")
+    if fusion == "9axis" and not magnetometer:
+        raise ValueError("9-axis fusion needs the magnetometer")
+    plan = dataset_plan(preset, seed, fusion, magnetometer)
     if not overwrite:
         existing = [f"{s}/{n}" for s, n, _ in plan if (out / s / n).exists()]
         if existing:
             raise FileExistsError(f"{out} already holds {existing[0]} (and {len(existing) - 1} more); pass --overwrite to replace")
     out.mkdir(parents=True, exist_ok=True)
     meta = {"preset": preset, "seed": seed, "sim_version": SIM_VERSION, "sequences": [f"{s}/{n}" for s, n, _ in plan],
-            "robot_constants": robot_constants(seed).as_dict(), "imu": ImuSpec().as_dict()}
+            "robot_constants": robot_constants(seed, IMU_PROFILES[imu]).as_dict(), "imu_profile": imu,
+            "imu": IMU_PROFILES[imu].as_dict(), "fusion": fusion, "magnetometer": magnetometer}
     (out / "dataset.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-    work = [(s, n, spec, seed, str(out), overwrite) for s, n, spec in plan]
+    work = [(s, n, spec, seed, str(out), overwrite, imu) for s, n, spec in plan]
     # Longest first, so the pool's last job is a short one.
     work.sort(key=lambda job: -job[2].duration_s)
     done = []

@@ -31,8 +31,9 @@ ground truth    ``t_*``, ``pos_{x,y,z}_m`` | ``_mm``, ``quat_{w,x,y,z}`` (option
 Accelerometer values are specific force (gravity included), in the sensor frame, as are
 the gyroscope and magnetometer. Any sample rate: everything is resampled to ``--rate``
 (200 Hz by default), low-passed first when the source is faster. Without an orientation
-the standard complementary filter (``sim.fusion.mahony``, 6-axis, or 9-axis with
-``--fusion 9axis``) computes one. Ground truth at a lower rate is interpolated (linear
+``sim.attitude`` estimates one from the gyroscope and accelerometer (a Mahony filter with
+gyro bias estimation, smooth accelerometer trust and still-period bias updates), or the
+9-axis complementary filter ``sim.fusion.mahony`` with ``--fusion 9axis``. Ground truth at a lower rate is interpolated (linear
 positions, spherical-linear orientation) and cropped to the span both cover.
 
 Frames: the navigation frame is the onboard orientation's. When the ground truth has
@@ -55,6 +56,7 @@ import numpy as np
 from firmware_io.recording import GroundTruth, Recording, RecordingError, read_recording, write_recording
 from firmware_io.resample import interpolate, resample_imu, uniform_grid
 from firmware_io.rotations import quat_about_z, quat_multiply, quat_rotate, quat_yaw, slerp
+from sim.attitude import AttitudeConfig, estimate_orientation, still_windows
 from sim.fusion import mahony
 
 log = logging.getLogger(__name__)
@@ -283,8 +285,18 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
     else:
         if fusion == "9axis" and raw.mag_uT is None:
             raise ImportFormatError("--fusion 9axis needs a magnetometer, and this recording has none")
-        quat = mahony(t, gyro, acc, mag if fusion == "9axis" else None)
-        orientation = f"computed: mahony {fusion}"
+        if fusion == "9axis":
+            quat = mahony(t, gyro, acc, mag)
+            orientation = "computed: mahony 9axis"
+        else:
+            quat, bias = estimate_orientation(t, gyro, acc)
+            orientation = "computed: sim.attitude (ahrs Mahony, gyro bias from still periods)"
+            still = float(np.mean(still_windows(gyro, acc, rate_hz, AttitudeConfig())))
+            if still == 0.0:
+                log.warning("the IMU is never still in this recording: its gyro bias is only estimated on the tilt axes, "
+                            "and the yaw drifts with the vertical axis's bias")
+            log.info("orientation: still %.0f %% of the time, gyro bias %s deg/s at the start, %s at the end", 100 * still,
+                     np.round(np.rad2deg(bias[0]), 2).tolist(), np.round(np.rad2deg(bias[-1]), 2).tolist())
     groundtruth = None
     aligned = None
     if raw.gt_t_s is not None:

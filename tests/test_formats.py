@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import subprocess
 import sys
 
@@ -101,13 +102,16 @@ def test_generic_import_converts_units_and_interpolates_ground_truth(tmp_path, u
     np.testing.assert_allclose(out.groundtruth.pos_m, rec.groundtruth.pos_m[:n] - rec.groundtruth.pos_m[0], atol=2e-3)
 
 
-def test_generic_import_of_a_faster_six_axis_imu_without_orientation(tmp_path):
+def test_generic_import_of_a_faster_six_axis_imu_without_orientation(tmp_path, caplog):
     fast = synthetic_recording(seconds=6, rate_hz=400, magnetometer=False)
     write_generic(tmp_path / "src", fast, mag=False, quat=False)
-    out = import_recording("generic", tmp_path / "src", rate_hz=200)
+    with caplog.at_level(logging.INFO, logger="sim.importers"):
+        out = import_recording("generic", tmp_path / "src", rate_hz=200)
     assert out.rate_hz == 200 and not out.has_magnetometer
     np.testing.assert_allclose(np.diff(out.t_s), 1 / 200, atol=1e-9)
-    assert out.info["orientation"].startswith("computed")
+    assert out.info["orientation"].startswith("computed: sim.attitude")
+    # the synthetic robot turns all the time: nothing tells its vertical gyro bias, and the import says so
+    assert any(r.levelname == "WARNING" and "never still" in r.getMessage() for r in caplog.records)
     # the filter's yaw follows the 0.3 rad/s turn of the synthetic robot
     yaw = np.unwrap(quat_yaw(out.quat_wxyz))
     assert yaw[-1] - yaw[0] == pytest.approx(0.3 * (out.t_s[-1] - out.t_s[0]), rel=0.05)
