@@ -36,6 +36,12 @@ gyro bias estimation, smooth accelerometer trust and still-period bias updates),
 9-axis complementary filter ``sim.fusion.mahony`` with ``--fusion 9axis``. Ground truth at a lower rate is interpolated (linear
 positions, spherical-linear orientation) and cropped to the span both cover.
 
+Before anything is resampled, ``sim.plausibility`` checks that the numbers agree with
+the units and frame the columns claim (a time column that gives an impossible rate or
+disagrees with ``--source-rate``, deg/s under ``_radps`` or the reverse, g under
+``_mps2``, a mirrored axis) and refuses with the column's name; ``--allow CHECK``
+overrides one for data known to be right.
+
 Frames: the navigation frame is the onboard orientation's. When the ground truth has
 an orientation, its positions are turned about the vertical so that its yaw agrees with
 the onboard yaw at the first sample (as RoNIN's own tools do), and start at zero;
@@ -48,7 +54,8 @@ import csv
 import json
 import logging
 import sys
-from dataclasses import dataclass
+from collections.abc import Set
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +65,7 @@ from firmware_io.resample import interpolate, resample_imu, uniform_grid
 from firmware_io.rotations import quat_about_z, quat_multiply, quat_rotate, quat_yaw, slerp
 from sim.attitude import AttitudeConfig, estimate_orientation, still_windows
 from sim.fusion import mahony
+from sim.plausibility import CHECKS, ImplausibleData, check_imu
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +95,8 @@ class RawImu:
     gt_t_s: np.ndarray | None = None
     gt_pos_m: np.ndarray | None = None
     gt_quat_wxyz: np.ndarray | None = None
+    # how the source names its time, gyro and accelerometer data, for messages
+    columns: dict[str, str] = field(default_factory=lambda: {"t": "time", "gyro": "gyroscope", "acc": "accelerometer"})
 
 
 # -- table reading ------------------------------------------------------------------------
@@ -140,6 +150,11 @@ def _pick(columns: dict[str, np.ndarray], path: Path, what: str, prefix: str, ax
     return None
 
 
+def _column(columns: dict[str, np.ndarray], prefix: str, axis: str, units: dict[str, float]) -> str:
+    """The name of the first axis's column as the file spells it, unit included."""
+    return next(f"{prefix}{axis}_{unit}" for unit in units if f"{prefix}{axis}_{unit}" in columns)
+
+
 def _time(columns: dict[str, np.ndarray], path: Path) -> np.ndarray:
     for unit, scale in TIME_UNITS.items():
         if f"t_{unit}" in columns:
@@ -176,7 +191,11 @@ def read_generic(src: Path) -> RawImu:
     mag = _pick(cols, imu_path, "magnetometer", "mag", "xyz", MAG_UNITS, required=False)
     quat = _pick(cols, imu_path, "orientation", "quat", "wxyz", {"": 1.0}, required=False)
     _check_finite(imu_path, gyroscope=gyro, accelerometer=acc, magnetometer=mag, orientation=quat)
-    raw = RawImu(t, gyro, acc, mag, quat)
+    raw = RawImu(t, gyro, acc, mag, quat, columns={
+        "t": f"{imu_path.name}: {_column(cols, 't', '', TIME_UNITS)}",
+        "gyro": f"{imu_path.name}: {_column(cols, 'gyro', '_x', GYRO_UNITS)}",
+        "acc": f"{imu_path.name}: {_column(cols, 'acc', '_x', ACC_UNITS)}",
+    })
     gt_path = _find(src, "groundtruth")
     if gt_path is not None:
         gcols = read_table(gt_path)
@@ -266,8 +285,11 @@ def read_ridi(path: Path) -> RawImu:
 
 
 # -- to the reference layout --------------------------------------------------------------
-def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", source: str = "") -> Recording:
-    """Resample to ``rate_hz``, fill in a missing orientation, align the ground truth."""
+def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", source: str = "",
+                 source_rate_hz: float | None = None, allow: Set[str] = frozenset()) -> Recording:
+    """Check the data is plausible, resample to ``rate_hz``, fill in a missing orientation,
+    align the ground truth. ``allow`` names the plausibility checks to skip."""
+    check_imu(raw.t_s, raw.gyro_radps, raw.acc_mps2, raw.columns, source_rate_hz, allow)
     t_start, t_end = raw.t_s[0], raw.t_s[-1]
     if raw.gt_t_s is not None:
         t_start, t_end = max(t_start, raw.gt_t_s[0]), min(t_end, raw.gt_t_s[-1])
@@ -320,7 +342,8 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
     return Recording(t, gyro, acc, mag, quat, groundtruth, info)
 
 
-def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = "6axis") -> Recording:
+def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = "6axis",
+                     source_rate_hz: float | None = None, allow: Set[str] = frozenset()) -> Recording:
     src = Path(src)
     if not src.exists():
         raise ImportFormatError(f"{src}: no such file or directory")
@@ -341,7 +364,7 @@ def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = 
         raw = read_generic(src)
     else:
         raise ImportFormatError(f"unknown format {fmt!r}; known: {', '.join(FORMATS)}")
-    return to_recording(raw, rate_hz, fusion, source=f"{fmt}:{src}")
+    return to_recording(raw, rate_hz, fusion, source=f"{fmt}:{src}", source_rate_hz=source_rate_hz, allow=allow)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -351,17 +374,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="sequence directory to write")
     parser.add_argument("--rate", type=float, default=200.0, help="target sample rate, Hz")
     parser.add_argument("--fusion", choices=("6axis", "9axis"), default="6axis", help="filter for a missing orientation")
+    parser.add_argument("--source-rate", type=float, help="the rate the IMU was set to, Hz: refuse a time column that disagrees")
+    parser.add_argument("--allow", action="append", choices=CHECKS, default=[], metavar="CHECK",
+                        help=f"skip a plausibility check for data known to be right ({', '.join(CHECKS)}); repeatable")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
     try:
-        recording = import_recording(args.format, args.src, args.rate, args.fusion)
+        recording = import_recording(args.format, args.src, args.rate, args.fusion, args.source_rate, frozenset(args.allow))
         if args.format == "neurit" and args.src.is_dir():
             if args.out.resolve() != args.src.resolve():
                 write_recording(args.out, recording, overwrite=args.overwrite)
         else:
             write_recording(args.out, recording, overwrite=args.overwrite)
-    except (ImportFormatError, FileExistsError) as exc:
+    except (ImportFormatError, ImplausibleData, FileExistsError) as exc:
         log.error("%s", exc)
         return 2
     log.info("wrote %s: %d samples at %g Hz, %s", args.out, len(recording), recording.rate_hz,
