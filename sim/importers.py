@@ -42,10 +42,14 @@ disagrees with ``--source-rate``, deg/s under ``_radps`` or the reverse, g under
 ``_mps2``, a mirrored axis) and refuses with the column's name; ``--allow CHECK``
 overrides one for data known to be right.
 
-Frames: the navigation frame is the onboard orientation's. When the ground truth has
-an orientation, its positions are turned about the vertical so that its yaw agrees with
-the onboard yaw at the first sample (as RoNIN's own tools do), and start at zero;
-without one they are taken to be in the navigation frame already.
+Frames: the navigation frame is the onboard (or computed) orientation's. Ground-truth
+positions come in ENU, NED or latitude/longitude/height (``--gt-frame enu|ned|lla``;
+``lat_deg, lon_deg, height_m`` columns for the last) and are converted to ENU
+(``sim.groundtruth``), then start at zero. An ENU ground truth with an orientation is
+turned about the vertical so that its yaw agrees with the onboard yaw at the first
+sample (as RoNIN's own tools do); without one, its course over the first stretch of
+motion is matched with the IMU's yaw, and ``info.json`` records the fitted offset and
+its residual (``groundtruth_heading``).
 """
 from __future__ import annotations
 
@@ -65,7 +69,8 @@ from firmware_io.resample import interpolate, resample_imu, uniform_grid
 from firmware_io.rotations import quat_about_z, quat_multiply, quat_rotate, quat_yaw, slerp
 from sim.attitude import AttitudeConfig, estimate_orientation, still_windows
 from sim.fusion import mahony
-from sim.plausibility import CHECKS, ImplausibleData, check_imu
+from sim.groundtruth import GT_FRAMES, GroundTruthFrameError, fit_heading, to_enu
+from sim.plausibility import CHECKS, ImplausibleData, check_heading_residual, check_imu
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +86,7 @@ GYRO_UNITS = {"radps": 1.0, "dps": np.pi / 180.0}
 ACC_UNITS = {"mps2": 1.0, "g": 9.80665}
 MAG_UNITS = {"uT": 1.0, "nT": 1e-3, "mT": 1e3, "gauss": 100.0}
 POS_UNITS = {"m": 1.0, "mm": 1e-3}
+LLA_COLUMNS = ("lat_deg", "lon_deg", "height_m")
 
 
 @dataclass
@@ -180,7 +186,7 @@ def _find(src: Path, stem: str) -> Path | None:
     return None
 
 
-def read_generic(src: Path) -> RawImu:
+def read_generic(src: Path, gt_frame: str = "enu") -> RawImu:
     imu_path = _find(src, "imu")
     if imu_path is None:
         raise ImportFormatError(f"{src}: no imu.csv or imu.npy")
@@ -200,7 +206,13 @@ def read_generic(src: Path) -> RawImu:
     if gt_path is not None:
         gcols = read_table(gt_path)
         raw.gt_t_s = _time(gcols, gt_path)
-        raw.gt_pos_m = _pick(gcols, gt_path, "position", "pos", "xyz", POS_UNITS)
+        if gt_frame == "lla":
+            missing = [name for name in LLA_COLUMNS if name not in gcols]
+            if missing:
+                raise ImportFormatError(f"{gt_path}: --gt-frame lla needs columns {', '.join(LLA_COLUMNS)}; no {missing[0]}")
+            raw.gt_pos_m = np.column_stack([gcols[name] for name in LLA_COLUMNS])
+        else:
+            raw.gt_pos_m = _pick(gcols, gt_path, "position", "pos", "xyz", POS_UNITS)
         raw.gt_quat_wxyz = _pick(gcols, gt_path, "orientation", "quat", "wxyz", {"": 1.0}, required=False)
         _check_finite(gt_path, position=raw.gt_pos_m, orientation=raw.gt_quat_wxyz)
     return raw
@@ -286,9 +298,10 @@ def read_ridi(path: Path) -> RawImu:
 
 # -- to the reference layout --------------------------------------------------------------
 def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", source: str = "",
-                 source_rate_hz: float | None = None, allow: Set[str] = frozenset()) -> Recording:
+                 source_rate_hz: float | None = None, allow: Set[str] = frozenset(), gt_frame: str = "enu") -> Recording:
     """Check the data is plausible, resample to ``rate_hz``, fill in a missing orientation,
-    align the ground truth. ``allow`` names the plausibility checks to skip."""
+    bring the ground truth (in ``gt_frame``) into the navigation frame. ``allow`` names the
+    plausibility checks to skip."""
     check_imu(raw.t_s, raw.gyro_radps, raw.acc_mps2, raw.columns, source_rate_hz, allow)
     t_start, t_end = raw.t_s[0], raw.t_s[-1]
     if raw.gt_t_s is not None:
@@ -320,16 +333,32 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
             log.info("orientation: still %.0f %% of the time, gyro bias %s deg/s at the start, %s at the end", 100 * still,
                      np.round(np.rad2deg(bias[0]), 2).tolist(), np.round(np.rad2deg(bias[-1]), 2).tolist())
     groundtruth = None
-    aligned = None
+    heading = None
     if raw.gt_t_s is not None:
-        pos = interpolate(raw.gt_t_s, raw.gt_pos_m, t)
-        gt_quat = slerp(raw.gt_t_s, raw.gt_quat_wxyz, t) if raw.gt_quat_wxyz is not None else np.tile([1.0, 0, 0, 0], (len(t), 1))
-        pos = pos - pos[0]
-        if raw.gt_quat_wxyz is not None:
-            aligned = float(quat_yaw(gt_quat[0]) - quat_yaw(quat[0]))
-            turn = quat_about_z(-aligned)
-            pos = quat_rotate(turn, pos)
-            gt_quat = quat_multiply(np.broadcast_to(turn, gt_quat.shape), gt_quat)
+        gt_quat_src = raw.gt_quat_wxyz
+        if gt_quat_src is not None and gt_frame != "enu":
+            log.warning("ground truth in %s: its orientation is dropped (only ENU orientations are read) and its heading "
+                        "is fitted from its course", gt_frame)
+            gt_quat_src = None
+        try:
+            pos = interpolate(raw.gt_t_s, to_enu(raw.gt_pos_m, gt_frame), t)
+            pos = pos - pos[0]
+            if gt_quat_src is not None:
+                gt_quat = slerp(raw.gt_t_s, gt_quat_src, t)
+                offset = float(quat_yaw(gt_quat[0]) - quat_yaw(quat[0]))
+                heading = {"method": "orientation", "offset_deg": float(np.rad2deg(offset))}
+            else:
+                fit = fit_heading(t, pos, t, quat_yaw(quat))
+                check_heading_residual(fit.residual_rad, gt_frame, allow)
+                offset, heading = fit.offset_rad, fit.as_dict()
+                gt_quat = np.tile([1.0, 0, 0, 0], (len(t), 1))
+                log.info("ground-truth heading: %.1f deg off the IMU's yaw, residual %.1f deg over %.0f s of motion",
+                         heading["offset_deg"], heading["residual_deg"], fit.span_s)
+        except GroundTruthFrameError as exc:
+            raise ImportFormatError(f"ground truth: {exc}") from None
+        turn = quat_about_z(-offset)
+        pos = quat_rotate(turn, pos)
+        gt_quat = quat_multiply(np.broadcast_to(turn, gt_quat.shape), gt_quat)
         groundtruth = GroundTruth(t_s=t, pos_m=pos, quat_wxyz=gt_quat)
     info = {
         "source": source,
@@ -337,13 +366,14 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
         "source_rate_hz": float(1.0 / np.median(np.diff(raw.t_s))),
         "orientation": orientation,
         "magnetometer": raw.mag_uT is not None,
-        "groundtruth_yaw_alignment_rad": aligned,
+        "groundtruth_frame": gt_frame if raw.gt_t_s is not None else None,
+        "groundtruth_heading": heading,
     }
     return Recording(t, gyro, acc, mag, quat, groundtruth, info)
 
 
 def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = "6axis",
-                     source_rate_hz: float | None = None, allow: Set[str] = frozenset()) -> Recording:
+                     source_rate_hz: float | None = None, allow: Set[str] = frozenset(), gt_frame: str = "enu") -> Recording:
     src = Path(src)
     if not src.exists():
         raise ImportFormatError(f"{src}: no such file or directory")
@@ -361,10 +391,10 @@ def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = 
     elif fmt == "generic":
         if not src.is_dir():
             raise ImportFormatError(f"{src}: the generic format is a directory holding imu.csv or imu.npy")
-        raw = read_generic(src)
+        raw = read_generic(src, gt_frame)
     else:
         raise ImportFormatError(f"unknown format {fmt!r}; known: {', '.join(FORMATS)}")
-    return to_recording(raw, rate_hz, fusion, source=f"{fmt}:{src}", source_rate_hz=source_rate_hz, allow=allow)
+    return to_recording(raw, rate_hz, fusion, source=f"{fmt}:{src}", source_rate_hz=source_rate_hz, allow=allow, gt_frame=gt_frame)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -377,11 +407,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--source-rate", type=float, help="the rate the IMU was set to, Hz: refuse a time column that disagrees")
     parser.add_argument("--allow", action="append", choices=CHECKS, default=[], metavar="CHECK",
                         help=f"skip a plausibility check for data known to be right ({', '.join(CHECKS)}); repeatable")
+    parser.add_argument("--gt-frame", choices=GT_FRAMES, default="enu",
+                        help="the ground truth's frame: pos_{x,y,z}_m in ENU or NED, or lat_deg, lon_deg, height_m")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
     try:
-        recording = import_recording(args.format, args.src, args.rate, args.fusion, args.source_rate, frozenset(args.allow))
+        recording = import_recording(args.format, args.src, args.rate, args.fusion, args.source_rate, frozenset(args.allow),
+                                     args.gt_frame)
         if args.format == "neurit" and args.src.is_dir():
             if args.out.resolve() != args.src.resolve():
                 write_recording(args.out, recording, overwrite=args.overwrite)

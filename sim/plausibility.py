@@ -18,7 +18,7 @@ from scipy.signal import butter, filtfilt
 log = logging.getLogger(__name__)
 
 GRAVITY_MPS2 = 9.80665
-CHECKS = ("sample-rate", "gyro-units", "accelerometer-magnitude", "handedness")
+CHECKS = ("sample-rate", "gyro-units", "accelerometer-magnitude", "handedness", "groundtruth-heading")
 
 MAX_PLAUSIBLE_RATE_RADPS = np.deg2rad(1000.0)  # a wheeled robot turns at a few rad/s; gyros saturate near 2000 deg/s
 MIN_PEAK_RATE_RADPS = np.deg2rad(2.0)  # any run longer than a few seconds turns faster than this at some point
@@ -28,6 +28,7 @@ GRAVITY_TOLERANCE = 0.1
 HANDEDNESS_BAND_HZ = 2.0
 HANDEDNESS_THRESHOLD = 0.15  # correlation; about 1.5 sigma of chance over the shortest run judged
 HANDEDNESS_MIN_SAMPLES_AT_BAND = 120  # independent samples of the band: below this the sign is a coin toss
+MAX_HEADING_RESIDUAL_RAD = np.deg2rad(20.0)  # a wheeled robot's course follows its yaw to within its sideslip
 
 
 class ImplausibleData(ValueError):
@@ -97,6 +98,14 @@ def check_handedness(t_s: np.ndarray, gyro_radps: np.ndarray, acc_mps2: np.ndarr
                               f"gyro's sense of rotation (correlation {correlation:+.2f}): a left-handed frame, or one "
                               "sensor's axis flipped")
     log.info("handedness: gravity and the gyro agree (correlation %+.2f)", correlation)
+
+
+def check_heading_residual(residual_rad: float, gt_frame: str, allow: Set[str] = frozenset()) -> None:
+    """The ground truth's course, turned by the fitted offset, must follow the IMU's yaw."""
+    if "groundtruth-heading" not in allow and residual_rad > MAX_HEADING_RESIDUAL_RAD:
+        raise ImplausibleData("groundtruth-heading", f"ground truth ({gt_frame}): its course does not follow the IMU's yaw "
+                              f"(residual {np.rad2deg(residual_rad):.0f} deg after the best heading offset): is it in another "
+                              "frame (--gt-frame ned is a mirror image of enu), or off the IMU's clock?")
 
 
 def check_imu(t_s: np.ndarray, gyro_radps: np.ndarray, acc_mps2: np.ndarray, columns: Mapping[str, str],

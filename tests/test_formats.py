@@ -155,7 +155,7 @@ def test_ronin_import(tmp_path):
         f["pose/tango_pos"] = quat_rotate(turn, rec.groundtruth.pos_m) + [3.0, -2.0, 1.0]
         f["pose/tango_ori"] = quat_multiply(np.broadcast_to(turn, rec.quat_wxyz.shape), rec.groundtruth.quat_wxyz)
     out = import_recording("ronin", tmp_path)
-    assert out.info["groundtruth_yaw_alignment_rad"] == pytest.approx(yaw_offset)
+    assert out.info["groundtruth_heading"] == {"method": "orientation", "offset_deg": pytest.approx(np.rad2deg(yaw_offset))}
     np.testing.assert_allclose(out.groundtruth.pos_m, rec.groundtruth.pos_m - rec.groundtruth.pos_m[0], atol=1e-9)
     np.testing.assert_allclose(out.gyro_radps, rec.gyro_radps, atol=1e-12)
 

@@ -1,0 +1,71 @@
+"""Position-only ground truth in ENU, NED or latitude/longitude: into the navigation frame."""
+import numpy as np
+import pymap3d
+import pytest
+
+from firmware_io.rotations import quat_about_z, quat_rotate
+from sim.generate import SequenceSpec, robot_constants, simulate
+from sim.importers import ImportFormatError, import_recording
+from sim.plausibility import ImplausibleData
+
+OFFSET_DEG = 40.0  # the reference system's heading origin, against the IMU's
+
+
+@pytest.fixture(scope="module")
+def simulated():
+    return simulate(SequenceSpec("B", 60.0, 21), robot_constants(0))
+
+
+def write(src, recording, gt_columns: dict[str, np.ndarray]):
+    src.mkdir(parents=True, exist_ok=True)
+    imu = {"t_s": recording.t_s} | {f"gyro_{a}_radps": recording.gyro_radps[:, i] for i, a in enumerate("xyz")}
+    imu |= {f"acc_{a}_mps2": recording.acc_mps2[:, i] for i, a in enumerate("xyz")}
+    imu |= {f"quat_{a}": recording.quat_wxyz[:, i] for i, a in enumerate("wxyz")}
+    for stem, table in (("imu", imu), ("groundtruth", gt_columns)):
+        np.savetxt(src / f"{stem}.csv", np.column_stack(list(table.values())), delimiter=",", header=",".join(table),
+                   comments="", fmt="%.12g")
+    return src
+
+
+def reference_enu(recording) -> tuple[np.ndarray, np.ndarray]:
+    """The truth as a reference system with its own heading origin reports it, at 10 Hz."""
+    every = slice(None, None, 20)
+    return recording.t_s[every], quat_rotate(quat_about_z(np.deg2rad(OFFSET_DEG)), recording.groundtruth.pos_m[every])
+
+
+def test_the_heading_offset_is_fitted_from_the_course_and_recorded(tmp_path, simulated):
+    t, enu = reference_enu(simulated)
+    src = write(tmp_path / "enu", simulated, {"t_s": t, "pos_x_m": enu[:, 0], "pos_y_m": enu[:, 1], "pos_z_m": enu[:, 2]})
+    out = import_recording("generic", src)
+    heading = out.info["groundtruth_heading"]
+    assert heading["method"] == "course" and out.info["groundtruth_frame"] == "enu"
+    assert heading["offset_deg"] == pytest.approx(OFFSET_DEG, abs=2.0) and heading["residual_deg"] < 5.0
+    truth = np.interp(out.t_s, simulated.t_s, simulated.groundtruth.pos_m[:, 0]) - simulated.groundtruth.pos_m[0, 0]
+    assert np.abs(out.groundtruth.pos_m[:, 0] - truth).max() < 1.0
+
+
+def test_ned_and_lla_import_to_the_same_trajectory_as_enu(tmp_path, simulated):
+    t, enu = reference_enu(simulated)
+    as_enu = import_recording("generic", write(tmp_path / "enu", simulated,
+                                               {"t_s": t, "pos_x_m": enu[:, 0], "pos_y_m": enu[:, 1], "pos_z_m": enu[:, 2]}))
+    ned = write(tmp_path / "ned", simulated, {"t_s": t, "pos_x_m": enu[:, 1], "pos_y_m": enu[:, 0], "pos_z_m": -enu[:, 2]})
+    lat, lon, height = pymap3d.enu2geodetic(enu[:, 0], enu[:, 1], enu[:, 2], 52.0, 4.37, 12.0)
+    lla = write(tmp_path / "lla", simulated, {"t_s": t, "lat_deg": lat, "lon_deg": lon, "height_m": height})
+    for src, frame in ((ned, "ned"), (lla, "lla")):
+        out = import_recording("generic", src, gt_frame=frame)
+        assert out.info["groundtruth_frame"] == frame
+        np.testing.assert_allclose(out.groundtruth.pos_m, as_enu.groundtruth.pos_m, atol=1e-3)
+    # NED read as if it were ENU is a mirror image: its course cannot follow the IMU's yaw
+    with pytest.raises(ImplausibleData, match=r"course does not follow the IMU's yaw .*--gt-frame ned"):
+        import_recording("generic", ned)
+    mirrored = import_recording("generic", ned, allow={"groundtruth-heading"})
+    assert mirrored.info["groundtruth_heading"]["residual_deg"] > 20.0
+
+
+def test_ground_truth_that_never_moves_or_lacks_columns_is_refused(tmp_path, simulated):
+    t = simulated.t_s[::20]
+    still = write(tmp_path / "still", simulated, {"t_s": t, "pos_x_m": 0 * t, "pos_y_m": 0 * t, "pos_z_m": 0 * t})
+    with pytest.raises(ImportFormatError, match="never moves faster"):
+        import_recording("generic", still)
+    with pytest.raises(ImportFormatError, match="--gt-frame lla needs columns lat_deg, lon_deg, height_m; no lat_deg"):
+        import_recording("generic", still, gt_frame="lla")
