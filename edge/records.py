@@ -45,7 +45,3 @@ class AppendOnlyFile:
             self.flush()
             self._file.close()
 
-
-def read_tum(path: Path) -> np.ndarray:
-    """(N, 8) array of a TUM trajectory file."""
-    return np.loadtxt(path, ndmin=2)

@@ -18,7 +18,7 @@ from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
 from firmware_io.emulator import Ch110Emulator, FaultSpec, FaultSpecError
 from firmware_io.link import DEFAULT_BAUD, SerialLink, check_baud
 from firmware_io.recording import RecordingError, read_recording
-from firmware_io.schema import SAMPLE_DTYPE
+from firmware_io.schema import column_names, table_rows
 
 log = logging.getLogger("neurit-ch110")
 
@@ -29,31 +29,6 @@ def stop_on_signals() -> threading.Event:
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
     return stop
-
-
-def sample_columns() -> list[str]:
-    """Flat column names of the sample schema: ``acc_mps2_x`` and so on."""
-    names = []
-    for name in SAMPLE_DTYPE.names:
-        shape = SAMPLE_DTYPE[name].shape
-        if not shape:
-            names.append(name)
-        elif name == "quat_wxyz":
-            names += [f"{name}_{axis}" for axis in "wxyz"]
-        elif name == "euler_rad":
-            names += [f"{axis}_rad" for axis in ("roll", "pitch", "yaw")]
-        else:
-            names += [f"{name}_{axis}" for axis in "xyz"]
-    return names
-
-
-def sample_rows(samples: np.ndarray):
-    for sample in samples:
-        row = []
-        for name in SAMPLE_DTYPE.names:
-            value = sample[name]
-            row += [v.item() for v in value] if np.ndim(value) else [value.item()]
-        yield row
 
 
 def cmd_emulate(args: argparse.Namespace) -> int:
@@ -99,11 +74,11 @@ def cmd_decode(args: argparse.Namespace) -> int:
         out.write("\n")
     elif args.format == "csv":
         writer = csv.writer(out)
-        writer.writerow(sample_columns())
-        writer.writerows(sample_rows(samples))
+        writer.writerow(column_names())
+        writer.writerows(table_rows(samples))
     else:
-        columns = sample_columns()
-        for row in sample_rows(samples):
+        columns = column_names()
+        for row in table_rows(samples):
             out.write(json.dumps({k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in zip(columns, row)}))
             out.write("\n")
     return 0

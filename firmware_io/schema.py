@@ -23,6 +23,10 @@ user_id        ()      0x90 user id, -1 when absent
 
 Floating fields a frame does not carry are NaN. Sensor values are float32, the precision
 the CH110 sends; times are float64.
+
+As a table (CSV, JSON lines), one column per component, named ``quantity_axis_unit``:
+``t_s``, ``acc_x_mps2`` ... ``gyro_z_radps``, ``mag_x_uT``, ``quat_w`` ... ``quat_z``,
+``euler_roll_rad``; the same names ``neurit-import --format generic`` reads.
 """
 from __future__ import annotations
 
@@ -69,3 +73,37 @@ _ABSENT = _absent_sample()
 def has_magnetometer(samples: np.ndarray) -> bool:
     """True when every sample carries a finite magnetometer reading."""
     return bool(len(samples)) and bool(np.isfinite(samples["mag_uT"]).all())
+
+
+_AXES = {"quat_wxyz": "wxyz", "euler_rad": ("roll", "pitch", "yaw")}
+
+
+def _split(field: str) -> tuple[str, str]:
+    """``acc_mps2`` -> (``acc``, ``mps2``): the quantity and its unit."""
+    quantity, _, unit = field.rpartition("_")
+    return quantity, unit
+
+
+def column_names() -> list[str]:
+    """The flat table columns of ``SAMPLE_DTYPE``, in field order."""
+    names = []
+    for field in SAMPLE_DTYPE.names:
+        shape = SAMPLE_DTYPE[field].shape
+        if not shape:
+            names.append(field)
+        elif field == "quat_wxyz":
+            names += [f"quat_{axis}" for axis in _AXES[field]]
+        else:
+            quantity, unit = _split(field)
+            names += [f"{quantity}_{axis}_{unit}" for axis in _AXES.get(field, "xyz")]
+    return names
+
+
+def table_rows(samples: np.ndarray):
+    """Rows of plain Python numbers, in ``column_names()`` order."""
+    for sample in samples:
+        row = []
+        for field in SAMPLE_DTYPE.names:
+            value = sample[field]
+            row += [v.item() for v in value] if np.ndim(value) else [value.item()]
+        yield row

@@ -10,11 +10,17 @@ Formats
 ``ridi``    RIDI ``processed/data.csv`` (or a directory holding it): ``time`` (ns), then
             ``gyro``, ``acce``, ``linacce``, ``grav``, ``magnet``, ``pos``, ``ori``, ``rv``.
 ``generic`` any IMU, documented below.
+``ch110``   a raw CH110 byte stream (``neurit-ch110 record``, or the daemon's capture),
+            decoded with the daemon's decoder; the device clock and the onboard
+            orientation are kept.
 
 Generic layout
 --------------
 A directory holding ``imu.csv`` (header row) or ``imu.npy`` (with ``columns.json``, a JSON
-list of column names), and optionally ``groundtruth.csv`` / ``groundtruth.npy`` likewise.
+list of column names), and optionally ``groundtruth.csv`` / ``groundtruth.npy`` likewise;
+or one IMU table, such as the CSV ``neurit-ch110 decode --format csv`` writes (the column
+names are the sample schema's, ``firmware_io.schema.column_names``). ``--groundtruth FILE``
+(TUM or a table) gives the ground truth of a table or a CH110 capture.
 Column names carry their unit, and values are converted on the way in:
 
 =============== ===================================================== ===========
@@ -64,9 +70,11 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_io.decoder import decode_capture
 from firmware_io.recording import GroundTruth, Recording, RecordingError, read_recording, write_recording
 from firmware_io.resample import interpolate, resample_imu, uniform_grid
 from firmware_io.rotations import quat_about_z, quat_multiply, quat_rotate, quat_yaw, slerp
+from firmware_io.tum import TumFormatError, read_tum
 from sim.attitude import AttitudeConfig, estimate_orientation, still_windows
 from sim.fusion import mahony
 from sim.groundtruth import GT_FRAMES, GroundTruthFrameError, fit_heading, to_enu
@@ -74,7 +82,7 @@ from sim.plausibility import CHECKS, ImplausibleData, check_heading_residual, ch
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("neurit", "ronin", "ridi", "generic")
+FORMATS = ("neurit", "ronin", "ridi", "generic", "ch110")
 
 
 class ImportFormatError(ValueError):
@@ -186,36 +194,79 @@ def _find(src: Path, stem: str) -> Path | None:
     return None
 
 
-def read_generic(src: Path, gt_frame: str = "enu") -> RawImu:
-    imu_path = _find(src, "imu")
-    if imu_path is None:
-        raise ImportFormatError(f"{src}: no imu.csv or imu.npy")
+def _absent_if_nan(values: np.ndarray | None) -> np.ndarray | None:
+    """A column group that is NaN throughout (a decoded stream without it) is absent."""
+    return None if values is None or np.isnan(values).all() else values
+
+
+def read_imu_table(imu_path: Path) -> RawImu:
+    """The IMU columns of one table (``imu.csv``, or a CSV that ``neurit-ch110 decode`` wrote)."""
     cols = read_table(imu_path)
     t = _time(cols, imu_path)
     gyro = _pick(cols, imu_path, "gyroscope", "gyro", "xyz", GYRO_UNITS)
     acc = _pick(cols, imu_path, "accelerometer", "acc", "xyz", ACC_UNITS)
-    mag = _pick(cols, imu_path, "magnetometer", "mag", "xyz", MAG_UNITS, required=False)
-    quat = _pick(cols, imu_path, "orientation", "quat", "wxyz", {"": 1.0}, required=False)
+    mag = _absent_if_nan(_pick(cols, imu_path, "magnetometer", "mag", "xyz", MAG_UNITS, required=False))
+    quat = _absent_if_nan(_pick(cols, imu_path, "orientation", "quat", "wxyz", {"": 1.0}, required=False))
     _check_finite(imu_path, gyroscope=gyro, accelerometer=acc, magnetometer=mag, orientation=quat)
-    raw = RawImu(t, gyro, acc, mag, quat, columns={
+    return RawImu(t, gyro, acc, mag, quat, columns={
         "t": f"{imu_path.name}: {_column(cols, 't', '', TIME_UNITS)}",
         "gyro": f"{imu_path.name}: {_column(cols, 'gyro', '_x', GYRO_UNITS)}",
         "acc": f"{imu_path.name}: {_column(cols, 'acc', '_x', ACC_UNITS)}",
     })
-    gt_path = _find(src, "groundtruth")
-    if gt_path is not None:
-        gcols = read_table(gt_path)
-        raw.gt_t_s = _time(gcols, gt_path)
-        if gt_frame == "lla":
-            missing = [name for name in LLA_COLUMNS if name not in gcols]
-            if missing:
-                raise ImportFormatError(f"{gt_path}: --gt-frame lla needs columns {', '.join(LLA_COLUMNS)}; no {missing[0]}")
-            raw.gt_pos_m = np.column_stack([gcols[name] for name in LLA_COLUMNS])
-        else:
-            raw.gt_pos_m = _pick(gcols, gt_path, "position", "pos", "xyz", POS_UNITS)
-        raw.gt_quat_wxyz = _pick(gcols, gt_path, "orientation", "quat", "wxyz", {"": 1.0}, required=False)
-        _check_finite(gt_path, position=raw.gt_pos_m, orientation=raw.gt_quat_wxyz)
-    return raw
+
+
+def read_groundtruth(raw: RawImu, gt_path: Path, gt_frame: str = "enu") -> None:
+    """Ground truth from a TUM file (``.tum`` or ``.txt``: ``t x y z qx qy qz qw``) or a table."""
+    if gt_path.suffix in (".tum", ".txt"):
+        try:
+            table = read_tum(gt_path)
+        except (OSError, TumFormatError) as exc:
+            raise ImportFormatError(str(exc)) from None
+        raw.gt_t_s, raw.gt_pos_m, raw.gt_quat_wxyz = table[:, 0], table[:, 1:4], table[:, [7, 4, 5, 6]]
+        return
+    gcols = read_table(gt_path)
+    raw.gt_t_s = _time(gcols, gt_path)
+    if gt_frame == "lla":
+        missing = [name for name in LLA_COLUMNS if name not in gcols]
+        if missing:
+            raise ImportFormatError(f"{gt_path}: --gt-frame lla needs columns {', '.join(LLA_COLUMNS)}; no {missing[0]}")
+        raw.gt_pos_m = np.column_stack([gcols[name] for name in LLA_COLUMNS])
+    else:
+        raw.gt_pos_m = _pick(gcols, gt_path, "position", "pos", "xyz", POS_UNITS)
+    raw.gt_quat_wxyz = _pick(gcols, gt_path, "orientation", "quat", "wxyz", {"": 1.0}, required=False)
+    _check_finite(gt_path, position=raw.gt_pos_m, orientation=raw.gt_quat_wxyz)
+
+
+def read_generic(src: Path) -> RawImu:
+    """The IMU table of a directory holding ``imu.csv``/``imu.npy``, or one IMU table."""
+    if src.is_file():
+        return read_imu_table(src)
+    imu_path = _find(src, "imu")
+    if imu_path is None:
+        raise ImportFormatError(f"{src}: no imu.csv or imu.npy")
+    return read_imu_table(imu_path)
+
+
+def read_ch110_capture(path: Path, rate_hz: float | None = None) -> RawImu:
+    """A raw CH110 byte stream (``neurit-ch110 record``, or the daemon's capture), decoded
+    with the daemon's own decoder: the device clock and the onboard orientation are kept."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ImportFormatError(f"{path}: cannot read the capture ({exc})") from None
+    samples, stats = decode_capture(data, rate_hz=rate_hz)
+    if len(samples) < 2:
+        raise ImportFormatError(f"{path}: {len(samples)} samples decoded from {len(data)} bytes: not a CH110 capture "
+                                f"({stats.crc_errors} CRC errors)")
+    t = samples["t_s"]
+    if not np.isfinite(t).all():
+        raise ImportFormatError(f"{path}: its frames carry no device time (no 0x91 system time): pass --source-rate")
+    log.info("decoded %d samples from %s (%d CRC errors, %d bytes skipped)", len(samples), path, stats.crc_errors,
+             stats.bytes_skipped)
+    as_float = {field: samples[field].astype(np.float64) for field in ("gyro_radps", "acc_mps2", "mag_uT", "quat_wxyz")}
+    return RawImu(t.astype(np.float64), as_float["gyro_radps"], as_float["acc_mps2"], _absent_if_nan(as_float["mag_uT"]),
+                  _absent_if_nan(as_float["quat_wxyz"]),
+                  columns={"t": f"{path.name}: device clock", "gyro": f"{path.name}: gyroscope", "acc": f"{path.name}: accelerometer"})
 
 
 def _h5(path: Path):
@@ -373,7 +424,8 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
 
 
 def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = "6axis",
-                     source_rate_hz: float | None = None, allow: Set[str] = frozenset(), gt_frame: str = "enu") -> Recording:
+                     source_rate_hz: float | None = None, allow: Set[str] = frozenset(), gt_frame: str = "enu",
+                     groundtruth: Path | None = None) -> Recording:
     src = Path(src)
     if not src.exists():
         raise ImportFormatError(f"{src}: no such file or directory")
@@ -389,11 +441,18 @@ def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = 
     elif fmt == "ridi":
         raw = read_ridi(src)
     elif fmt == "generic":
-        if not src.is_dir():
-            raise ImportFormatError(f"{src}: the generic format is a directory holding imu.csv or imu.npy")
-        raw = read_generic(src, gt_frame)
+        raw = read_generic(src)
+        groundtruth = groundtruth or (_find(src, "groundtruth") if src.is_dir() else None)
+    elif fmt == "ch110":
+        raw = read_ch110_capture(src, source_rate_hz)
     else:
         raise ImportFormatError(f"unknown format {fmt!r}; known: {', '.join(FORMATS)}")
+    if groundtruth is not None:
+        if fmt not in ("generic", "ch110"):
+            raise ImportFormatError(f"--groundtruth goes with the generic and ch110 formats; {fmt} brings its own")
+        if not Path(groundtruth).exists():
+            raise ImportFormatError(f"{groundtruth}: no such ground-truth file")
+        read_groundtruth(raw, Path(groundtruth), gt_frame)
     return to_recording(raw, rate_hz, fusion, source=f"{fmt}:{src}", source_rate_hz=source_rate_hz, allow=allow, gt_frame=gt_frame)
 
 
@@ -407,6 +466,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--source-rate", type=float, help="the rate the IMU was set to, Hz: refuse a time column that disagrees")
     parser.add_argument("--allow", action="append", choices=CHECKS, default=[], metavar="CHECK",
                         help=f"skip a plausibility check for data known to be right ({', '.join(CHECKS)}); repeatable")
+    parser.add_argument("--groundtruth", type=Path, help="ground truth for the generic and ch110 formats: TUM (.tum, .txt) or CSV")
     parser.add_argument("--gt-frame", choices=GT_FRAMES, default="enu",
                         help="the ground truth's frame: pos_{x,y,z}_m in ENU or NED, or lat_deg, lon_deg, height_m")
     parser.add_argument("--overwrite", action="store_true")
@@ -414,7 +474,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
     try:
         recording = import_recording(args.format, args.src, args.rate, args.fusion, args.source_rate, frozenset(args.allow),
-                                     args.gt_frame)
+                                     args.gt_frame, args.groundtruth)
         if args.format == "neurit" and args.src.is_dir():
             if args.out.resolve() != args.src.resolve():
                 write_recording(args.out, recording, overwrite=args.overwrite)

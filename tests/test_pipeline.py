@@ -14,7 +14,8 @@ from edge.bundle import load_bundle
 from edge.features import FeatureSpec, FeatureStream, raw_features, sample_features
 from edge.pipeline import StreamMismatch, Tracker
 from edge.power import Ina3221, Rapl, Unavailable, open_power, parse_tegrastats
-from edge.records import AppendOnlyFile, read_tum, tum_lines
+from edge.records import AppendOnlyFile, tum_lines
+from firmware_io.tum import read_tum
 from edge.runtime import VelocityModel
 from edge.trajectory import heading_from_motion, integrate_velocity
 from firmware_io.recording import list_sequences, read_recording, wire_samples

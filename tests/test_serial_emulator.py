@@ -197,7 +197,7 @@ def test_cli_emulate_record_and_decode(tmp_path):
     assert result["frames"] > 400 and result["crc_errors"] >= 1
     assert {"frames", "crc_errors", "bytes_skipped"} <= result.keys()
     csv_out = run_cli("decode", str(capture), "--format", "csv").stdout.splitlines()
-    assert csv_out[0].startswith("t_s,host_t_s,acc_mps2_x") and len(csv_out) == result["frames"] + 1
+    assert csv_out[0].startswith("t_s,host_t_s,acc_x_mps2") and len(csv_out) == result["frames"] + 1
     jsonl = run_cli("decode", str(capture), "--format", "jsonl").stdout.splitlines()
     assert json.loads(jsonl[0])["host_t_s"] is None
     again = run_cli("record", "--port", link_path, "--out", str(capture), "--duration", "0.1")

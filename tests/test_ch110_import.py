@@ -1,0 +1,75 @@
+"""A CH110 user's own recordings become datasets: a raw capture from the emulator, and the
+CSV that neurit-ch110 decodes from it, import to the samples the device sent."""
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from firmware_io.recording import write_recording
+from sim.generate import SequenceSpec, robot_constants, simulate
+from sim.importers import ImportFormatError, import_recording
+
+
+def ch110(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "firmware_io.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def captured(tmp_path_factory):
+    """A simulated run streamed by the emulator on a pseudo-terminal and recorded from it,
+    with its ground truth as a TUM file."""
+    root = tmp_path_factory.mktemp("ch110")
+    recording = simulate(SequenceSpec("B", 20.0, 5), robot_constants(0))
+    sequence = write_recording(root / "seq", recording)
+    link, capture = str(root / "ch110"), root / "capture.bin"
+    emulate = subprocess.Popen([sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(sequence),
+                                "--link", link, "--max-speed"], stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 10
+        while not os.path.lexists(link) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        record = ch110("record", "--port", link, "--out", str(capture), "--duration", "4")
+        assert record.returncode == 0, record.stderr
+    finally:
+        _, err = emulate.communicate(timeout=30)
+    assert emulate.returncode == 0, err
+    gt = recording.groundtruth
+    tum = root / "groundtruth.tum"
+    np.savetxt(tum, np.column_stack([gt.t_s, gt.pos_m, gt.quat_wxyz[:, 1:], gt.quat_wxyz[:, :1]]), fmt="%.9f")
+    return recording, capture, tum, root
+
+
+def test_a_capture_imports_to_the_samples_the_device_sent(captured):
+    recording, capture, tum, _ = captured
+    out = import_recording("ch110", capture, groundtruth=tum)
+    assert len(out) == len(recording) and out.info["orientation"] == "recorded"
+    # the device clock survives, to the millisecond the 0x91 frame carries
+    np.testing.assert_allclose(out.t_s, recording.t_s, atol=1e-6)
+    for name in ("gyro_radps", "acc_mps2", "mag_uT", "quat_wxyz"):
+        np.testing.assert_allclose(getattr(out, name), getattr(recording, name), atol=1e-5, err_msg=name)
+    # the heading alignment turns the ground truth by the start's body-to-sensor yaw, millidegrees here
+    np.testing.assert_allclose(out.groundtruth.pos_m, recording.groundtruth.pos_m - recording.groundtruth.pos_m[0], atol=5e-3)
+    assert out.info["groundtruth_heading"]["method"] == "orientation"
+
+
+def test_its_decoded_csv_imports_to_the_same_recording(captured):
+    _, capture, tum, root = captured
+    decoded = ch110("decode", str(capture), "--format", "csv")
+    assert decoded.returncode == 0, decoded.stderr
+    table = root / "decoded.csv"
+    table.write_text(decoded.stdout)
+    from_capture = import_recording("ch110", capture, groundtruth=tum)
+    from_table = import_recording("generic", table, groundtruth=tum)
+    for name in ("t_s", "gyro_radps", "acc_mps2", "mag_uT", "quat_wxyz"):
+        np.testing.assert_allclose(getattr(from_table, name), getattr(from_capture, name), atol=1e-6, err_msg=name)
+    np.testing.assert_allclose(from_table.groundtruth.pos_m, from_capture.groundtruth.pos_m, atol=1e-9)
+
+
+def test_a_file_that_is_no_capture_is_refused(tmp_path):
+    junk = tmp_path / "junk.bin"
+    junk.write_bytes(os.urandom(4096))
+    with pytest.raises(ImportFormatError, match="not a CH110 capture"):
+        import_recording("ch110", junk)
