@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import pymap3d
+from scipy.signal import correlate, correlation_lags
 
 from firmware_io.rotations import interpolate_angle, wrap_angle
 
@@ -77,3 +78,62 @@ def fit_heading(t_s: np.ndarray, pos_m: np.ndarray, imu_t_s: np.ndarray, imu_yaw
     offset = float(np.arctan2(np.mean(np.sin(difference)), np.mean(np.cos(difference))))
     residual = float(np.sqrt(np.mean(wrap_angle(difference - offset) ** 2)))
     return HeadingFit(offset, residual, float(start - t_s[0]), float(t_s[used][-1] - start), int(used.sum()))
+
+
+CLOCK_GRID_HZ = 50.0
+MAX_CLOCK_OFFSET_S = 30.0
+
+
+@dataclass(frozen=True)
+class ClockOffset:
+    """Seconds to add to the ground truth's times to put them on the IMU's clock."""
+
+    offset_s: float
+    correlation: float  # of the two yaw rates at that offset, -1 to 1
+
+    def as_dict(self) -> dict:
+        return {"method": "yaw-rate cross-correlation", **asdict(self)}
+
+
+def vertical_rate(gyro_radps: np.ndarray, acc_mps2: np.ndarray) -> np.ndarray:
+    """Turn rate about the vertical, from the gyro and the mean specific force (which is
+    gravity's direction to within the floor's slope): needs no orientation."""
+    up = np.mean(acc_mps2, axis=0)
+    return gyro_radps @ (up / np.linalg.norm(up))
+
+
+def groundtruth_yaw_rate(t_s: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """The ground truth's turn rate from its orientation. (Its course would not do: it is
+    undefined while the robot turns in place, which is when the rates say the most.)"""
+    return np.gradient(np.unwrap(yaw_rad), t_s)
+
+
+def estimate_clock_offset(imu_t_s: np.ndarray, imu_rate_radps: np.ndarray, gt_t_s: np.ndarray, gt_rate_radps: np.ndarray,
+                          max_offset_s: float = MAX_CLOCK_OFFSET_S) -> ClockOffset:
+    """The offset, within ``max_offset_s`` of the one that lines up the two starts when the
+    spans do not overlap (and of zero when they do), that best correlates the turn rates;
+    refined below one grid step by a parabola through the peak."""
+    step = 1.0 / CLOCK_GRID_HZ
+    imu_grid = np.arange(imu_t_s[0], imu_t_s[-1], step)
+    gt_grid = np.arange(gt_t_s[0], gt_t_s[-1], step)
+    a = np.interp(imu_grid, imu_t_s, imu_rate_radps)
+    b = np.interp(gt_grid, gt_t_s, gt_rate_radps)
+    a, b = a - a.mean(), b - b.mean()
+    overlap = min(imu_t_s[-1], gt_t_s[-1]) > max(imu_t_s[0], gt_t_s[0])
+    centre = 0.0 if overlap else float(imu_t_s[0] - gt_t_s[0])
+    correlation = correlate(a, b, mode="full")
+    offsets = imu_grid[0] - gt_grid[0] + correlation_lags(len(a), len(b), mode="full") * step
+    # normalise by the overlap each lag has, so that short overlaps at the edges do not win
+    counts = correlate(np.ones_like(a), np.ones_like(b), mode="full")
+    energy = np.sqrt(correlate(a * a, np.ones_like(b), mode="full") * correlate(np.ones_like(a), b * b, mode="full"))
+    score = np.where((np.abs(offsets - centre) <= max_offset_s) & (counts > 10 * CLOCK_GRID_HZ),
+                     correlation / np.maximum(energy, 1e-12), -np.inf)
+    k = int(np.argmax(score))
+    if not np.isfinite(score[k]):
+        raise GroundTruthFrameError(f"the ground truth and the IMU share under 10 s within {max_offset_s:g} s of clock offset")
+    refine = 0.0
+    if 0 < k < len(score) - 1 and np.isfinite(score[k - 1]) and np.isfinite(score[k + 1]):
+        left, mid, right = score[k - 1], score[k], score[k + 1]
+        denominator = left - 2 * mid + right
+        refine = 0.5 * (left - right) / denominator if denominator < 0 else 0.0
+    return ClockOffset(float(offsets[k] + refine * step), float(score[k]))

@@ -55,7 +55,10 @@ positions come in ENU, NED or latitude/longitude/height (``--gt-frame enu|ned|ll
 turned about the vertical so that its yaw agrees with the onboard yaw at the first
 sample (as RoNIN's own tools do); without one, its course over the first stretch of
 motion is matched with the IMU's yaw, and ``info.json`` records the fitted offset and
-its residual (``groundtruth_heading``).
+its residual (``groundtruth_heading``). Ground truth from another system (generic, ch110)
+may run on another clock: with an orientation, the offset is estimated by
+cross-correlating its yaw rate with the gyro's turn rate (``groundtruth_clock``), or
+given with ``--gt-clock-offset``.
 """
 from __future__ import annotations
 
@@ -77,8 +80,9 @@ from firmware_io.rotations import quat_about_z, quat_multiply, quat_rotate, quat
 from firmware_io.tum import TumFormatError, read_tum
 from sim.attitude import AttitudeConfig, estimate_orientation, still_windows
 from sim.fusion import mahony
-from sim.groundtruth import GT_FRAMES, GroundTruthFrameError, fit_heading, to_enu
-from sim.plausibility import CHECKS, ImplausibleData, check_heading_residual, check_imu
+from sim.groundtruth import (GT_FRAMES, GroundTruthFrameError, estimate_clock_offset, fit_heading, groundtruth_yaw_rate,
+                             to_enu, vertical_rate)
+from sim.plausibility import CHECKS, ImplausibleData, check_heading_residual, check_imu, sample_rate_hz
 
 log = logging.getLogger(__name__)
 
@@ -349,11 +353,39 @@ def read_ridi(path: Path) -> RawImu:
 
 # -- to the reference layout --------------------------------------------------------------
 def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", source: str = "",
-                 source_rate_hz: float | None = None, allow: Set[str] = frozenset(), gt_frame: str = "enu") -> Recording:
+                 source_rate_hz: float | None = None, allow: Set[str] = frozenset(), gt_frame: str = "enu",
+                 gt_clock_offset_s: float | None = 0.0) -> Recording:
     """Check the data is plausible, resample to ``rate_hz``, fill in a missing orientation,
-    bring the ground truth (in ``gt_frame``) into the navigation frame. ``allow`` names the
-    plausibility checks to skip."""
+    bring the ground truth (in ``gt_frame``) onto the IMU's clock (``gt_clock_offset_s``
+    seconds later, or estimated when None) and into the navigation frame. ``allow`` names
+    the plausibility checks to skip."""
     check_imu(raw.t_s, raw.gyro_radps, raw.acc_mps2, raw.columns, source_rate_hz, allow)
+    clock = None
+    if raw.gt_t_s is not None and gt_clock_offset_s is None:
+        try:
+            if raw.gt_quat_wxyz is None or gt_frame != "enu":
+                raise GroundTruthFrameError("its clock offset is estimated from its orientation, and it has none "
+                                            "(pass --gt-clock-offset SECONDS if the clocks differ)")
+            gt_rate = groundtruth_yaw_rate(raw.gt_t_s, quat_yaw(raw.gt_quat_wxyz))
+            fitted = estimate_clock_offset(raw.t_s, vertical_rate(raw.gyro_radps, raw.acc_mps2), raw.gt_t_s, gt_rate)
+        except GroundTruthFrameError as exc:
+            if min(raw.t_s[-1], raw.gt_t_s[-1]) <= max(raw.t_s[0], raw.gt_t_s[0]):
+                raise ImportFormatError(f"ground truth: {exc}") from None
+            log.warning("ground truth: %s; taken to share the IMU's clock", exc)
+            fitted = None
+            gt_clock_offset_s = 0.0
+        if fitted is not None:
+            # within a sample of zero the clocks agree: the estimate's own error is that large
+            agree = abs(fitted.offset_s) < 1.0 / sample_rate_hz(raw.t_s)
+            gt_clock_offset_s = 0.0 if agree else fitted.offset_s
+            clock = fitted.as_dict() | {"applied_s": gt_clock_offset_s}
+            log.info("ground-truth clock: %+.3f s from the IMU's (yaw-rate correlation %.2f)", fitted.offset_s, fitted.correlation)
+            if fitted.correlation < 0.5:
+                log.warning("the ground truth's turns match the IMU's only weakly (correlation %.2f): check its clock and frame",
+                            fitted.correlation)
+    if raw.gt_t_s is not None and gt_clock_offset_s:
+        raw.gt_t_s = raw.gt_t_s + gt_clock_offset_s
+        clock = clock or {"method": "given", "offset_s": float(gt_clock_offset_s), "applied_s": float(gt_clock_offset_s)}
     t_start, t_end = raw.t_s[0], raw.t_s[-1]
     if raw.gt_t_s is not None:
         t_start, t_end = max(t_start, raw.gt_t_s[0]), min(t_end, raw.gt_t_s[-1])
@@ -419,13 +451,16 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
         "magnetometer": raw.mag_uT is not None,
         "groundtruth_frame": gt_frame if raw.gt_t_s is not None else None,
         "groundtruth_heading": heading,
+        "groundtruth_clock": clock,
     }
     return Recording(t, gyro, acc, mag, quat, groundtruth, info)
 
 
 def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = "6axis",
                      source_rate_hz: float | None = None, allow: Set[str] = frozenset(), gt_frame: str = "enu",
-                     groundtruth: Path | None = None) -> Recording:
+                     groundtruth: Path | None = None, gt_clock_offset_s: float | None = None) -> Recording:
+    """``gt_clock_offset_s`` applies to ground truth from another system (the generic and
+    ch110 formats): None estimates it; the other formats share one clock by construction."""
     src = Path(src)
     if not src.exists():
         raise ImportFormatError(f"{src}: no such file or directory")
@@ -453,7 +488,12 @@ def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = 
         if not Path(groundtruth).exists():
             raise ImportFormatError(f"{groundtruth}: no such ground-truth file")
         read_groundtruth(raw, Path(groundtruth), gt_frame)
-    return to_recording(raw, rate_hz, fusion, source=f"{fmt}:{src}", source_rate_hz=source_rate_hz, allow=allow, gt_frame=gt_frame)
+    return to_recording(raw, rate_hz, fusion, source=f"{fmt}:{src}", source_rate_hz=source_rate_hz, allow=allow, gt_frame=gt_frame,
+                        gt_clock_offset_s=gt_clock_offset_s if fmt in ("generic", "ch110") else 0.0)
+
+
+def _clock_offset(text: str) -> float | None:
+    return None if text == "auto" else float(text)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -467,6 +507,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--allow", action="append", choices=CHECKS, default=[], metavar="CHECK",
                         help=f"skip a plausibility check for data known to be right ({', '.join(CHECKS)}); repeatable")
     parser.add_argument("--groundtruth", type=Path, help="ground truth for the generic and ch110 formats: TUM (.tum, .txt) or CSV")
+    parser.add_argument("--gt-clock-offset", type=_clock_offset, default=None, metavar="auto|SECONDS",
+                        help="seconds to add to the ground truth's times (generic, ch110); auto (default) estimates it")
     parser.add_argument("--gt-frame", choices=GT_FRAMES, default="enu",
                         help="the ground truth's frame: pos_{x,y,z}_m in ENU or NED, or lat_deg, lon_deg, height_m")
     parser.add_argument("--overwrite", action="store_true")
@@ -474,7 +516,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
     try:
         recording = import_recording(args.format, args.src, args.rate, args.fusion, args.source_rate, frozenset(args.allow),
-                                     args.gt_frame, args.groundtruth)
+                                     args.gt_frame, args.groundtruth, args.gt_clock_offset)
         if args.format == "neurit" and args.src.is_dir():
             if args.out.resolve() != args.src.resolve():
                 write_recording(args.out, recording, overwrite=args.overwrite)

@@ -73,3 +73,21 @@ def test_a_file_that_is_no_capture_is_refused(tmp_path):
     junk.write_bytes(os.urandom(4096))
     with pytest.raises(ImportFormatError, match="not a CH110 capture"):
         import_recording("ch110", junk)
+
+
+def test_ground_truth_on_another_clock_is_aligned_to_within_a_sample(captured):
+    recording, capture, tum, root = captured
+    gt = recording.groundtruth
+    late = root / "late.tum"  # a reference system whose clock reads 3.2 s behind the device's
+    np.savetxt(late, np.column_stack([gt.t_s - 3.2, gt.pos_m, gt.quat_wxyz[:, 1:], gt.quat_wxyz[:, :1]]), fmt="%.9f")
+    out = import_recording("ch110", capture, groundtruth=late)
+    clock = out.info["groundtruth_clock"]
+    assert clock["applied_s"] == pytest.approx(3.2, abs=1 / 200) and clock["correlation"] > 0.9
+    on_time = import_recording("ch110", capture, groundtruth=tum)
+    assert on_time.info["groundtruth_clock"]["applied_s"] == 0.0
+    # a sample of clock error at the robot's speed is millimetres (and may crop the last sample)
+    n = min(len(out), len(on_time))
+    assert n >= len(on_time) - 1
+    np.testing.assert_allclose(out.groundtruth.pos_m[:n], on_time.groundtruth.pos_m[:n], atol=0.01)
+    given = import_recording("ch110", capture, groundtruth=late, gt_clock_offset_s=3.2)
+    assert given.info["groundtruth_clock"] == {"method": "given", "offset_s": 3.2, "applied_s": 3.2}
