@@ -1,6 +1,6 @@
 """``neurit-train``: train TF-BRT (or a baseline) on recordings in the reference layout.
 
-    neurit-train --data DIR --config NAME --out RUN_DIR [--epochs N | --budget-min M] [--resume]
+    neurit-train --data DIR --config NAME --out RUN_DIR [--epochs N | --budget-min M] [--resume | --init CHECKPOINT]
 
 ``DIR`` holds ``train/`` and ``val/`` sequences (the simulator's datasets, or your own
 recordings brought in with ``neurit-import``). ``NAME`` is a network configuration of
@@ -14,10 +14,16 @@ and wall-clock time on a GPU; validation is not counted, so every network gets t
 time to learn. Validation runs the network over whole ``val/`` recordings through
 the daemon's pipeline (``edge.evaluation``); the best validation ATE picks ``best.pt``.
 
+``--init CHECKPOINT`` fine-tunes: the run starts from another run's weights and keeps the
+input normalisation they were trained with, after checking that the configuration and
+the channels match (your robot's recordings on top of a model trained on more data).
+
 The run directory gets ``best.pt``, ``last.pt``, ``log.jsonl`` (one JSON object per
 validation round), ``run.json``, and ``progress.json`` (training time and steps so far,
-rewritten every few seconds, for a supervisor such as ``neurit-bench``). Uses a GPU when there is one; under ``torchrun`` it
-trains with DistributedDataParallel, one process per GPU (or CPU process with gloo).
+rewritten every few seconds, for a supervisor such as ``neurit-bench``). The progress bar
+shows the loss and windows per second of each step and the time left in the epoch. Uses
+a GPU when there is one; under ``torchrun`` it trains with DistributedDataParallel, one
+process per GPU (or CPU process with gloo).
 """
 from __future__ import annotations
 
@@ -136,6 +142,7 @@ class Trainer:
         self._progress_at = 0.0
 
         self.train_cfg = recipe(args)
+        self.init_from: dict | None = None
         torch.manual_seed(self.train_cfg.seed + self.rank)
         self.rng = np.random.default_rng(self.train_cfg.seed + 1000 * self.rank)
 
@@ -155,6 +162,8 @@ class Trainer:
         self.spec = fit_feature_spec(self.train_seqs, spec)
         self.model_cfg = base_cfg.with_channels(self.spec.num_channels)
         self.model = build_network(self.model_cfg).to(self.device)
+        if args.init is not None and not args.resume:
+            self._initialise(args.init)
         self.stateful = is_stateful(self.model)
         if self.stateful and (self.train_cfg.detach_every or self.train_cfg.windows_per_step) < 2:
             raise DataError("the backpropagation horizon must span at least 2 windows for the state update to learn")
@@ -196,6 +205,7 @@ class Trainer:
             "best_val_ate_m": self.best_ate,
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()},
             "data": self.data_description(),
+            "init": self.init_from,
             "command": " ".join(shlex.quote(a) for a in sys.argv),
         }
 
@@ -210,6 +220,33 @@ class Trainer:
             "val_sequences": list(self.val_recordings),
             "train_minutes": round(sum(len(s) for s in self.train_seqs) / self.spec.rate_hz / 60, 2),
         }
+
+    def _initialise(self, path: Path) -> None:
+        """Start from another run's weights, and its input normalisation, which those
+        weights were trained against: a fine-tune on this run's data."""
+        if path.is_dir():
+            raise DataError(f"--init {path}: a bundle's ONNX graph folds batch norm into the convolutions and shares "
+                            "equal constants, so its weights do not map back onto the network; pass the checkpoint it "
+                            "was exported from (its manifest's training.checkpoint, e.g. runs/NAME/best.pt)")
+        if not path.exists():
+            raise DataError(f"--init {path}: no such checkpoint")
+        ckpt = torch.load(path, map_location=self.device, weights_only=False)
+        source_cfg = config_from_dict(ckpt.get("architecture", "tfbrt"), ckpt["model_config"])
+        if source_cfg != self.model_cfg:
+            differences = {k: (v, self.model_cfg.to_dict().get(k)) for k, v in source_cfg.to_dict().items()
+                           if self.model_cfg.to_dict().get(k) != v}
+            raise DataError(f"--init {path}: trained as {ckpt.get('config_name')} ({source_cfg.architecture}); this run's "
+                            f"--config {self.args.config} and data differ in {differences} (source, this run)")
+        source_spec = FeatureSpec.from_dict(ckpt["feature_spec"])
+        mismatched = [field for field in ("rate_hz", "window", "magnetometer", "magnetometer_input", "frame")
+                      if getattr(source_spec, field) != getattr(self.spec, field)]
+        if mismatched:
+            raise DataError(f"--init {path}: its features differ from this data's in " + ", ".join(
+                f"{f} ({getattr(source_spec, f)} against {getattr(self.spec, f)})" for f in mismatched))
+        self.model.load_state_dict(ckpt["model"])
+        self.spec = source_spec
+        self.init_from = {"checkpoint": str(path), "epoch": ckpt.get("epoch"), "data": ckpt.get("data", {}).get("root")}
+        log.info("fine-tuning from %s (epoch %s of a run on %s)", path, ckpt.get("epoch"), self.init_from["data"])
 
     def _resume(self) -> None:
         path = self.out / "last.pt"
@@ -230,8 +267,8 @@ class Trainer:
         log.info("resumed from %s at epoch %d", path, self.epoch)
 
     # -- one step and one round ----------------------------------------------------------
-    def _step(self) -> np.ndarray:
-        batch = self.batcher.next()
+    def losses(self, batch: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The losses of one batch, their weights and weighted total; carries the state on."""
         t = {k: torch.from_numpy(v).to(self.device) for k, v in batch.items()}
         x, vel, pos = t["x"], t["vel"], t["pos"]
         if self.train_cfg.augment:
@@ -244,7 +281,10 @@ class Trainer:
         pred, self.state = self.net(x, state, self.train_cfg.detach_every)
         losses = training_losses(self.train_cfg.losses, pred, vel, pos, t["dt"])
         weights = self.weighting.weights(losses)
-        total = torch.sum(weights * losses)
+        return losses, weights, torch.sum(weights * losses)
+
+    def _step(self) -> np.ndarray:
+        losses, weights, total = self.losses(self.batcher.next())
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.train_cfg.grad_clip)
@@ -274,6 +314,7 @@ class Trainer:
                 "parameters": parameter_count(self.model), "device": str(self.device), "threads": torch.get_num_threads(),
                 "budget_clock": "process CPU time" if self.device.type == "cpu" else "wall clock",
                 "world_size": dist.get_world_size() if self.distributed else 1, "data": self.data_description(),
+                "init": self.init_from,
             }, indent=2) + "\n")
             log.info("%s (%s): %d parameters on %s", self.args.config, self.model_cfg.architecture, parameter_count(self.model),
                      self.device)
@@ -302,7 +343,8 @@ class Trainer:
                     done = min(total, round(self.train_seconds - round_start)) if round_end is not None else len(rows)
                     progress.update(done - progress.n)
                     self._report_progress(budget_s)
-                    progress.set_postfix(loss=f"{rows[-1][len(cfg.losses)]:.4f}", refresh=False)
+                    progress.set_postfix(loss=f"{rows[-1][len(cfg.losses)]:.4f}",
+                                         windows_per_s=f"{self.batcher.samples_per_call / self.model_cfg.window / max(spent, 1e-9):.0f}", refresh=False)
                     if round_end is not None:
                         if self._stop_together(self.train_seconds >= round_end):
                             break
@@ -384,6 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-augment", dest="augment", action="store_false", help="no random rotation about the vertical")
     parser.add_argument("--threads", type=int, help="torch's intra-op threads (default: torch's choice)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
+    parser.add_argument("--init", type=Path, help="fine-tune: start from this checkpoint's weights and input normalisation")
     parser.add_argument("--no-magnetometer", dest="magnetometer", action="store_false", help="6 channels, no field derivative")
     parser.add_argument("--magnetometer-input", choices=("derivative", "raw"), default="derivative",
                         help="the body-frame field's time derivative (the paper's) or the field itself")
