@@ -30,6 +30,7 @@ wrong type, a bundle that is not there or a serial port that does not exist is a
 
     [records]
     log_dir = "neurit-logs"   # pose log, TUM trajectory, telemetry, appended across runs
+    capture = false           # also keep the raw serial bytes, a capture-<UTC>.bin per run (neurit-import --format ch110)
 
     [power]
     source = "auto"           # auto | ina3221 | tegrastats | rapl | none
@@ -89,6 +90,7 @@ class ZenohConfig:
 @dataclass
 class RecordsConfig:
     log_dir: str = "neurit-logs"
+    capture: bool = False
 
 
 @dataclass

@@ -23,7 +23,7 @@ from edge.config import EdgeConfig
 from edge.pipeline import StreamMismatch, Tracker, WindowResult
 from edge.power import open_power
 from edge.publish import Publisher, zenoh_config
-from edge.records import AppendOnlyFile, tum_lines
+from edge.records import AppendOnlyFile, CaptureFile, tum_lines
 from edge.runtime import VelocityModel
 from edge.sdnotify import Notifier
 from firmware_io.decoder import StreamDecoder
@@ -52,12 +52,18 @@ class LatencyWindow:
 
 
 class Records:
-    """Append-only pose log (JSON lines), TUM trajectory and per-window telemetry."""
+    """Append-only pose log (JSON lines), TUM trajectory and per-window telemetry, and,
+    when asked, the raw serial bytes."""
 
-    def __init__(self, log_dir: Path) -> None:
+    def __init__(self, log_dir: Path, capture: bool = False) -> None:
         self.poses = AppendOnlyFile(log_dir / "poses.jsonl")
         self.tum = AppendOnlyFile(log_dir / "trajectory.tum")
         self.telemetry = AppendOnlyFile(log_dir / "telemetry.jsonl")
+        self.capture = CaptureFile(log_dir, time.time()) if capture else None
+
+    def raw(self, chunk: bytes) -> None:
+        if self.capture is not None:
+            self.capture.write(chunk)
 
     def write(self, result: WindowResult, telemetry: dict) -> None:
         for t, (x, y), h in zip(result.t_s, result.pos_m, result.heading_rad):
@@ -69,12 +75,15 @@ class Records:
     def note(self, event: dict) -> None:
         self.telemetry.write_json(event)
 
+    def _files(self) -> list:
+        return [self.poses, self.tum, self.telemetry] + ([self.capture] if self.capture is not None else [])
+
     def flush(self) -> None:
-        for f in (self.poses, self.tum, self.telemetry):
+        for f in self._files():
             f.flush()
 
     def close(self) -> None:
-        for f in (self.poses, self.tum, self.telemetry):
+        for f in self._files():
             f.close()
 
 
@@ -111,20 +120,22 @@ class Daemon:
         decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
         tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s)
         power = open_power(cfg.power.source, cfg.power.sysfs_root, cfg.power.tegrastats)
-        records = Records(Path(cfg.records.log_dir))
+        records = Records(Path(cfg.records.log_dir), capture=cfg.records.capture)
         publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect, cfg.zenoh.multicast_scouting))
         exit_code = EXIT_OK
         try:
             # The stream's first frames arrive with the device's last reply.
             pending = self._configure_device(link) if cfg.serial.configure else b""
             records.note({"event": "start", "utc": time.time(), "bundle": str(self.bundle.path), "mode": self.model.mode,
-                          "providers": self.model.providers, "port": cfg.serial.port})
+                          "providers": self.model.providers, "port": cfg.serial.port,
+                          "capture": str(records.capture.path) if records.capture is not None else None})
             notifier.ready(f"tracking on {cfg.serial.port} ({self.model.mode})")
             log.info("tracking on %s with %s (%s, providers %s), publishing under neurit/%s/",
                      cfg.serial.port, self.bundle.path, self.model.mode, ",".join(self.model.providers), cfg.zenoh.robot_id)
             next_status = time.monotonic()
             while not self.stop.is_set():
                 chunk, pending = pending or link.read(), b""
+                records.raw(chunk)
                 samples = decoder.feed(chunk, time.monotonic()) if chunk else None
                 if samples is not None and len(samples):
                     for result in tracker.push(samples):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -45,3 +46,26 @@ class AppendOnlyFile:
             self.flush()
             self._file.close()
 
+
+
+class CaptureFile:
+    """The raw serial bytes of one daemon run, appended as read: ``capture-<UTC start>.bin``,
+    a new file per run, so each imports as one recording with its own device clock."""
+
+    def __init__(self, log_dir: Path, started_utc: float) -> None:
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(started_utc))
+        self.path = Path(log_dir) / f"capture-{stamp}.bin"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "ab", buffering=1 << 16)
+
+    def write(self, chunk: bytes) -> None:
+        self._file.write(chunk)
+
+    def flush(self) -> None:
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self.flush()
+            self._file.close()

@@ -99,6 +99,7 @@ ACC_UNITS = {"mps2": 1.0, "g": 9.80665}
 MAG_UNITS = {"uT": 1.0, "nT": 1e-3, "mT": 1e3, "gauss": 100.0}
 POS_UNITS = {"m": 1.0, "mm": 1e-3}
 LLA_COLUMNS = ("lat_deg", "lon_deg", "height_m")
+GAP_FACTOR = 10.0  # a step this many sample intervals long is a gap, not jitter
 
 
 @dataclass
@@ -394,6 +395,11 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
     t = uniform_grid(t_start, t_end, rate_hz)
     if len(t) < 2:
         raise ImportFormatError(f"recording spans {t_end - t_start:.3f} s: too short to resample at {rate_hz:g} Hz")
+    steps = np.diff(raw.t_s)
+    gaps = steps > GAP_FACTOR * np.median(steps)
+    if gaps.any():
+        log.warning("the source has %d gaps in time (longest %.3f s at %.3f s); the resampling interpolates across them",
+                    int(gaps.sum()), float(steps[gaps].max()), float(raw.t_s[:-1][gaps][np.argmax(steps[gaps])]))
     gyro = resample_imu(raw.t_s, raw.gyro_radps, t)
     acc = resample_imu(raw.t_s, raw.acc_mps2, t)
     mag = resample_imu(raw.t_s, raw.mag_uT, t) if raw.mag_uT is not None else np.full((len(t), 3), np.nan)

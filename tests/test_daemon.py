@@ -22,6 +22,7 @@ from edge.publish import Publisher, zenoh_config
 from edge.evaluation import track_windows
 from edge.runtime import VelocityModel
 from firmware_io.recording import list_sequences, read_recording, wire_samples
+from sim.importers import import_recording
 
 
 def python(*args: str) -> list[str]:
@@ -84,7 +85,7 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
     config.write_text(
         f'[serial]\nport = "{link}"\nconfigure = true\n\n[model]\nbundle = "{tiny_bundle}"\n\n'
         f'[zenoh]\nrobot_id = "r7"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\nstatus_interval_s = 0.5\n\n'
-        f'[records]\nlog_dir = "{logs}"\n'
+        f'[records]\nlog_dir = "{logs}"\ncapture = true\n'
     )
     sock_path, notes = notify_socket
     # The device starts silent and the daemon enables it, so the daemon sees the recording from
@@ -162,6 +163,16 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
     per_window = [t for t in telemetry if "e2e_ms" in t]
     assert all(t["e2e_ms"] >= t["model_ms"] for t in per_window)
     assert {"preprocess_ms", "model_ms", "publish_ms", "e2e_ms", "power"} <= per_window[0].keys()
+
+    # The raw bytes it read import as the recording the device streamed, from its first sample.
+    captures = sorted(logs.glob("capture-*.bin"))
+    assert len(captures) == 1 and telemetry[0]["capture"] == str(captures[0])
+    captured = import_recording("ch110", captures[0])
+    original = read_recording(recording_dir)
+    assert len(captured) >= 200 * windows
+    np.testing.assert_allclose(captured.t_s, original.t_s[: len(captured)], atol=1e-6)
+    before_stall = 20 * 200  # the import bridges the 2 s the device did not send, and says so
+    np.testing.assert_allclose(captured.gyro_radps[:before_stall], original.gyro_radps[:before_stall], atol=1e-5)
 
     assert notes[0].startswith("READY=1")
     assert "WATCHDOG=1" in notes and "STOPPING=1" in notes
