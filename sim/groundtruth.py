@@ -137,3 +137,11 @@ def estimate_clock_offset(imu_t_s: np.ndarray, imu_rate_radps: np.ndarray, gt_t_
         denominator = left - 2 * mid + right
         refine = 0.5 * (left - right) / denominator if denominator < 0 else 0.0
     return ClockOffset(float(offsets[k] + refine * step), float(score[k]))
+
+
+def held_rows(pos: np.ndarray) -> np.ndarray:
+    """Rows that repeat the previous row's position exactly: a logger writing a slower
+    receiver's last fix at its own rate. Interpolating through them would make the motion
+    a staircase (standing, then jumping), so they are dropped."""
+    pos = np.asarray(pos)
+    return np.concatenate([[False], np.all(pos[1:] == pos[:-1], axis=1)])

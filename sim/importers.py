@@ -81,7 +81,7 @@ from firmware_io.tum import TumFormatError, read_tum
 from sim.attitude import AttitudeConfig, estimate_orientation, still_windows
 from sim.fusion import mahony
 from sim.groundtruth import (GT_FRAMES, GroundTruthFrameError, estimate_clock_offset, fit_heading, groundtruth_yaw_rate,
-                             to_enu, vertical_rate)
+                             held_rows, to_enu, vertical_rate)
 from sim.plausibility import CHECKS, ImplausibleData, check_heading_residual, check_imu, sample_rate_hz
 
 log = logging.getLogger(__name__)
@@ -361,6 +361,15 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
     seconds later, or estimated when None) and into the navigation frame. ``allow`` names
     the plausibility checks to skip."""
     check_imu(raw.t_s, raw.gyro_radps, raw.acc_mps2, raw.columns, source_rate_hz, allow)
+    if raw.gt_t_s is not None:
+        held = held_rows(raw.gt_pos_m)
+        if (~held).sum() < 2:
+            raise ImportFormatError(f"ground truth: all {len(held)} rows hold one position: it never moves")
+        if held.any():
+            log.info("ground truth: %d of %d rows repeat the previous position (a slower receiver logged at a higher "
+                     "rate); keeping the %d fixes", int(held.sum()), len(held), int((~held).sum()))
+            raw.gt_t_s, raw.gt_pos_m = raw.gt_t_s[~held], raw.gt_pos_m[~held]
+            raw.gt_quat_wxyz = raw.gt_quat_wxyz[~held] if raw.gt_quat_wxyz is not None else None
     clock = None
     if raw.gt_t_s is not None and gt_clock_offset_s is None:
         try:

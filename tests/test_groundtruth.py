@@ -65,7 +65,26 @@ def test_ned_and_lla_import_to_the_same_trajectory_as_enu(tmp_path, simulated):
 def test_ground_truth_that_never_moves_or_lacks_columns_is_refused(tmp_path, simulated):
     t = simulated.t_s[::20]
     still = write(tmp_path / "still", simulated, {"t_s": t, "pos_x_m": 0 * t, "pos_y_m": 0 * t, "pos_z_m": 0 * t})
-    with pytest.raises(ImportFormatError, match="never moves faster"):
+    with pytest.raises(ImportFormatError, match="never moves"):
         import_recording("generic", still)
+    crawl = write(tmp_path / "crawl", simulated, {"t_s": t, "pos_x_m": 0.001 * np.arange(len(t)), "pos_y_m": 0 * t,
+                                                  "pos_z_m": 0 * t})
+    with pytest.raises(ImportFormatError, match="never moves faster than 0.2 m/s"):
+        import_recording("generic", crawl)
     with pytest.raises(ImportFormatError, match="--gt-frame lla needs columns lat_deg, lon_deg, height_m; no lat_deg"):
         import_recording("generic", still, gt_frame="lla")
+
+
+def test_a_slow_receiver_logged_at_a_higher_rate_imports_as_its_fixes(tmp_path, simulated, caplog):
+    t, enu = reference_enu(simulated)  # 10 Hz
+    fixes = slice(None, None, 10)  # a 1 Hz receiver ...
+    held = np.repeat(enu[fixes], 10, axis=0)[: len(t)]  # ... whose last fix a logger repeats at 10 Hz
+    columns = {"t_s": t, "pos_x_m": held[:, 0], "pos_y_m": held[:, 1], "pos_z_m": held[:, 2]}
+    with caplog.at_level("INFO", logger="sim.importers"):
+        out = import_recording("generic", write(tmp_path / "held", simulated, columns))
+    assert any("repeat the previous position" in r.getMessage() for r in caplog.records)
+    only_fixes = {"t_s": t[fixes], "pos_x_m": enu[fixes, 0], "pos_y_m": enu[fixes, 1], "pos_z_m": enu[fixes, 2]}
+    expected = import_recording("generic", write(tmp_path / "fixes", simulated, only_fixes))
+    n = min(len(out), len(expected))
+    np.testing.assert_allclose(out.groundtruth.pos_m[:n], expected.groundtruth.pos_m[:n], atol=1e-9)
+    assert out.info["groundtruth_heading"]["residual_deg"] < 5.0
