@@ -33,8 +33,7 @@ from ahrs.filters import EKF
 
 from edge.features import FeatureSpec
 from firmware_io.rotations import integrate_gyro, quat_rotate, quat_to_matrix
-
-STANDARD_GRAVITY_MPS2 = 9.80665
+from firmware_io.schema import STANDARD_GRAVITY_MPS2
 
 
 class SensorFrameFilter:

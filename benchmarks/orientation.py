@@ -27,20 +27,13 @@ import time
 import numpy as np
 
 from benchmarks.report import write_result
-from firmware_io.rotations import integrate_gyro, quat_conjugate, quat_rotate, quat_yaw, tilt_rad, wrap_angle
-from sim.attitude import AttitudeConfig, estimate_orientation, still_windows
+from firmware_io.rotations import angle_between_rad, integrate_gyro, quat_yaw, tilt_rad, vertical_in_sensor, wrap_angle
+from sim.attitude import AttitudeConfig, estimate_orientation, still_windows, trailing_mean_std, window_samples
 from sim.fusion import mahony
 from sim.generate import SequenceSpec, robot_constants, simulate_with_sensor
 from sim.imu import IMU_PROFILES, measured_vertical
 
 log = logging.getLogger(__name__)
-
-UP = np.array([0.0, 0.0, 1.0])
-
-
-def angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.rad2deg(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.sum(a * b, axis=1)))
-
 
 def yaw_error_deg(quat: np.ndarray, truth: np.ndarray) -> np.ndarray:
     error = quat_yaw(quat) - quat_yaw(truth)
@@ -48,7 +41,7 @@ def yaw_error_deg(quat: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def score(quat: np.ndarray, truth: np.ndarray, vertical: np.ndarray) -> dict:
-    tilt = angle_between_deg(quat_rotate(quat_conjugate(quat), UP), vertical)
+    tilt = np.rad2deg(angle_between_rad(vertical_in_sensor(quat), vertical))
     tilt_true = np.rad2deg(tilt_rad(quat, truth))
     yaw = yaw_error_deg(quat, truth)
     return {
@@ -71,9 +64,9 @@ def run_sequence(building: str, seed: int, duration_s: float, robot_seed: int) -
     estimated, bias = estimate_orientation(t, gyro, acc)
     seconds = time.process_time() - start
     still = still_windows(gyro, acc, rate_hz, AttitudeConfig())
-    window = int(round(AttitudeConfig().still_window_s * rate_hz))
-    first_still = int(np.argmax(still))
-    start_bias = gyro[first_still - window + 1 : first_still + 1].mean(axis=0) if still.any() else np.zeros(3)
+    # the baseline's bias: the gyro's mean over the first still window, as measured by hand
+    window_means, _ = trailing_mean_std(gyro, window_samples(rate_hz, AttitudeConfig()))
+    start_bias = window_means[np.argmax(still)] if still.any() else np.zeros(3)
     dt = np.diff(t, prepend=t[0] - 1.0 / rate_hz)
     baseline = integrate_gyro(truth[0], gyro - start_bias, dt)[1:]
     gated = mahony(t, gyro, acc, None)

@@ -23,7 +23,7 @@ from edge.config import EdgeConfig
 from edge.pipeline import StreamMismatch, Tracker, WindowResult
 from edge.power import open_power
 from edge.publish import Publisher, zenoh_config
-from edge.records import AppendOnlyFile, CaptureFile, tum_lines
+from edge.records import AppendOnlyFile, capture_path, tum_lines
 from edge.runtime import VelocityModel
 from edge.sdnotify import Notifier
 from firmware_io.decoder import StreamDecoder
@@ -59,7 +59,7 @@ class Records:
         self.poses = AppendOnlyFile(log_dir / "poses.jsonl")
         self.tum = AppendOnlyFile(log_dir / "trajectory.tum")
         self.telemetry = AppendOnlyFile(log_dir / "telemetry.jsonl")
-        self.capture = CaptureFile(log_dir, time.time()) if capture else None
+        self.capture = AppendOnlyFile(capture_path(log_dir, time.time()), binary=True) if capture else None
 
     def raw(self, chunk: bytes) -> None:
         if self.capture is not None:

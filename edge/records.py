@@ -24,15 +24,15 @@ def tum_lines(t_s: np.ndarray, pos_m: np.ndarray, heading_rad: np.ndarray) -> st
 
 
 class AppendOnlyFile:
-    """A text file opened for appending, flushed on demand and on close."""
+    """A file opened for appending, text or bytes, flushed on demand and on close."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, binary: bool = False) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "a", buffering=1 << 16)
+        self._file = open(self.path, "ab" if binary else "a", buffering=1 << 16)
 
-    def write(self, text: str) -> None:
-        self._file.write(text)
+    def write(self, data: str | bytes) -> None:
+        self._file.write(data)
 
     def write_json(self, record: dict) -> None:
         self._file.write(json.dumps(record, separators=(",", ":")) + "\n")
@@ -47,25 +47,7 @@ class AppendOnlyFile:
             self._file.close()
 
 
-
-class CaptureFile:
-    """The raw serial bytes of one daemon run, appended as read: ``capture-<UTC start>.bin``,
-    a new file per run, so each imports as one recording with its own device clock."""
-
-    def __init__(self, log_dir: Path, started_utc: float) -> None:
-        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(started_utc))
-        self.path = Path(log_dir) / f"capture-{stamp}.bin"
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "ab", buffering=1 << 16)
-
-    def write(self, chunk: bytes) -> None:
-        self._file.write(chunk)
-
-    def flush(self) -> None:
-        self._file.flush()
-        os.fsync(self._file.fileno())
-
-    def close(self) -> None:
-        if not self._file.closed:
-            self.flush()
-            self._file.close()
+def capture_path(log_dir: Path, started_utc: float) -> Path:
+    """Where one daemon run keeps its raw serial bytes: a file per run, so each imports as
+    one recording with its own device clock."""
+    return Path(log_dir) / f"capture-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime(started_utc))}.bin"

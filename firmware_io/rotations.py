@@ -81,13 +81,20 @@ def quat_yaw(q: np.ndarray) -> np.ndarray:
     return quat_to_euler(q)[..., 2]
 
 
+def angle_between_rad(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle between (..., 3) vectors, accurate near 0 and pi (atan2, not acos)."""
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(np.asarray(a) * np.asarray(b), axis=-1))
+
+
+def vertical_in_sensor(q: np.ndarray) -> np.ndarray:
+    """The navigation frame's up axis in the sensor frame, for (..., 4) quaternions q_nav_sensor."""
+    return quat_rotate(quat_conjugate(q), np.array([0.0, 0.0, 1.0]))
+
+
 def tilt_rad(q_estimate: np.ndarray, q_truth: np.ndarray) -> np.ndarray:
     """Angle between the vertical axes the two orientations put in the sensor frame: the
     tilt error, blind to any difference of yaw."""
-    up = np.array([0.0, 0.0, 1.0])
-    a = quat_rotate(quat_conjugate(q_estimate), up)
-    b = quat_rotate(quat_conjugate(q_truth), up)
-    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+    return angle_between_rad(vertical_in_sensor(q_estimate), vertical_in_sensor(q_truth))
 
 
 def wrap_angle(angle_rad) -> np.ndarray:

@@ -40,8 +40,8 @@ from ahrs.filters import Mahony
 from scipy.signal import butter, lfilter, lfilter_zi
 
 from firmware_io.rotations import quat_about_z, quat_from_euler, quat_multiply, quat_yaw
+from firmware_io.schema import STANDARD_GRAVITY_MPS2
 
-GRAVITY_MPS2 = 9.80665
 
 
 @dataclass(frozen=True)
@@ -65,22 +65,29 @@ class AttitudeConfig:
         return asdict(self)
 
 
+def window_samples(rate_hz: float, cfg: AttitudeConfig) -> int:
+    return max(2, int(round(cfg.still_window_s * rate_hz)))
+
+
+def trailing_mean_std(x: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample, over the ``n`` samples that end there: the mean (N, 3) and the largest
+    per-axis standard deviation (N,); NaN where fewer than ``n`` samples came before."""
+    c1 = np.cumsum(np.vstack([np.zeros((1, 3)), x]), axis=0)
+    c2 = np.cumsum(np.vstack([np.zeros((1, 3)), x * x]), axis=0)
+    mean = (c1[n:] - c1[:-n]) / n
+    std = np.sqrt(np.maximum((c2[n:] - c2[:-n]) / n - mean**2, 0.0)).max(axis=1)
+    return np.vstack([np.full((n - 1, 3), np.nan), mean]), np.concatenate([np.full(n - 1, np.nan), std])
+
+
 def still_windows(gyro_radps: np.ndarray, acc_mps2: np.ndarray, rate_hz: float, cfg: AttitudeConfig) -> np.ndarray:
     """Per sample: True where the window of ``still_window_s`` that ends there is still:
     both sensors quiet, and the gyro's mean no larger than a bias can be."""
-    n = max(2, int(round(cfg.still_window_s * rate_hz)))
-
-    def moving_mean_std(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        c1 = np.cumsum(np.vstack([np.zeros((1, 3)), x]), axis=0)
-        c2 = np.cumsum(np.vstack([np.zeros((1, 3)), x * x]), axis=0)
-        mean = (c1[n:] - c1[:-n]) / n
-        std = np.sqrt(np.maximum((c2[n:] - c2[:-n]) / n - mean**2, 0.0)).max(axis=1)
-        pad = np.full(n - 1, np.inf)
-        return np.concatenate([pad, np.linalg.norm(mean, axis=1)]), np.concatenate([pad, std])
-
-    gyro_mean, gyro_std = moving_mean_std(gyro_radps)
-    _, acc_std = moving_mean_std(acc_mps2)
-    return (gyro_std < cfg.still_gyro_std_radps) & (acc_std < cfg.still_acc_std_mps2) & (gyro_mean < cfg.still_max_rate_radps)
+    n = window_samples(rate_hz, cfg)
+    gyro_mean, gyro_std = trailing_mean_std(gyro_radps, n)
+    _, acc_std = trailing_mean_std(acc_mps2, n)
+    with np.errstate(invalid="ignore"):  # NaN before the first full window compares False
+        return ((gyro_std < cfg.still_gyro_std_radps) & (acc_std < cfg.still_acc_std_mps2)
+                & (np.linalg.norm(gyro_mean, axis=1) < cfg.still_max_rate_radps))
 
 
 def accelerometer_trust(acc_lowpassed: np.ndarray, acc_mps2: np.ndarray, gyro_radps: np.ndarray, still: np.ndarray,
@@ -92,7 +99,7 @@ def accelerometer_trust(acc_lowpassed: np.ndarray, acc_mps2: np.ndarray, gyro_ra
     pass for dynamic acceleration."""
     norm = np.linalg.norm(acc_lowpassed, axis=1)
     latest = np.maximum.accumulate(np.where(still, np.arange(len(norm)), -1))
-    reference = np.where(latest >= 0, norm[np.maximum(latest, 0)], norm[still][0] if still.any() else GRAVITY_MPS2)
+    reference = np.where(latest >= 0, norm[np.maximum(latest, 0)], norm[still][0] if still.any() else STANDARD_GRAVITY_MPS2)
     magnitude = np.abs(norm / reference - 1.0) / cfg.magnitude_tolerance
     vibration = np.linalg.norm(acc_mps2 - acc_lowpassed, axis=1) / cfg.vibration_tolerance_mps2
     turn = np.linalg.norm(gyro_radps, axis=1) / cfg.turn_tolerance_radps
@@ -126,21 +133,20 @@ def estimate_orientation(t_s: np.ndarray, gyro_radps: np.ndarray, acc_mps2: np.n
     acc_lp = lfilter(b, a, acc, axis=0, zi=lfilter_zi(b, a)[:, None] * acc[:1])[0]
     still = still_windows(gyro, acc, rate_hz, cfg)
     trust = accelerometer_trust(acc_lp, acc, gyro, still, cfg)
-    window = max(2, int(round(cfg.still_window_s * rate_hz)))
+    window = window_samples(rate_hz, cfg)
+    still_mean, _ = trailing_mean_std(gyro, window)
 
     start = int(np.argmax(still)) if still.any() else 0
     first = slice(max(0, start - window + 1), start + 1) if still.any() else slice(0, window)
     q = level_quaternion(acc[first])
-    bias = gyro[first].mean(axis=0) if still.any() else np.zeros(3)
+    bias = still_mean[start] if still.any() else np.zeros(3)
 
     mahony = Mahony(frequency=rate_hz, k_P=cfg.k_p, k_I=cfg.k_i, q0=q, b0=bias.copy())
     quat, biases = np.empty((len(t_s), 4)), np.empty((len(t_s), 3))
     gyro_list, acc_list = gyro.tolist(), acc_lp.tolist()
     for k in range(len(t_s)):
-        if still[k] and k >= window - 1:
-            mean = gyro[k - window + 1 : k + 1].mean(axis=0)
-            if np.linalg.norm(mean - mahony.b) < cfg.still_bias_step_radps:
-                mahony.b = mahony.b + cfg.still_bias_gain * (mean - mahony.b)
+        if still[k] and np.linalg.norm(still_mean[k] - mahony.b) < cfg.still_bias_step_radps:
+            mahony.b = mahony.b + cfg.still_bias_gain * (still_mean[k] - mahony.b)
         weight = 1.0 if still[k] else trust[k] * residual_weight(q, acc_list[k], cfg)
         mahony.k_P, mahony.k_I = cfg.k_p * weight, cfg.k_i * weight
         q = mahony.updateIMU(q, gyr=np.asarray(gyro_list[k]), acc=np.asarray(acc_list[k]), dt=float(dt[k]))

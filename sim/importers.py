@@ -77,6 +77,7 @@ from firmware_io.decoder import decode_capture
 from firmware_io.recording import GroundTruth, Recording, RecordingError, read_recording, write_recording
 from firmware_io.resample import interpolate, resample_imu, uniform_grid
 from firmware_io.rotations import quat_about_z, quat_multiply, quat_rotate, quat_yaw, slerp
+from firmware_io.schema import STANDARD_GRAVITY_MPS2
 from firmware_io.tum import TumFormatError, read_tum
 from sim.attitude import AttitudeConfig, estimate_orientation, still_windows
 from sim.fusion import mahony
@@ -95,7 +96,7 @@ class ImportFormatError(ValueError):
 
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 GYRO_UNITS = {"radps": 1.0, "dps": np.pi / 180.0}
-ACC_UNITS = {"mps2": 1.0, "g": 9.80665}
+ACC_UNITS = {"mps2": 1.0, "g": STANDARD_GRAVITY_MPS2}
 MAG_UNITS = {"uT": 1.0, "nT": 1e-3, "mT": 1e3, "gauss": 100.0}
 POS_UNITS = {"m": 1.0, "mm": 1e-3}
 LLA_COLUMNS = ("lat_deg", "lon_deg", "height_m")
@@ -353,6 +354,42 @@ def read_ridi(path: Path) -> RawImu:
 
 
 # -- to the reference layout --------------------------------------------------------------
+def _drop_held_fixes(raw: RawImu) -> None:
+    held = held_rows(raw.gt_pos_m)
+    if (~held).sum() < 2:
+        raise ImportFormatError(f"ground truth: all {len(held)} rows hold one position: it never moves")
+    if held.any():
+        log.info("ground truth: %d of %d rows repeat the previous position (a slower receiver logged at a higher rate); "
+                 "keeping the %d fixes", int(held.sum()), len(held), int((~held).sum()))
+        raw.gt_t_s, raw.gt_pos_m = raw.gt_t_s[~held], raw.gt_pos_m[~held]
+        raw.gt_quat_wxyz = raw.gt_quat_wxyz[~held] if raw.gt_quat_wxyz is not None else None
+
+
+def _fit_clock(raw: RawImu, gt_frame: str) -> tuple[float, dict | None]:
+    """The seconds to add to the ground truth's times, estimated from the yaw rates, and
+    what to record of it; zero (nothing recorded) where it cannot be estimated but the
+    two spans overlap."""
+    overlap = min(raw.t_s[-1], raw.gt_t_s[-1]) > max(raw.t_s[0], raw.gt_t_s[0])
+    try:
+        if raw.gt_quat_wxyz is None or gt_frame != "enu":
+            raise GroundTruthFrameError("its clock offset is estimated from its orientation, and it has none "
+                                        "(pass --gt-clock-offset SECONDS if the clocks differ)")
+        fitted = estimate_clock_offset(raw.t_s, vertical_rate(raw.gyro_radps, raw.acc_mps2), raw.gt_t_s,
+                                       groundtruth_yaw_rate(raw.gt_t_s, quat_yaw(raw.gt_quat_wxyz)))
+    except GroundTruthFrameError as exc:
+        if not overlap:
+            raise ImportFormatError(f"ground truth: {exc}") from None
+        log.warning("ground truth: %s; taken to share the IMU's clock", exc)
+        return 0.0, None
+    log.info("ground-truth clock: %+.3f s from the IMU's (yaw-rate correlation %.2f)", fitted.offset_s, fitted.correlation)
+    if fitted.correlation < 0.5:
+        log.warning("the ground truth's turns match the IMU's only weakly (correlation %.2f): check its clock and frame",
+                    fitted.correlation)
+    # within a sample of zero the clocks agree: the estimate's own error is that large
+    applied = 0.0 if abs(fitted.offset_s) < 1.0 / sample_rate_hz(raw.t_s) else fitted.offset_s
+    return applied, fitted.as_dict() | {"applied_s": applied}
+
+
 def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", source: str = "",
                  source_rate_hz: float | None = None, allow: Set[str] = frozenset(), gt_frame: str = "enu",
                  gt_clock_offset_s: float | None = 0.0) -> Recording:
@@ -361,41 +398,13 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
     seconds later, or estimated when None) and into the navigation frame. ``allow`` names
     the plausibility checks to skip."""
     check_imu(raw.t_s, raw.gyro_radps, raw.acc_mps2, raw.columns, source_rate_hz, allow)
-    if raw.gt_t_s is not None:
-        held = held_rows(raw.gt_pos_m)
-        if (~held).sum() < 2:
-            raise ImportFormatError(f"ground truth: all {len(held)} rows hold one position: it never moves")
-        if held.any():
-            log.info("ground truth: %d of %d rows repeat the previous position (a slower receiver logged at a higher "
-                     "rate); keeping the %d fixes", int(held.sum()), len(held), int((~held).sum()))
-            raw.gt_t_s, raw.gt_pos_m = raw.gt_t_s[~held], raw.gt_pos_m[~held]
-            raw.gt_quat_wxyz = raw.gt_quat_wxyz[~held] if raw.gt_quat_wxyz is not None else None
     clock = None
-    if raw.gt_t_s is not None and gt_clock_offset_s is None:
-        try:
-            if raw.gt_quat_wxyz is None or gt_frame != "enu":
-                raise GroundTruthFrameError("its clock offset is estimated from its orientation, and it has none "
-                                            "(pass --gt-clock-offset SECONDS if the clocks differ)")
-            gt_rate = groundtruth_yaw_rate(raw.gt_t_s, quat_yaw(raw.gt_quat_wxyz))
-            fitted = estimate_clock_offset(raw.t_s, vertical_rate(raw.gyro_radps, raw.acc_mps2), raw.gt_t_s, gt_rate)
-        except GroundTruthFrameError as exc:
-            if min(raw.t_s[-1], raw.gt_t_s[-1]) <= max(raw.t_s[0], raw.gt_t_s[0]):
-                raise ImportFormatError(f"ground truth: {exc}") from None
-            log.warning("ground truth: %s; taken to share the IMU's clock", exc)
-            fitted = None
-            gt_clock_offset_s = 0.0
-        if fitted is not None:
-            # within a sample of zero the clocks agree: the estimate's own error is that large
-            agree = abs(fitted.offset_s) < 1.0 / sample_rate_hz(raw.t_s)
-            gt_clock_offset_s = 0.0 if agree else fitted.offset_s
-            clock = fitted.as_dict() | {"applied_s": gt_clock_offset_s}
-            log.info("ground-truth clock: %+.3f s from the IMU's (yaw-rate correlation %.2f)", fitted.offset_s, fitted.correlation)
-            if fitted.correlation < 0.5:
-                log.warning("the ground truth's turns match the IMU's only weakly (correlation %.2f): check its clock and frame",
-                            fitted.correlation)
-    if raw.gt_t_s is not None and gt_clock_offset_s:
-        raw.gt_t_s = raw.gt_t_s + gt_clock_offset_s
-        clock = clock or {"method": "given", "offset_s": float(gt_clock_offset_s), "applied_s": float(gt_clock_offset_s)}
+    if raw.gt_t_s is not None:
+        _drop_held_fixes(raw)
+        offset, clock = (gt_clock_offset_s, None) if gt_clock_offset_s is not None else _fit_clock(raw, gt_frame)
+        if offset:
+            raw.gt_t_s = raw.gt_t_s + offset
+            clock = clock or {"method": "given", "offset_s": float(offset), "applied_s": float(offset)}
     t_start, t_end = raw.t_s[0], raw.t_s[-1]
     if raw.gt_t_s is not None:
         t_start, t_end = max(t_start, raw.gt_t_s[0]), min(t_end, raw.gt_t_s[-1])

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from firmware_io.rotations import quat_conjugate, quat_from_euler, quat_multiply, quat_rotate
+from firmware_io.schema import STANDARD_GRAVITY_MPS2
 from sim.body import BodyKinematics
 from sim.noise import gauss_markov
 
@@ -129,7 +130,7 @@ class RobotConstants:
             # drawn last, and only for a profile that drifts, so the other profiles' draws stay put
             gyro_temp_coeff_radps_per_c=rng.normal(0, np.deg2rad(spec.gyro_temp_coeff_dps_per_c), 3)
             if spec.gyro_temp_coeff_dps_per_c else np.zeros(3),
-            acc_temp_coeff_mps2_per_c=rng.normal(0, spec.acc_temp_coeff_mg_per_c * 1e-3 * 9.80665, 3)
+            acc_temp_coeff_mps2_per_c=rng.normal(0, spec.acc_temp_coeff_mg_per_c * 1e-3 * STANDARD_GRAVITY_MPS2, 3)
             if spec.acc_temp_coeff_mg_per_c else np.zeros(3),
         )
 

@@ -15,9 +15,10 @@ from collections.abc import Mapping, Set
 import numpy as np
 from scipy.signal import butter, filtfilt
 
+from firmware_io.schema import STANDARD_GRAVITY_MPS2
+
 log = logging.getLogger(__name__)
 
-GRAVITY_MPS2 = 9.80665
 CHECKS = ("sample-rate", "gyro-units", "accelerometer-magnitude", "handedness", "groundtruth-heading")
 
 MAX_PLAUSIBLE_RATE_RADPS = np.deg2rad(1000.0)  # a wheeled robot turns at a few rad/s; gyros saturate near 2000 deg/s
@@ -68,10 +69,10 @@ def check_gyro_units(t_s: np.ndarray, gyro_radps: np.ndarray, gyro_column: str) 
 def check_accelerometer_magnitude(acc_mps2: np.ndarray, acc_column: str) -> None:
     # a ground robot's specific force is gravity plus a fraction of g, so its median is g
     median = float(np.median(np.linalg.norm(acc_mps2, axis=1)))
-    if abs(median / GRAVITY_MPS2 - 1.0) > GRAVITY_TOLERANCE:
+    if abs(median / STANDARD_GRAVITY_MPS2 - 1.0) > GRAVITY_TOLERANCE:
         hint = " (that is 1 g read as m/s^2: acc_x_g)" if abs(median - 1.0) < GRAVITY_TOLERANCE else ""
         raise ImplausibleData("accelerometer-magnitude", f"{acc_column}: the specific force's median magnitude is "
-                              f"{median:.4g} m/s^2, where gravity alone is {GRAVITY_MPS2} m/s^2{hint}")
+                              f"{median:.4g} m/s^2, where gravity alone is {STANDARD_GRAVITY_MPS2} m/s^2{hint}")
 
 
 def rotation_consistency(t_s: np.ndarray, gyro_radps: np.ndarray, acc_mps2: np.ndarray) -> tuple[float, float]:

@@ -1,7 +1,13 @@
-"""Shared fixtures: small synthetic recordings in the reference layout, free ports."""
+"""Shared fixtures: small synthetic recordings in the reference layout, free ports, a
+capture recorded from the emulator."""
 from __future__ import annotations
 
+import os
 import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -65,3 +71,26 @@ def tiny_bundle(tiny_run, tiny_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny-bundle") / "bundle"
     export_bundle(tiny_run / "best.pt", out, data=tiny_dataset)
     return out
+
+
+def record_from_emulator(sequence: Path, link: Path, capture: Path, record_s: float, *emulate_args: str,
+                         stop_emulator: bool = True) -> str:
+    """``neurit-ch110 emulate`` a recording on a pseudo-terminal and ``neurit-ch110 record`` it
+    for ``record_s``, as a user would; then stop the emulator (or wait for it to finish its
+    recording). Returns the emulator's stderr; asserts both exit cleanly."""
+    cli = [sys.executable, "-m", "firmware_io.cli"]
+    emulate = subprocess.Popen([*cli, "emulate", "--recording", str(sequence), "--link", str(link), *emulate_args],
+                               stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 10
+        while not os.path.lexists(link) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        record = subprocess.run([*cli, "record", "--port", str(link), "--out", str(capture), "--duration", str(record_s)],
+                                capture_output=True, text=True, timeout=60)
+        assert record.returncode == 0, record.stderr
+    finally:
+        if stop_emulator:
+            emulate.terminate()
+        _, err = emulate.communicate(timeout=30)
+    assert emulate.returncode == 0, err
+    return err

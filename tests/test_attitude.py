@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from firmware_io.recording import read_recording
-from firmware_io.rotations import integrate_gyro, quat_conjugate, quat_from_euler, quat_rotate, quat_yaw, wrap_angle
+from firmware_io.rotations import (angle_between_rad, integrate_gyro, quat_conjugate, quat_from_euler, quat_rotate, quat_yaw,
+                                   vertical_in_sensor, wrap_angle)
 from sim.attitude import AttitudeConfig, estimate_orientation, residual_weight, still_windows
 from sim.cli import main as sim_main
 from sim.fusion import mahony
@@ -17,8 +18,7 @@ UP = np.array([0.0, 0.0, 1.0])
 
 
 def tilt_error_deg(quat: np.ndarray, vertical: np.ndarray) -> np.ndarray:
-    estimate = quat_rotate(quat_conjugate(quat), UP)
-    return np.rad2deg(np.arctan2(np.linalg.norm(np.cross(estimate, vertical), axis=1), np.sum(estimate * vertical, axis=1)))
+    return np.rad2deg(angle_between_rad(vertical_in_sensor(quat), vertical))
 
 
 @pytest.fixture(scope="module")

@@ -3,11 +3,11 @@ CSV that neurit-ch110 decodes from it, import to the samples the device sent."""
 import os
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
+from conftest import record_from_emulator
 from firmware_io.recording import write_recording
 from sim.generate import SequenceSpec, robot_constants, simulate
 from sim.importers import ImportFormatError, import_recording
@@ -24,18 +24,8 @@ def captured(tmp_path_factory):
     root = tmp_path_factory.mktemp("ch110")
     recording = simulate(SequenceSpec("B", 20.0, 5), robot_constants(0))
     sequence = write_recording(root / "seq", recording)
-    link, capture = str(root / "ch110"), root / "capture.bin"
-    emulate = subprocess.Popen([sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(sequence),
-                                "--link", link, "--max-speed"], stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 10
-        while not os.path.lexists(link) and time.monotonic() < deadline:
-            time.sleep(0.02)
-        record = ch110("record", "--port", link, "--out", str(capture), "--duration", "4")
-        assert record.returncode == 0, record.stderr
-    finally:
-        _, err = emulate.communicate(timeout=30)
-    assert emulate.returncode == 0, err
+    capture = root / "capture.bin"
+    record_from_emulator(sequence, root / "ch110", capture, 4.0, "--max-speed", stop_emulator=False)
     gt = recording.groundtruth
     tum = root / "groundtruth.tum"
     np.savetxt(tum, np.column_stack([gt.t_s, gt.pos_m, gt.quat_wxyz[:, 1:], gt.quat_wxyz[:, :1]]), fmt="%.9f")

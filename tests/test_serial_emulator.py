@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import synthetic_recording
+from conftest import record_from_emulator, synthetic_recording
 from firmware_io.decoder import StreamDecoder, decode_capture
 from firmware_io.protocol import encode_imusol_frames
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
@@ -177,21 +177,7 @@ def test_cli_emulate_record_and_decode(tmp_path):
     seq = write_recording(tmp_path / "seq", synthetic_recording(seconds=8))
     link_path = str(tmp_path / "ch110")
     capture = tmp_path / "capture.bin"
-    emulate = subprocess.Popen(
-        [sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(seq), "--link", link_path,
-         "--speed", "4", "--faults", "crc=0.05,seed=2"],
-        stderr=subprocess.PIPE, text=True,
-    )
-    try:
-        deadline = time.monotonic() + 10
-        while not os.path.lexists(link_path) and time.monotonic() < deadline:
-            time.sleep(0.02)
-        record = run_cli("record", "--port", link_path, "--out", str(capture), "--duration", "1.0")
-        assert record.returncode == 0, record.stderr
-    finally:
-        emulate.terminate()
-        _, err = emulate.communicate(timeout=10)
-    assert emulate.returncode == 0, err
+    record_from_emulator(seq, tmp_path / "ch110", capture, 1.0, "--speed", "4", "--faults", "crc=0.05,seed=2")
     summary = run_cli("decode", str(capture), "--format", "summary", "--rate", "200")
     result = json.loads(summary.stdout)
     assert result["frames"] > 400 and result["crc_errors"] >= 1
