@@ -8,6 +8,10 @@ bytes; every kind of trouble is counted in ``DecoderStats``.
 Time: a 0x91 frame carries the device system time (u32 ms since power-up), unwrapped
 across its 49.7-day wrap into ``t_s``. Legacy frames carry no time and take the host
 receive time. With a configured rate, gaps in device time count as dropped samples.
+
+A CRC-valid frame gives a sample only when its packets are ones this decoder knows and
+carry the accelerometer and gyroscope; other frames (another HiPNUC product's 0x81, 0x83
+or 0x92, a truncated 0x91) are skipped and counted in ``frames_rejected``.
 """
 from __future__ import annotations
 
@@ -46,6 +50,7 @@ class DecoderStats:
     bad_lengths: int = 0
     unknown_tags: int = 0
     truncated_packets: int = 0
+    frames_rejected: int = 0
     dropped_samples: int = 0
     time_wraps: int = 0
     time_resets: int = 0
@@ -159,10 +164,12 @@ class StreamDecoder:
     def _samples(self, payloads: list[bytes], host_t_s: float) -> np.ndarray:
         if not payloads:
             return np.zeros(0, dtype=SAMPLE_DTYPE)
-        samples, time_ms = decode_payloads(payloads, self._counts)
+        samples, time_ms, usable = decode_payloads(payloads, self._counts)
         self.stats.frames += len(payloads)
         self.stats.unknown_tags = self._counts.unknown_tags
         self.stats.truncated_packets = self._counts.truncated_packets
+        self.stats.frames_rejected = self._counts.frames_rejected
+        samples, time_ms = samples[usable], time_ms[usable]
         self.clock.assign(samples, time_ms, host_t_s, self.stats)
         return samples
 
@@ -263,10 +270,12 @@ def _decode_accepted(raw: np.ndarray, starts: np.ndarray, lengths: np.ndarray, s
         windows = np.lib.stride_tricks.sliding_window_view(raw, HEADER_LEN + IMUSOL_DTYPE.itemsize)
         time_ms[fast] = decode_imusol_rows(windows[starts[fast]][:, HEADER_LEN:], samples, fast)
     slow = np.flatnonzero(~imusol)
+    usable = np.ones(starts.size, dtype=bool)
     if slow.size:
         counts = PayloadCounts()
         payloads = [raw[s + HEADER_LEN : s + HEADER_LEN + l].tobytes() for s, l in zip(starts[slow], lengths[slow])]
-        samples[slow], time_ms[slow] = decode_payloads(payloads, counts)
+        samples[slow], time_ms[slow], usable[slow] = decode_payloads(payloads, counts)
         stats.unknown_tags += counts.unknown_tags
         stats.truncated_packets += counts.truncated_packets
-    return samples, time_ms
+        stats.frames_rejected += counts.frames_rejected
+    return samples[usable], time_ms[usable]

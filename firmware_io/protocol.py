@@ -122,20 +122,26 @@ def encode_frame(payload: bytes) -> bytes:
 
 @dataclass
 class PayloadCounts:
-    """What the packet parser had to step over inside CRC-valid payloads."""
+    """What the packet parser had to step over inside CRC-valid payloads: tags it does
+    not know, packets cut short, and whole frames that gave no sample (``frames_rejected``:
+    another HiPNUC packet such as 0x81, 0x83 or 0x92, or no accelerometer and gyroscope)."""
 
     unknown_tags: int = 0
     truncated_packets: int = 0
+    frames_rejected: int = 0
 
 
-def decode_payloads(payloads: list[bytes], counts: PayloadCounts) -> tuple[np.ndarray, np.ndarray]:
+def decode_payloads(payloads: list[bytes], counts: PayloadCounts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Decode CRC-checked payloads into samples (``t_s`` left NaN).
 
-    Returns the samples and, per sample, the 0x91 system time in ms (-1 where the frame
-    carries none). Payloads that are exactly one 0x91 packet take a vectorised path.
+    Returns the samples, per sample the 0x91 system time in ms (-1 where the frame carries
+    none), and which payloads gave a sample: one opening with a tag this decoder does not
+    know, or without both accelerometer and gyroscope, gives none. Payloads that are
+    exactly one 0x91 packet take a vectorised path.
     """
     samples = empty_samples(len(payloads))
     time_ms = np.full(len(payloads), -1, dtype=np.int64)
+    usable = np.ones(len(payloads), dtype=bool)
     imusol_only = np.fromiter(
         (len(p) == IMUSOL_DTYPE.itemsize and p[0] == TAG_IMUSOL for p in payloads),
         dtype=bool,
@@ -147,7 +153,9 @@ def decode_payloads(payloads: list[bytes], counts: PayloadCounts) -> tuple[np.nd
         time_ms[idx] = _fill_from_imusol(samples, idx, packets)
     for i in np.flatnonzero(~imusol_only):
         time_ms[i] = _decode_mixed_payload(payloads[i], samples[i], counts)
-    return samples, time_ms
+        usable[i] = bool(np.isfinite(samples[i]["acc_mps2"]).all() and np.isfinite(samples[i]["gyro_radps"]).all())
+    counts.frames_rejected += int((~usable).sum())
+    return samples, time_ms, usable
 
 
 def decode_imusol_rows(rows: np.ndarray, samples: np.ndarray, where) -> np.ndarray:
@@ -170,7 +178,11 @@ def _fill_from_imusol(samples: np.ndarray, idx: np.ndarray, packets: np.ndarray)
 
 
 def _decode_mixed_payload(payload: bytes, sample: np.void, counts: PayloadCounts) -> int:
-    """Walk the packets of one payload into ``sample``; returns the 0x91 time or -1."""
+    """Walk the packets of one payload into ``sample``; returns the 0x91 time or -1.
+
+    The walk stops at a tag it does not know: the bytes after it belong to a packet of
+    unknown length, and reading them as tags would invent values (HI81's interior holds
+    bytes that look like 0xA0 and 0xB0 packets)."""
     time_ms = -1
     pos = 0
     while pos < len(payload):
@@ -189,9 +201,8 @@ def _decode_mixed_payload(payload: bytes, sample: np.void, counts: PayloadCounts
             continue
         spec = _LEGACY_PACKETS.get(tag)
         if spec is None:
-            counts.unknown_tags += 1  # the vendor parser steps one byte and goes on
-            pos += 1
-            continue
+            counts.unknown_tags += 1
+            break
         size, fmt, field, scale = spec
         if pos + 1 + size > len(payload):
             counts.truncated_packets += 1

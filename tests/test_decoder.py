@@ -35,7 +35,7 @@ def assert_same_samples(a: np.ndarray, b: np.ndarray) -> None:
         np.testing.assert_array_equal(a[field], b[field])
 
 
-COMPARED = ("frames", "bytes_skipped", "crc_errors", "bad_lengths", "resyncs", "unknown_tags", "truncated_packets")
+COMPARED = ("frames", "bytes_skipped", "crc_errors", "bad_lengths", "resyncs", "unknown_tags", "truncated_packets", "frames_rejected")
 
 
 def assert_same_stats(a, b) -> None:
@@ -105,7 +105,9 @@ def test_bad_length_and_crc_are_counted_separately():
 def test_time_unwraps_across_the_u32_wrap_and_counts_drops():
     start = 2**32 - 12  # wraps after a few samples
     data = frames(10, start_ms=start)
-    _, _ = decode_capture(data)
+    bulk, bulk_stats = decode_capture(data)
+    np.testing.assert_array_equal(np.diff(np.rint(bulk["t_s"] * 1000).astype(np.int64)), [5] * 9)
+    assert bulk_stats.time_wraps == 1
     # drop frames 4 and 5
     data = data[: 4 * 82] + data[6 * 82 :]
     decoder = StreamDecoder(rate_hz=200)

@@ -65,13 +65,14 @@ def test_legacy_frames_take_the_host_time():
 def test_every_legacy_packet_kind_in_one_frame():
     payload = (
         bytes([0x90, 7])
+        + bytes([0xA0]) + struct.pack("<3h", 0, 0, 1000)
         + bytes([0xA5]) + struct.pack("<3h", 100, -200, 300)
         + bytes([0xB1]) + struct.pack("<3h", 10, 20, -30)
         + bytes([0xC0]) + struct.pack("<3h", 123, -456, 789)
         + bytes([0xD9]) + struct.pack("<3f", 1.5, 2.5, -90.0)
         + bytes([0xD1]) + struct.pack("<4f", 1.0, 0.0, 0.0, 0.0)
         + bytes([0xF0]) + struct.pack("<f", 101325.0)
-        + bytes([0xEE])  # unknown tag: stepped over
+        + bytes([0xEE])  # unknown tag: the walk stops, what came before stands
     )
     samples, stats = decode_capture(encode_frame(payload))
     s = samples[0]
@@ -89,7 +90,40 @@ def test_truncated_packet_is_counted_not_raised():
     payload = bytes([0xA0]) + b"\x01\x02"  # acc packet needs six bytes
     samples, stats = decode_capture(encode_frame(payload))
     assert stats.frames == 1 and stats.truncated_packets == 1
-    assert np.isnan(samples[0]["acc_mps2"]).all()
+    assert len(samples) == 0 and stats.frames_rejected == 1
+
+
+VECTOR_HI81 = bytes.fromhex(
+    "5aa56800700481000201150943c83e02000083003c0036018ffbe80431047c02b2f9bffe607900102418071c"
+    "0a1beb749a0e8a0e2e1820203b10190465f1996a5d453161ce1706d100000c07011c000000b9fc0100000200"
+    "0000c6ff0801e7ff7f1241004e61ce1704cf00000000"
+)
+
+
+@pytest.mark.parametrize("name,frame", [
+    ("HiPNUC's HI81 test vector", VECTOR_HI81),
+    ("an 0x83 packet", encode_frame(bytes([0x83]) + bytes(range(60)))),
+    ("an 0x92 packet", encode_frame(bytes([0x92]) + bytes(range(40)))),
+    ("a short 0x91 payload", encode_frame(VECTOR_91[6:50])),
+])
+def test_frames_of_other_packets_give_no_sample_in_either_decoder(name, frame):
+    good = VECTOR_91
+    data = good + frame + good
+    for samples, stats in (decode_capture(data), stream(data)):
+        assert stats.frames == 3, name
+        assert len(samples) == 2 and stats.frames_rejected == 1, name
+        np.testing.assert_array_equal(samples["t_s"], [samples["t_s"][0]] * 2)
+
+
+def stream(data: bytes):
+    decoder = StreamDecoder()
+    samples = np.concatenate([decoder.feed(data[i : i + 7]) for i in range(0, len(data), 7)] + [decoder.flush()])
+    return samples, decoder.stats
+
+
+def test_hi81_vector_is_a_valid_frame():
+    assert len(VECTOR_HI81) == 110 and VECTOR_HI81[2:4] == b"\x68\x00"
+    assert crc16(VECTOR_HI81[:4] + VECTOR_HI81[6:]) == 0x0470
 
 
 def test_crc16_rows_matches_binascii_for_odd_and_even_lengths():

@@ -118,7 +118,7 @@ def test_buildings_b_and_c_differ_from_a():
     a, b, c = (get_building(n) for n in "ABC")
     sizes = {(x.plan.width_m, x.plan.height_m) for x in (a, b, c)}
     assert len(sizes) == 3
-    assert a.x_azimuth_deg != b.x_azimuth_deg != c.x_azimuth_deg
+    assert len({a.x_azimuth_deg, b.x_azimuth_deg, c.x_azimuth_deg}) == 3  # every pair differs, A and C too
     for other in (b, c):
         common = np.minimum(a.plan.occupancy.shape, other.plan.occupancy.shape)
         sa = a.plan.occupancy[: common[0], : common[1]]
