@@ -21,6 +21,8 @@ rate, the field when read, and the onboard quaternion, all unrotated.
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -101,10 +103,16 @@ class FeatureSpec:
             magnetometer_input=str(d.get("magnetometer_input", "derivative")),
             frame=str(d.get("frame", "navigation")),
         )
+        if not (math.isfinite(spec.rate_hz) and 0 < spec.rate_hz <= 1000 and 0 < spec.window <= 100_000):
+            raise ValueError(f"rate_hz {spec.rate_hz!r} and window {spec.window!r} must be positive (at most 1000 Hz)")
         if list(spec.channels) != list(d["channels"]):
             raise ValueError(f"feature channels {d['channels']} are not the ones this runtime computes: {list(spec.channels)}")
-        if spec.mean and len(spec.mean) != spec.num_channels:
-            raise ValueError(f"normalisation has {len(spec.mean)} means for {spec.num_channels} channels")
+        if len(spec.mean) != len(spec.std) or (spec.mean and len(spec.mean) != spec.num_channels):
+            raise ValueError(f"normalisation has {len(spec.mean)} means and {len(spec.std)} stds for {spec.num_channels} channels")
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in spec.mean + spec.std):
+            raise ValueError("normalisation holds a value that is not a finite number")
+        if not all(v > 0 for v in spec.std):
+            raise ValueError("normalisation std must be positive for every channel (a zero std divides by zero)")
         return spec
 
 

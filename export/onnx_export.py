@@ -31,7 +31,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from edge.bundle import BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, BundleError, load_bundle, sha256_file
+from edge.bundle import BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, BundleError, load_bundle, sha256_file, write_manifest
 from edge.evaluation import evaluate_dataset
 from edge.features import FeatureSpec, sample_features
 from edge.runtime import VelocityModel, session_options
@@ -239,10 +239,10 @@ def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: i
             shutil.copy(final, staging / MODEL_FILE)
             manifest["model"]["sha256"] = sha256_file(staging / MODEL_FILE)
             manifest["model"]["bytes"] = (staging / MODEL_FILE).stat().st_size
-            (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
+            write_manifest(staging, manifest)
             if test_metrics:
                 manifest["metrics"] = score_bundle(staging, data or Path(ckpt.get("data", {}).get("root", ""))) or manifest["metrics"]
-                (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
+                write_manifest(staging, manifest)
             load_bundle(staging)
             if out.exists():
                 out.rmdir()
@@ -283,9 +283,7 @@ def rescore(bundle_dir: Path, data: Path) -> dict:
     manifest = json.loads(manifest_path.read_text())
     manifest["metrics"] = metrics
     manifest["metrics_scored"] = {"utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "data": str(data)}
-    staging = manifest_path.with_suffix(".json.tmp")
-    staging.write_text(json.dumps(manifest, indent=2) + "\n")
-    staging.replace(manifest_path)
+    write_manifest(bundle_dir, manifest)
     return metrics
 
 

@@ -9,7 +9,7 @@ import onnx
 import pytest
 import torch
 
-from edge.bundle import BundleError, load_bundle
+from edge.bundle import BundleError, load_bundle, write_manifest
 from edge.features import sample_features
 from edge.runtime import GpuUnavailable, VelocityModel
 from edge.windowing import window_starts
@@ -87,13 +87,26 @@ def test_export_refuses_a_non_empty_output(tiny_run, tiny_bundle):
         export_bundle(tiny_run / "best.pt", tiny_bundle)
 
 
-def tampered(tiny_bundle, tmp_path, edit):
+def tampered(tiny_bundle, tmp_path, edit, seal=True):
+    """A copy of the bundle edited by ``edit``; sealed again unless ``seal`` is false, so
+    that the checks behind the manifest checksum are reached."""
     copy = tmp_path / "bundle"
     shutil.copytree(tiny_bundle, copy)
     manifest = json.loads((copy / "manifest.json").read_text())
     edit(copy, manifest)
-    (copy / "manifest.json").write_text(json.dumps(manifest))
+    if seal:
+        write_manifest(copy, manifest)
+    else:
+        (copy / "manifest.json").write_text(json.dumps(manifest))
     return copy
+
+
+def test_an_edited_manifest_is_refused(tiny_bundle, tmp_path):
+    def lower_std(copy, manifest):
+        manifest["features"]["normalisation"]["std"][0] /= 2
+
+    with pytest.raises(BundleError, match="checksum does not match"):
+        load_bundle(tampered(tiny_bundle, tmp_path, lower_std, seal=False))
 
 
 def test_a_changed_model_file_is_refused(tiny_bundle, tmp_path):
