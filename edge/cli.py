@@ -4,6 +4,7 @@
     neurit-edge replay --bundle B --recording SEQ_DIR --out DIR [--mode cpu|gpu] [--align anchor|se2]
     neurit-edge watch [--robot ID] [--connect EP] [--json]
     neurit-edge check [--config edge.toml] [--bundle B] [--mode cpu|gpu]
+    neurit-edge tum [--log-dir neurit-logs] OUT.tum
 """
 from __future__ import annotations
 
@@ -16,8 +17,10 @@ import threading
 from importlib import metadata
 from pathlib import Path
 
+import numpy as np
+
 from edge.bundle import BundleError, load_bundle
-from edge.config import ConfigError, EdgeConfig, apply_overrides, check_paths, load_config
+from edge.config import ConfigError, EdgeConfig, apply_overrides, check_environment, load_config
 
 log = logging.getLogger("neurit-edge")
 
@@ -37,7 +40,7 @@ def daemon_config(args: argparse.Namespace) -> EdgeConfig:
         "zenoh.listen": args.listen, "zenoh.connect": args.connect, "records.log_dir": args.log_dir,
         "model.mode": args.mode, "zenoh.mode": args.zenoh_mode,
     })
-    check_paths(config)
+    check_environment(config)
     return config
 
 
@@ -101,6 +104,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_tum(args: argparse.Namespace) -> int:
+    """The records' per-sample track as one TUM trajectory, for evo."""
+    from edge.records import read_track, tum_lines
+
+    track = read_track(Path(args.log_dir))
+    if not len(track):
+        log.error("%s holds no track records (track-*.bin)", args.log_dir)
+        return 2
+    Path(args.out).write_text(tum_lines(track["t_s"], np.column_stack([track["x_m"], track["y_m"]]), track["heading_rad"]))
+    log.info("wrote %d poses (device time %.3f to %.3f s) to %s", len(track), track["t_s"][0], track["t_s"][-1], args.out)
+    return 0
+
+
 def cmd_watch(args: argparse.Namespace) -> int:
     from edge.watch import watch
 
@@ -141,6 +157,11 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--align", choices=("anchor", "se2"), default="anchor",
                         help="anchor: ground truth from the same start (default); se2: also fit rotation and shift")
     replay.set_defaults(func=cmd_replay)
+
+    tum = sub.add_parser("tum", help="write the records' per-sample track as a TUM trajectory (for evo)")
+    tum.add_argument("--log-dir", default="neurit-logs")
+    tum.add_argument("out")
+    tum.set_defaults(func=cmd_tum)
 
     watch = sub.add_parser("watch", help="print live poses and status")
     watch.add_argument("--robot", help="robot id (default: all)")

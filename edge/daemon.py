@@ -23,7 +23,7 @@ from edge.config import EdgeConfig
 from edge.pipeline import StreamMismatch, Tracker, WindowResult
 from edge.power import open_power
 from edge.publish import Publisher, zenoh_config
-from edge.records import AppendOnlyFile, capture_path, tum_lines
+from edge.records import Records, RetentionPolicy
 from edge.runtime import VelocityModel
 from edge.sdnotify import Notifier
 from firmware_io.decoder import StreamDecoder
@@ -51,40 +51,10 @@ class LatencyWindow:
         return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
 
 
-class Records:
-    """Append-only pose log (JSON lines), TUM trajectory and per-window telemetry, and,
-    when asked, the raw serial bytes."""
-
-    def __init__(self, log_dir: Path, capture: bool = False) -> None:
-        self.poses = AppendOnlyFile(log_dir / "poses.jsonl")
-        self.tum = AppendOnlyFile(log_dir / "trajectory.tum")
-        self.telemetry = AppendOnlyFile(log_dir / "telemetry.jsonl")
-        self.capture = AppendOnlyFile(capture_path(log_dir, time.time()), binary=True) if capture else None
-
-    def raw(self, chunk: bytes) -> None:
-        if self.capture is not None:
-            self.capture.write(chunk)
-
-    def write(self, result: WindowResult, telemetry: dict) -> None:
-        for t, (x, y), h in zip(result.t_s, result.pos_m, result.heading_rad):
-            self.poses.write_json({"seq": result.seq, "t": round(float(t), 6), "x": round(float(x), 5), "y": round(float(y), 5),
-                                   "heading": round(float(h), 5), "flags": list(result.flags)})
-        self.tum.write(tum_lines(result.t_s, result.pos_m, result.heading_rad))
-        self.telemetry.write_json(telemetry)
-
-    def note(self, event: dict) -> None:
-        self.telemetry.write_json(event)
-
-    def _files(self) -> list:
-        return [self.poses, self.tum, self.telemetry] + ([self.capture] if self.capture is not None else [])
-
-    def flush(self) -> None:
-        for f in self._files():
-            f.flush()
-
-    def close(self) -> None:
-        for f in self._files():
-            f.close()
+def retention_policy(config: EdgeConfig) -> RetentionPolicy:
+    r = config.records
+    return RetentionPolicy(max_bytes=int(r.max_mb * 2**20), keep=r.keep, max_age_s=r.max_age_h * 3600.0,
+                           min_free_bytes=int(r.min_free_mb * 2**20))
 
 
 class Daemon:
@@ -120,7 +90,7 @@ class Daemon:
         decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
         tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s)
         power = open_power(cfg.power.source, cfg.power.sysfs_root, cfg.power.tegrastats)
-        records = Records(Path(cfg.records.log_dir), capture=cfg.records.capture)
+        records = Records(Path(cfg.records.log_dir), retention_policy(cfg), capture=cfg.records.capture)
         publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect, cfg.zenoh.multicast_scouting))
         exit_code = EXIT_OK
         try:
@@ -128,7 +98,7 @@ class Daemon:
             pending = self._configure_device(link) if cfg.serial.configure else b""
             records.note({"event": "start", "utc": time.time(), "bundle": str(self.bundle.path), "mode": self.model.mode,
                           "providers": self.model.providers, "port": cfg.serial.port,
-                          "capture": str(records.capture.path) if records.capture is not None else None})
+                          "capture": str(records.capture.path) if records.capture is not None and records.capture.path else None})
             notifier.ready(f"tracking on {cfg.serial.port} ({self.model.mode})")
             log.info("tracking on %s with %s (%s, providers %s), publishing under neurit/%s/",
                      cfg.serial.port, self.bundle.path, self.model.mode, ",".join(self.model.providers), cfg.zenoh.robot_id)
@@ -143,7 +113,7 @@ class Daemon:
                 publisher.answer_queries()
                 notifier.watchdog()
                 if time.monotonic() >= next_status:
-                    publisher.publish_status(self._status(decoder, tracker, link, power))
+                    publisher.publish_status(self._status(decoder, tracker, link, power, records))
                     # A power cut loses at most one status interval of records.
                     records.flush()
                     next_status = time.monotonic() + cfg.zenoh.status_interval_s
@@ -174,19 +144,19 @@ class Daemon:
 
     def _emit(self, result: WindowResult, publisher: Publisher, records: Records, power) -> None:
         started = time.perf_counter()
-        publisher.publish_window(result)
+        pose = publisher.publish_window(result)
         publish_ms = (time.perf_counter() - started) * 1000.0
         e2e_ms = (time.monotonic() - result.last_arrival_s) * 1000.0
         self.windows += 1
         self.model_ms.add(result.model_ms)
         self.e2e_ms.add(e2e_ms)
-        records.write(result, {
+        records.window(pose, result.t_s, result.pos_m, result.heading_rad, {
             "seq": result.seq, "t": float(result.t_s[-1]), "preprocess_ms": round(result.preprocess_ms, 3),
             "model_ms": round(result.model_ms, 3), "publish_ms": round(publish_ms, 3), "e2e_ms": round(e2e_ms, 3),
             "flags": list(result.flags), "power": power.read() or {"source": "pending"},
         })
 
-    def _status(self, decoder: StreamDecoder, tracker: Tracker, link: SerialLink, power) -> dict:
+    def _status(self, decoder: StreamDecoder, tracker: Tracker, link: SerialLink, power, records: Records) -> dict:
         stats = decoder.stats
         p = tracker.stats
         return {
@@ -201,7 +171,8 @@ class Daemon:
             "decoder": {"frames": stats.frames, "crc_errors": stats.crc_errors, "resyncs": stats.resyncs,
                         "bytes_skipped": stats.bytes_skipped, "bad_lengths": stats.bad_lengths, "dropped_samples": stats.dropped_samples},
             "pipeline": {"gaps_filled": p.gaps_filled, "samples_filled": p.samples_filled, "state_resets": p.state_resets,
-                         "partial_dropped": p.partial_dropped, "invalid_dropped": p.invalid_dropped},
+                         "partial_dropped": p.partial_dropped, "invalid_dropped": p.invalid_dropped, "nonfinite_steps": p.nonfinite_steps},
             "latency_ms": {"model": self.model_ms.percentiles(), "end_to_end": self.e2e_ms.percentiles()},
             "power": power.read() or {"source": "pending"},
+            "records": records.status(),
         }

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.evaluation import evaluate_trajectory
+from edge.records import read_json_lines
 from edge.replay import metrics_line, plot_paths
 from edge.trajectory import Trajectory
 from firmware_io.recording import read_recording
@@ -76,8 +77,7 @@ def summarise(recording_dir: Path, work: Path, messages: list[dict]) -> dict:
         summary |= {k: round(v, 3) for k, v in result.metrics.items()} | {"alignment": result.alignment}
         summary["trajectory_png"] = str(plot_paths(work / "trajectory.png", result.estimate.pos_m, result.groundtruth.pos_m,
                                                    result.metrics, f"demo: {recording_dir.name}"))
-    telemetry = [json.loads(line) for line in (work / "logs" / "telemetry.jsonl").read_text().splitlines()
-                 if '"e2e_ms"' in line] if (work / "logs" / "telemetry.jsonl").exists() else []
+    telemetry = [row for row in read_json_lines(work / "logs", "telemetry") if "e2e_ms" in row]
     if telemetry:
         for key in ("model_ms", "e2e_ms", "preprocess_ms"):
             values = np.array([row[key] for row in telemetry])

@@ -75,6 +75,7 @@ class PipelineStats:
     state_resets: int = 0
     duplicates_dropped: int = 0
     invalid_dropped: int = 0
+    nonfinite_steps: int = 0
     partial_dropped: int = 0
     last_gap_s: float = 0.0
     resets_by_reason: dict = field(default_factory=dict)
@@ -205,6 +206,16 @@ class Tracker:
         started = time.perf_counter()
         vel = self.model.step(window)
         model_ms = (time.perf_counter() - started) * 1000.0
+        if not np.isfinite(vel).all():
+            # One non-finite velocity would poison the pose for good: hold the pose still
+            # for this window and start the model's state afresh.
+            vel = np.zeros(vel.shape, dtype=np.float32)
+            self.model.reset()
+            self._flags |= {"nonfinite_output", "state_reset"}
+            self.stats.nonfinite_steps += 1
+            self.stats.state_resets += 1
+            self.stats.resets_by_reason["non-finite model output"] = self.stats.resets_by_reason.get("non-finite model output", 0) + 1
+            log.warning("the model returned a non-finite velocity: window %d held still, state reset", self._seq)
         t = samples["t_s"].astype(np.float64)
         pos = integrate_velocity(t, vel, self._pos, self._t_prev)
         heading = heading_from_motion(vel, self._heading)

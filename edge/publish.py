@@ -23,10 +23,13 @@ from __future__ import annotations
 
 import json
 import logging
+import math
+from typing import TYPE_CHECKING
 
 import zenoh
 
-from edge.pipeline import WindowResult
+if TYPE_CHECKING:  # a subscriber needs the schema, not the pipeline
+    from edge.pipeline import WindowResult
 
 log = logging.getLogger(__name__)
 
@@ -50,10 +53,33 @@ def zenoh_config(mode: str, listen: list[str], connect: list[str], multicast_sco
     return config
 
 
-def pose_message(robot_id: str, result: WindowResult) -> dict:
+_HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
+
+
+def endpoint_problem(endpoint: str) -> str | None:
+    """Why Zenoh could not use ``endpoint``, or None."""
+    try:
+        zenoh.Config().insert_json5("listen/endpoints", json.dumps([endpoint]))
+    except zenoh.ZError:
+        return f"{endpoint!r} is not a Zenoh endpoint (<protocol>/<address>, e.g. tcp/127.0.0.1:7447)"
+    protocol, address = endpoint.split("/", 1)
+    address = address.split("?", 1)[0].split("#", 1)[0]
+    if protocol in _OTHER_PROTOCOLS:
+        return None
+    if protocol not in _HOST_PORT_PROTOCOLS:
+        return f"{endpoint!r}: unknown protocol {protocol!r} (one of {', '.join(_HOST_PORT_PROTOCOLS + _OTHER_PROTOCOLS)})"
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        return f"{endpoint!r}: the address must be host:port with a port from 1 to 65535"
+    return None
+
+
+def pose_message(robot_id: str, result: WindowResult, source: str | None = None) -> dict:
     return {
         "schema": POSE_SCHEMA,
         "robot": robot_id,
+        **({"source": source} if source else {}),
         "seq": result.seq,
         "t": float(result.t_s[-1]),
         "x": float(result.pos_m[-1, 0]),
@@ -64,10 +90,11 @@ def pose_message(robot_id: str, result: WindowResult) -> dict:
     }
 
 
-def track_message(robot_id: str, result: WindowResult) -> dict:
+def track_message(robot_id: str, result: WindowResult, source: str | None = None) -> dict:
     return {
         "schema": TRACK_SCHEMA,
         "robot": robot_id,
+        **({"source": source} if source else {}),
         "seq": result.seq,
         "t": [round(float(v), 6) for v in result.t_s],
         "x": [round(float(v), 5) for v in result.pos_m[:, 0]],
@@ -78,7 +105,43 @@ def track_message(robot_id: str, result: WindowResult) -> dict:
 
 
 def encode(message: dict) -> bytes:
-    return json.dumps(message, separators=(",", ":")).encode()
+    """Strict JSON: a non-finite number here is a bug upstream, never sent."""
+    return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _numbers(value) -> bool:
+    return isinstance(value, list) and all(_is_number(v) for v in value)
+
+
+def _flags(value) -> bool:
+    return isinstance(value, list) and all(isinstance(v, str) for v in value)
+
+
+_POSE_FIELDS = {"robot": lambda v: isinstance(v, str), "seq": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+                "t": _is_number, "x": _is_number, "y": _is_number, "heading": _is_number, "speed": _is_number, "flags": _flags}
+_TRACK_FIELDS = {"robot": _POSE_FIELDS["robot"], "seq": _POSE_FIELDS["seq"], "t": _numbers, "x": _numbers, "y": _numbers,
+                 "heading": _numbers, "flags": _flags}
+_STATUS_FIELDS = {"robot": _POSE_FIELDS["robot"], "uptime_s": _is_number, "mode": lambda v: isinstance(v, str),
+                  "windows": _POSE_FIELDS["seq"]}
+
+
+def message_problem(message) -> str | None:
+    """Why a received message is not a valid ``neurit.*/1`` message, or None."""
+    if not isinstance(message, dict):
+        return f"not a JSON object but {type(message).__name__}"
+    fields = {POSE_SCHEMA: _POSE_FIELDS, TRACK_SCHEMA: _TRACK_FIELDS, STATUS_SCHEMA: _STATUS_FIELDS}.get(message.get("schema"))
+    if fields is None:
+        return f"unknown schema {str(message.get('schema'))[:40]!r}"
+    for name, valid in fields.items():
+        if name not in message or not valid(message[name]):
+            return f"{message['schema']}: field {name!r} missing or malformed"
+    if message["schema"] == TRACK_SCHEMA and not len(message["t"]) == len(message["x"]) == len(message["y"]) == len(message["heading"]):
+        return f"{TRACK_SCHEMA}: arrays of different lengths"
+    return None
 
 
 class Publisher:
@@ -87,6 +150,8 @@ class Publisher:
     def __init__(self, robot_id: str, config: zenoh.Config) -> None:
         self.robot_id = robot_id
         self.session = zenoh.open(config)
+        # Which session sent a message: two daemons under one robot id show as a conflict.
+        self.source = str(self.session.info.zid())
         drop = zenoh.CongestionControl.DROP
         self._encodings = {s: zenoh.Encoding.APPLICATION_JSON.with_schema(s) for s in (POSE_SCHEMA, TRACK_SCHEMA, STATUS_SCHEMA)}
         self._pose = self.session.declare_publisher(key(robot_id, "pose"), encoding=self._encodings[POSE_SCHEMA], congestion_control=drop)
@@ -105,14 +170,16 @@ class Publisher:
                 if self._latest is not None:
                     query.reply(key(self.robot_id, "pose"), self._latest, encoding=self._encodings[POSE_SCHEMA])
 
-    def publish_window(self, result: WindowResult) -> None:
-        pose = encode(pose_message(self.robot_id, result))
-        self._latest = pose
-        self._pose.put(pose)
-        self._track.put(encode(track_message(self.robot_id, result)))
+    def publish_window(self, result: WindowResult) -> dict:
+        """Put the window's pose and track; returns the pose message."""
+        message = pose_message(self.robot_id, result, self.source)
+        self._latest = encode(message)
+        self._pose.put(self._latest)
+        self._track.put(encode(track_message(self.robot_id, result, self.source)))
+        return message
 
     def publish_status(self, status: dict) -> None:
-        self._status.put(encode({"schema": STATUS_SCHEMA, "robot": self.robot_id} | status))
+        self._status.put(encode({"schema": STATUS_SCHEMA, "robot": self.robot_id, "source": self.source} | status))
 
     def close(self) -> None:
         for entity in (self._token, self._queryable, self._pose, self._track, self._status):

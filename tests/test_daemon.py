@@ -19,6 +19,7 @@ import zenoh
 from conftest import free_port
 from edge.bundle import load_bundle
 from edge.publish import Publisher, zenoh_config
+from edge.records import read_json_lines
 from edge.evaluation import track_windows
 from edge.runtime import VelocityModel
 from firmware_io.recording import list_sequences, read_recording, wire_samples
@@ -152,13 +153,19 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
         np.testing.assert_allclose(track["t"], window.t_s, atol=1e-6)
         np.testing.assert_allclose(np.column_stack([track["x"], track["y"]]), window.pos_m, atol=1e-4)
 
-    # Records on disk: one pose line per sample, a TUM file evo reads, telemetry with a stop note.
+    # Records on disk: a pose line per window, every sample's pose (a TUM file for evo), telemetry with a stop note.
     windows = len(tracks)
-    pose_lines = (logs / "poses.jsonl").read_text().splitlines()
-    assert json.loads(pose_lines[0])["seq"] == 0 and len(pose_lines) >= 200 * windows
-    tum = np.loadtxt(logs / "trajectory.tum")
-    assert tum.shape[1] == 8 and len(tum) == len(pose_lines)
-    telemetry = [json.loads(line) for line in (logs / "telemetry.jsonl").read_text().splitlines()]
+    pose_lines = read_json_lines(logs, "poses")
+    assert [p["seq"] for p in pose_lines] == list(range(len(pose_lines))) and len(pose_lines) >= windows
+    assert pose_lines[-1]["schema"] == "neurit.pose/1"
+    tum_cmd = subprocess.run(python("edge.cli", "tum", "--log-dir", str(logs), str(tmp_path / "run.tum")), capture_output=True, text=True)
+    assert tum_cmd.returncode == 0, tum_cmd.stderr
+    tum = np.loadtxt(tmp_path / "run.tum")
+    assert tum.shape == (200 * len(pose_lines), 8)
+    for track in tracks[-3:]:  # what was published is what was recorded
+        rows = tum[200 * track["seq"] : 200 * (track["seq"] + 1)]
+        np.testing.assert_allclose(rows[:, 1:3], np.column_stack([track["x"], track["y"]]), atol=1e-3)
+    telemetry = read_json_lines(logs, "telemetry")
     assert telemetry[0]["event"] == "start" and telemetry[-1]["event"] == "stop"
     per_window = [t for t in telemetry if "e2e_ms" in t]
     assert all(t["e2e_ms"] >= t["model_ms"] for t in per_window)
@@ -206,16 +213,16 @@ def test_config_errors_name_the_key(tmp_path, toml, message):
     assert not (tmp_path / "neurit-logs").exists()  # nothing started
 
 
-def test_missing_bundle_and_port_are_refused_before_starting(tmp_path, tiny_bundle):
-    result = run_daemon(["--bundle", str(tmp_path / "nope"), "--port", "/dev/null"], tmp_path)
+def test_missing_bundle_and_port_are_refused_before_starting(tmp_path, tiny_bundle, serial_pty):
+    result = run_daemon(["--bundle", str(tmp_path / "nope"), "--port", serial_pty], tmp_path)
     assert result.returncode == 2 and "model.bundle" in result.stderr and "does not exist" in result.stderr
     result = run_daemon(["--bundle", str(tiny_bundle), "--port", str(tmp_path / "ttyUSB9")], tmp_path)
     assert result.returncode == 2 and "serial.port" in result.stderr
     assert not (tmp_path / "neurit-logs").exists()
 
 
-def test_gpu_mode_without_gpu_is_a_clear_error(tmp_path, tiny_bundle):
-    result = run_daemon(["--bundle", str(tiny_bundle), "--port", "/dev/null", "--mode", "gpu"], tmp_path)
+def test_gpu_mode_without_gpu_is_a_clear_error(tmp_path, tiny_bundle, serial_pty):
+    result = run_daemon(["--bundle", str(tiny_bundle), "--port", serial_pty, "--mode", "gpu"], tmp_path)
     assert result.returncode == 2 and "neither TensorRT nor CUDA" in result.stderr
 
 
@@ -255,8 +262,8 @@ def test_publishing_does_not_wait_for_a_slow_subscriber(tiny_bundle, tiny_datase
     assert len(windows) * 5 >= 150 and published_all < 20
 
 
-def test_check_says_whether_run_would_start(tmp_path, tiny_bundle):
-    ok = subprocess.run(python("edge.cli", "check", "--bundle", str(tiny_bundle), "--port", "/dev/null"),
+def test_check_says_whether_run_would_start(tmp_path, tiny_bundle, serial_pty):
+    ok = subprocess.run(python("edge.cli", "check", "--bundle", str(tiny_bundle), "--port", serial_pty),
                         capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert ok.returncode == 0, ok.stderr
     report = json.loads(ok.stdout)

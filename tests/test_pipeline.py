@@ -14,8 +14,6 @@ from edge.bundle import load_bundle
 from edge.features import FeatureSpec, FeatureStream, raw_features, sample_features
 from edge.pipeline import StreamMismatch, Tracker
 from edge.power import Ina3221, Rapl, Unavailable, open_power, parse_tegrastats
-from edge.records import AppendOnlyFile, tum_lines
-from firmware_io.tum import read_tum
 from edge.runtime import VelocityModel
 from edge.trajectory import heading_from_motion, integrate_velocity
 from firmware_io.recording import list_sequences, read_recording, wire_samples
@@ -131,17 +129,6 @@ def test_integration_and_heading():
     np.testing.assert_allclose(pos, [[10.5, 0], [11.0, 0], [11.0, 0], [11.0, 1.0]])
     np.testing.assert_allclose(heading_from_motion(vel, previous_rad=3.0), [0, 0, 0, np.pi / 2])
     np.testing.assert_allclose(heading_from_motion(np.zeros((2, 2)), previous_rad=3.0), [3.0, 3.0])
-
-
-def test_records_append_across_runs(tmp_path):
-    for run_index in range(2):
-        f = AppendOnlyFile(tmp_path / "trajectory.tum")
-        f.write(tum_lines(np.array([run_index, run_index + 0.5]), np.ones((2, 2)), np.array([0.0, np.pi / 2])))
-        f.close()
-    tum = read_tum(tmp_path / "trajectory.tum")
-    assert tum.shape == (4, 8)
-    np.testing.assert_allclose(tum[:, 0], [0, 0.5, 1, 1.5])
-    np.testing.assert_allclose(tum[1, 6:], [np.sin(np.pi / 4), np.cos(np.pi / 4)])
 
 
 def fake_hwmon(root, rails):
