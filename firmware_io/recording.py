@@ -33,6 +33,11 @@ GROUNDTRUTH_FILE = "groundtruth.npy"
 INFO_FILE = "info.json"
 
 
+# Seconds of a device clock or of the UNIX epoch; beyond this float64 cannot hold a
+# millisecond and the values are another unit.
+MAX_TIME_S = 1e10
+
+
 class RecordingError(ValueError):
     """A recording on disk does not follow the layout; the message names what is wrong."""
 
@@ -108,6 +113,9 @@ def read_recording(seq_dir: Path | str) -> Recording:
         raise RecordingError(f"{raw_path}: magn columns are NaN in row {row} but not everywhere")
     if not np.all(np.diff(raw[:, 0]) > 0):
         raise RecordingError(f"{raw_path}: column 0 (t) must increase strictly")
+    if np.abs(raw[:, 0]).max() > MAX_TIME_S:
+        raise RecordingError(f"{raw_path}: times reach {np.abs(raw[:, 0]).max():.3g} s; column 0 is seconds (below {MAX_TIME_S:.0e}), "
+                             "not milliseconds or nanoseconds")
     groundtruth = None
     gt_path = seq_dir / GROUNDTRUTH_FILE
     if gt_path.exists():
@@ -115,8 +123,7 @@ def read_recording(seq_dir: Path | str) -> Recording:
         if len(gt) != len(raw) or not np.allclose(gt[:, 0], raw[:, 0]):
             raise RecordingError(f"{gt_path}: must have the same rows and times as {RAWDATA_FILE}")
         groundtruth = GroundTruth(t_s=gt[:, 0], pos_m=gt[:, 1:4], quat_wxyz=gt[:, 4:8])
-    info_path = seq_dir / INFO_FILE
-    info = json.loads(info_path.read_text()) if info_path.exists() else {}
+    info = _load_info(seq_dir / INFO_FILE)
     return Recording(
         t_s=raw[:, 0],
         gyro_radps=raw[:, 1:4],
@@ -143,11 +150,27 @@ def read_split(root: Path | str, split: str) -> dict[str, Recording]:
     return {path.name: read_recording(path) for path in list_sequences(root, split)}
 
 
+def _load_info(path: Path) -> dict:
+    if not path.exists():
+        return {}
+    try:
+        info = json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise RecordingError(f"{path}: not valid JSON ({type(exc).__name__})") from None
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot be read ({exc.strerror})") from None
+    if not isinstance(info, dict):
+        raise RecordingError(f"{path}: must hold a JSON object, not a {type(info).__name__}")
+    return info
+
+
 def _load_matrix(path: Path, columns: int, nan_columns: slice | None = None) -> np.ndarray:
     try:
         data = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, EOFError) as exc:
         raise RecordingError(f"{path}: not a readable .npy array ({exc})") from exc
+    if data.dtype.kind not in "fiu":
+        raise RecordingError(f"{path}: holds {data.dtype} values; a recording holds numbers (float64)")
     if data.ndim != 2 or data.shape[1] != columns:
         raise RecordingError(f"{path}: expected shape (N, {columns}), found {data.shape}")
     if len(data) < 2:
