@@ -1,8 +1,11 @@
 """``edge.toml``: the daemon's configuration, validated before anything starts.
 
 Every key has a default; a file only states what differs. An unknown key, a value of the
-wrong type, a bundle that is not there or a serial port that does not exist is a
-``ConfigError`` whose one-line message names the key or the path.
+wrong type, a number that is not finite or outside its bounds (``BOUNDS``), a robot id
+outside ``ROBOT_ID_RULE``, a bundle that is not there, a serial port that is not a
+terminal device, a Zenoh endpoint Zenoh cannot use, or a log directory that cannot be
+written is a ``ConfigError`` whose one-line message names the key or the path. ``check``
+and ``run`` both go through ``load_config`` and ``check_environment``.
 
     [serial]
     port = "/dev/ttyUSB0"     # device path or a symlink to one
@@ -29,8 +32,12 @@ wrong type, a bundle that is not there or a serial port that does not exist is a
     status_interval_s = 1.0
 
     [records]
-    log_dir = "neurit-logs"   # pose log, TUM trajectory, telemetry, appended across runs
-    capture = false           # also keep the raw serial bytes, a capture-<UTC>.bin per run (neurit-import --format ch110)
+    log_dir = "neurit-logs"   # poses, per-sample track, telemetry (see edge.records)
+    capture = false           # also keep the raw serial bytes, a new capture file per run (neurit-import --format ch110)
+    max_mb = 16.0             # a file is rotated before it passes this size ...
+    max_age_h = 24.0          # ... or this age
+    keep = 8                  # files kept per stream: at most 4 x keep x max_mb on disk
+    min_free_mb = 256.0       # nothing is written while the disk has less free space
 
     [power]
     source = "auto"           # auto | ina3221 | tegrastats | rapl | none
@@ -40,7 +47,10 @@ wrong type, a bundle that is not there or a serial port that does not exist is a
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
+import re
+import stat
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -91,6 +101,10 @@ class ZenohConfig:
 class RecordsConfig:
     log_dir: str = "neurit-logs"
     capture: bool = False
+    max_mb: float = 16.0
+    max_age_h: float = 24.0
+    keep: int = 8
+    min_free_mb: float = 256.0
 
 
 @dataclass
@@ -116,6 +130,21 @@ CHOICES = {
     ("power", "source"): ("auto", "ina3221", "tegrastats", "rapl", "none"),
 }
 
+BOUNDS = {
+    ("serial", "baud"): (300, 4_000_000),
+    ("serial", "rate_hz"): (1, 1000),
+    ("model", "threads"): (1, 256),
+    ("pipeline", "fill_max_s"): (0.0, 10.0),
+    ("zenoh", "status_interval_s"): (0.05, 3600.0),
+    ("records", "max_mb"): (0.001, 65536.0),
+    ("records", "max_age_h"): (0.001, 8760.0),
+    ("records", "keep"): (1, 10000),
+    ("records", "min_free_mb"): (0.0, 1e7),
+}
+
+ROBOT_ID_RULE = "1 to 64 characters: letters, digits, _ and -, starting with a letter or digit"
+_ROBOT_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+
 _TYPE_NAMES = {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list of strings"}
 
 
@@ -131,6 +160,14 @@ def _coerce(section: str, key: str, value, expected):
         raise ConfigError(f"{where} must be {_TYPE_NAMES[base]}, got {value!r}")
     if (section, key) in CHOICES and value not in CHOICES[(section, key)]:
         raise ConfigError(f"{where} must be one of {', '.join(CHOICES[(section, key)])}, got {value!r}")
+    if base is float and not math.isfinite(value):
+        raise ConfigError(f"{where} must be a finite number, got {value!r}")
+    if (section, key) in BOUNDS:
+        low, high = BOUNDS[(section, key)]
+        if not low <= value <= high:
+            raise ConfigError(f"{where} must be between {low:g} and {high:g}, got {value!r}")
+    if (section, key) == ("zenoh", "robot_id") and not _ROBOT_ID.fullmatch(value):
+        raise ConfigError(f"{where} must be {ROBOT_ID_RULE}, got {value[:80]!r}")
     return value
 
 
@@ -159,9 +196,11 @@ def load_config(path: Path | None) -> EdgeConfig:
     if path is None:
         return EdgeConfig()
     try:
-        text = Path(path).read_text()
+        text = Path(path).read_bytes().decode("utf-8")
     except OSError as exc:
         raise ConfigError(f"cannot read config {path}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file (not UTF-8)") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -180,15 +219,53 @@ def apply_overrides(config: EdgeConfig, overrides: dict[str, object]) -> EdgeCon
     return config
 
 
-def check_paths(config: EdgeConfig) -> None:
-    """What must exist before the daemon starts."""
+def check_environment(config: EdgeConfig) -> None:
+    """What must hold on this machine before the daemon starts."""
     if not Path(config.model.bundle).is_dir():
         raise ConfigError(f"model.bundle: {config.model.bundle} does not exist")
-    if not os.path.exists(config.serial.port):
-        raise ConfigError(f"serial.port: {config.serial.port} does not exist")
-    if config.serial.baud <= 0 or config.serial.rate_hz <= 0:
-        raise ConfigError("serial.baud and serial.rate_hz must be positive")
-    if not config.zenoh.robot_id or any(c in config.zenoh.robot_id for c in "/*$?#"):
-        raise ConfigError(f"zenoh.robot_id {config.zenoh.robot_id!r} must be non-empty and free of / * $ ? #")
-    if config.pipeline.fill_max_s < 0:
-        raise ConfigError("pipeline.fill_max_s must not be negative")
+    check_serial_device(config.serial.port)
+    from edge.publish import endpoint_problem
+
+    for key in ("listen", "connect"):
+        for endpoint in getattr(config.zenoh, key):
+            if problem := endpoint_problem(endpoint):
+                raise ConfigError(f"zenoh.{key}: {problem}")
+    check_log_dir(Path(config.records.log_dir))
+
+
+def check_serial_device(port: str) -> None:
+    """The port must be a terminal device this user can open (a USB serial adapter, a
+    UART, a pty); a regular file, a directory or /dev/null would track nothing."""
+    where = f"serial.port: {port}"
+    try:
+        mode = os.stat(port).st_mode
+    except FileNotFoundError:
+        raise ConfigError(f"{where} does not exist") from None
+    except OSError as exc:
+        raise ConfigError(f"{where}: {exc.strerror}") from None
+    if not stat.S_ISCHR(mode):
+        kind = "a directory" if stat.S_ISDIR(mode) else "a regular file" if stat.S_ISREG(mode) else "not a character device"
+        raise ConfigError(f"{where} is {kind}, not a serial device")
+    try:
+        fd = os.open(port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError as exc:
+        hint = " (add the service user to the dialout group)" if exc.errno == 13 else ""
+        raise ConfigError(f"{where} cannot be opened: {exc.strerror}{hint}") from None
+    try:
+        if not os.isatty(fd):
+            raise ConfigError(f"{where} is not a serial device (not a terminal)")
+    finally:
+        os.close(fd)
+
+
+def check_log_dir(log_dir: Path) -> None:
+    """The log directory, or the nearest directory above it that exists, must be writable."""
+    probe = log_dir
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise ConfigError(f"records.log_dir: {probe} is not a directory")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ConfigError(f"records.log_dir: {probe} is not writable by this user")

@@ -1,25 +1,34 @@
 """``neurit-edge watch``: print live poses and status of one robot, or all of them.
 
-Zenoh callbacks only hand messages to a queue; printing happens on the main thread.
+A subscriber needs only the message schema (``edge.publish``): this imports neither the
+pipeline nor onnxruntime. Zenoh delivers into channels that the main thread polls, so no
+Python code runs on Zenoh's threads and SIGTERM is seen within one poll. Every message is
+checked against its schema; what fails is skipped and counted, never printed as a pose.
+Poses of one robot id from two Zenoh sessions at once are a conflict, reported on stderr.
 """
 from __future__ import annotations
 
 import json
+import logging
 import math
-import queue
 import sys
 import threading
 import time
 
 import zenoh
 
-from edge.publish import zenoh_config
+from edge.publish import message_problem, zenoh_config
+
+log = logging.getLogger("neurit-edge")
+
+POLL_S = 0.02
+CONFLICT_WINDOW_S = 5.0
 
 
 def describe(message: dict) -> str:
-    schema = message.get("schema", "")
+    schema = message["schema"]
     if schema.startswith("neurit.pose/"):
-        flags = ",".join(message.get("flags", [])) or "-"
+        flags = ",".join(message["flags"]) or "-"
         return (f"pose   {message['robot']} #{message['seq']} t={message['t']:.3f}s x={message['x']:+.2f} y={message['y']:+.2f} "
                 f"heading={math.degrees(message['heading']):+.0f}deg speed={message['speed']:.2f}m/s flags={flags}")
     if schema.startswith("neurit.status/"):
@@ -35,34 +44,61 @@ def describe(message: dict) -> str:
     return json.dumps(message)
 
 
+class SourceTracker:
+    """Which Zenoh sessions publish poses for each robot id, over the last few seconds."""
+
+    def __init__(self, window_s: float = CONFLICT_WINDOW_S) -> None:
+        self.window_s = window_s
+        self.seen: dict[str, dict[str, float]] = {}
+        self.conflicts = 0
+
+    def observe(self, robot: str, source: str, now_s: float) -> list[str] | None:
+        """The sources of ``robot`` when ``source`` makes it a new conflict, else None."""
+        sources = self.seen.setdefault(robot, {})
+        for old in [s for s, t in sources.items() if now_s - t > self.window_s]:
+            del sources[old]
+        new = source not in sources
+        sources[source] = now_s
+        if new and len(sources) > 1:
+            self.conflicts += 1
+            return sorted(sources)
+        return None
+
+
 def watch(robot: str | None, mode: str, listen: list[str], connect: list[str], multicast: bool,
           duration_s: float | None, as_json: bool, tracks: bool, stop: threading.Event, out=sys.stdout) -> int:
-    inbox: queue.Queue = queue.Queue(maxsize=10000)
-
-    def enqueue(sample: zenoh.Sample) -> None:
-        try:
-            inbox.put_nowait(sample.payload.to_bytes())
-        except queue.Full:
-            pass
-
     who = robot or "*"
     leaves = ["pose", "status"] + (["track"] if tracks else [])
+    skipped = 0
+    sources = SourceTracker()
     with zenoh.open(zenoh_config(mode, listen, connect, multicast)) as session:
-        subscribers = [session.declare_subscriber(f"neurit/{who}/{leaf}", enqueue) for leaf in leaves]
+        subscribers = [session.declare_subscriber(f"neurit/{who}/{leaf}", zenoh.handlers.FifoChannel(1024)) for leaf in leaves]
         deadline = time.monotonic() + duration_s if duration_s else None
         try:
             while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                try:
-                    payload = inbox.get(timeout=0.2)
-                except queue.Empty:
+                samples = [sample for sub in subscribers if (sample := sub.try_recv()) is not None]
+                if not samples:
+                    stop.wait(POLL_S)
                     continue
-                try:
-                    message = json.loads(payload)
-                except json.JSONDecodeError:
-                    continue
-                out.write((json.dumps(message) if as_json else describe(message)) + "\n")
+                for sample in samples:
+                    try:
+                        message = json.loads(sample.payload.to_bytes())
+                    except (json.JSONDecodeError, UnicodeDecodeError):
+                        message = None
+                    problem = message_problem(message) if message is not None else "not JSON"
+                    if problem is not None:
+                        skipped += 1
+                        log.debug("skipped a message on %s: %s", sample.key_expr, problem)
+                        continue
+                    if message["schema"].startswith("neurit.pose/") and isinstance(message.get("source"), str):
+                        if (both := sources.observe(message["robot"], message["source"], time.monotonic())) is not None:
+                            log.warning("conflict: robot %s has poses from %d sources at once (%s): two daemons share the id, "
+                                        "or someone else publishes under it", message["robot"], len(both), ", ".join(both))
+                    out.write((json.dumps(message) if as_json else describe(message)) + "\n")
                 out.flush()
         finally:
             for sub in subscribers:
                 sub.undeclare()
+    if skipped or sources.conflicts:
+        log.warning("skipped %d messages that were not valid neurit messages; %d robot id conflicts", skipped, sources.conflicts)
     return 0

@@ -66,6 +66,7 @@ import argparse
 import csv
 import json
 import logging
+import math
 import sys
 from collections.abc import Set
 from dataclasses import dataclass, field
@@ -101,6 +102,7 @@ MAG_UNITS = {"uT": 1.0, "nT": 1e-3, "mT": 1e3, "gauss": 100.0}
 POS_UNITS = {"m": 1.0, "mm": 1e-3}
 LLA_COLUMNS = ("lat_deg", "lon_deg", "height_m")
 GAP_FACTOR = 10.0  # a step this many sample intervals long is a gap, not jitter
+MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1000.0  # a resampling grid beyond these is a typo, and 1e7 Hz runs for minutes
 
 
 @dataclass
@@ -126,20 +128,30 @@ def read_table(path: Path) -> dict[str, np.ndarray]:
         names_path = path.parent / "columns.json"
         if not names_path.exists():
             raise ImportFormatError(f"{path}: an .npy table needs {names_path.name} beside it, a JSON list of column names")
-        names = json.loads(names_path.read_text())
+        try:
+            names = json.loads(names_path.read_bytes().decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ImportFormatError(f"{names_path}: not valid JSON ({type(exc).__name__})") from None
         if isinstance(names, dict):
             names = names.get(path.stem)
-        data = np.load(path, allow_pickle=False)
+        try:
+            data = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise ImportFormatError(f"{path}: not a readable .npy array ({exc})") from None
+        if data.dtype.kind not in "fiu":
+            raise ImportFormatError(f"{path}: holds {data.dtype} values, not numbers")
         if data.ndim != 2 or not isinstance(names, list) or data.shape[1] != len(names):
             raise ImportFormatError(f"{path}: shape {data.shape} does not match the {len(names or [])} names in {names_path.name}")
         return {str(name): data[:, i].astype(np.float64) for i, name in enumerate(names)}
-    with open(path, newline="") as f:
-        reader = csv.reader(f)
-        try:
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.reader(f)
             header = [h.strip() for h in next(reader)]
-        except StopIteration:
-            raise ImportFormatError(f"{path}: empty file") from None
-        rows = list(reader)
+            rows = list(reader)
+    except StopIteration:
+        raise ImportFormatError(f"{path}: empty file") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ImportFormatError(f"{path}: not a text CSV file ({type(exc).__name__}: {str(exc)[:80]})") from None
     if not rows:
         raise ImportFormatError(f"{path}: no data rows under the header")
     columns: dict[str, np.ndarray] = {}
@@ -488,6 +500,9 @@ def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = 
     src = Path(src)
     if not src.exists():
         raise ImportFormatError(f"{src}: no such file or directory")
+    for name, rate in (("--rate", rate_hz), ("--source-rate", source_rate_hz)):
+        if rate is not None and not (math.isfinite(rate) and MIN_RATE_HZ <= rate <= MAX_RATE_HZ):
+            raise ImportFormatError(f"{name} {rate:g} Hz: an IMU rate is between {MIN_RATE_HZ:g} and {MAX_RATE_HZ:g} Hz")
     if fmt == "neurit":
         if src.is_dir():
             try:

@@ -38,6 +38,16 @@ def recording_dir(tmp_path):
     return write_recording(tmp_path / "seq", synthetic_recording())
 
 
+@pytest.fixture
+def serial_pty():
+    """A real terminal device standing in for the IMU's port: a pty whose other end is
+    held open and silent."""
+    controller, device = os.openpty()
+    yield os.ttyname(device)
+    os.close(device)
+    os.close(controller)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -65,10 +65,10 @@ def board_args(board, prefix: Path) -> list[str]:
 
 
 @pytest.fixture
-def board_config(tmp_path) -> Path:
+def board_config(tmp_path, serial_pty) -> Path:
     config = tmp_path / "edge.toml"
-    # /dev/null stands in for the IMU's port: the board's health check wants a port that exists.
-    config.write_text('[serial]\nport = "/dev/null"\n\n[zenoh]\nrobot_id = "r1"\nmulticast_scouting = false\n')
+    # A pty stands in for the IMU's port: the board's health check wants a serial device.
+    config.write_text(f'[serial]\nport = "{serial_pty}"\n\n[zenoh]\nrobot_id = "r1"\nmulticast_scouting = false\n')
     return config
 
 

@@ -1,0 +1,166 @@
+"""A corpus of bad configs, bundles, recordings and imports: each is refused by the real
+command with exit 2 and one line that names the problem, never a traceback."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import synthetic_recording
+from edge.bundle import write_manifest
+from firmware_io.recording import write_recording
+
+
+def refused(args: list[str], cwd: Path, message: str) -> None:
+    result = subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, timeout=120, cwd=cwd)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    errors = [line for line in lines if "ERROR" in line]
+    assert len(errors) == 1 and message in errors[0], result.stderr
+
+
+CONFIGS = [
+    ("[pipeline]\nfill_max_s = inf\n", "pipeline.fill_max_s must be a finite number"),
+    ("[pipeline]\nfill_max_s = nan\n", "pipeline.fill_max_s must be a finite number"),
+    ("[serial]\nbaud = 9223372036854775807\n", "serial.baud must be between"),
+    ('[zenoh]\nlisten = ["nonsense"]\n', "zenoh.listen: 'nonsense' is not a Zenoh endpoint"),
+    ('[zenoh]\nconnect = ["tcp/127.0.0.1:99999"]\n', "port from 1 to 65535"),
+    ('[zenoh]\nlisten = ["carrier-pigeon/x:1"]\n', "unknown protocol"),
+    ("[zenoh]\nstatus_interval_s = -1\n", "zenoh.status_interval_s must be between"),
+    ("[zenoh]\nstatus_interval_s = nan\n", "zenoh.status_interval_s must be a finite number"),
+    ("[model]\nthreads = 99999999999\n", "model.threads must be between"),
+    ('[zenoh]\nrobot_id = "a\\tb"\n', "zenoh.robot_id must be 1 to 64 characters"),
+    ('[zenoh]\nrobot_id = "a\\nb"\n', "zenoh.robot_id must be"),
+    ('[zenoh]\nrobot_id = "   "\n', "zenoh.robot_id must be"),
+    ('[zenoh]\nrobot_id = "@robot"\n', "zenoh.robot_id must be"),
+    (f'[zenoh]\nrobot_id = "{"r" * 20000}"\n', "zenoh.robot_id must be"),
+    ('[records]\nlog_dir = "afile"\n', "records.log_dir: afile is not a directory"),
+    ('[records]\nlog_dir = "afile/logs"\n', "records.log_dir: afile is not a directory"),
+    ("[records]\nkeep = 0\n", "records.keep must be between"),
+    ("[records]\nmax_mb = inf\n", "records.max_mb must be a finite number"),
+]
+
+
+@pytest.mark.parametrize("toml,message", CONFIGS, ids=[m for _, m in CONFIGS])
+def test_a_bad_config_is_refused_by_check_and_run(tmp_path, tiny_bundle, serial_pty, toml, message):
+    (tmp_path / "afile").write_text("not a directory")
+    (tmp_path / "edge.toml").write_text(toml)
+    for command in ("check", "run"):
+        refused(["edge.cli", command, "--config", "edge.toml", "--bundle", str(tiny_bundle), "--port", serial_pty], tmp_path, message)
+    assert not (tmp_path / "neurit-logs").exists()
+
+
+def test_a_binary_config_is_refused(tmp_path, tiny_bundle, serial_pty):
+    (tmp_path / "edge.toml").write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe")
+    refused(["edge.cli", "check", "--config", "edge.toml", "--bundle", str(tiny_bundle), "--port", serial_pty], tmp_path,
+            "not a text file")
+
+
+@pytest.mark.parametrize("kind", ["regular file", "dev-null", "directory"])
+def test_a_port_that_is_not_a_serial_device_is_refused(tmp_path, tiny_bundle, kind):
+    port = {"regular file": tmp_path / "ttyFAKE", "dev-null": Path("/dev/null"), "directory": tmp_path}[kind]
+    if kind == "regular file":
+        port.write_text("")
+    message = {"regular file": "is a regular file, not a serial device", "dev-null": "is not a serial device (not a terminal)",
+               "directory": "is a directory, not a serial device"}[kind]
+    refused(["edge.cli", "check", "--bundle", str(tiny_bundle), "--port", str(port)], tmp_path, message)
+
+
+def broken_manifest(manifest: dict, case: str):
+    if case == "model as a string":
+        manifest["model"] = "model.onnx"
+    elif case == "inputs as a list":
+        manifest["inputs"] = [manifest["inputs"]["imu"]]
+    elif case == "no shape":
+        del manifest["inputs"]["imu"]["shape"]
+    elif case == "no state output":
+        del manifest["state"][0]["output"]
+    elif case == "std of zero":
+        manifest["features"]["normalisation"]["std"][2] = 0.0
+    elif case == "std of NaN":
+        manifest["features"]["normalisation"]["std"][2] = float("nan")
+    return manifest
+
+
+BUNDLES = [
+    ("binary", "not a text file"), ("a list", "must hold a JSON object, not a list"), ("deeply nested", "nested too deeply"),
+    ("unsealed edit", "checksum does not match"), ("model as a string", "manifest model must be an object"),
+    ("inputs as a list", "manifest inputs must be an object"), ("no shape", "inputs.imu: shape must be"),
+    ("no state output", "state[0] must name its input and output"), ("std of zero", "std must be positive"),
+    ("std of NaN", "not a finite number"),
+]
+
+
+@pytest.mark.parametrize("case,message", BUNDLES, ids=[c for c, _ in BUNDLES])
+def test_a_bad_bundle_is_refused(tmp_path, tiny_bundle, serial_pty, case, message):
+    bundle = tmp_path / "bundle"
+    shutil.copytree(tiny_bundle, bundle)
+    path = bundle / "manifest.json"
+    manifest = json.loads(path.read_text())
+    if case == "binary":
+        path.write_bytes(b"\xff\xfe\x00" * 10)
+    elif case == "a list":
+        path.write_text("[1, 2, 3]")
+    elif case == "deeply nested":
+        path.write_text("[" * 100_000 + "]" * 100_000)
+    elif case == "unsealed edit":
+        manifest["window"] = 100
+        path.write_text(json.dumps(manifest))
+    else:
+        write_manifest(bundle, broken_manifest(manifest, case))
+    refused(["edge.cli", "check", "--bundle", str(bundle), "--port", serial_pty], tmp_path, message)
+
+
+def recording_case(root: Path, case: str) -> Path:
+    seq = root / case.replace(" ", "-")
+    if case == "100 Hz":
+        write_recording(seq, synthetic_recording(6.0, rate_hz=100))
+        return seq
+    if case == "no magnetometer":
+        write_recording(seq, synthetic_recording(6.0, magnetometer=False))
+        return seq
+    write_recording(seq, synthetic_recording(6.0))
+    if case == "times of 1e13":
+        for name in ("rawdata.npy", "groundtruth.npy"):
+            table = np.load(seq / name)
+            table[:, 0] += 1e13
+            np.save(seq / name, table)
+    elif case == "string dtypes":
+        np.save(seq / "rawdata.npy", np.load(seq / "rawdata.npy").astype(str))
+    elif case == "a bad info.json":
+        (seq / "info.json").write_bytes(b"\xff{")
+    return seq
+
+
+RECORDINGS = [("100 Hz", "the IMU streams at 100 Hz but the bundle expects 200 Hz"),
+              ("no magnetometer", "the bundle reads the magnetometer but the stream carries none"),
+              ("times of 1e13", "column 0 is seconds"), ("string dtypes", "values; a recording holds numbers"),
+              ("a bad info.json", "info.json: not valid JSON")]
+
+
+@pytest.mark.parametrize("case,message", RECORDINGS, ids=[c for c, _ in RECORDINGS])
+def test_replay_of_a_bad_recording_is_refused(tmp_path, tiny_bundle, case, message):
+    seq = recording_case(tmp_path, case)
+    refused(["edge.cli", "replay", "--bundle", str(tiny_bundle), "--recording", str(seq), "--out", str(tmp_path / "out")],
+            tmp_path, message)
+
+
+IMPORTS = [("strings", "is not a number"), ("binary", "not a text CSV file"), ("rate", "--rate 1e+07 Hz")]
+
+
+@pytest.mark.parametrize("case,message", IMPORTS, ids=[c for c, _ in IMPORTS])
+def test_a_bad_import_is_refused(tmp_path, case, message):
+    src = tmp_path / "imu.csv"
+    if case == "binary":
+        src.write_bytes(b"t_s,gyro_x_radps\n\x00\xff\xfe\x80\x81")
+    else:
+        src.write_text("t_s,gyro_x_radps,gyro_y_radps,gyro_z_radps,acc_x_mps2,acc_y_mps2,acc_z_mps2\n"
+                       + ("0.0,a,b,c,d,e,f\n" if case == "strings" else "".join(f"{i / 200},0,0,0,0,0,9.8\n" for i in range(400))))
+    rate = ["--rate", "1e7"] if case == "rate" else []
+    refused(["sim.importers", "--format", "generic", str(src), "--out", str(tmp_path / "seq"), *rate], tmp_path, message)

@@ -1,0 +1,71 @@
+"""``neurit-edge watch`` against hostile and confused peers, over real Zenoh sessions."""
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import zenoh
+
+from conftest import free_port
+from edge.publish import POSE_SCHEMA, encode, zenoh_config
+
+
+def pose(robot: str, seq: int, source: str) -> dict:
+    return {"schema": POSE_SCHEMA, "robot": robot, "source": source, "seq": seq, "t": float(seq), "x": 1.0, "y": 2.0,
+            "heading": 0.0, "speed": 0.5, "flags": []}
+
+
+def start_watch(endpoint: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "edge.cli", "watch", "--listen", endpoint, "--no-multicast", "--json", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_malformed_messages_are_skipped_and_a_shared_robot_id_is_a_conflict():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    watcher = start_watch(endpoint, "--duration", "8")
+    time.sleep(2.0)
+    sessions = [zenoh.open(zenoh_config("peer", [], [endpoint], False)) for _ in range(2)]
+    try:
+        time.sleep(1.0)
+        hostile = sessions[0].declare_publisher("neurit/r1/pose")
+        for payload in (b"[1,2,3]", b'{"schema":"neurit.pose/1","robot":"r1","seq":1,"x":NaN}', b"\xff\xfe",
+                        json.dumps({"schema": POSE_SCHEMA, "robot": "r1", "seq": "one"}).encode()):
+            hostile.put(payload)
+        hostile.put(encode(pose("r1", 1, "aaaa")))
+        second = sessions[1].declare_publisher("neurit/r1/pose")
+        time.sleep(0.5)
+        second.put(encode(pose("r1", 7, "bbbb")))
+        time.sleep(0.2)
+        hostile.put(encode(pose("r1", 2, "aaaa")))
+        out, err = watcher.communicate(timeout=20)
+    finally:
+        for session in sessions:
+            session.close()
+    assert watcher.returncode == 0, err
+    printed = [json.loads(line) for line in out.splitlines()]
+    assert sorted((m["seq"], m["source"]) for m in printed) == [(1, "aaaa"), (2, "aaaa"), (7, "bbbb")]
+    assert "skipped 4 messages" in err and "1 robot id conflicts" in err
+    assert "conflict: robot r1 has poses from 2 sources at once (aaaa, bbbb)" in err
+
+
+def test_watch_exits_promptly_on_sigterm_and_needs_neither_onnxruntime_nor_the_pipeline():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    watcher = start_watch(endpoint)
+    time.sleep(2.0)
+    with zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
+        publisher = session.declare_publisher("neurit/r1/pose")
+        time.sleep(0.5)
+        for seq in range(2000):  # a busy subscription while the signal arrives
+            publisher.put(encode(pose("r1", seq, "aaaa")))
+        sent = time.monotonic()
+        watcher.send_signal(signal.SIGTERM)
+        watcher.communicate(timeout=10)
+        assert time.monotonic() - sent < 2.0 and watcher.returncode == 0
+    probe = ("import sys; from edge.cli import main; main(['watch', '--duration', '0.3', '--no-multicast']); "
+             "print(sorted(m for m in ('onnxruntime', 'edge.pipeline', 'edge.runtime', 'torch') if m in sys.modules))")
+    loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert loaded.returncode == 0, loaded.stderr
+    assert loaded.stdout.strip() == "[]"
