@@ -12,6 +12,8 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
     baud = 921600
     rate_hz = 200             # what the device is set to stream
     configure = false         # send rate and baud commands at start
+    stall_s = 1.0             # connected without frames this long: the stream has stalled ...
+    restart_stalled = true    # ... and the daemon re-enables the device's output (both firmware generations)
 
     [model]
     bundle = "models/default"
@@ -22,6 +24,7 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
 
     [pipeline]
     fill_max_s = 0.05         # gaps up to this are interpolated; longer ones reset the state
+    window_timeout_s = 30.0   # no window this long: systemd watchdog pings stop, so systemd restarts the daemon
 
     [zenoh]
     robot_id = "robot"        # keys live under neurit/<robot_id>/
@@ -71,6 +74,8 @@ class SerialConfig:
     baud: int = 921600
     rate_hz: int = 200
     configure: bool = False
+    stall_s: float = 1.0
+    restart_stalled: bool = True
 
 
 @dataclass
@@ -85,6 +90,7 @@ class ModelConfig:
 @dataclass
 class PipelineConfig:
     fill_max_s: float = 0.05
+    window_timeout_s: float = 30.0
 
 
 @dataclass
@@ -133,6 +139,8 @@ CHOICES = {
 BOUNDS = {
     ("serial", "baud"): (300, 4_000_000),
     ("serial", "rate_hz"): (1, 1000),
+    ("serial", "stall_s"): (0.2, 60.0),
+    ("pipeline", "window_timeout_s"): (1.0, 86400.0),
     ("model", "threads"): (1, 256),
     ("pipeline", "fill_max_s"): (0.0, 10.0),
     ("zenoh", "status_interval_s"): (0.05, 3600.0),

@@ -1,11 +1,13 @@
 """The ``neurit-edge run`` daemon: serial in, poses out.
 
-    read -> decode -> preprocess and step (Tracker) -> integrate -> publish and record
+    read (its own thread) -> decode -> preprocess and step (Tracker) -> integrate -> publish and record
 
-It starts only with a valid configuration, a loadable bundle and an existing port; it
+It starts only with a valid configuration, a loadable bundle and a serial device; it
 checks the stream against the bundle before the first window; it survives the serial
-device going away; SIGTERM or SIGINT ends it cleanly (the partial window is dropped with
-a note, logs flushed, serial and Zenoh closed, exit code 0).
+device going away, and re-enables one that stays connected but silent; writing records
+never stops it; SIGTERM or SIGINT ends it cleanly (the partial window is dropped with a
+note, logs flushed, serial and Zenoh closed, exit code 0). Without a window for
+``pipeline.window_timeout_s`` it stops the systemd watchdog pings, so systemd restarts it.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import signal
 import threading
 import time
 from collections import deque
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +31,7 @@ from edge.runtime import VelocityModel
 from edge.sdnotify import Notifier
 from firmware_io.decoder import StreamDecoder
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
-from firmware_io.link import SerialLink, check_baud
+from firmware_io.link import SerialLink, SerialReader, check_baud
 
 log = logging.getLogger("neurit-edge")
 
@@ -87,6 +90,8 @@ class Daemon:
         cfg = self.config
         notifier = Notifier()
         link = SerialLink(cfg.serial.port, baud=cfg.serial.baud, stop=self.stop)
+        configurator = DeviceConfigurator(link)
+        reader = SerialReader(link, stall_s=cfg.serial.stall_s, restart=self._restarter(configurator) if cfg.serial.restart_stalled else None)
         decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
         tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s)
         power = open_power(cfg.power.source, cfg.power.sysfs_root, cfg.power.tegrastats)
@@ -95,25 +100,36 @@ class Daemon:
         exit_code = EXIT_OK
         try:
             # The stream's first frames arrive with the device's last reply.
-            pending = self._configure_device(link) if cfg.serial.configure else b""
+            reader.start(self._configure_device(link, configurator) if cfg.serial.configure else b"")
             records.note({"event": "start", "utc": time.time(), "bundle": str(self.bundle.path), "mode": self.model.mode,
                           "providers": self.model.providers, "port": cfg.serial.port,
                           "capture": str(records.capture.path) if records.capture is not None and records.capture.path else None})
             notifier.ready(f"tracking on {cfg.serial.port} ({self.model.mode})")
             log.info("tracking on %s with %s (%s, providers %s), publishing under neurit/%s/",
                      cfg.serial.port, self.bundle.path, self.model.mode, ",".join(self.model.providers), cfg.zenoh.robot_id)
-            next_status = time.monotonic()
+            next_status = last_window = time.monotonic()
+            watchdog_stopped = False
             while not self.stop.is_set():
-                chunk, pending = pending or link.read(), b""
-                records.raw(chunk)
-                samples = decoder.feed(chunk, time.monotonic()) if chunk else None
-                if samples is not None and len(samples):
-                    for result in tracker.push(samples):
+                chunk, arrived_s = reader.get(timeout_s=0.05)
+                if chunk:
+                    records.raw(chunk)
+                    frames = decoder.stats.frames
+                    samples = decoder.feed(chunk, arrived_s)
+                    if decoder.stats.frames > frames:
+                        reader.frames_seen()
+                    for result in tracker.push(samples) if len(samples) else ():
                         self._emit(result, publisher, records, power)
+                        last_window = time.monotonic()
                 publisher.answer_queries()
-                notifier.watchdog()
+                if time.monotonic() - last_window < cfg.pipeline.window_timeout_s:
+                    notifier.watchdog()
+                    watchdog_stopped = False
+                elif not watchdog_stopped:
+                    watchdog_stopped = True
+                    log.error("no window for %.0f s: watchdog pings stopped, so that systemd restarts the daemon",
+                              cfg.pipeline.window_timeout_s)
                 if time.monotonic() >= next_status:
-                    publisher.publish_status(self._status(decoder, tracker, link, power, records))
+                    publisher.publish_status(self._status(decoder, tracker, link, reader, power, records))
                     # A power cut loses at most one status interval of records.
                     records.flush()
                     next_status = time.monotonic() + cfg.zenoh.status_interval_s
@@ -121,6 +137,8 @@ class Daemon:
             log.error("stream does not match the bundle: %s", exc)
             exit_code = EXIT_STREAM
         finally:
+            self.stop.set()
+            reader.join()
             notifier.stopping()
             dropped = tracker.drop_partial()
             log.info("stopped: %d windows published; partial window of %d samples dropped", self.windows, dropped)
@@ -133,14 +151,23 @@ class Daemon:
             notifier.close()
         return exit_code
 
-    def _configure_device(self, link: SerialLink) -> bytes:
+    def _configure_device(self, link: SerialLink, configurator: DeviceConfigurator) -> bytes:
         """Set the device's rate; returns the stream's first bytes, read with the last reply."""
         try:
             link.open()
-            return DeviceConfigurator(link).configure(rate_hz=self.config.serial.rate_hz)
+            return configurator.configure(rate_hz=self.config.serial.rate_hz)
         except (DeviceNotAnswering, OSError) as exc:
             log.warning("device configuration failed, streaming as it is: %s", exc)
             return b""
+
+    @staticmethod
+    def _restarter(configurator: DeviceConfigurator):
+        """Switch a silent device's output back on (a power cycle with a saved disabled
+        configuration); returns the stream's first bytes."""
+        def restart(_link: SerialLink) -> bytes:
+            configurator.set_streaming(True)
+            return configurator.last_raw
+        return restart
 
     def _emit(self, result: WindowResult, publisher: Publisher, records: Records, power) -> None:
         started = time.perf_counter()
@@ -156,7 +183,7 @@ class Daemon:
             "flags": list(result.flags), "power": power.read() or {"source": "pending"},
         })
 
-    def _status(self, decoder: StreamDecoder, tracker: Tracker, link: SerialLink, power, records: Records) -> dict:
+    def _status(self, decoder: StreamDecoder, tracker: Tracker, link: SerialLink, reader: SerialReader, power, records: Records) -> dict:
         stats = decoder.stats
         p = tracker.stats
         return {
@@ -167,9 +194,10 @@ class Daemon:
             "sample_rate_hz": self.bundle.rate_hz,
             "windows": self.windows,
             "serial": {"port": self.config.serial.port, "connected": link.connected, "reconnects": link.reconnects,
-                       "disconnects": link.disconnects},
+                       "disconnects": link.disconnects} | asdict(reader.stats),
             "decoder": {"frames": stats.frames, "crc_errors": stats.crc_errors, "resyncs": stats.resyncs,
-                        "bytes_skipped": stats.bytes_skipped, "bad_lengths": stats.bad_lengths, "dropped_samples": stats.dropped_samples},
+                        "bytes_skipped": stats.bytes_skipped, "bad_lengths": stats.bad_lengths, "dropped_samples": stats.dropped_samples,
+                        "frames_rejected": stats.frames_rejected},
             "pipeline": {"gaps_filled": p.gaps_filled, "samples_filled": p.samples_filled, "state_resets": p.state_resets,
                          "partial_dropped": p.partial_dropped, "invalid_dropped": p.invalid_dropped, "nonfinite_steps": p.nonfinite_steps},
             "latency_ms": {"model": self.model_ms.percentiles(), "end_to_end": self.e2e_ms.percentiles()},

@@ -40,12 +40,14 @@ class FaultSpecError(ValueError):
 class FaultSpec:
     """Faults to inject. Text form: comma-separated ``key=value``::
 
-        garbage=0.01,crc=0.005,drop=0.01,stall=20:1.5,disconnect=40:2,seed=7
+        garbage=0.01,crc=0.005,drop=0.01,stall=20:1.5,disconnect=40:2,mute=60,seed=7
 
     ``garbage``, ``crc`` and ``drop`` are per-frame probabilities; ``stall=AT:DUR`` stops
     output for DUR seconds of device time starting AT seconds into the stream (the frames
     are lost, device time runs on); ``disconnect=AT:DUR`` removes the device for DUR
-    seconds. ``stall`` and ``disconnect`` may repeat.
+    seconds; ``mute=AT`` switches the output off at AT, as a power cycle with a saved
+    disabled configuration does, until a host enables it again. ``stall``, ``disconnect``
+    and ``mute`` may repeat.
     """
 
     garbage: float = 0.0
@@ -53,13 +55,14 @@ class FaultSpec:
     drop: float = 0.0
     stalls: tuple[tuple[float, float], ...] = ()
     disconnects: tuple[tuple[float, float], ...] = ()
+    mutes: tuple[float, ...] = ()
     seed: int = 0
 
     @classmethod
     def parse(cls, text: str | None) -> "FaultSpec":
         if not text:
             return cls()
-        values: dict = {"stalls": [], "disconnects": []}
+        values: dict = {"stalls": [], "disconnects": [], "mutes": []}
         for item in text.split(","):
             key, sep, value = item.strip().partition("=")
             if not sep:
@@ -76,19 +79,27 @@ class FaultSpec:
                     if not colon or window[0] < 0 or window[1] <= 0:
                         raise ValueError
                     values[key + "s"].append(window)
+                elif key == "mute":
+                    at = float(value)
+                    if not at >= 0:
+                        raise ValueError
+                    values["mutes"].append(at)
                 elif key == "seed":
                     values["seed"] = int(value)
                 else:
-                    raise FaultSpecError(f"unknown fault {key!r}; known: garbage, crc, drop, stall, disconnect, seed")
+                    raise FaultSpecError(f"unknown fault {key!r}; known: garbage, crc, drop, stall, disconnect, mute, seed")
             except ValueError as exc:
                 if isinstance(exc, FaultSpecError):
                     raise
                 expected = "a probability in [0, 1]" if key in ("garbage", "crc", "drop") else "AT:DURATION seconds"
                 if key == "seed":
                     expected = "an integer"
+                elif key == "mute":
+                    expected = "AT seconds"
                 raise FaultSpecError(f"fault {key}={value!r}: expected {expected}") from None
         values["stalls"] = tuple(sorted(values["stalls"]))
         values["disconnects"] = tuple(sorted(values["disconnects"]))
+        values["mutes"] = tuple(sorted(values["mutes"]))
         return cls(**values)
 
 
@@ -98,6 +109,7 @@ class EmulatorStats:
     frames_dropped: int = 0
     frames_corrupted: int = 0
     frames_stalled: int = 0
+    mutes: int = 0
     garbage_bytes: int = 0
     overrun_bytes: int = 0
     disconnects: int = 0
@@ -192,6 +204,7 @@ class Ch110Emulator:
         device_origin = 0.0
         outgoing = b""
         disconnects = list(self.faults.disconnects)
+        mutes = list(self.faults.mutes)
         while not stop.is_set() and not self.streaming and self.stats.frames_sent == 0:
             self._serve_commands(0.02)
             wall_origin = time.monotonic()
@@ -203,6 +216,11 @@ class Ch110Emulator:
                 device_t_s = at + duration
                 wall_origin, device_origin, outgoing = time.monotonic(), device_t_s, b""
                 continue
+            if mutes and device_t_s >= mutes[0]:
+                mutes.pop(0)
+                self.streaming = False
+                self.stats.mutes += 1
+                log.info("emulator: output switched off at %.2f s until a host enables it", device_t_s)
             if self.speed is None:
                 due_t_s = device_t_s + BLOCK_FRAMES / self.rate_hz if not outgoing else device_t_s
             else:

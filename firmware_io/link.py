@@ -1,15 +1,20 @@
-"""A serial link to a CH110 that survives the device going away and coming back.
+"""A serial link to a CH110 that survives the device going away and coming back, and a
+reader that keeps it drained on its own thread.
 
 Reads block in the kernel (select with a timeout), never spin. When the port vanishes
-(USB unplugged, emulator restarted) the link closes it, waits with exponential backoff,
-and reopens the same path, which may be a symlink re-pointed at a new device.
+(USB unplugged, emulator restarted) the link closes it, polls the path (backoff capped at
+0.1 s, so a returning device loses at most that much of what it sends), and reopens the
+same path, which may be a symlink re-pointed at a new device.
 """
 from __future__ import annotations
 
 import logging
 import os
+import queue
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import serial
 
@@ -44,8 +49,8 @@ class SerialLink:
         path: str,
         baud: int = DEFAULT_BAUD,
         read_timeout_s: float = 0.05,
-        backoff_initial_s: float = 0.1,
-        backoff_max_s: float = 2.0,
+        backoff_initial_s: float = 0.02,
+        backoff_max_s: float = 0.1,
         stop: threading.Event | None = None,
     ) -> None:
         self.path = path
@@ -133,6 +138,108 @@ class SerialLink:
             self.stop.wait(self._backoff_s)
             self._backoff_s = min(self._backoff_s * 2.0, self.backoff_max_s)
             return False
+
+
+@dataclass
+class ReaderStats:
+    overrun_bytes: int = 0  # read but dropped: the consumer fell this far behind
+    queued_bytes: int = 0
+    stalls: int = 0  # times the stream went quiet while connected
+    restarts: int = 0  # restart attempts on a stalled device
+    restart_failures: int = 0
+    stalled: bool = False
+
+
+class SerialReader:
+    """Reads a ``SerialLink`` on its own thread into a bounded queue, so that a model step
+    never leaves the kernel's small buffer to overflow.
+
+    The consumer calls ``frames_seen()`` whenever frames decode. Connected but without
+    frames for ``stall_s``, the stream counts as stalled: the reader warns and calls
+    ``restart(link)`` (every ``stall_s`` until frames come), which re-enables the device
+    and returns the bytes that came with its reply. Only this thread touches the link.
+    """
+
+    def __init__(self, link: SerialLink, max_queued_bytes: int = 8 << 20, stall_s: float = 1.0,
+                 restart: Callable[[SerialLink], bytes] | None = None) -> None:
+        self.link = link
+        self.max_queued_bytes = max_queued_bytes
+        self.stall_s = stall_s
+        self.restart = restart
+        self.stats = ReaderStats()
+        self._chunks: queue.SimpleQueue[tuple[bytes, float]] = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._frames_at = time.monotonic()
+        self._connected_at: float | None = None
+        self._restart_at = 0.0
+        self._thread = threading.Thread(target=self._run, name="serial-reader", daemon=True)
+
+    def start(self, first: bytes = b"") -> None:
+        if first:
+            self._put(first)
+        self._thread.start()
+
+    def join(self, timeout_s: float = 2.0) -> None:
+        self._thread.join(timeout_s)
+
+    def get(self, timeout_s: float = 0.05) -> tuple[bytes, float]:
+        """What arrived and when (monotonic s), or (b"", now) after ``timeout_s``."""
+        try:
+            chunk, arrived_s = self._chunks.get(timeout=timeout_s)
+        except queue.Empty:
+            return b"", time.monotonic()
+        with self._lock:
+            self.stats.queued_bytes -= len(chunk)
+        return chunk, arrived_s
+
+    def frames_seen(self) -> None:
+        self._frames_at = time.monotonic()
+        if self.stats.stalled:
+            self.stats.stalled = False
+            log.warning("serial %s: frames again", self.link.path)
+
+    def _put(self, chunk: bytes) -> None:
+        with self._lock:
+            if self.stats.queued_bytes + len(chunk) > self.max_queued_bytes:
+                self.stats.overrun_bytes += len(chunk)
+                return
+            self.stats.queued_bytes += len(chunk)
+        self._chunks.put((chunk, time.monotonic()))
+
+    def _run(self) -> None:
+        while not self.link.stop.is_set():
+            chunk = self.link.read()
+            if chunk:
+                self._put(chunk)
+            now = time.monotonic()
+            if not self.link.connected:
+                self._connected_at = None
+                continue
+            if self._connected_at is None:
+                self._connected_at = now
+            quiet_s = now - max(self._frames_at, self._connected_at)
+            if quiet_s > self.stall_s and now - self._restart_at >= self.stall_s:
+                self._on_stall(quiet_s)
+
+    def _on_stall(self, quiet_s: float) -> None:
+        if not self.stats.stalled:
+            self.stats.stalled = True
+            self.stats.stalls += 1
+            log.warning("serial %s: connected but no frames for %.1f s%s", self.link.path, quiet_s,
+                        "; re-enabling the device's output" if self.restart else "")
+        self._restart_at = time.monotonic()
+        if self.restart is None:
+            return
+        self.stats.restarts += 1
+        try:
+            first = self.restart(self.link)
+        except (RuntimeError, OSError) as exc:  # no answer, or the port went: try again later
+            self.stats.restart_failures += 1
+            log.warning("serial %s: restarting the stream failed: %s", self.link.path, exc)
+            return
+        if first:
+            self._put(first)
+        self._restart_at = time.monotonic()
 
 
 def wait_for_path(path: str, timeout_s: float) -> bool:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -272,3 +273,76 @@ def test_check_says_whether_run_would_start(tmp_path, tiny_bundle, serial_pty):
     missing = subprocess.run(python("edge.cli", "check", "--bundle", str(tiny_bundle), "--port", str(tmp_path / "ttyUSB7")),
                              capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert missing.returncode == 2 and "serial.port" in missing.stderr and not missing.stdout
+
+
+def daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, faults: str, toml_extra: str = "", speed: str = "2",
+                         env_extra: dict | None = None):
+    """An emulated CH110 with ``faults`` and a daemon reading it; returns both processes,
+    the status messages file and the Zenoh endpoint."""
+    link = tmp_path / "ch110"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = tmp_path / "edge.toml"
+    config.write_text(
+        f'[serial]\nport = "{link}"\n{toml_extra}\n[model]\nbundle = "{tiny_bundle}"\n\n'
+        f'[zenoh]\nrobot_id = "r8"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\nstatus_interval_s = 0.25\n\n'
+        f'[records]\nlog_dir = "{tmp_path / "logs"}"\n'
+    )
+    emulator = subprocess.Popen(python("firmware_io.cli", "emulate", "--recording", str(recording_dir), "--link", str(link),
+                                       "--speed", speed, "--faults", faults), stderr=subprocess.DEVNULL)
+    wait_for(lambda: os.path.lexists(link), 20, "the emulator's pty")
+    daemon = subprocess.Popen(python("edge.cli", "run", "--config", str(config)), stderr=open(tmp_path / "daemon.log", "w"),
+                              env=dict(os.environ, **(env_extra or {})))
+    return emulator, daemon, endpoint
+
+
+def statuses_over(endpoint: str, seconds: float) -> list[dict]:
+    received: list[dict] = []
+    with zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
+        sub = session.declare_subscriber("neurit/r8/status", lambda s: received.append(json.loads(s.payload.to_bytes())))
+        time.sleep(seconds)
+        sub.undeclare()
+    return received
+
+
+def stop_all(*processes) -> None:
+    for process in processes:
+        if process.poll() is None:
+            process.terminate()
+            try:
+                process.wait(10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+
+
+def test_a_device_that_goes_silent_is_switched_on_again(tmp_path, tiny_bundle, tiny_dataset):
+    """The device's output goes off 6 s in (as after a power cycle with a saved disabled
+    configuration): the daemon notices within serial.stall_s, enables it, and tracks on."""
+    recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
+    emulator, daemon, endpoint = daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, "mute=6", speed="1")
+    try:
+        statuses = statuses_over(endpoint, 14.0)
+    finally:
+        stop_all(daemon, emulator)
+    log_text = (tmp_path / "daemon.log").read_text()
+    assert "connected but no frames" in log_text and "frames again" in log_text
+    last = statuses[-1]
+    assert last["serial"]["stalls"] == 1 and last["serial"]["restarts"] >= 1 and not last["serial"]["stalled"]
+    gap_s = float(re.search(r"stream reset \(gap of ([0-9.]+) s\)", log_text).group(1))
+    assert gap_s < 3.0  # device time lost from going silent to streaming again
+    assert last["windows"] >= 10 and last["pipeline"]["state_resets"] == 1
+
+
+def test_without_windows_the_watchdog_pings_stop(tmp_path, tiny_bundle, tiny_dataset, notify_socket):
+    recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
+    sock_path, notes = notify_socket
+    emulator, daemon, endpoint = daemon_with_emulator(
+        tmp_path, tiny_bundle, recording_dir, "mute=3", toml_extra="restart_stalled = false\n\n[pipeline]\nwindow_timeout_s = 2.0\n",
+        speed="1", env_extra={"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "1000000"})
+    try:
+        wait_for(lambda: "no window for" in (tmp_path / "daemon.log").read_text(), 30, "the watchdog to stop")
+        pings = notes.count("WATCHDOG=1")
+        time.sleep(2.0)
+        assert notes.count("WATCHDOG=1") == pings and pings > 0  # systemd would restart it now
+        assert daemon.poll() is None  # it is systemd's call, not the daemon's
+    finally:
+        stop_all(daemon, emulator)
