@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -18,6 +19,7 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from edge.bundle import BundleError, load_bundle
 from edge.config import ConfigError, EdgeConfig, apply_overrides, check_environment, load_config
@@ -32,7 +34,7 @@ def version() -> str:
         return "unknown"
 
 
-def daemon_config(args: argparse.Namespace) -> EdgeConfig:
+def daemon_config(args: argparse.Namespace, port_may_be_missing: bool = False) -> EdgeConfig:
     """The configuration ``run`` would start with: the file, the flags over it, paths checked."""
     config = load_config(args.config)
     apply_overrides(config, {
@@ -40,7 +42,9 @@ def daemon_config(args: argparse.Namespace) -> EdgeConfig:
         "zenoh.listen": args.listen, "zenoh.connect": args.connect, "records.log_dir": args.log_dir,
         "model.mode": args.mode, "zenoh.mode": args.zenoh_mode,
     })
-    check_environment(config)
+    check_environment(config, port_may_be_missing)
+    if port_may_be_missing and not os.path.lexists(config.serial.port):
+        log.warning("serial.port %s does not exist yet: waiting for the device", config.serial.port)
     return config
 
 
@@ -49,7 +53,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from edge.runtime import GpuUnavailable
 
     try:
-        daemon = Daemon(daemon_config(args))
+        daemon = Daemon(daemon_config(args, port_may_be_missing=True))
     except (ConfigError, BundleError, GpuUnavailable) as exc:
         log.error("%s", exc)
         return EXIT_CONFIG
@@ -123,8 +127,18 @@ def cmd_watch(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
         signal.signal(signum, lambda *_: stop.set())
-    return watch(args.robot, args.zenoh_mode, args.listen or [], args.connect or [], not args.no_multicast,
-                 args.duration, args.json, args.tracks, stop)
+    if args.robot is not None:
+        try:
+            apply_overrides(EdgeConfig(), {"zenoh.robot_id": args.robot})
+        except ConfigError as exc:
+            log.error("--robot: %s", exc)
+            return 2
+    try:
+        return watch(args.robot, args.zenoh_mode, args.listen or [], args.connect or [], not args.no_multicast,
+                     args.duration, args.json, args.tracks, stop, config_file=args.zenoh_config or "")
+    except zenoh.ZError as exc:
+        log.error("zenoh: %s", str(exc).splitlines()[0][:300])
+        return 2
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -169,6 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     watch.add_argument("--connect", action="append")
     watch.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
     watch.add_argument("--no-multicast", action="store_true")
+    watch.add_argument("--zenoh-config", help="a Zenoh JSON5 config (TLS certificates, credentials); the flags go on top")
     watch.add_argument("--duration", type=float, help="stop after this many seconds")
     watch.add_argument("--json", action="store_true", help="one JSON message per line")
     watch.add_argument("--tracks", action="store_true", help="also the per-sample tracks")

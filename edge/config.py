@@ -33,6 +33,7 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
     connect = []              # e.g. ["tcp/192.168.1.10:7447"] (a router, in client mode)
     multicast_scouting = true
     status_interval_s = 1.0
+    config_file = ""          # a Zenoh JSON5 config (TLS, mTLS, user/password, access control); the keys above go on top
 
     [records]
     log_dir = "neurit-logs"   # poses, per-sample track, telemetry (see edge.records)
@@ -57,6 +58,10 @@ import stat
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import zenoh
+
+from edge.publish import endpoint_problem, zenoh_config
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -101,6 +106,7 @@ class ZenohConfig:
     connect: list[str] = field(default_factory=list)
     multicast_scouting: bool = True
     status_interval_s: float = 1.0
+    config_file: str = ""
 
 
 @dataclass
@@ -227,18 +233,30 @@ def apply_overrides(config: EdgeConfig, overrides: dict[str, object]) -> EdgeCon
     return config
 
 
-def check_environment(config: EdgeConfig) -> None:
-    """What must hold on this machine before the daemon starts."""
+def check_environment(config: EdgeConfig, port_may_be_missing: bool = False) -> None:
+    """What must hold on this machine before the daemon starts. ``run`` lets a port that
+    does not exist yet pass (a USB adapter enumerates after boot; the link waits for it);
+    a path that exists must be a serial device."""
     if not Path(config.model.bundle).is_dir():
         raise ConfigError(f"model.bundle: {config.model.bundle} does not exist")
-    check_serial_device(config.serial.port)
-    from edge.publish import endpoint_problem
+    if not (port_may_be_missing and not os.path.lexists(config.serial.port)):
+        check_serial_device(config.serial.port)
+    check_zenoh(config.zenoh)
+    check_log_dir(Path(config.records.log_dir))
 
+
+def check_zenoh(z: ZenohConfig) -> None:
+    """Endpoints Zenoh can use, and a config file Zenoh reads, merged as ``run`` merges it."""
     for key in ("listen", "connect"):
-        for endpoint in getattr(config.zenoh, key):
+        for endpoint in getattr(z, key):
             if problem := endpoint_problem(endpoint):
                 raise ConfigError(f"zenoh.{key}: {problem}")
-    check_log_dir(Path(config.records.log_dir))
+    if z.config_file and not Path(z.config_file).is_file():
+        raise ConfigError(f"zenoh.config_file: {z.config_file} does not exist")
+    try:
+        zenoh_config(z.mode, z.listen, z.connect, z.multicast_scouting, z.config_file)
+    except zenoh.ZError as exc:
+        raise ConfigError(f"zenoh.config_file: {z.config_file}: {str(exc).splitlines()[0][:200]}") from None
 
 
 def check_serial_device(port: str) -> None:

@@ -20,12 +20,13 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from edge.bundle import load_bundle
 from edge.config import EdgeConfig
 from edge.pipeline import StreamMismatch, Tracker, WindowResult
 from edge.power import open_power
-from edge.publish import Publisher, zenoh_config
+from edge.publish import Publisher, RobotIdTaken, zenoh_config
 from edge.records import Records, RetentionPolicy
 from edge.runtime import VelocityModel
 from edge.sdnotify import Notifier
@@ -94,9 +95,14 @@ class Daemon:
         reader = SerialReader(link, stall_s=cfg.serial.stall_s, restart=self._restarter(configurator) if cfg.serial.restart_stalled else None)
         decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
         tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s)
+        try:
+            publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect,
+                                                                   cfg.zenoh.multicast_scouting, cfg.zenoh.config_file))
+        except (zenoh.ZError, RobotIdTaken) as exc:
+            log.error("zenoh: %s", str(exc).splitlines()[0][:300])
+            return EXIT_CONFIG
         power = open_power(cfg.power.source, cfg.power.sysfs_root, cfg.power.tegrastats)
         records = Records(Path(cfg.records.log_dir), retention_policy(cfg), capture=cfg.records.capture)
-        publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect, cfg.zenoh.multicast_scouting))
         exit_code = EXIT_OK
         try:
             # The stream's first frames arrive with the device's last reply.

@@ -42,8 +42,15 @@ def key(robot_id: str, leaf: str) -> str:
     return f"neurit/{robot_id}/{leaf}"
 
 
-def zenoh_config(mode: str, listen: list[str], connect: list[str], multicast_scouting: bool) -> zenoh.Config:
-    config = zenoh.Config()
+class RobotIdTaken(RuntimeError):
+    """Another live daemon already publishes under this robot id."""
+
+
+def zenoh_config(mode: str, listen: list[str], connect: list[str], multicast_scouting: bool, config_file: str = "") -> zenoh.Config:
+    """A Zenoh config: ``config_file`` (any Zenoh JSON5 config: TLS, mTLS, user/password,
+    access control) when given, with our keys on top: mode and multicast scouting always,
+    listen and connect endpoints where any are set (else the file's stand)."""
+    config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     if listen:
         config.insert_json5("listen/endpoints", json.dumps(listen))
@@ -145,13 +152,24 @@ def message_problem(message) -> str | None:
 
 
 class Publisher:
-    """One Zenoh session with the daemon's publishers, queryable and liveliness token."""
+    """One Zenoh session with the daemon's publishers, queryable and liveliness token.
 
-    def __init__(self, robot_id: str, config: zenoh.Config) -> None:
+    It refuses a robot id whose liveliness token another session holds: two daemons under
+    one id would interleave their poses. (Sessions that are not connected yet, such as a
+    peer still being scouted, cannot be seen; ``watch`` reports those as a conflict.)
+    """
+
+    def __init__(self, robot_id: str, config: zenoh.Config, id_check_s: float = 1.0) -> None:
         self.robot_id = robot_id
         self.session = zenoh.open(config)
         # Which session sent a message: two daemons under one robot id show as a conflict.
         self.source = str(self.session.info.zid())
+        if id_check_s > 0:
+            holders = [r for r in self.session.liveliness().get(key(robot_id, "alive"), timeout=id_check_s) if r.ok]
+            if holders:
+                self.session.close()
+                raise RobotIdTaken(f"zenoh.robot_id {robot_id!r} is taken: another daemon is alive under neurit/{robot_id}/; "
+                                   "give each robot its own id")
         drop = zenoh.CongestionControl.DROP
         self._encodings = {s: zenoh.Encoding.APPLICATION_JSON.with_schema(s) for s in (POSE_SCHEMA, TRACK_SCHEMA, STATUS_SCHEMA)}
         self._pose = self.session.declare_publisher(key(robot_id, "pose"), encoding=self._encodings[POSE_SCHEMA], congestion_control=drop)

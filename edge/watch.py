@@ -66,12 +66,13 @@ class SourceTracker:
 
 
 def watch(robot: str | None, mode: str, listen: list[str], connect: list[str], multicast: bool,
-          duration_s: float | None, as_json: bool, tracks: bool, stop: threading.Event, out=sys.stdout) -> int:
+          duration_s: float | None, as_json: bool, tracks: bool, stop: threading.Event, out=sys.stdout,
+          config_file: str = "") -> int:
     who = robot or "*"
     leaves = ["pose", "status"] + (["track"] if tracks else [])
     skipped = 0
     sources = SourceTracker()
-    with zenoh.open(zenoh_config(mode, listen, connect, multicast)) as session:
+    with zenoh.open(zenoh_config(mode, listen, connect, multicast, config_file)) as session:
         subscribers = [session.declare_subscriber(f"neurit/{who}/{leaf}", zenoh.handlers.FifoChannel(1024)) for leaf in leaves]
         deadline = time.monotonic() + duration_s if duration_s else None
         try:

@@ -214,12 +214,33 @@ def test_config_errors_name_the_key(tmp_path, toml, message):
     assert not (tmp_path / "neurit-logs").exists()  # nothing started
 
 
-def test_missing_bundle_and_port_are_refused_before_starting(tmp_path, tiny_bundle, serial_pty):
+def test_a_missing_bundle_is_refused_before_starting(tmp_path, serial_pty):
     result = run_daemon(["--bundle", str(tmp_path / "nope"), "--port", serial_pty], tmp_path)
     assert result.returncode == 2 and "model.bundle" in result.stderr and "does not exist" in result.stderr
-    result = run_daemon(["--bundle", str(tiny_bundle), "--port", str(tmp_path / "ttyUSB9")], tmp_path)
-    assert result.returncode == 2 and "serial.port" in result.stderr
     assert not (tmp_path / "neurit-logs").exists()
+
+
+def test_run_waits_for_a_port_that_appears_after_it_starts(tmp_path, tiny_bundle, tiny_dataset):
+    """A USB adapter enumerates after boot: run waits for it (check, the health check, refuses)."""
+    link = tmp_path / "ttyUSB9"
+    check = subprocess.run(python("edge.cli", "check", "--bundle", str(tiny_bundle), "--port", str(link)),
+                           capture_output=True, text=True, timeout=60)
+    assert check.returncode == 2 and "serial.port" in check.stderr and "does not exist" in check.stderr
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    daemon = subprocess.Popen(python("edge.cli", "run", "--bundle", str(tiny_bundle), "--port", str(link), "--robot-id", "r8",
+                                     "--listen", endpoint, "--log-dir", str(tmp_path / "logs")),
+                              stderr=open(tmp_path / "daemon.log", "w"))
+    emulator = None
+    try:
+        time.sleep(3.0)
+        assert daemon.poll() is None
+        emulator = subprocess.Popen(python("firmware_io.cli", "emulate", "--recording", str(list_sequences(tiny_dataset, "val")[0]),
+                                           "--link", str(link), "--speed", "2"), stderr=subprocess.DEVNULL)
+        statuses = statuses_over(endpoint, 6.0)
+    finally:
+        stop_all(daemon, *([emulator] if emulator else []))
+    assert "does not exist yet: waiting for the device" in (tmp_path / "daemon.log").read_text()
+    assert statuses and statuses[-1]["windows"] >= 2
 
 
 def test_gpu_mode_without_gpu_is_a_clear_error(tmp_path, tiny_bundle, serial_pty):

@@ -69,3 +69,18 @@ def test_watch_exits_promptly_on_sigterm_and_needs_neither_onnxruntime_nor_the_p
     loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
     assert loaded.returncode == 0, loaded.stderr
     assert loaded.stdout.strip() == "[]"
+
+
+def test_a_second_daemon_under_a_taken_robot_id_is_refused():
+    from edge.publish import Publisher, RobotIdTaken
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Publisher("r1", zenoh_config("peer", [endpoint], [], False)):
+        with Publisher("r2", zenoh_config("peer", [], [endpoint], False)):
+            pass  # another id is free
+        try:
+            Publisher("r1", zenoh_config("peer", [], [endpoint], False))
+        except RobotIdTaken as exc:
+            assert "zenoh.robot_id 'r1' is taken" in str(exc)
+        else:
+            raise AssertionError("a second publisher under r1 was allowed")

@@ -1,0 +1,141 @@
+"""Zenoh security with the shipped examples: a daemon behind mutual TLS on loopback
+publishes only to clients holding a certificate of its CA, and with the ACL example no
+peer can put poses under neurit/ through it."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from conftest import free_port
+from edge.publish import POSE_SCHEMA, encode, zenoh_config
+
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
+
+
+def openssl(*args: str, cwd: Path) -> None:
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
+
+
+def make_ca(directory: Path, name: str) -> None:
+    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", f"/CN={name}",
+            "-keyout", f"{name}.key", "-out", f"{name}.pem", cwd=directory)
+
+
+def make_cert(directory: Path, name: str, ca: str, host: str = "localhost") -> None:
+    openssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={host}", "-keyout", f"{name}.key", "-out", f"{name}.csr",
+            "-addext", f"subjectAltName=DNS:{host}", cwd=directory)
+    (directory / f"{name}.ext").write_text(f"subjectAltName=DNS:{host}\n")
+    openssl("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial", "-days", "2",
+            "-extfile", f"{name}.ext", "-out", f"{name}.pem", cwd=directory)
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory) -> Path:
+    """The fleet's CA with a daemon and a client certificate, and a stranger's CA and certificate."""
+    directory = tmp_path_factory.mktemp("pki")
+    make_ca(directory, "ca")
+    make_cert(directory, "daemon", "ca")
+    make_cert(directory, "client", "ca")
+    make_ca(directory, "other-ca")
+    make_cert(directory, "stranger", "other-ca")
+    return directory
+
+
+def shipped_mtls(pki: Path, out: Path, cert: str, ca: str = "ca") -> Path:
+    """deploy/zenoh/mtls.json5 with this test's certificate paths."""
+    text = (DEPLOY / "mtls.json5").read_text()
+    text = text.replace("/etc/neurit/tls/ca.pem", str(pki / f"{ca}.pem"))
+    text = text.replace("/etc/neurit/tls/daemon.pem", str(pki / f"{cert}.pem")).replace("/etc/neurit/tls/daemon.key", str(pki / f"{cert}.key"))
+    out.write_text(text)
+    return out
+
+
+def start_daemon(tmp_path: Path, tiny_bundle: Path, recording_dir: Path, zenoh_lines: str) -> tuple[subprocess.Popen, subprocess.Popen]:
+    link = tmp_path / "ch110"
+    emulator = subprocess.Popen([sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(recording_dir),
+                                 "--link", str(link), "--speed", "2"], stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 20
+    while not os.path.lexists(link) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    (tmp_path / "edge.toml").write_text(
+        f'[serial]\nport = "{link}"\n\n[model]\nbundle = "{tiny_bundle}"\n\n[zenoh]\nrobot_id = "r1"\nmulticast_scouting = false\n'
+        f'{zenoh_lines}\n[records]\nlog_dir = "{tmp_path / "logs"}"\n')
+    daemon = subprocess.Popen([sys.executable, "-m", "edge.cli", "run", "--config", str(tmp_path / "edge.toml")],
+                              stderr=open(tmp_path / "daemon.log", "w"))
+    return emulator, daemon
+
+
+def poses_received(config: zenoh.Config, seconds: float, key: str = "neurit/r1/pose") -> list[dict]:
+    received: list[dict] = []
+    with zenoh.open(config) as session:
+        sub = session.declare_subscriber(key, lambda s: received.append(json.loads(s.payload.to_bytes())))
+        time.sleep(seconds)
+        sub.undeclare()
+    return received
+
+
+def stop(*processes) -> None:
+    for process in processes:
+        process.terminate()
+        try:
+            process.wait(10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+
+
+def test_behind_mutual_tls_only_a_client_with_the_fleets_certificate_receives_poses(tmp_path, pki, tiny_bundle, tiny_dataset):
+    from firmware_io.recording import list_sequences
+
+    port = free_port()
+    endpoint = f"tls/localhost:{port}"
+    server = shipped_mtls(pki, tmp_path / "daemon.json5", "daemon")
+    emulator, daemon = start_daemon(tmp_path, tiny_bundle, list_sequences(tiny_dataset, "test-unseen")[0],
+                                    f'listen = ["{endpoint}"]\nconfig_file = "{server}"\n')
+    try:
+        time.sleep(4.0)
+        assert daemon.poll() is None, (tmp_path / "daemon.log").read_text()
+        member = poses_received(zenoh_config("client", [], [endpoint], False, str(shipped_mtls(pki, tmp_path / "c.json5", "client"))), 4.0)
+        stranger_config = str(shipped_mtls(pki, tmp_path / "s.json5", "stranger", "other-ca"))
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):  # a client is refused at the handshake
+            poses_received(zenoh_config("client", [], [endpoint], False, stranger_config), 1.0)
+        # A peer keeps trying instead of failing; it still receives nothing.
+        stranger = poses_received(zenoh_config("peer", [], [endpoint], False, stranger_config), 3.0)
+        without_certificate = poses_received(zenoh_config("peer", [], [endpoint], False), 3.0)
+        plain_tcp = poses_received(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"], False), 3.0)
+    finally:
+        stop(daemon, emulator)
+    assert len(member) >= 2 and all(m["schema"] == POSE_SCHEMA and m["robot"] == "r1" for m in member)
+    assert stranger == [] and without_certificate == [] and plain_tcp == []
+
+
+def test_with_the_acl_example_no_peer_puts_poses_through_the_daemon(tmp_path, tiny_bundle, tiny_dataset):
+    from firmware_io.recording import list_sequences
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    emulator, daemon = start_daemon(tmp_path, tiny_bundle, list_sequences(tiny_dataset, "test-unseen")[0],
+                                    f'listen = ["{endpoint}"]\nconfig_file = "{DEPLOY / "acl.json5"}"\n')
+    try:
+        time.sleep(4.0)
+        with zenoh.open(zenoh_config("client", [], [endpoint], False)) as forger:
+            fake = forger.declare_publisher("neurit/r1/pose")
+            received = []
+            with zenoh.open(zenoh_config("client", [], [endpoint], False)) as watcher:
+                sub = watcher.declare_subscriber("neurit/r1/pose", lambda s: received.append(json.loads(s.payload.to_bytes())))
+                time.sleep(1.0)
+                for seq in range(20):
+                    fake.put(encode({"schema": POSE_SCHEMA, "robot": "r1", "source": "forger", "seq": 10_000 + seq, "t": 0.0,
+                                     "x": 99.0, "y": 99.0, "heading": 0.0, "speed": 0.0, "flags": []}))
+                    time.sleep(0.1)
+                time.sleep(1.0)
+                sub.undeclare()
+    finally:
+        stop(daemon, emulator)
+    assert received, "the daemon's own poses reach the watcher"
+    assert not [m for m in received if m.get("source") == "forger"]
