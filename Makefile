@@ -33,12 +33,13 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[edge,export,sim,bench,dev]'
 	touch $(STAMP)
 
-# The deploy tests talk to a real sshd on loopback and copy with rsync.
+# The deploy tests talk to a real sshd on loopback and copy with rsync; the Zenoh
+# security tests make their certificates with openssl.
 system-deps:
-	@if ! command -v rsync >/dev/null || ! [ -x /usr/sbin/sshd ]; then \
+	@if ! command -v rsync >/dev/null || ! [ -x /usr/sbin/sshd ] || ! command -v openssl >/dev/null; then \
 		if [ "$$(id -u)" -eq 0 ]; then S=; else S="sudo -n"; fi; \
-		$$S apt-get install -y -qq openssh-server rsync >/dev/null || \
-		{ $$S apt-get update -qq && $$S apt-get install -y -qq openssh-server rsync >/dev/null; }; \
+		$$S apt-get install -y -qq openssh-server rsync openssl >/dev/null || \
+		{ $$S apt-get update -qq && $$S apt-get install -y -qq openssh-server rsync openssl >/dev/null; }; \
 	fi
 
 test: setup system-deps
@@ -60,11 +61,20 @@ bench: setup
 bench-accuracy: setup data/bench/dataset.json
 	$(VENV)/bin/neurit-bench accuracy --data data/bench --out benchmarks/results/accuracy --budget-min $(BENCH_BUDGET) --bundles $(BUNDLE)
 
+# The variables travel in the environment, never through a shell: a quote, a space or a
+# semicolon in BOARD, SSH_OPTS or PREFIX is data that deploy/ship.py checks, not a command.
+deploy rollback: export NEURIT_BOARD = $(BOARD)
+deploy rollback: export NEURIT_SSH_PORT = $(SSH_PORT)
+deploy rollback: export NEURIT_SSH_OPTS = $(SSH_OPTS)
+deploy rollback: export NEURIT_PREFIX = $(PREFIX)
+deploy: export NEURIT_BUNDLE = $(BUNDLE)
+deploy: export NEURIT_CONFIG = $(CONFIG)
+
 deploy: setup
-	$(PY) -m deploy.ship deploy --board '$(BOARD)' --ssh-port $(SSH_PORT) --ssh-opts '$(SSH_OPTS)' --prefix '$(PREFIX)' --bundle '$(BUNDLE)' --config '$(CONFIG)'
+	$(PY) -m deploy.ship deploy --from-env
 
 rollback: setup
-	$(PY) -m deploy.ship rollback --board '$(BOARD)' --ssh-port $(SSH_PORT) --ssh-opts '$(SSH_OPTS)' --prefix '$(PREFIX)'
+	$(PY) -m deploy.ship rollback --from-env
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache

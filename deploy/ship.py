@@ -4,17 +4,22 @@
                                  [--bundle models/default] [--config deploy/edge.toml] [--ssh-opts "..."]
     python -m deploy.ship rollback --board user@host [--ssh-port 22] [--prefix /opt/neurit]
 
-(``make deploy`` and ``make rollback`` call these.) Everything that can be checked here is
-checked before the board is touched: the bundle loads (checksum, shapes), the config parses.
-The release carries the wheel, the bundle, the config, the unit file and ``release.json``;
-nothing from the user's environment or ssh setup goes into it. The board side is
-``deploy/neurit-release``.
+(``make deploy`` and ``make rollback`` call these with ``--from-env``: the Makefile's
+variables arrive as ``NEURIT_BOARD``, ``NEURIT_SSH_PORT``, ``NEURIT_SSH_OPTS``,
+``NEURIT_PREFIX``, ``NEURIT_BUNDLE`` and ``NEURIT_CONFIG`` in the environment, so no
+shell ever parses them.) Everything that can be checked here is checked before the board
+is touched: the bundle loads (checksums, shapes), the config parses, the prefix is one
+the unit file can hold. The release carries the wheel, the bundle's declared files (never
+a symlink), the config, the unit file and ``release.json``; nothing from the user's
+environment, paths or ssh setup goes into it. The board side is ``deploy/neurit-release``.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import logging
+import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -23,7 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from edge.bundle import BundleError, load_bundle
+from edge.bundle import MANIFEST_FILE, MODEL_FILE, BundleError, load_bundle
 from edge.cli import version
 from edge.config import ConfigError, load_config
 
@@ -32,10 +37,19 @@ log = logging.getLogger("neurit-deploy")
 REPO = Path(__file__).resolve().parent.parent
 DEPLOY = REPO / "deploy"
 UNIT = "neurit-edge.service"
+BUNDLE_FILES = (MANIFEST_FILE, MODEL_FILE)
+# What the unit's ExecStart, the sed that fills it in and the shell scripts take as is.
+_PREFIX = re.compile(r"/[A-Za-z0-9._/-]*")
+ENV_ARGS = {"board": "NEURIT_BOARD", "ssh_port": "NEURIT_SSH_PORT", "ssh_opts": "NEURIT_SSH_OPTS", "prefix": "NEURIT_PREFIX",
+            "bundle": "NEURIT_BUNDLE", "config": "NEURIT_CONFIG"}
 
 
 class DeployError(RuntimeError):
     pass
+
+
+class DeployInputError(DeployError):
+    """A board, prefix, port or ssh option that cannot be right: exit 2, nothing touched."""
 
 
 def run(cmd: list[str], what: str, capture: bool = False) -> str:
@@ -84,8 +98,15 @@ def stage(staging: Path, bundle_dir: Path, config: Path) -> dict:
         raise DeployError(f"refusing to deploy: {exc}") from None
     staging.mkdir(parents=True)
     wheel = build_wheel(staging)
-    shutil.copytree(bundle_dir, staging / "bundle")
-    shutil.copy2(config, staging / "edge.toml")
+    (staging / "bundle").mkdir()
+    for name in BUNDLE_FILES:
+        source = Path(bundle_dir) / name
+        if source.is_symlink():
+            raise DeployError(f"refusing to deploy: {source} is a symlink; a release carries only the bundle's own files")
+        shutil.copyfile(source, staging / "bundle" / name)
+    if Path(config).is_symlink():
+        raise DeployError(f"refusing to deploy: {config} is a symlink")
+    shutil.copyfile(config, staging / "edge.toml")
     shutil.copy2(DEPLOY / UNIT, staging / UNIT)
     shutil.copy2(DEPLOY / "neurit-release", staging / "neurit-release")
     info = {
@@ -94,8 +115,9 @@ def stage(staging: Path, bundle_dir: Path, config: Path) -> dict:
         "revision": git_revision(),
         "built_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "bundle_sha256": bundle.manifest["model"]["sha256"],
-        "bundle_source": str(bundle_dir),
-        "config_source": str(config),
+        "manifest_sha256": bundle.manifest["manifest_sha256"],
+        "bundle": Path(bundle_dir).resolve().name,
+        "config": Path(config).name,
     }
     (staging / "release.json").write_text(json.dumps(info, indent=2) + "\n")
     return info
@@ -104,9 +126,19 @@ def stage(staging: Path, bundle_dir: Path, config: Path) -> dict:
 class Board:
     def __init__(self, host: str, port: int, ssh_opts: str, prefix: str) -> None:
         if not host:
-            raise DeployError("no board: pass BOARD=user@host")
+            raise DeployInputError("no board: pass BOARD=user@host")
+        if host.startswith("-") or any(c.isspace() or c in "'\"`$;|&<>" for c in host):
+            raise DeployInputError(f"BOARD {host!r} is not user@host")
+        if not _PREFIX.fullmatch(prefix) or "/../" in prefix + "/":
+            raise DeployInputError(f"PREFIX {prefix!r} must be an absolute path of letters, digits and . _ - / (no spaces or quotes)")
+        if not 0 < port < 65536:
+            raise DeployInputError(f"SSH_PORT {port} is not a port")
+        try:
+            options = shlex.split(ssh_opts)
+        except ValueError as exc:
+            raise DeployInputError(f"SSH_OPTS {ssh_opts!r}: {exc}") from None
         self.host = host
-        self.ssh = ["ssh", "-p", str(port), *shlex.split(ssh_opts)]
+        self.ssh = ["ssh", "-p", str(port), *options]
         self.prefix = prefix
 
     def shell(self, script: str, what: str) -> None:
@@ -146,7 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     for name in ("deploy", "rollback"):
         cmd = sub.add_parser(name)
-        cmd.add_argument("--board", required=True, help="user@host")
+        cmd.add_argument("--from-env", action="store_true", help="take every option from NEURIT_* variables (make deploy)")
+        cmd.add_argument("--board", help="user@host")
         cmd.add_argument("--ssh-port", type=int, default=22)
         cmd.add_argument("--ssh-opts", default="", help="extra ssh options, e.g. \"-i ~/.ssh/robot\"")
         cmd.add_argument("--prefix", default="/opt/neurit")
@@ -156,15 +189,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def from_environment(args: argparse.Namespace) -> None:
+    """Fill the options from the NEURIT_* variables the Makefile exports (unset or empty
+    keeps the default)."""
+    for name, variable in ENV_ARGS.items():
+        value = os.environ.get(variable, "")
+        if not value or not hasattr(args, name):
+            continue
+        if name == "ssh_port":
+            if not value.isdigit():
+                raise DeployInputError(f"SSH_PORT {value!r} is not a port")
+            value = int(value)
+        elif name in ("bundle", "config"):
+            value = Path(value)
+        setattr(args, name, value)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s", stream=sys.stderr)
     try:
+        if args.from_env:
+            from_environment(args)
         board = Board(args.board, args.ssh_port, args.ssh_opts, args.prefix)
         if args.command == "deploy":
             deploy(board, args.bundle, args.config)
         else:
             rollback(board)
+    except DeployInputError as exc:
+        log.error("%s", exc)
+        return 2
     except DeployError as exc:
         log.error("%s", exc)
         return 1

@@ -149,3 +149,53 @@ def test_a_release_that_fails_on_the_board_leaves_current_alone(board, tiny_bund
     assert bad.returncode != 0
     assert "neither TensorRT nor CUDA" in bad.stderr and "failed its health check" in bad.stderr
     assert releases(prefix) == [release] and os.readlink(prefix / "current") == f"releases/{release}"
+
+
+def test_make_passes_hostile_variables_as_data_not_commands(tmp_path):
+    pwned = tmp_path / "pwned"
+    cases = [
+        ([f"BOARD=x' ; touch {pwned} ; echo '"], "is not user@host"),
+        (["BOARD=u@h", "SSH_OPTS=-o 'Unbalanced"], "No closing quotation"),
+        (["BOARD=u@h", "PREFIX=/opt/my neurit"], "PREFIX '/opt/my neurit' must be an absolute path"),
+        (["BOARD=u@h", f"PREFIX=/opt/`touch {pwned}`"], "must be an absolute path"),
+        (["BOARD=u@h", "SSH_PORT=22;id"], "SSH_PORT '22;id' is not a port"),
+    ]
+    for args, message in cases:
+        result = make("rollback", args, timeout_s=120)
+        assert result.returncode != 0 and message in result.stderr, (args, result.stderr)
+        assert "Traceback" not in result.stderr
+    assert not pwned.exists()
+
+
+def test_ssh_options_may_hold_quoted_paths_with_spaces(board, tmp_path):
+    target, port, opts, d = board
+    spaced = tmp_path / "keys with space"
+    spaced.mkdir()
+    shutil.copy(d / "user_key", spaced / "robot's key")
+    (spaced / "robot's key").chmod(0o600)
+    key = spaced / "robot's key"
+    quoted_opts = opts.replace(f"-i {d / 'user_key'}", f'-i "{key}"')
+    assert "robot's key" in quoted_opts
+    result = make("rollback", [f"BOARD={target}", f"SSH_PORT={port}", f"SSH_OPTS={quoted_opts}", f"PREFIX={tmp_path / 'nothing'}"],
+                  timeout_s=120)
+    # ssh got in (it exits 255 when it cannot): the board side says there is nothing to roll back.
+    assert result.returncode != 0 and "exit 255" not in result.stderr, result.stderr
+
+
+def test_a_release_carries_only_the_bundles_own_files_and_no_local_paths(tiny_bundle, board_config, tmp_path):
+    from deploy.ship import DeployError, stage
+
+    bundle = tmp_path / "bundle"
+    shutil.copytree(tiny_bundle, bundle)
+    secret = tmp_path / "secret.key"
+    secret.write_text("PRIVATE KEY")
+    (bundle / "notes").symlink_to(secret)
+    info = stage(tmp_path / "release", bundle, board_config)
+    assert sorted(p.name for p in (tmp_path / "release" / "bundle").iterdir()) == ["manifest.json", "model.onnx"]
+    release_json = (tmp_path / "release" / "release.json").read_text()
+    assert str(tmp_path) not in release_json and info["bundle"] == "bundle"
+
+    (bundle / "model.onnx").unlink()
+    (bundle / "model.onnx").symlink_to(tiny_bundle / "model.onnx")
+    with pytest.raises(DeployError, match="is a symlink"):
+        stage(tmp_path / "release2", bundle, board_config)
