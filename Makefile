@@ -22,7 +22,7 @@ CONFIG ?= deploy/edge.toml
 # make bench-accuracy: every system trained for BENCH_BUDGET CPU-minutes (about 2.5 hours on 2 cores)
 BENCH_BUDGET ?= 20
 
-.PHONY: setup system-deps test demo bench bench-accuracy deploy rollback clean
+.PHONY: setup system-deps test demo bench bench-accuracy bench-faults deploy rollback clean
 
 setup: $(STAMP)
 
@@ -63,6 +63,11 @@ bench-accuracy: setup data/bench/dataset.json
 
 # The variables travel in the environment, never through a shell: a quote, a space or a
 # semicolon in BOARD, SSH_OPTS or PREFIX is data that deploy/ship.py checks, not a command.
+# Every fault alone and together, disconnects, a silent device, a full disk (a tmpfs when
+# run as root), an 8-hour soak at full speed and 1,000,000 decoder inputs: about 40 minutes.
+bench-faults: setup
+	$(PY) -m benchmarks.faults
+
 deploy rollback: export NEURIT_BOARD = $(BOARD)
 deploy rollback: export NEURIT_SSH_PORT = $(SSH_PORT)
 deploy rollback: export NEURIT_SSH_OPTS = $(SSH_OPTS)

@@ -42,7 +42,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     try:
         emulator = Ch110Emulator(
             recording, args.link, rate_hz=args.rate, speed=speed, faults=faults, firmware=args.firmware,
-            start_disabled=args.start_disabled,
+            start_disabled=args.start_disabled, repeat=args.repeat,
         )
     except (ValueError, FileExistsError) as exc:
         log.error("%s", exc)
@@ -135,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     emulate.add_argument("--faults", help="e.g. garbage=0.01,crc=0.005,drop=0.01,stall=20:1.5,disconnect=40:2,seed=7")
     emulate.add_argument("--firmware", choices=("log", "at"), default="log", help="command set to answer")
     emulate.add_argument("--start-disabled", action="store_true", help="send nothing until a host enables the stream")
+    emulate.add_argument("--repeat", type=int, default=1, help="stream the recording this many times back to back (soaks)")
     emulate.set_defaults(func=cmd_emulate)
 
     decode = sub.add_parser("decode", help="decode a raw capture file")

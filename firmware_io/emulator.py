@@ -151,11 +151,14 @@ class Ch110Emulator:
         firmware: str = "log",
         time_offset_ms: int | None = None,
         start_disabled: bool = False,
+        repeat: int = 1,
     ) -> None:
         if firmware not in ("log", "at"):
             raise ValueError(f"firmware {firmware!r}: expected log or at")
         if speed is not None and speed <= 0:
             raise ValueError(f"speed {speed}: must be positive")
+        if repeat < 1:
+            raise ValueError(f"repeat {repeat}: must be at least 1")
         if os.path.lexists(link_path) and not os.path.islink(link_path):
             raise FileExistsError(f"{link_path} exists and is not a symlink; refusing to replace it")
         self.link_path = link_path
@@ -174,13 +177,16 @@ class Ch110Emulator:
         self.finished = threading.Event()
         self._samples = to_samples(recording)
         self._rec_t_s = recording.t_s - recording.t_s[0]
+        # Streamed ``repeat`` times back to back, the device clock running on (long soaks).
+        self._pass_s = float(self._rec_t_s[-1]) + 1.0 / recording.rate_hz
+        self.repeat = repeat
         self._rng = np.random.default_rng(faults.seed)
         self._command_buffer = b""
         self._pty: _Pty | None = None
 
     @property
     def duration_s(self) -> float:
-        return float(self._rec_t_s[-1])
+        return float(self._rec_t_s[-1]) + (self.repeat - 1) * self._pass_s
 
     def run(self, stop: threading.Event | None = None) -> EmulatorStats:
         """Stream until the recording ends or ``stop`` is set; removes the symlink after."""
@@ -283,7 +289,7 @@ class Ch110Emulator:
         t_s = t_s[keep]
         if t_s.size == 0:
             return b"", next_t_s
-        index = np.clip(np.searchsorted(self._rec_t_s, t_s - 0.5 / self.rate_hz), 0, len(self._rec_t_s) - 1)
+        index = np.clip(np.searchsorted(self._rec_t_s, np.mod(t_s, self._pass_s) - 0.5 / self.rate_hz), 0, len(self._rec_t_s) - 1)
         time_ms = self.time_offset_ms + np.rint(t_s * 1000.0).astype(np.int64)
         frames = bytearray(encode_imusol_frames(self._samples[index], time_ms))
         out = bytearray()

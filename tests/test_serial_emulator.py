@@ -194,3 +194,33 @@ def test_cli_emulate_record_and_decode(tmp_path):
 def test_cli_emulate_rejects_bad_input(tmp_path):
     result = run_cli("emulate", "--recording", str(tmp_path / "missing"), "--link", str(tmp_path / "x"))
     assert result.returncode == 2 and "rawdata.npy is missing" in result.stderr
+
+
+def test_a_repeated_recording_streams_back_to_back_with_the_clock_running_on(tmp_path):
+    recording = synthetic_recording(seconds=2)
+    link_path = str(tmp_path / "ch110")
+    with Running(Ch110Emulator(recording, link_path, speed=None, repeat=3)) as emulator:
+        with SerialLink(link_path) as link:
+            samples = read_all(link, emulator, StreamDecoder(rate_hz=200))
+    n = len(recording)
+    assert len(samples) == 3 * n
+    np.testing.assert_allclose(np.diff(samples["t_s"]), 1 / 200, atol=1e-6)  # no jump back at the seams
+    np.testing.assert_array_equal(samples["gyro_radps"][n : 2 * n], samples["gyro_radps"][:n])
+
+
+def test_a_muted_device_stays_silent_until_enabled(tmp_path):
+    recording = synthetic_recording(seconds=3)
+    link_path = str(tmp_path / "ch110")
+    with Running(Ch110Emulator(recording, link_path, speed=1.0, faults=FaultSpec.parse("mute=1"))) as emulator:
+        with SerialLink(link_path) as link:
+            decoder = StreamDecoder(rate_hz=200)
+            deadline = time.monotonic() + 2.0
+            before = []
+            while time.monotonic() < deadline:
+                before.append(decoder.feed(link.read(), time.monotonic()))
+            DeviceConfigurator(link).set_streaming(True)
+            after = read_all(link, emulator, decoder)
+    before = np.concatenate(before)
+    assert emulator.stats.mutes == 1
+    assert before["t_s"][-1] - before["t_s"][0] < 1.05  # nothing after the mute at 1 s
+    assert len(after) > 100 and after["t_s"][0] > 1.9  # the clock ran on while the output was off

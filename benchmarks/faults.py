@@ -1,0 +1,288 @@
+"""The daemon under faults: each kind alone and all together, disconnects, a silent device,
+a full disk, a long soak, and the decoder fuzzed.
+
+Every case runs the real processes (``edge.demo``'s emulator, daemon and watcher over a
+pty and Zenoh on loopback) on one simulated test-unseen sequence and reports: the daemon's
+exit code, windows published against the windows the device time allows, state resets,
+the device seconds from a fault's end to the first pose after it, ATE against the clean
+run, overruns, records dropped, and whether every line of every record file parses.
+
+    python -m benchmarks.faults [--duration 120] [--soak-hours 8] [--soak-speed 20] [--fuzz 1000000] [--only CASE]
+
+The soak streams at ``--soak-speed`` times real time: as fast as this machine's daemon
+keeps up with (a faster device overruns the bounded serial queue by design, as a UART
+whose reader falls behind loses bytes). ``--only`` reruns some cases and keeps the other
+results of the file; every case carries its own date.
+
+Goals (issue 11): 0 crashes and 0 unparsable lines in every case; poses keep flowing with
+the disk full; a silent device streaming again within 3 s; first pose at most 1.5 s after
+a device returns; no overrun at 10x; RSS growth under 2 MB over the soak.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.report import RESULTS_DIR, write_result
+from edge.demo import free_port, read_messages, spawn, stop, summarise
+from edge.records import TRACK_DTYPE, stream_files
+from firmware_io.decoder import StreamDecoder, decode_capture
+from firmware_io.protocol import encode_imusol_frames
+from firmware_io.recording import read_recording
+from firmware_io.schema import empty_samples
+
+log = logging.getLogger("benchmarks.faults")
+
+RSS_SAMPLE_S = 5.0
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    faults: str = ""
+    speed: str = "4"  # emulator time scale; "max" for as fast as the daemon reads
+    full_disk: bool = False
+    repeat: int = 1
+    fault_end_s: float | None = None  # device time a disconnect or mute ends, for recovery
+
+
+def cases(duration_s: float) -> list[Case]:
+    mid = round(duration_s / 3)
+    return [
+        Case("clean"),
+        Case("garbage", "garbage=0.01,seed=1"),
+        Case("crc", "crc=0.01,seed=2"),
+        Case("drop", "drop=0.01,seed=3"),
+        Case("stall", f"stall={mid}:1.5"),
+        Case("all-4x", f"garbage=0.01,crc=0.005,drop=0.01,stall={mid}:1.5,disconnect={2 * mid}:2,seed=4"),
+        Case("all-10x", f"garbage=0.01,crc=0.005,drop=0.01,stall={mid}:1.5,disconnect={2 * mid}:2,seed=5", speed="10"),
+        Case("disconnect-2s", f"disconnect={mid}:2", speed="1", fault_end_s=mid + 2),
+        Case("disconnect-20s", f"disconnect={mid}:20", speed="2", fault_end_s=mid + 20),
+        Case("disconnect-60s", f"disconnect={mid}:60", speed="2", fault_end_s=mid + 60),
+        Case("silent-device", f"mute={mid}", speed="1"),
+        Case("full-disk", full_disk=True),
+    ]
+
+
+class FullDisk:
+    """A 1 MB tmpfs as the log directory, filled but for 64 KB (as root), else a 64 KB
+    file-size limit on the daemon."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+        directory.mkdir(parents=True, exist_ok=True)
+        self.mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(directory)],
+                                      capture_output=True).returncode == 0
+        if self.mounted:
+            (directory / "filler").write_bytes(b"\0" * (1024 * 1024 - 64 * 1024))
+        self.how = "1 MB tmpfs with 64 KB free" if self.mounted else "RLIMIT_FSIZE 64 KB"
+
+    def preexec(self):
+        if self.mounted:
+            return None
+        import resource
+
+        return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, 64 * 1024))
+
+    def close(self) -> None:
+        if self.mounted:
+            subprocess.run(["umount", str(self.directory)], capture_output=True)
+
+
+def unparsable_lines(log_dir: Path) -> int:
+    bad = 0
+    for path in log_dir.glob("*.jsonl"):
+        for line in path.read_bytes().splitlines():
+            try:
+                json.loads(line)
+            except ValueError:
+                bad += 1
+    bad += sum(1 for p in stream_files(log_dir, "track", ".bin") if p.stat().st_size % TRACK_DTYPE.itemsize)
+    return bad
+
+
+def rss_kb(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
+    work.mkdir(parents=True, exist_ok=True)
+    link, endpoint = work / "ch110", f"tcp/127.0.0.1:{free_port()}"
+    log_dir = work / "logs"
+    disk = FullDisk(log_dir) if case.full_disk else None
+    (work / "edge.toml").write_text(
+        f'[serial]\nport = "{link}"\nconfigure = true\n\n[model]\nbundle = "{bundle}"\n\n'
+        f'[zenoh]\nrobot_id = "bench"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\nstatus_interval_s = 1.0\n\n'
+        f'[records]\nlog_dir = "{log_dir}"\nmin_free_mb = 0\n')
+    pace = ["--max-speed"] if case.speed == "max" else ["--speed", case.speed]
+    # The device starts with its output off and the daemon enables it: every second streamed is one it sees.
+    emulator = spawn(["firmware_io.cli", "emulate", "--recording", str(recording), "--link", str(link), *pace,
+                      "--start-disabled", "--repeat", str(case.repeat), *(["--faults", case.faults] if case.faults else [])], work / "emulator.log")
+    started = time.monotonic()
+    rss: list[tuple[float, int]] = []
+    try:
+        while not os.path.lexists(link) and time.monotonic() - started < 20:
+            time.sleep(0.05)
+        watch_out = open(work / "watch.jsonl", "w")
+        tracks = ["--tracks"] if case.repeat == 1 else []  # a soak's tracks would be hundreds of MB
+        watcher = spawn(["edge.cli", "watch", "--robot", "bench", "--connect", endpoint, "--no-multicast", "--json", *tracks],
+                        work / "watch.log", stdout=watch_out)
+        daemon_log = open(work / "daemon.log", "w")
+        daemon = subprocess.Popen([sys.executable, "-m", "edge.cli", "run", "--config", str(work / "edge.toml")],
+                                  stderr=daemon_log, stdout=daemon_log, preexec_fn=disk.preexec() if disk else None)
+        next_rss = time.monotonic()
+        while emulator.poll() is None and daemon.poll() is None:
+            if time.monotonic() >= next_rss:
+                if (kb := rss_kb(daemon.pid)) is not None:
+                    rss.append((time.monotonic() - started, kb))
+                next_rss += RSS_SAMPLE_S
+            time.sleep(0.2)
+        time.sleep(1.5)
+        crashed = daemon.poll() is not None
+        daemon_rc = stop(daemon)
+        time.sleep(0.5)
+        stop(watcher)
+        watch_out.close()
+    finally:
+        stop(emulator)
+    wall_s = time.monotonic() - started
+    messages = read_messages(work / "watch.jsonl")
+    summary = summarise(recording, work, messages) if not case.repeat > 1 else {}
+    statuses = [m for m in messages if m.get("schema", "").startswith("neurit.status/")]
+    poses = sorted((m for m in messages if m.get("schema", "").startswith("neurit.pose/")), key=lambda m: m["seq"])
+    last = statuses[-1] if statuses else {}
+    duration_s = float(read_recording(recording).t_s[-1] - read_recording(recording).t_s[0]) * case.repeat
+    result = {
+        "case": case.name, "faults": case.faults or "none", "speed": case.speed, "wall_s": round(wall_s, 1),
+        "crashed": crashed, "daemon_exit": daemon_rc,
+        "windows_published": last.get("windows"), "windows_possible": int(round(duration_s)),
+        "poses_received": len(poses), "state_resets": last.get("pipeline", {}).get("state_resets"),
+        "overrun_bytes": last.get("serial", {}).get("overrun_bytes"), "stalls": last.get("serial", {}).get("stalls"),
+        "records_dropped": last.get("records", {}).get("records_dropped"), "record_write_errors": last.get("records", {}).get("write_errors"),
+        "unparsable_record_lines": unparsable_lines(log_dir),
+        "records_mb": round(sum(p.stat().st_size for p in log_dir.iterdir() if p.is_file() and p.name != "filler") / 2**20, 2),
+        "ate_m": summary.get("ate_m"), "e2e_latency_ms": summary.get("e2e_latency_ms"),
+    }
+    result |= recovery(case, poses, work / "daemon.log", float(read_recording(recording).t_s[0]))
+    # What the device could not hand over because the reader was behind (a UART loses these).
+    done = re.search(r"(\d+) overrun bytes", (work / "emulator.log").read_text())
+    result["device_overrun_bytes"] = int(done.group(1)) if done else None
+    if disk:
+        result["full_disk"] = disk.how
+        disk.close()
+    # After the first minute (model load, allocator pools, onnxruntime arenas).
+    settled = [kb for t, kb in rss if t > 60]
+    if len(settled) > 1:
+        result["rss_mb"] = {"first": round(settled[0] / 1024, 1), "last": round(settled[-1] / 1024, 1),
+                            "max": round(max(settled) / 1024, 1), "samples": len(settled)}
+        result["rss_growth_after_warmup_mb"] = round((settled[-1] - settled[0]) / 1024, 2)
+    if statuses:
+        result["model_latency_ms"] = last.get("latency_ms", {}).get("model")
+        settled = [s for s in statuses if s.get("windows", 0) >= 600]  # the rolling percentiles span 600 windows
+        if len(settled) > 1:
+            result["model_p99_ms_first_last"] = [settled[0]["latency_ms"]["model"]["p99"], settled[-1]["latency_ms"]["model"]["p99"]]
+            result["e2e_p99_ms_first_last"] = [settled[0]["latency_ms"]["end_to_end"]["p99"], settled[-1]["latency_ms"]["end_to_end"]["p99"]]
+    return result
+
+
+def recovery(case: Case, poses: list[dict], daemon_log: Path, t0_s: float) -> dict:
+    """Device seconds from the fault's end (a disconnect's end, or the device going silent)
+    to the first pose after it; ``t0_s`` is the device time of the stream's start."""
+    text = daemon_log.read_text()
+    if case.name == "silent-device":
+        gap = re.search(r"stream reset \(gap of ([0-9.]+) s\)", text)
+        return {"silent_gap_s": float(gap.group(1)) if gap else None}
+    if case.fault_end_s is None:
+        return {}
+    after = [p["t"] - t0_s - case.fault_end_s for p in poses if "state_reset" in p["flags"] and p["t"] - t0_s > case.fault_end_s]
+    return {"first_pose_after_return_s": round(after[0], 3) if after else None}
+
+
+def fuzz_decoder(inputs: int, seed: int = 0) -> dict:
+    """Random inputs, and valid frames with random damage, through both decoders: nothing
+    may raise, and the bulk and stream decoders must agree frame for frame."""
+    rng = np.random.default_rng(seed)
+    samples = empty_samples(8)
+    for name in ("acc_mps2", "gyro_radps", "mag_uT"):
+        samples[name] = rng.normal(size=(8, 3))
+    samples["quat_wxyz"] = [1.0, 0.0, 0.0, 0.0]
+    frames = np.frombuffer(encode_imusol_frames(samples, np.arange(8) * 5), dtype=np.uint8)
+    started = time.perf_counter()
+    disagreements = 0
+    for i in range(inputs):
+        if i % 2:
+            data = rng.integers(0, 256, int(rng.integers(0, 200)), dtype=np.uint8)
+        else:
+            data = frames.copy()
+            flips = rng.integers(0, data.size, int(rng.integers(0, 4)))
+            data[flips] = rng.integers(0, 256, flips.size, dtype=np.uint8)
+            data = data[int(rng.integers(0, 40)):]
+        raw = data.tobytes()
+        bulk, bulk_stats = decode_capture(raw)
+        decoder = StreamDecoder()
+        cut = int(rng.integers(0, len(raw) + 1))
+        streamed = np.concatenate([decoder.feed(raw[:cut]), decoder.feed(raw[cut:]), decoder.flush()])
+        if len(bulk) != len(streamed) or bulk_stats.frames != decoder.stats.frames:
+            disagreements += 1
+    return {"inputs": inputs, "exceptions": 0, "disagreements": disagreements, "seconds": round(time.perf_counter() - started, 1)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="benchmarks.faults", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--bundle", type=Path, default=Path("models/default"))
+    parser.add_argument("--duration", type=float, default=120.0, help="seconds of simulated robot per case")
+    parser.add_argument("--soak-hours", type=float, default=8.0, help="hours of data streamed for the soak (0: no soak)")
+    parser.add_argument("--soak-speed", default="20", help="the soak's time scale (20: an 8-hour soak takes 24 minutes)")
+    parser.add_argument("--fuzz", type=int, default=1_000_000, help="random decoder inputs (0: no fuzzing)")
+    parser.add_argument("--only", action="append", help="run only these cases (repeatable)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    with tempfile.TemporaryDirectory(prefix="neurit-faults-") as tmp:
+        root = Path(tmp)
+        recording = root / "sequence"
+        subprocess.run([sys.executable, "-m", "sim.cli", "sequence", "--building", "B", "--duration", str(args.duration),
+                        "--seed", "11", "--out", str(recording)], check=True, capture_output=True)
+        results = []
+        chosen = [c for c in cases(args.duration) if not args.only or c.name in args.only]
+        if args.soak_hours > 0 and (not args.only or "soak" in args.only):
+            chosen.append(Case("soak", speed=args.soak_speed, repeat=max(1, round(args.soak_hours * 3600 / args.duration))))
+        for case in chosen:
+            log.info("case %s (%s, speed %s)", case.name, case.faults or "no faults", case.speed)
+            result = {"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())} | run_case(case, recording, args.bundle.resolve(), root / case.name)
+            log.info("%s", json.dumps(result))
+            results.append(result)
+    fuzz = fuzz_decoder(args.fuzz) if args.fuzz else None
+    previous = RESULTS_DIR / "faults.json"
+    if args.only and previous.exists():
+        earlier = json.loads(previous.read_text())
+        rerun = {r["case"] for r in results}
+        results = [r for r in earlier["cases"] if r["case"] not in rerun] + results
+        fuzz = fuzz or earlier.get("decoder_fuzz")
+    clean = next((r for r in results if r["case"] == "clean"), None)
+    for r in results:
+        if clean and clean.get("ate_m") and r.get("ate_m") is not None:
+            r["ate_vs_clean_m"] = round(r["ate_m"] - clean["ate_m"], 3)
+    path = write_result("faults", {"bundle": str(args.bundle), "duration_s": args.duration, "cases": results, "decoder_fuzz": fuzz})
+    log.info("wrote %s", path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
