@@ -168,7 +168,8 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
     statuses = [m for m in messages if m.get("schema", "").startswith("neurit.status/")]
     poses = sorted((m for m in messages if m.get("schema", "").startswith("neurit.pose/")), key=lambda m: m["seq"])
     last = statuses[-1] if statuses else {}
-    duration_s = float(read_recording(recording).t_s[-1] - read_recording(recording).t_s[0]) * case.repeat
+    streamed = read_recording(recording)
+    duration_s = len(streamed) / streamed.rate_hz * case.repeat  # one window per second streamed
     result = {
         "case": case.name, "faults": case.faults or "none", "speed": case.speed, "wall_s": round(wall_s, 1),
         "crashed": crashed, "daemon_exit": daemon_rc,
