@@ -33,10 +33,12 @@ from edge.sdnotify import Notifier
 from firmware_io.decoder import StreamDecoder
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
 from firmware_io.link import SerialLink, SerialReader, check_baud
+from firmware_io.protocol import IMUSOL_FRAME_LEN
 
 log = logging.getLogger("neurit-edge")
 
 EXIT_OK, EXIT_CONFIG, EXIT_STREAM = 0, 2, 3
+BATCH_S = 0.1  # the longest bytes wait to be decoded (stall detection and status stay current)
 
 
 class LatencyWindow:
@@ -113,14 +115,24 @@ class Daemon:
             notifier.ready(f"tracking on {cfg.serial.port} ({self.model.mode})")
             log.info("tracking on %s with %s (%s, providers %s), publishing under neurit/%s/",
                      cfg.serial.port, self.bundle.path, self.model.mode, ",".join(self.model.providers), cfg.zenoh.robot_id)
-            next_status = last_window = time.monotonic()
+            next_status = last_window = batch_started = time.monotonic()
             watchdog_stopped = False
+            pending, arrived_s = bytearray(), 0.0
             while not self.stop.is_set():
-                chunk, arrived_s = reader.get(timeout_s=0.05)
+                chunk, chunk_arrived_s = reader.get(timeout_s=0.05)
                 if chunk:
                     records.raw(chunk)
+                    pending += chunk
+                    arrived_s = chunk_arrived_s
+                # A CH110 at 200 Hz arrives a frame per read, and each decode and push costs
+                # about 0.1 ms of numpy overhead: frame by frame that was 20 ms a window. So
+                # decode once the bytes can complete the next window, or every BATCH_S.
+                if pending and (len(pending) >= tracker.samples_to_window() * IMUSOL_FRAME_LEN
+                                or time.monotonic() - batch_started >= BATCH_S):
                     frames = decoder.stats.frames
-                    samples = decoder.feed(chunk, arrived_s)
+                    samples = decoder.feed(bytes(pending), arrived_s)
+                    pending.clear()
+                    batch_started = time.monotonic()
                     if decoder.stats.frames > frames:
                         reader.frames_seen()
                     for result in tracker.push(samples) if len(samples) else ():

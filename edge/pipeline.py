@@ -142,6 +142,12 @@ class Tracker:
         log.info("stream reset (%s): dropped %d samples of the partial window", reason, dropped)
         return dropped
 
+    def samples_to_window(self) -> int:
+        """How many more samples the next window (or the stream check) waits for."""
+        if self._check_pending is not None:
+            return max(1, CHECK_SAMPLES - sum(len(s) for s in self._check_pending))
+        return self.spec.window - self._windows.pending
+
     def push(self, samples: np.ndarray) -> list[WindowResult]:
         if self._check_pending is not None:
             self._check_pending.append(samples)

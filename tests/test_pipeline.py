@@ -122,6 +122,23 @@ def test_the_stream_is_checked_against_the_bundle(model, samples):
         run(model, [six_axis])
 
 
+def test_the_tracker_says_how_many_samples_the_next_window_waits_for(model, samples):
+    tracker = Tracker(model)
+    assert tracker.samples_to_window() == 100  # the stream check comes first
+    tracker.push(samples[:100])
+    assert tracker.samples_to_window() == 200 - 100
+    results = tracker.push(samples[100:350])
+    assert len(results) == 1 and tracker.samples_to_window() == 200 - 150
+    # Pushing in batches gives the windows that pushing sample by sample gives.
+    model.reset()  # the model holds the recurrent state; each tracker starts it afresh
+    a = Tracker(model).push(samples[:1000])
+    model.reset()
+    single = Tracker(model)
+    b = [r for i in range(1000) for r in single.push(samples[i : i + 1])]
+    assert [r.seq for r in a] == [r.seq for r in b]
+    np.testing.assert_allclose(np.concatenate([r.pos_m for r in a]), np.concatenate([r.pos_m for r in b]), atol=1e-6)
+
+
 def test_integration_and_heading():
     t = np.array([0.0, 0.5, 1.0, 1.5])
     vel = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 2.0]])
