@@ -164,7 +164,7 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
         stop(emulator)
     wall_s = time.monotonic() - started
     messages = read_messages(work / "watch.jsonl")
-    summary = summarise(recording, work, messages) if not case.repeat > 1 else {}
+    summary = summarise(recording, work, messages) if case.repeat == 1 else {}
     statuses = [m for m in messages if m.get("schema", "").startswith("neurit.status/")]
     poses = sorted((m for m in messages if m.get("schema", "").startswith("neurit.pose/")), key=lambda m: m["seq"])
     last = statuses[-1] if statuses else {}
@@ -181,7 +181,7 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
         "records_mb": round(sum(p.stat().st_size for p in log_dir.iterdir() if p.is_file() and p.name != "filler") / 2**20, 2),
         "ate_m": summary.get("ate_m"), "e2e_latency_ms": summary.get("e2e_latency_ms"),
     }
-    result |= recovery(case, poses, work / "daemon.log", float(read_recording(recording).t_s[0]))
+    result |= recovery(case, poses, work / "daemon.log", float(streamed.t_s[0]))
     # What the device could not hand over because the reader was behind (a UART loses these).
     done = re.search(r"(\d+) overrun bytes", (work / "emulator.log").read_text())
     result["device_overrun_bytes"] = int(done.group(1)) if done else None

@@ -164,13 +164,19 @@ def _load_info(path: Path) -> dict:
     return info
 
 
-def _load_matrix(path: Path, columns: int, nan_columns: slice | None = None) -> np.ndarray:
+def load_numeric_npy(path: Path) -> np.ndarray:
+    """An .npy array of numbers, or a ``RecordingError`` naming what the file holds instead."""
     try:
         data = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
-        raise RecordingError(f"{path}: not a readable .npy array ({exc})") from exc
+        raise RecordingError(f"{path}: not a readable .npy array ({exc})") from None
     if data.dtype.kind not in "fiu":
         raise RecordingError(f"{path}: holds {data.dtype} values; a recording holds numbers (float64)")
+    return data
+
+
+def _load_matrix(path: Path, columns: int, nan_columns: slice | None = None) -> np.ndarray:
+    data = load_numeric_npy(path)
     if data.ndim != 2 or data.shape[1] != columns:
         raise RecordingError(f"{path}: expected shape (N, {columns}), found {data.shape}")
     if len(data) < 2:

@@ -75,7 +75,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_io.decoder import decode_capture
-from firmware_io.recording import GroundTruth, Recording, RecordingError, read_recording, write_recording
+from firmware_io.recording import GroundTruth, Recording, RecordingError, load_numeric_npy, read_recording, write_recording
 from firmware_io.resample import interpolate, resample_imu, uniform_grid
 from firmware_io.rotations import quat_about_z, quat_multiply, quat_rotate, quat_yaw, slerp
 from firmware_io.schema import STANDARD_GRAVITY_MPS2
@@ -135,11 +135,9 @@ def read_table(path: Path) -> dict[str, np.ndarray]:
         if isinstance(names, dict):
             names = names.get(path.stem)
         try:
-            data = np.load(path, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as exc:
-            raise ImportFormatError(f"{path}: not a readable .npy array ({exc})") from None
-        if data.dtype.kind not in "fiu":
-            raise ImportFormatError(f"{path}: holds {data.dtype} values, not numbers")
+            data = load_numeric_npy(path)
+        except RecordingError as exc:
+            raise ImportFormatError(str(exc)) from None
         if data.ndim != 2 or not isinstance(names, list) or data.shape[1] != len(names):
             raise ImportFormatError(f"{path}: shape {data.shape} does not match the {len(names or [])} names in {names_path.name}")
         return {str(name): data[:, i].astype(np.float64) for i, name in enumerate(names)}

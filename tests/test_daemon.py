@@ -120,13 +120,7 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
         daemon.send_signal(signal.SIGTERM)
         assert daemon.wait(20) == 0
     finally:
-        for process in (daemon, emulator, watcher):
-            if process.poll() is None:
-                process.terminate()
-                try:
-                    process.wait(10)
-                except subprocess.TimeoutExpired:
-                    process.kill()
+        stop_all(daemon, emulator, watcher)
         for f in (watch_out, emulator_log, daemon_log):
             f.close()
     stderr = (tmp_path / "daemon.log").read_text()
