@@ -22,6 +22,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+# What the state direction takes over from the token direction: the state's norm, keys and
+# values, and the tokens' keys and values.
+Handoff = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+HANDOFF_NAMES = ("state_norm", "state_keys", "state_values", "token_keys", "token_values")
+
 
 class NetworkConfig:
     """What every network configuration has: a window, a channel count, and a dict form
@@ -46,7 +51,10 @@ class NetworkConfig:
 class TFBRTConfig(NetworkConfig):
     """The paper's TF-BRT; ``frequency`` and ``recurrent`` off are its ablations: two
     time-domain input branches instead of time and DCT, and plain self-attention (no
-    state) instead of the block-recurrent layer."""
+    state) instead of the block-recurrent layer. ``head_dim`` sizes the block-recurrent
+    layer's heads (8 of 64, as the paper); ``attention_head_dim`` the conformer
+    self-attention's, d_model / heads as in the research code (None: ``head_dim``, what
+    bundles exported before it existed were trained with)."""
 
     architecture: ClassVar[str] = "tfbrt"
     window: int = 200
@@ -60,14 +68,15 @@ class TFBRTConfig(NetworkConfig):
     ff_hidden: int = 512
     dropout: float = 0.1
     out_hidden: tuple[int, int] = (32, 16)
+    attention_head_dim: int | None = None
     frequency: bool = True
     recurrent: bool = True
 
 
 CONFIGS = {
-    "paper": TFBRTConfig(),
-    "paper-time-only": TFBRTConfig(frequency=False),
-    "paper-self-attention": TFBRTConfig(recurrent=False),
+    "paper": TFBRTConfig(attention_head_dim=16),
+    "paper-time-only": TFBRTConfig(attention_head_dim=16, frequency=False),
+    "paper-self-attention": TFBRTConfig(attention_head_dim=16, recurrent=False),
     "small": TFBRTConfig(d_model=64, heads=4, head_dim=32, state_len=64, input_hidden=32, conv_kernel=15, ff_hidden=256),
     "tiny": TFBRTConfig(d_model=32, heads=2, head_dim=16, state_len=16, input_hidden=16, conv_kernel=9, ff_hidden=64, out_hidden=(16, 8)),
 }
@@ -172,26 +181,35 @@ class BlockRecurrentLayer(nn.Module):
     def _merge(self, x: torch.Tensor) -> torch.Tensor:  # (B, H, n, hd) -> (B, n, H*hd)
         return x.transpose(1, 2).flatten(-2)
 
-    def forward(self, e: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        # e: (B, L, d) tokens; s: (B, Ls, d) state
+    def tokens(self, e: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, Handoff]:
+        """The token direction, all the velocity needs: e (B, L, d), s (B, Ls, d) -> E', and
+        what the state direction reuses (the state's norm, keys and values, the tokens')."""
         s_norm = self.norm_state(s)
-        k_e, v_e = (self._split(t) for t in self.kv_tokens(e).chunk(2, dim=-1))
-        k_s, v_s = (self._split(t) for t in self.kv_state(s_norm).chunk(2, dim=-1))
+        k_e, v_e = (self._split(t) for t in self.kv_tokens(e).chunk(2, dim=-1))  # (B, H, L, hd)
+        k_s, v_s = (self._split(t) for t in self.kv_state(s_norm).chunk(2, dim=-1))  # (B, H, Ls, hd)
         q_ee, q_es = (self._split(t) for t in self.q_tokens(e).chunk(2, dim=-1))
-        q_ss, q_se = (self._split(t) for t in self.q_state(s_norm).chunk(2, dim=-1))
 
         token_self = attend(self.rope_tokens(q_ee), self.rope_tokens(k_e), v_e, self.scale, self.causal)
         token_cross = attend(q_es, k_s, v_s, self.scale)
         h_e = torch.cat([self._merge(token_self), self._merge(token_cross)], dim=-1)
         e = e + self.dropout(self.proj_tokens(h_e))
         e = e + self.dropout(self.mlp(e))
+        return e, (s_norm, k_s, v_s, k_e, v_e)
 
+    def state(self, s: torch.Tensor, handoff: Handoff) -> torch.Tensor:
+        """The state direction: s (B, Ls, d) and the token direction's handoff -> S'."""
+        s_norm, k_s, v_s, k_e, v_e = handoff
+        q_ss, q_se = (self._split(t) for t in self.q_state(s_norm).chunk(2, dim=-1))
         state_self = attend(self.rope_state(q_ss), self.rope_state(k_s), v_s, self.scale)
         state_cross = attend(q_se, k_e, v_e, self.scale)
         h = self.proj_state(torch.cat([self._merge(state_self), self._merge(state_cross)], dim=-1))
         s = self._gate(self.gate_attention, s, h)
-        s = self._gate(self.gate_mlp, s, self.state_mlp(s))
-        return e, s
+        return self._gate(self.gate_mlp, s, self.state_mlp(s))
+
+    def forward(self, e: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # e: (B, L, d) tokens; s: (B, Ls, d) state
+        e, handoff = self.tokens(e, s)
+        return e, self.state(s, handoff)
 
 
 class SelfAttentionLayer(nn.Module):
@@ -242,9 +260,10 @@ class RelativeSelfAttention(nn.Module):
 
     def __init__(self, cfg: TFBRTConfig) -> None:
         super().__init__()
+        head_dim = cfg.attention_head_dim or cfg.head_dim
         self.heads = cfg.heads
-        self.scale = 1.0 / math.sqrt(cfg.head_dim)
-        inner = cfg.heads * cfg.head_dim
+        self.scale = 1.0 / math.sqrt(head_dim)
+        inner = cfg.heads * head_dim
         self.norm = nn.LayerNorm(cfg.d_model)
         self.qkv = nn.Linear(cfg.d_model, 3 * inner, bias=False)
         self.out = nn.Linear(inner, cfg.d_model)
@@ -293,15 +312,23 @@ class TFBRT(nn.Module):
 
     def step(self, x: torch.Tensor, state: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """One window: x (B, L, D), state (B, Ls, d) -> velocity (B, L, 2), next state."""
-        e = self.norm_in(self.input(x))
-        if self.cfg.recurrent:
-            e, state = self.recurrent(e, state)
-        else:
-            e = self.recurrent(e)
+        if not self.cfg.recurrent:
+            return self._head(self.recurrent(self.norm_in(self.input(x)))), None
+        velocity, handoff = self.velocity_stage(x, state)
+        return velocity, self.recurrent.state(state, handoff)
+
+    def velocity_stage(self, x: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, Handoff]:
+        """The velocity without the next state: x (B, L, D), state (B, Ls, d) -> velocity
+        (B, L, 2) and the handoff ``self.recurrent.state`` turns into the next state, so a
+        runtime can publish the pose before it spends the rest of the step."""
+        e, handoff = self.recurrent.tokens(self.norm_in(self.input(x)), state)
+        return self._head(e), handoff
+
+    def _head(self, e: torch.Tensor) -> torch.Tensor:  # (B, L, d) -> velocity (B, L, 2)
         e = e + self.conv(e)
         e = e + self.attention(e)
         e = e + self.feed_forward(e)
-        return self.output(self.norm_out(e)), state
+        return self.output(self.norm_out(e))
 
     def forward(self, windows: torch.Tensor, state: torch.Tensor | None, detach_every: int = 0):
         return stream_windows(self, windows, state, detach_every)
@@ -330,6 +357,29 @@ class StepModule(nn.Module):
     def forward(self, imu: torch.Tensor, *state: torch.Tensor):
         velocity, next_state = self.model.step(imu, state[0] if state else None)
         return (velocity, next_state) if state else velocity
+
+
+class VelocityStage(nn.Module):
+    """The first exported stage: imu and state in, velocity and the handoff out."""
+
+    def __init__(self, model: TFBRT) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, imu: torch.Tensor, state: torch.Tensor):
+        velocity, handoff = self.model.velocity_stage(imu, state)
+        return (velocity, *handoff)
+
+
+class StateStage(nn.Module):
+    """The second exported stage: state and the handoff in, the next state out."""
+
+    def __init__(self, model: TFBRT) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, state: torch.Tensor, *handoff: torch.Tensor):
+        return self.model.recurrent.state(state, handoff)
 
 
 def parameter_count(model: nn.Module) -> int:
