@@ -28,7 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from edge.bundle import MANIFEST_FILE, MODEL_FILE, BundleError, load_bundle
+from edge.bundle import BundleError, load_bundle
 from edge.cli import version
 from edge.config import ConfigError, load_config
 
@@ -37,7 +37,6 @@ log = logging.getLogger("neurit-deploy")
 REPO = Path(__file__).resolve().parent.parent
 DEPLOY = REPO / "deploy"
 UNIT = "neurit-edge.service"
-BUNDLE_FILES = (MANIFEST_FILE, MODEL_FILE)
 # What the unit's ExecStart, the sed that fills it in and the shell scripts take as is.
 _PREFIX = re.compile(r"/[A-Za-z0-9._/-]*")
 ENV_ARGS = {"board": "NEURIT_BOARD", "ssh_port": "NEURIT_SSH_PORT", "ssh_opts": "NEURIT_SSH_OPTS", "prefix": "NEURIT_PREFIX",
@@ -99,7 +98,7 @@ def stage(staging: Path, bundle_dir: Path, config: Path) -> dict:
     staging.mkdir(parents=True)
     wheel = build_wheel(staging)
     (staging / "bundle").mkdir()
-    for name in BUNDLE_FILES:
+    for name in bundle.files:
         source = Path(bundle_dir) / name
         if source.is_symlink():
             raise DeployError(f"refusing to deploy: {source} is a symlink; a release carries only the bundle's own files")

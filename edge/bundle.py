@@ -6,6 +6,12 @@ and output including the recurrent state pairs, the model configuration, the tra
 data and seed, and the validation and test metrics. ``load_bundle`` refuses a bundle
 whose files, checksum or declarations do not hold together; ``VelocityModel`` then
 checks the ONNX graph itself against the manifest.
+
+A stateful bundle may also carry the step as two stages (manifest ``stages``): the
+``velocity`` stage (the model's inputs -> the velocity and a handoff of intermediate
+tensors) and the ``state`` stage (the state inputs and the handoff -> the next state),
+each its own ONNX file with its own sha256, computing together what ``model.onnx``
+computes. A runtime publishes the velocity before it runs the second stage.
 """
 from __future__ import annotations
 
@@ -19,6 +25,7 @@ from edge.features import FeatureSpec
 BUNDLE_FORMAT = "neurit-bundle/1"
 MODEL_FILE = "model.onnx"
 MANIFEST_FILE = "manifest.json"
+STAGE_NAMES = ("velocity", "state")
 
 
 class BundleError(ValueError):
@@ -33,6 +40,16 @@ class StatePair:
 
 
 @dataclass(frozen=True)
+class Stage:
+    """One graph of a staged step: its file, and the shapes of its inputs and outputs."""
+
+    name: str
+    path: Path
+    inputs: dict[str, tuple[int, ...]]
+    outputs: dict[str, tuple[int, ...]]
+
+
+@dataclass(frozen=True)
 class Bundle:
     path: Path
     manifest: dict
@@ -40,6 +57,12 @@ class Bundle:
     inputs: dict[str, tuple[int, ...]]
     outputs: dict[str, tuple[int, ...]]
     states: tuple[StatePair, ...]
+    stages: tuple[Stage, ...] = ()
+
+    @property
+    def files(self) -> tuple[str, ...]:
+        """Every file of the bundle, the manifest first: what a release ships."""
+        return (MANIFEST_FILE, MODEL_FILE) + tuple(stage.path.name for stage in self.stages)
 
     @property
     def model_path(self) -> Path:
@@ -122,8 +145,6 @@ def load_bundle(path: Path | str) -> Bundle:
         raise BundleError(f"bundle {path} is not a directory")
     if not manifest_path.is_file():
         raise BundleError(f"bundle {path} has no {MANIFEST_FILE}")
-    if not (path / MODEL_FILE).is_file():
-        raise BundleError(f"bundle {path} has no {MODEL_FILE}")
     manifest = _read_manifest(manifest_path)
     if manifest.get("format") != BUNDLE_FORMAT:
         raise BundleError(f"{manifest_path}: format {str(manifest.get('format'))[:40]!r}, this runtime reads {BUNDLE_FORMAT!r}")
@@ -132,13 +153,7 @@ def load_bundle(path: Path | str) -> Bundle:
             raise BundleError(f"{manifest_path}: missing key {key!r}")
     if manifest["manifest_sha256"] != manifest_checksum(manifest):
         raise BundleError(f"{manifest_path}: its checksum does not match its contents: the manifest was edited or damaged")
-    actual = sha256_file(path / MODEL_FILE)
-    declared = _table(manifest["model"], "model").get("sha256")
-    if declared != actual:
-        raise BundleError(
-            f"bundle {path}: {MODEL_FILE} has sha256 {actual[:16]}..., the manifest says "
-            f"{str(declared)[:16]}...: the model file was changed or replaced"
-        )
+    _check_file_sha256(path, MODEL_FILE, _table(manifest["model"], "model").get("sha256"))
     try:
         features = FeatureSpec.from_dict(_table(manifest["features"], "features"))
     except (KeyError, TypeError, ValueError) as exc:
@@ -165,4 +180,43 @@ def load_bundle(path: Path | str) -> Bundle:
         states.append(StatePair(pair["input"], pair["output"], shape))
     if set(inputs) != {imu} | {s.input for s in states}:
         raise BundleError(f"{manifest_path}: inputs {sorted(inputs)} are not the IMU window plus the state inputs")
-    return Bundle(path, manifest, features, inputs, outputs, tuple(states))
+    stages = _stages(path, manifest, inputs, outputs, states) if "stages" in manifest else ()
+    return Bundle(path, manifest, features, inputs, outputs, tuple(states), stages)
+
+
+def _check_file_sha256(path: Path, name: object, declared: object) -> None:
+    if not isinstance(name, str) or Path(name).name != name or not name.endswith(".onnx"):
+        raise BundleError(f"bundle {path}: model file {str(name)[:60]!r} must be a plain .onnx file name")
+    if not (path / name).is_file():
+        raise BundleError(f"bundle {path} has no {name}")
+    actual = sha256_file(path / name)
+    if declared != actual:
+        raise BundleError(
+            f"bundle {path}: {name} has sha256 {actual[:16]}..., the manifest says "
+            f"{str(declared)[:16]}...: the model file was changed or replaced"
+        )
+
+
+def _stages(path: Path, manifest: dict, inputs: dict, outputs: dict, states: list[StatePair]) -> tuple[Stage, ...]:
+    """The staged step, checked to compute what the whole graph does from the same inputs."""
+    where = f"{path / MANIFEST_FILE}: stages"
+    table = _table(manifest["stages"], "stages")
+    if sorted(table) != sorted(STAGE_NAMES) or not states:
+        raise BundleError(f"{where} must be exactly {' and '.join(STAGE_NAMES)}, of a model with a state")
+    stages = {}
+    for name in STAGE_NAMES:
+        spec = _table(table[name], f"stages.{name}")
+        _check_file_sha256(path, spec.get("file"), spec.get("sha256"))
+        stages[name] = Stage(name, path / spec["file"], _shapes(spec.get("inputs"), f"stages.{name}.inputs"),
+                             _shapes(spec.get("outputs"), f"stages.{name}.outputs"))
+    velocity, state = stages["velocity"], stages["state"]
+    vel = manifest["velocity_output"]
+    handoff = {k: v for k, v in velocity.outputs.items() if k != vel}
+    state_outputs = {s.output: outputs[s.output] for s in states}
+    state_inputs = {s.input: inputs[s.input] for s in states}
+    if velocity.inputs != inputs or velocity.outputs.get(vel) != outputs[vel]:
+        raise BundleError(f"{where}: the velocity stage must take the model's inputs and give {vel!r}")
+    if state.outputs != state_outputs or state.inputs != state_inputs | handoff:
+        raise BundleError(f"{where}: the state stage must take the state and the velocity stage's handoff "
+                          f"({', '.join(sorted(handoff))}) and give the next state")
+    return velocity, state

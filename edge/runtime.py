@@ -5,10 +5,17 @@ board shares its cores with the rest of the daemon). GPU mode asks for TensorRT,
 CUDA; where neither really runs, it fails with a clear message unless the caller allows
 falling back to the CPU. onnxruntime's provider list is a compile-time list, so the
 session's own providers, after a real run, are what count.
+
+A bundle with stages runs them as two sessions: ``step`` returns the velocity as soon as
+the velocity stage has run, and the state stage runs on a worker thread (onnxruntime
+releases the GIL) while the caller integrates and publishes; the next ``step`` or
+``reset`` waits for it. The whole step costs the same CPU, but the pose goes out sooner.
 """
 from __future__ import annotations
 
 import logging
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
@@ -47,7 +54,7 @@ def providers_for(mode: str, trt_cache_dir: str | None = None) -> list:
 
 
 class VelocityModel:
-    """TF-BRT in an onnxruntime session: ``step(window) -> velocity`` with the state kept here."""
+    """TF-BRT in onnxruntime: ``step(window) -> velocity`` with the state kept here."""
 
     def __init__(
         self,
@@ -57,9 +64,12 @@ class VelocityModel:
         allow_cpu_fallback: bool = False,
         trt_cache_dir: str | None = None,
         options: ort.SessionOptions | None = None,
+        staged: bool = True,
     ) -> None:
-        """``options`` replaces the daemon's low-latency session options (``session_options``)."""
+        """``options`` replaces the daemon's low-latency session options (``session_options``);
+        ``staged`` False runs the whole graph even where the bundle has stages."""
         self.bundle = bundle
+        self.mode = mode
         providers = providers_for(mode, trt_cache_dir)
         if mode == "gpu":
             available = set(ort.get_available_providers())
@@ -71,14 +81,22 @@ class VelocityModel:
             providers = [p for p in providers if (p[0] if isinstance(p, tuple) else p) in available]
             if allow_cpu_fallback:
                 providers.append("CPUExecutionProvider")
-        try:
-            self.session = ort.InferenceSession(str(bundle.model_path), options or session_options(threads), providers=providers)
-        except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
-            if mode == "gpu" and not allow_cpu_fallback:
-                raise GpuUnavailable(f"GPU mode: the GPU providers failed to start ({exc})") from exc
-            raise BundleError(f"{bundle.model_path}: onnxruntime cannot load it ({exc})") from exc
-        self._check_graph()
-        self._outputs = [bundle.velocity_output] + [s.output for s in bundle.states]
+        options = options or session_options(threads)
+        self.stages = bundle.stages if staged else ()
+        if self.stages:
+            velocity_stage, state_stage = self.stages
+            self.session = self._open(velocity_stage.path, options, providers, allow_cpu_fallback)
+            self._check_graph(self.session, velocity_stage.inputs, velocity_stage.outputs, velocity_stage.path)
+            self.state_session = self._open(state_stage.path, options, providers, allow_cpu_fallback)
+            self._check_graph(self.state_session, state_stage.inputs, state_stage.outputs, state_stage.path)
+            self._handoff = [name for name in velocity_stage.outputs if name != bundle.velocity_output]
+            self._state_outputs = [s.output for s in bundle.states]
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="state-stage")
+        else:
+            self.session = self._open(bundle.model_path, options, providers, allow_cpu_fallback)
+            self._check_graph(self.session, bundle.inputs, bundle.outputs, bundle.model_path)
+        self._outputs = [bundle.velocity_output] + ([*self._handoff] if self.stages else [s.output for s in bundle.states])
+        self._pending: Future | None = None
         self.state = {}
         self.reset()
         # Prove the providers run, and that the graph computes something usable.
@@ -92,34 +110,59 @@ class VelocityModel:
             log.warning("GPU mode: falling back to the CPU provider, as the configuration allows")
         self.mode = "gpu" if set(self.providers) & set(GPU_PROVIDERS) else "cpu"
 
+    def _open(self, path: Path, options: ort.SessionOptions, providers: list, allow_cpu_fallback: bool) -> ort.InferenceSession:
+        try:
+            return ort.InferenceSession(str(path), options, providers=providers)
+        except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
+            if self.mode == "gpu" and not allow_cpu_fallback:
+                raise GpuUnavailable(f"GPU mode: the GPU providers failed to start ({exc})") from exc
+            raise BundleError(f"{path}: onnxruntime cannot load it ({exc})") from exc
+
     @property
     def features(self) -> FeatureSpec:
         return self.bundle.features
 
-    def _check_graph(self) -> None:
+    @staticmethod
+    def _check_graph(session: ort.InferenceSession, inputs: dict, outputs: dict, path: Path) -> None:
         """The graph must declare exactly the manifest's inputs and outputs."""
-        b = self.bundle
-        graph_inputs = {i.name: i for i in self.session.get_inputs()}
-        graph_outputs = {o.name: o for o in self.session.get_outputs()}
-        for declared, graph, kind in ((b.inputs, graph_inputs, "input"), (b.outputs, graph_outputs, "output")):
+        graph_inputs = {i.name: i for i in session.get_inputs()}
+        graph_outputs = {o.name: o for o in session.get_outputs()}
+        for declared, graph, kind in ((inputs, graph_inputs, "input"), (outputs, graph_outputs, "output")):
             if set(declared) != set(graph):
-                raise BundleError(f"{b.model_path}: graph {kind}s {sorted(graph)} differ from the manifest's {sorted(declared)}")
+                raise BundleError(f"{path}: graph {kind}s {sorted(graph)} differ from the manifest's {sorted(declared)}")
             for name, shape in declared.items():
                 actual = tuple(graph[name].shape)
                 if actual != shape:
-                    raise BundleError(f"{b.model_path}: {kind} {name!r} has shape {actual} in the graph, {shape} in the manifest")
+                    raise BundleError(f"{path}: {kind} {name!r} has shape {actual} in the graph, {shape} in the manifest")
                 if graph[name].type != "tensor(float)":
-                    raise BundleError(f"{b.model_path}: {kind} {name!r} is {graph[name].type}, expected float32")
+                    raise BundleError(f"{path}: {kind} {name!r} is {graph[name].type}, expected float32")
 
     def reset(self) -> None:
         """Back to the initial (zero) state, as at the start of a stream."""
+        self.wait_state()
         self.state = {s.input: np.zeros(s.shape, dtype=np.float32) for s in self.bundle.states}
+
+    def wait_state(self) -> None:
+        """Block until the state stage of the last step has run (a no-op without stages)."""
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()
 
     def step(self, window: np.ndarray) -> np.ndarray:
         """Velocity (L, 2) in m/s for one normalised feature window (L, C); advances the state."""
+        self.wait_state()
         feed = {self.bundle.imu_input: np.ascontiguousarray(window, dtype=np.float32).reshape(self.bundle.inputs[self.bundle.imu_input])}
         feed.update(self.state)
-        velocity, *next_state = self.session.run(self._outputs, feed)
+        velocity, *rest = self.session.run(self._outputs, feed)
+        if self.stages:
+            self._pending = self._worker.submit(self._advance, dict(zip(self._handoff, rest)))
+        else:
+            self._store_state(rest)
+        return velocity[0]
+
+    def _advance(self, handoff: dict[str, np.ndarray]) -> None:
+        self._store_state(self.state_session.run(self._state_outputs, self.state | handoff))
+
+    def _store_state(self, next_state: list[np.ndarray]) -> None:
         for pair, value in zip(self.bundle.states, next_state):
             self.state[pair.input] = value
-        return velocity[0]

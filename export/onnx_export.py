@@ -6,10 +6,14 @@
 Writes ``model.onnx`` (one file, weights inside, metadata in the model) with inputs
 ``imu`` (1, L, C) and ``state`` and outputs ``velocity`` (1, L, 2) and ``next_state``
 (a network without a state has ``imu`` and ``velocity`` only), and ``manifest.json``.
-Every export is verified: at least 30 consecutive windows of a real recording stream
-through PyTorch and onnxruntime with the state fed back each time; the largest absolute
-difference goes into the manifest and fp32 must stay under 1e-4. With ``--int8`` (dynamic
-quantisation) the change against fp32 is recorded instead. With the dataset at hand, the
+TF-BRT also gets the same step as two stages, ``velocity.onnx`` (inputs -> velocity and a
+handoff) and ``state.onnx`` (state and handoff -> next state), so the runtime publishes
+the pose before it computes the next state. Every export is verified: at least 30
+consecutive windows of a real recording stream through PyTorch and onnxruntime with the
+state fed back each time, through the whole graph and through the stages; the largest
+absolute difference goes into the manifest and fp32 must stay under 1e-4. With
+``--int8`` (dynamic quantisation, unsigned 8-bit weights and activations, which moved
+velocities least) the change against fp32 is recorded instead. With the dataset at hand, the
 bundle is scored on its validation and test splits through the runtime and the one
 evaluation path (``edge.evaluation``), and the metrics recorded; ``--rescore`` does only
 that, for a bundle made before the evaluation changed (``model.onnx`` is untouched).
@@ -31,13 +35,13 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from edge.bundle import BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, BundleError, load_bundle, sha256_file, write_manifest
+from edge.bundle import BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, STAGE_NAMES, BundleError, load_bundle, sha256_file, write_manifest
 from edge.evaluation import evaluate_dataset
 from edge.features import FeatureSpec, sample_features
 from edge.runtime import VelocityModel, session_options
 from edge.windowing import window_starts
 from export.architectures import build_network, config_from_dict
-from export.model import StepModule, parameter_count
+from export.model import HANDOFF_NAMES, StateStage, StepModule, VelocityStage, parameter_count
 from firmware_io.recording import list_sequences, read_recording, read_split, wire_samples
 
 log = logging.getLogger("neurit-export")
@@ -60,25 +64,41 @@ def load_checkpoint(path: Path) -> tuple[nn.Module, FeatureSpec, dict]:
     return model, FeatureSpec.from_dict(ckpt["feature_spec"]), ckpt
 
 
-def export_onnx(model: nn.Module, path: Path, ir_version: int | None, exporter: str = "torchscript") -> None:
-    """Write the step graph. The TorchScript exporter gives opset 17 / IR 8, which older
-    board images load; the dynamo exporter (opset 18, IR 10) is there for torch releases
-    that drop the former. Either way the caller verifies the result numerically."""
+def has_stages(model: nn.Module) -> bool:
+    return hasattr(model, "velocity_stage") and model.initial_state(1) is not None
+
+
+def export_onnx(model: nn.Module, path: Path, ir_version: int | None, exporter: str = "torchscript", stage: str | None = None) -> None:
+    """Write the step graph, or one ``stage`` of it. The TorchScript exporter gives opset
+    17 / IR 8, which older board images load; the dynamo exporter (opset 18, IR 10) is
+    there for torch releases that drop the former. Either way the caller verifies the
+    result numerically."""
     cfg = model.cfg
     imu = torch.zeros(1, cfg.window, cfg.channels)
     state = model.initial_state(1)
     # The exporter restores the wrapper's training flag afterwards, recursively: a fresh
     # wrapper would switch dropout back on in the model. Keep it in eval mode throughout.
-    step = StepModule(model).eval()
-    if state is None:
-        inputs, names = (imu,), {"input_names": ["imu"], "output_names": ["velocity"]}
+    if stage is None:
+        graph = StepModule(model).eval()
+        if state is None:
+            inputs, names = (imu,), {"input_names": ["imu"], "output_names": ["velocity"]}
+        else:
+            inputs, names = (imu, state), {"input_names": ["imu", "state"], "output_names": ["velocity", "next_state"]}
+    elif stage == "velocity":
+        graph = VelocityStage(model).eval()
+        inputs, names = (imu, state), {"input_names": ["imu", "state"], "output_names": ["velocity", *HANDOFF_NAMES]}
+    elif stage == "state":
+        graph = StateStage(model).eval()
+        with torch.no_grad():
+            _, handoff = model.velocity_stage(imu, state)
+        inputs, names = (state, *handoff), {"input_names": ["state", *HANDOFF_NAMES], "output_names": ["next_state"]}
     else:
-        inputs, names = (imu, state), {"input_names": ["imu", "state"], "output_names": ["velocity", "next_state"]}
+        raise ExportError(f"stage {stage!r}: expected one of {', '.join(STAGE_NAMES)}")
     with torch.no_grad():
         if exporter == "torchscript":
-            torch.onnx.export(step, inputs, str(path), opset_version=OPSET, dynamo=False, **names)
+            torch.onnx.export(graph, inputs, str(path), opset_version=OPSET, dynamo=False, **names)
         elif exporter == "dynamo":
-            torch.onnx.export(step, inputs, str(path), dynamo=True, external_data=False, **names)
+            torch.onnx.export(graph, inputs, str(path), dynamo=True, external_data=False, **names)
         else:
             raise ExportError(f"exporter {exporter!r}: expected torchscript or dynamo")
     model.eval()
@@ -101,9 +121,12 @@ def set_metadata(path: Path, metadata: dict[str, str]) -> None:
 
 
 def quantise_int8(src: Path, dst: Path) -> None:
+    """Dynamic quantisation of the matrix products with unsigned 8-bit weights: on the
+    shipped model signed weights (QInt8) moved velocities by up to 0.09 m/s, unsigned ones
+    by about 0.01 m/s at the same speed (issue 12)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8)
+    quantize_dynamic(str(src), str(dst), weight_type=QuantType.QUInt8)
 
 
 def verification_windows(recording_dir: Path, spec: FeatureSpec, count: int) -> np.ndarray:
@@ -125,9 +148,13 @@ def stream_torch(model: nn.Module, windows: np.ndarray) -> np.ndarray:
     return np.stack(out)
 
 
+def cpu_session(path: Path) -> ort.InferenceSession:
+    return ort.InferenceSession(str(path), session_options(1), providers=["CPUExecutionProvider"])
+
+
 def stream_onnx(path: Path, windows: np.ndarray, state_shape: tuple[int, ...] | None) -> np.ndarray:
     """The graph stepped window by window, the state fed back (when it has one)."""
-    session = ort.InferenceSession(str(path), session_options(1), providers=["CPUExecutionProvider"])
+    session = cpu_session(path)
     state = np.zeros(state_shape, dtype=np.float32) if state_shape else None
     out = []
     for w in windows:
@@ -138,6 +165,29 @@ def stream_onnx(path: Path, windows: np.ndarray, state_shape: tuple[int, ...] | 
             v, state = session.run(["velocity", "next_state"], feed | {"state": state})
         out.append(v[0])
     return np.stack(out)
+
+
+def stream_stages(velocity_path: Path, state_path: Path, windows: np.ndarray, state_shape: tuple[int, ...]) -> np.ndarray:
+    """The two stages stepped window by window: the velocity stage, then the state stage on
+    its handoff, the next state fed back."""
+    velocity_stage, state_stage = cpu_session(velocity_path), cpu_session(state_path)
+    state = np.zeros(state_shape, dtype=np.float32)
+    out = []
+    for w in windows:
+        v, *handoff = velocity_stage.run(["velocity", *HANDOFF_NAMES], {"imu": w[None].astype(np.float32), "state": state})
+        (state,) = state_stage.run(["next_state"], {"state": state} | dict(zip(HANDOFF_NAMES, handoff)))
+        out.append(v[0])
+    return np.stack(out)
+
+
+def graph_shapes(path: Path) -> tuple[dict, dict]:
+    """The inputs' and outputs' shapes of an ONNX file, in the manifest's form."""
+    graph = onnx.load(str(path)).graph
+
+    def shapes(values) -> dict:
+        return {v.name: {"shape": [d.dim_value for d in v.type.tensor_type.shape.dim], "dtype": "float32"} for v in values}
+
+    return shapes(graph.input), shapes(graph.output)
 
 
 def find_verify_recording(data: Path | None, ckpt: dict) -> Path:
@@ -215,30 +265,46 @@ def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: i
         verification = {"recording": str(recording), "windows": int(len(windows)), "fp32_max_abs_diff": diff, "tolerance": FP32_TOLERANCE}
         if not diff < FP32_TOLERANCE:
             raise ExportError(f"ONNX and PyTorch differ by {diff:.2e} over {len(windows)} streamed windows (limit {FP32_TOLERANCE:g})")
-        final = fp32
+        finals = {MODEL_FILE: fp32}
+        stages = {}
+        if has_stages(model):
+            stages = {name: Path(tmp) / f"{name}.fp32.onnx" for name in STAGE_NAMES}
+            for name, path in stages.items():
+                export_onnx(model, path, ir_version, exporter, stage=name)
+            staged_diff = float(np.max(np.abs(stream_stages(stages["velocity"], stages["state"], windows, state_shape) - reference)))
+            verification["stages_fp32_max_abs_diff"] = staged_diff
+            if not staged_diff < FP32_TOLERANCE:
+                raise ExportError(f"the ONNX stages and PyTorch differ by {staged_diff:.2e} over {len(windows)} streamed windows")
+            finals |= {f"{name}.onnx": path for name, path in stages.items()}
         if int8:
-            final = Path(tmp) / "int8.onnx"
-            quantise_int8(fp32, final)
-            int8_out = stream_onnx(final, windows, state_shape)
+            finals = {file: quantised(path) for file, path in finals.items()}
+            int8_out = stream_onnx(finals[MODEL_FILE], windows, state_shape)
             verification["int8_max_abs_diff_vs_fp32"] = float(np.max(np.abs(int8_out - fp32_out)))
             verification["int8_rms_diff_vs_fp32_mps"] = float(np.sqrt(np.mean((int8_out - fp32_out) ** 2)))
+            if stages:
+                staged = stream_stages(finals["velocity.onnx"], finals["state.onnx"], windows, state_shape)
+                verification["stages_int8_max_abs_diff_vs_fp32"] = float(np.max(np.abs(staged - fp32_out)))
             manifest["model"]["precision"] = "int8-dynamic"
         manifest["verification"] = verification
-        proto = onnx.load(str(final))
+        proto = onnx.load(str(finals[MODEL_FILE]))
         manifest["model"]["ir_version"] = proto.ir_version
         manifest["model"]["opset"] = max(o.version for o in proto.opset_import if o.domain in ("", "ai.onnx"))
-        set_metadata(final, {
-            "neurit.format": BUNDLE_FORMAT,
-            "neurit.features": json.dumps(spec.to_dict()),
-            "neurit.state": json.dumps(manifest["state"]),
-            "neurit.window": str(spec.window),
-            "neurit.rate_hz": str(spec.rate_hz),
-        })
+        for path in finals.values():
+            set_metadata(path, {
+                "neurit.format": BUNDLE_FORMAT,
+                "neurit.features": json.dumps(spec.to_dict()),
+                "neurit.state": json.dumps(manifest["state"]),
+                "neurit.window": str(spec.window),
+                "neurit.rate_hz": str(spec.rate_hz),
+            })
         staging = Path(tempfile.mkdtemp(dir=out.parent if out.parent.exists() else None, prefix=".bundle-"))
         try:
-            shutil.copy(final, staging / MODEL_FILE)
+            for file, path in finals.items():
+                shutil.copy(path, staging / file)
             manifest["model"]["sha256"] = sha256_file(staging / MODEL_FILE)
             manifest["model"]["bytes"] = (staging / MODEL_FILE).stat().st_size
+            if stages:
+                manifest["stages"] = {name: stage_entry(staging / f"{name}.onnx") for name in STAGE_NAMES}
             write_manifest(staging, manifest)
             if test_metrics:
                 manifest["metrics"] = score_bundle(staging, data or Path(ckpt.get("data", {}).get("root", ""))) or manifest["metrics"]
@@ -253,6 +319,17 @@ def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: i
                 shutil.rmtree(staging)
     log.info("bundle %s: %s, max |onnx - torch| = %.2e over %d windows", out, manifest["model"]["precision"], diff, len(windows))
     return manifest
+
+
+def quantised(path: Path) -> Path:
+    target = path.with_name(path.stem + ".int8.onnx")
+    quantise_int8(path, target)
+    return target
+
+
+def stage_entry(path: Path) -> dict:
+    inputs, outputs = graph_shapes(path)
+    return {"file": path.name, "sha256": sha256_file(path), "bytes": path.stat().st_size, "inputs": inputs, "outputs": outputs}
 
 
 def score_bundle(bundle_dir: Path, data: Path) -> dict:

@@ -191,7 +191,8 @@ def test_a_release_carries_only_the_bundles_own_files_and_no_local_paths(tiny_bu
     secret.write_text("PRIVATE KEY")
     (bundle / "notes").symlink_to(secret)
     info = stage(tmp_path / "release", bundle, board_config)
-    assert sorted(p.name for p in (tmp_path / "release" / "bundle").iterdir()) == ["manifest.json", "model.onnx"]
+    shipped = sorted(p.name for p in (tmp_path / "release" / "bundle").iterdir())
+    assert shipped == ["manifest.json", "model.onnx", "state.onnx", "velocity.onnx"]
     release_json = (tmp_path / "release" / "release.json").read_text()
     assert str(tmp_path) not in release_json and info["bundle"] == "bundle"
 

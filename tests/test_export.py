@@ -19,8 +19,12 @@ from firmware_io.recording import list_sequences, read_recording, wire_samples
 
 def test_bundle_is_self_contained_and_described(tiny_bundle):
     files = sorted(p.name for p in tiny_bundle.iterdir())
-    assert files == ["manifest.json", "model.onnx"]
+    assert files == ["manifest.json", "model.onnx", "state.onnx", "velocity.onnx"]
+    assert sorted(load_bundle(tiny_bundle).files) == files
     manifest = json.loads((tiny_bundle / "manifest.json").read_text())
+    assert manifest["verification"]["stages_fp32_max_abs_diff"] < 1e-4
+    assert manifest["stages"]["state"]["outputs"] == {"next_state": {"shape": [1, 16, 32], "dtype": "float32"}}
+    assert set(manifest["stages"]["velocity"]["outputs"]) == {"velocity", "state_norm", "state_keys", "state_values", "token_keys", "token_values"}
     assert manifest["inputs"]["imu"]["shape"] == [1, 200, 9]
     assert manifest["outputs"]["velocity"]["shape"] == [1, 200, 2]
     assert manifest["state"] == [{"input": "state", "output": "next_state", "shape": [1, 16, 32], "initial": "zeros"}]
@@ -37,10 +41,13 @@ def test_bundle_is_self_contained_and_described(tiny_bundle):
     assert model.ir_version <= 10 and max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) <= 21
 
 
-def test_streaming_parity_of_the_export(tiny_bundle, tiny_run, tiny_dataset):
-    """The runtime, state fed back, against PyTorch over 40 consecutive windows."""
+@pytest.mark.parametrize("staged", [True, False])
+def test_streaming_parity_of_the_export(tiny_bundle, tiny_run, tiny_dataset, staged):
+    """The runtime, state fed back, against PyTorch over 40 consecutive windows: through the
+    two stages (the state stage on the runtime's worker thread) and through the whole graph."""
     model, spec, _ = load_checkpoint(tiny_run / "best.pt")
-    runtime = VelocityModel(load_bundle(tiny_bundle))
+    runtime = VelocityModel(load_bundle(tiny_bundle), staged=staged)
+    assert bool(runtime.stages) == staged
     seq = list_sequences(tiny_dataset, "train")[0]
     features, _ = sample_features(wire_samples(read_recording(seq)), spec)
     starts = window_starts(len(features), 200)[:40]
@@ -70,6 +77,10 @@ def test_int8_export_loads_and_runs(tiny_run, tiny_dataset, tmp_path):
     manifest = export_bundle(tiny_run / "best.pt", tmp_path / "int8", int8=True, data=tiny_dataset, test_metrics=False)
     assert manifest["model"]["precision"] == "int8-dynamic"
     assert "int8_max_abs_diff_vs_fp32" in manifest["verification"]
+    assert "stages_int8_max_abs_diff_vs_fp32" in manifest["verification"]
+    quantised = onnx.load(str(tmp_path / "int8" / "velocity.onnx"))
+    weights = [t for t in quantised.graph.initializer if t.name.endswith("_quantized")]
+    assert weights and all(t.data_type == onnx.TensorProto.UINT8 for t in weights)
     runtime = VelocityModel(load_bundle(tmp_path / "int8"))
     out = runtime.step(np.zeros((200, 9), dtype=np.float32))
     assert out.shape == (200, 2) and np.isfinite(out).all()
@@ -130,9 +141,46 @@ def test_manifest_shapes_that_disagree_are_refused(tiny_bundle, tmp_path):
         manifest["inputs"]["state"]["shape"] = manifest["outputs"]["next_state"]["shape"] = [1, 8, 32]
         manifest["state"][0]["shape"] = [1, 8, 32]
 
-    bundle = load_bundle(tampered(tiny_bundle, tmp_path / "b", state))  # consistent in itself...
+    with pytest.raises(BundleError, match="velocity stage must take the model's inputs"):  # the stages still say 16
+        load_bundle(tampered(tiny_bundle, tmp_path / "b", state))
+
+    def state_without_stages(copy, manifest):
+        state(copy, manifest)
+        del manifest["stages"]
+
+    bundle = load_bundle(tampered(tiny_bundle, tmp_path / "c", state_without_stages))  # consistent in itself...
     with pytest.raises(BundleError, match="in the graph"):  # ...but not with the graph
         VelocityModel(bundle)
+
+
+def test_stages_that_do_not_fit_together_are_refused(tiny_bundle, tmp_path):
+    def flip(copy, manifest):
+        data = bytearray((copy / "state.onnx").read_bytes())
+        data[-10] ^= 0xFF
+        (copy / "state.onnx").write_bytes(bytes(data))
+
+    with pytest.raises(BundleError, match="state.onnx has sha256"):
+        load_bundle(tampered(tiny_bundle, tmp_path / "a", flip))
+
+    def lose_handoff(copy, manifest):
+        del manifest["stages"]["state"]["inputs"]["token_keys"]
+
+    with pytest.raises(BundleError, match="handoff"):
+        load_bundle(tampered(tiny_bundle, tmp_path / "b", lose_handoff))
+
+    def escape(copy, manifest):
+        manifest["stages"]["state"]["file"] = "../state.onnx"
+
+    with pytest.raises(BundleError, match="plain .onnx file name"):
+        load_bundle(tampered(tiny_bundle, tmp_path / "c", escape))
+
+    def swap(copy, manifest):  # each file checks out, but the graphs are not what the stages declare
+        manifest["stages"]["velocity"]["file"], manifest["stages"]["state"]["file"] = "state.onnx", "velocity.onnx"
+        manifest["stages"]["velocity"]["sha256"], manifest["stages"]["state"]["sha256"] = (
+            manifest["stages"]["state"]["sha256"], manifest["stages"]["velocity"]["sha256"])
+
+    with pytest.raises(BundleError, match="differ from the manifest"):
+        VelocityModel(load_bundle(tampered(tiny_bundle, tmp_path / "d", swap)))
 
 
 def test_a_bundle_without_a_model_or_with_another_format_is_refused(tiny_bundle, tmp_path):
