@@ -26,6 +26,7 @@ import logging
 import math
 from typing import TYPE_CHECKING
 
+import numpy as np
 import zenoh
 
 if TYPE_CHECKING:  # a subscriber needs the schema, not the pipeline
@@ -103,10 +104,12 @@ def track_message(robot_id: str, result: WindowResult, source: str | None = None
         "robot": robot_id,
         **({"source": source} if source else {}),
         "seq": result.seq,
-        "t": [round(float(v), 6) for v in result.t_s],
-        "x": [round(float(v), 5) for v in result.pos_m[:, 0]],
-        "y": [round(float(v), 5) for v in result.pos_m[:, 1]],
-        "heading": [round(float(v), 5) for v in result.heading_rad],
+        # numpy rounds a window's 800 numbers at once (Python's round, one by one, was most
+        # of the pipeline's CPU per window).
+        "t": np.round(result.t_s.astype(np.float64), 6).tolist(),
+        "x": np.round(result.pos_m[:, 0].astype(np.float64), 5).tolist(),
+        "y": np.round(result.pos_m[:, 1].astype(np.float64), 5).tolist(),
+        "heading": np.round(np.asarray(result.heading_rad, dtype=np.float64), 5).tolist(),
         "flags": list(result.flags),
     }
 
