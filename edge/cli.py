@@ -5,6 +5,7 @@
     neurit-edge watch [--robot ID] [--connect EP] [--json]
     neurit-edge check [--config edge.toml] [--bundle B] [--mode cpu|gpu]
     neurit-edge tum [--log-dir neurit-logs] OUT.tum
+    neurit-edge profile --bundle B [--mode cpu|gpu] [--threads N] [--windows N] [--recording SEQ] [--json] [--out DIR]
 """
 from __future__ import annotations
 
@@ -121,6 +122,26 @@ def cmd_tum(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_profile(args: argparse.Namespace) -> int:
+    from edge.profile import ProfileError, markdown_report, profile, write_report
+    from edge.runtime import GpuUnavailable
+    from firmware_io.recording import RecordingError
+
+    try:
+        result = profile(Path(args.bundle), args.mode, args.threads, args.windows, args.warmup,
+                         Path(args.recording) if args.recording else None, args.power, args.allow_cpu_fallback)
+    except (BundleError, GpuUnavailable, RecordingError, ProfileError) as exc:
+        log.error("%s", exc)
+        return 2
+    if args.out:
+        log.info("wrote %s", ", ".join(str(p) for p in write_report(result, Path(args.out))))
+    if args.json:
+        sys.stdout.write(json.dumps({k: v for k, v in result.items() if k != "times_ms"}) + "\n")
+    elif not args.out:
+        sys.stdout.write(markdown_report(result))
+    return 0
+
+
 def cmd_watch(args: argparse.Namespace) -> int:
     from edge.watch import watch
 
@@ -176,6 +197,19 @@ def build_parser() -> argparse.ArgumentParser:
     tum.add_argument("--log-dir", default="neurit-logs")
     tum.add_argument("out")
     tum.set_defaults(func=cmd_tum)
+
+    prof = sub.add_parser("profile", help="what a window costs here: model latency, pipeline CPU, memory, power")
+    prof.add_argument("--bundle", required=True)
+    prof.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
+    prof.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (the daemon's model.threads)")
+    prof.add_argument("--windows", type=int, default=200, help="timed windows")
+    prof.add_argument("--warmup", type=int, default=10)
+    prof.add_argument("--recording", help="a recording's sequence directory (default: synthetic windows of a robot at rest)")
+    prof.add_argument("--power", choices=("auto", "ina3221", "tegrastats", "rapl"), default="auto")
+    prof.add_argument("--allow-cpu-fallback", action="store_true", help="in GPU mode, run on the CPU where no GPU provider runs")
+    prof.add_argument("--json", action="store_true", help="print one JSON object")
+    prof.add_argument("--out", help="write profile.json, profile.md and latency.png here")
+    prof.set_defaults(func=cmd_profile)
 
     watch = sub.add_parser("watch", help="print live poses and status")
     watch.add_argument("--robot", help="robot id (default: all)")
