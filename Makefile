@@ -19,10 +19,15 @@ PREFIX ?= /opt/neurit
 BUNDLE ?= models/default
 CONFIG ?= deploy/edge.toml
 
+# make profile: neurit-edge profile on the board's current release, the report copied back
+MODE ?= cpu
+WINDOWS ?= 300
+PROFILE_OUT ?=
+
 # make bench-accuracy: every system trained for BENCH_BUDGET CPU-minutes (about 2.5 hours on 2 cores)
 BENCH_BUDGET ?= 20
 
-.PHONY: setup system-deps test demo bench bench-accuracy bench-faults deploy rollback clean
+.PHONY: setup system-deps test demo bench bench-accuracy bench-faults deploy rollback profile clean
 
 setup: $(STAMP)
 
@@ -68,18 +73,24 @@ bench-accuracy: setup data/bench/dataset.json
 bench-faults: setup
 	$(PY) -m benchmarks.faults
 
-deploy rollback: export NEURIT_BOARD = $(BOARD)
-deploy rollback: export NEURIT_SSH_PORT = $(SSH_PORT)
-deploy rollback: export NEURIT_SSH_OPTS = $(SSH_OPTS)
-deploy rollback: export NEURIT_PREFIX = $(PREFIX)
+deploy rollback profile: export NEURIT_BOARD = $(BOARD)
+deploy rollback profile: export NEURIT_SSH_PORT = $(SSH_PORT)
+deploy rollback profile: export NEURIT_SSH_OPTS = $(SSH_OPTS)
+deploy rollback profile: export NEURIT_PREFIX = $(PREFIX)
 deploy: export NEURIT_BUNDLE = $(BUNDLE)
 deploy: export NEURIT_CONFIG = $(CONFIG)
+profile: export NEURIT_MODE = $(MODE)
+profile: export NEURIT_WINDOWS = $(WINDOWS)
+profile: export NEURIT_OUT = $(PROFILE_OUT)
 
 deploy: setup
 	$(PY) -m deploy.ship deploy --from-env
 
 rollback: setup
 	$(PY) -m deploy.ship rollback --from-env
+
+profile: setup
+	$(PY) -m deploy.ship profile --from-env
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache

@@ -3,13 +3,16 @@
     python -m deploy.ship deploy --board user@host [--ssh-port 22] [--prefix /opt/neurit]
                                  [--bundle models/default] [--config deploy/edge.toml] [--ssh-opts "..."]
     python -m deploy.ship rollback --board user@host [--ssh-port 22] [--prefix /opt/neurit]
+    python -m deploy.ship profile --board user@host [--mode cpu|gpu] [--windows N] [--out DIR] [...]
 
 (``make deploy`` and ``make rollback`` call these with ``--from-env``: the Makefile's
 variables arrive as ``NEURIT_BOARD``, ``NEURIT_SSH_PORT``, ``NEURIT_SSH_OPTS``,
 ``NEURIT_PREFIX``, ``NEURIT_BUNDLE`` and ``NEURIT_CONFIG`` in the environment, so no
 shell ever parses them.) Everything that can be checked here is checked before the board
 is touched: the bundle loads (checksums, shapes), the config parses, the prefix is one
-the unit file can hold. The release carries the wheel, the bundle's declared files (never
+the unit file can hold. ``profile`` runs ``neurit-edge profile`` on the board's current
+release and bundle (beside the running service, as the robot would) and copies the
+report back. The release carries the wheel, the bundle's declared files (never
 a symlink), the config, the unit file and ``release.json``; nothing from the user's
 environment, paths or ssh setup goes into it. The board side is ``deploy/neurit-release``.
 """
@@ -40,7 +43,10 @@ UNIT = "neurit-edge.service"
 # What the unit's ExecStart, the sed that fills it in and the shell scripts take as is.
 _PREFIX = re.compile(r"/[A-Za-z0-9._/-]*")
 ENV_ARGS = {"board": "NEURIT_BOARD", "ssh_port": "NEURIT_SSH_PORT", "ssh_opts": "NEURIT_SSH_OPTS", "prefix": "NEURIT_PREFIX",
-            "bundle": "NEURIT_BUNDLE", "config": "NEURIT_CONFIG"}
+            "bundle": "NEURIT_BUNDLE", "config": "NEURIT_CONFIG", "mode": "NEURIT_MODE", "windows": "NEURIT_WINDOWS",
+            "out": "NEURIT_OUT"}
+MODES = ("cpu", "gpu")
+MIN_PROFILE_WINDOWS = 10
 
 
 class DeployError(RuntimeError):
@@ -172,10 +178,30 @@ def rollback(board: Board) -> None:
     board.shell(board.release_tool("rollback", f"{shlex.quote(board.prefix)}/bin/neurit-release"), f"rolling back {board.host}")
 
 
+def profile(board: Board, mode: str, windows: int, out: Path | None) -> Path:
+    """Profile the board's current release; the report lands in ``out``."""
+    if mode not in MODES:
+        raise DeployInputError(f"MODE {mode!r}: expected cpu or gpu")
+    if windows < MIN_PROFILE_WINDOWS:
+        raise DeployInputError(f"WINDOWS {windows}: at least {MIN_PROFILE_WINDOWS}")
+    out = out or REPO / "out" / "profile" / f"{re.sub(r'[^A-Za-z0-9._-]', '_', board.host)}-{mode}"
+    current = shlex.quote(f"{board.prefix}/current")
+    remote = f"/tmp/neurit-profile-{int(time.time())}-{os.getpid()}"
+    try:
+        board.shell(f"{current}/venv/bin/neurit-edge profile --bundle {current}/bundle --mode {mode} --windows {windows} "
+                    f"--out {remote}", f"profiling {board.host} in {mode} mode")
+        out.mkdir(parents=True, exist_ok=True)
+        run(["rsync", "-a", "-e", shlex.join(board.ssh), f"{board.host}:{remote}/", f"{out}/"], f"copying the report from {board.host}")
+    finally:
+        board.shell(f"rm -rf {remote}", f"removing the report's copy on {board.host}")
+    log.info("profile of %s (%s mode): %s", board.host, mode, out / "profile.md")
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="deploy.ship", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
-    for name in ("deploy", "rollback"):
+    for name in ("deploy", "rollback", "profile"):
         cmd = sub.add_parser(name)
         cmd.add_argument("--from-env", action="store_true", help="take every option from NEURIT_* variables (make deploy)")
         cmd.add_argument("--board", help="user@host")
@@ -185,6 +211,10 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "deploy":
             cmd.add_argument("--bundle", type=Path, default=REPO / "models" / "default")
             cmd.add_argument("--config", type=Path, default=DEPLOY / "edge.toml")
+        if name == "profile":
+            cmd.add_argument("--mode", default="cpu", help="cpu or gpu")
+            cmd.add_argument("--windows", type=int, default=300)
+            cmd.add_argument("--out", type=Path, help="where the report goes (default out/profile/HOST-MODE)")
     return parser
 
 
@@ -195,11 +225,12 @@ def from_environment(args: argparse.Namespace) -> None:
         value = os.environ.get(variable, "")
         if not value or not hasattr(args, name):
             continue
-        if name == "ssh_port":
+        if name in ("ssh_port", "windows"):
             if not value.isdigit():
-                raise DeployInputError(f"SSH_PORT {value!r} is not a port")
+                what = "a port" if name == "ssh_port" else "a number"
+                raise DeployInputError(f"{variable.removeprefix('NEURIT_')} {value!r} is not {what}")
             value = int(value)
-        elif name in ("bundle", "config"):
+        elif name in ("bundle", "config", "out"):
             value = Path(value)
         setattr(args, name, value)
 
@@ -213,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
         board = Board(args.board, args.ssh_port, args.ssh_opts, args.prefix)
         if args.command == "deploy":
             deploy(board, args.bundle, args.config)
+        elif args.command == "profile":
+            profile(board, args.mode, args.windows, args.out)
         else:
             rollback(board)
     except DeployInputError as exc:

@@ -108,6 +108,16 @@ def test_deploy_second_deploy_and_rollback(board, tiny_bundle, board_config, tmp
     verify = subprocess.run(["systemd-analyze", "verify", str(tmp_path / "neurit-edge.service")], capture_output=True, text=True)
     assert verify.returncode == 0, verify.stderr
 
+    # make profile runs the board's own neurit-edge profile on its current bundle and brings the report back.
+    report = tmp_path / "report"
+    profiled = make("profile", board_args(board, prefix) + ["WINDOWS=12", f"PROFILE_OUT={report}"])
+    assert profiled.returncode == 0, profiled.stderr
+    result = json.loads((report / "profile.json").read_text())
+    assert result["bundle"]["path"] == f"{prefix}/current/bundle" and result["bundle"]["sha256"] == info["bundle_sha256"]
+    assert result["windows"] == 12 and result["providers"] == ["CPUExecutionProvider"]
+    assert "| Indicator | Standby | CPU mode |" in (report / "profile.md").read_text()
+    assert not on_board(board, "ls -d /tmp/neurit-profile-* 2>/dev/null").stdout
+
     second = make("deploy", args)
     assert second.returncode == 0, second.stderr
     old, new = releases(prefix)
@@ -160,8 +170,13 @@ def test_make_passes_hostile_variables_as_data_not_commands(tmp_path):
         (["BOARD=u@h", f"PREFIX=/opt/`touch {pwned}`"], "must be an absolute path"),
         (["BOARD=u@h", "SSH_PORT=22;id"], "SSH_PORT '22;id' is not a port"),
     ]
-    for args, message in cases:
-        result = make("rollback", args, timeout_s=120)
+    profile_cases = [
+        (["BOARD=u@h", f"MODE=cpu; touch {pwned}"], "MODE 'cpu; touch"),
+        (["BOARD=u@h", "WINDOWS=12 --out /etc"], "WINDOWS '12 --out /etc' is not a number"),
+        (["BOARD=u@h", "WINDOWS=3"], "WINDOWS 3: at least 10"),
+    ]
+    for target, (args, message) in [("rollback", case) for case in cases] + [("profile", case) for case in profile_cases]:
+        result = make(target, args, timeout_s=120)
         assert result.returncode != 0 and message in result.stderr, (args, result.stderr)
         assert "Traceback" not in result.stderr
     assert not pwned.exists()
