@@ -19,6 +19,9 @@ PREFIX ?= /opt/neurit
 BUNDLE ?= models/default
 CONFIG ?= deploy/edge.toml
 
+# make bench: the step-latency cases use this trained TF-BRT's weights (default: fresh ones)
+CHECKPOINT ?=
+
 # make profile: neurit-edge profile on the board's current release, the report copied back
 MODE ?= cpu
 WINDOWS ?= 300
@@ -60,7 +63,7 @@ data/bench/dataset.json: | setup
 
 bench: setup
 	$(PY) -m benchmarks.decode_throughput
-	$(PY) -m benchmarks.step_latency --bundle $(BUNDLE)
+	$(PY) -m benchmarks.step_latency $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 	$(PY) -m benchmarks.orientation
 
 bench-accuracy: setup data/bench/dataset.json

@@ -1,9 +1,10 @@
 """``neurit-bench``: the benchmarks a robot builder runs on their own data and machine.
 
     neurit-bench accuracy --data DIR --out RESULTS_DIR [--systems ...] [--budget-min N]
+    neurit-bench latency [--checkpoint RUN/best.pt] [--data DIR] [--windows N]
 
-(``python -m benchmarks.step_latency`` and ``python -m benchmarks.decode_throughput``
-measure the runtime's step and the serial decoder.)
+(``latency`` is ``python -m benchmarks.step_latency``; ``python -m benchmarks.decode_throughput``
+measures the serial decoder, ``neurit-edge profile`` a bundle on a board.)
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import argparse
 import logging
 import sys
 
-from benchmarks import accuracy
+from benchmarks import accuracy, step_latency
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -19,8 +20,12 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     accuracy.add_arguments(sub.add_parser("accuracy", help="NeurIT against the paper's baselines, trained and scored here",
                                           description=accuracy.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
+    step_latency.add_arguments(sub.add_parser("latency", help="the model step: PyTorch eager, onnxruntime fp32 and int8, the floor",
+                                              description=step_latency.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    if args.command == "latency":
+        return step_latency.run(args)
     if args.budget_min <= 0 or args.jobs < 1:
         parser.error("--budget-min must be positive and --jobs at least 1")
     try:

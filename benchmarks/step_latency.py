@@ -1,116 +1,274 @@
-"""Per-window cost of the daemon's model step, and its memory, on this machine's CPU.
+"""The model step on one core: PyTorch eager, onnxruntime fp32 and int8, against the hardware's floor.
 
-Times ``VelocityModel.step`` (the daemon's session: 1 or 2 intra-op threads, sequential,
-full graph optimisation, no spinning) against a baseline measured in the same run: an
-onnxruntime session with its defaults (a thread per core, spinning allowed). Each case
-streams the same windows with the state fed back, after a warm-up, and reports the CPU
-time it spends per step besides the wall time, because spinning threads buy latency
-with cycles the rest of the daemon (and the battery) would use. Also times the
-streaming preprocessing of a window, and reports the process's peak resident memory.
-A window is 1 s of data, so a step must finish well inside 1000 ms; the goal on a 2-core
-board is p99 under 50 ms.
+    python -m benchmarks.step_latency [--checkpoint RUN/best.pt] [--data DIR] [--windows 300] [--no-write]
+    neurit-bench latency ...
+
+Every case steps the same windows with its state fed back, one thread, and the cases take
+turns window by window, so that a noisy machine slows them all alike. The cases, each a
+change against the one before:
+
+1. ``eager_before``: PyTorch eager, TF-BRT as shipped before issue 12 (64-dimensional
+   heads in the conformer's self-attention too);
+2. ``onnx_before``: the same network exported to one ONNX graph, the daemon's session;
+3. ``onnx_heads16``: conformer heads of d_model / heads, as the research code;
+4. ``onnx_staged``: the same graph as two stages; time to velocity is the velocity stage,
+   the whole step both stages;
+5. ``int8_quint8`` and ``int8_qint8``: the staged graphs with dynamic int8 matrix products,
+   unsigned and signed weights (``--int8`` exports the first);
+plus ``eager_heads16``, PyTorch eager of the network being shipped.
+
+The trained network is ``--checkpoint``'s (the ``before`` cases then have its shape
+with fresh weights: speed does not depend on the weights); without one every case has
+fresh weights. Each case reports its FLOPs per window (MatMul, Gemm and Conv in the
+graph), the floor those FLOPs set at this core's fp32 GEMM throughput (measured here on
+a 1024-cube MatMul in onnxruntime), and the share of that throughput it reaches. With
+``--data`` and ``--checkpoint`` the fp32 and int8 bundles are also scored on the
+dataset's validation and test splits, so an int8 bundle's ATE change is reported beside
+its speed. The pipeline around the model has its own measure: ``neurit-edge profile``.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
-import resource
+import tempfile
 import time
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
+import onnx
 import onnxruntime as ort
+import torch
+from onnx import helper, numpy_helper
+from onnxruntime.quantization import QuantType, quantize_dynamic
 
 from benchmarks.report import write_result
-from edge.bundle import load_bundle
-from edge.features import FeatureStream
-from edge.runtime import VelocityModel
-from firmware_io.schema import empty_samples
+from edge.profile import memory_mb, percentiles_ms
+from edge.runtime import session_options
+from export.model import CONFIGS, HANDOFF_NAMES, TFBRT, TFBRTConfig
+from export.onnx_export import export_bundle, export_onnx, load_checkpoint, quantise_int8, score_bundle
 
 log = logging.getLogger(__name__)
 
-
-def percentiles_ms(times_s: list[float]) -> dict[str, float]:
-    ms = np.asarray(times_s) * 1000.0
-    p50, p90, p99 = np.percentile(ms, [50, 90, 99])
-    return {"p50": round(float(p50), 3), "p90": round(float(p90), 3), "p99": round(float(p99), 3),
-            "mean": round(float(ms.mean()), 3), "max": round(float(ms.max()), 3)}
-
-
-def time_steps(step, windows: np.ndarray, warmup: int) -> tuple[list[float], float]:
-    """Wall time of each step, and the process's CPU time per step (all threads, spinning included)."""
-    for window in windows[:warmup]:
-        step(window)
-    times = []
-    cpu_start = time.process_time()
-    for window in windows[warmup:]:
-        start = time.perf_counter()
-        step(window)
-        times.append(time.perf_counter() - start)
-    return times, (time.process_time() - cpu_start) / len(times)
+GOALS = {
+    "cpu_ms_per_window": 11.0,
+    "vs_before": 0.66,  # the issue's 0.62 x the research export, which ran 1.07 x our shipped model
+    "vs_floor": 1.15,
+    "to_velocity_share": 0.6,
+    "p99_over_p50": 1.3,
+}
 
 
-def summarise(step, windows: np.ndarray, warmup: int) -> dict[str, float]:
-    times, cpu_s = time_steps(step, windows, warmup)
-    return percentiles_ms(times) | {"cpu_ms_per_step": round(cpu_s * 1000.0, 3)}
+def gemm_gflops(size: int = 1024, repeats: int = 20) -> float:
+    """This core's fp32 matrix-product throughput in onnxruntime (one thread), GFLOP/s."""
+    a = helper.make_tensor_value_info("a", onnx.TensorProto.FLOAT, [size, size])
+    b = numpy_helper.from_array(np.random.default_rng(0).standard_normal((size, size)).astype(np.float32), "b")
+    graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["c"])], "gemm", [a],
+                              [helper.make_tensor_value_info("c", onnx.TensorProto.FLOAT, [size, size])], [b])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    session = ort.InferenceSession(model.SerializeToString(), session_options(1), providers=["CPUExecutionProvider"])
+    x = np.random.default_rng(1).standard_normal((size, size)).astype(np.float32)
+    for _ in range(3):
+        session.run(None, {"a": x})
+    best = min(_timed(lambda: session.run(None, {"a": x})) for _ in range(repeats))
+    return 2.0 * size**3 / best / 1e9
 
 
-def synthetic_samples(n: int, rate_hz: float, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    samples = empty_samples(n)
-    samples["t_s"] = np.arange(n) / rate_hz
-    samples["acc_mps2"] = rng.normal([0, 0, 9.81], 0.3, (n, 3))
-    samples["gyro_radps"] = rng.normal(0, 0.2, (n, 3))
-    samples["mag_uT"] = rng.normal([20, 0, -40], 2, (n, 3))
-    samples["quat_wxyz"] = [1, 0, 0, 0]
-    return samples
+def _timed(fn: Callable) -> float:
+    started = time.perf_counter()
+    fn()
+    return time.perf_counter() - started
+
+
+def graph_flops(path: Path) -> float:
+    """Multiply-adds x 2 of the graph's MatMul, Gemm and Conv nodes (and their int8 forms),
+    from the shapes of one real run: the exported graphs reshape through computed shapes
+    that static shape inference leaves unknown."""
+    model = onnx.load(str(path))
+    weights = {t.name: list(t.dims) for t in model.graph.initializer}
+    counted = [n for n in model.graph.node if n.op_type in ("MatMul", "Gemm", "Conv", "MatMulInteger", "DynamicQuantizeMatMul")]
+    probes = {name for n in counted for name in (n.input[0], n.input[1], n.output[0]) if name and name not in weights}
+    known = {o.name for o in model.graph.output}
+    model.graph.output.extend(helper.make_empty_tensor_value_info(name) for name in sorted(probes - known))
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    feed = {i.name: np.zeros(i.shape, dtype=np.float32) for i in session.get_inputs()}
+    names = [o.name for o in session.get_outputs()]
+    shapes = dict(zip(names, (list(v.shape) for v in session.run(names, feed)))) | weights
+    flops = 0.0
+    for node in counted:
+        a, b, out = shapes[node.input[0]], shapes[node.input[1]], shapes[node.output[0]]
+        if node.op_type == "Conv":
+            flops += 2.0 * float(np.prod(out)) * float(np.prod(b[1:]))
+            continue
+        transposed = node.op_type == "Gemm" and any(attr.name == "transB" and attr.i for attr in node.attribute)
+        k = b[-1] if transposed else (b[-2] if len(b) > 1 else b[0])
+        flops += 2.0 * float(np.prod(out)) * k
+    return flops
+
+
+class OnnxStepper:
+    """One graph, or the two stages run one after the other, with the state fed back."""
+
+    def __init__(self, paths: dict[str, Path], state_shape: tuple[int, ...]) -> None:
+        self.sessions = {name: ort.InferenceSession(str(p), session_options(1), providers=["CPUExecutionProvider"])
+                         for name, p in paths.items()}
+        self.state = np.zeros(state_shape, dtype=np.float32)
+        self.handoff: dict[str, np.ndarray] = {}
+
+    def velocity(self, window: np.ndarray) -> None:
+        feed = {"imu": window[None], "state": self.state}
+        if "model" in self.sessions:
+            _, self.state = self.sessions["model"].run(["velocity", "next_state"], feed)
+        else:
+            _, *handoff = self.sessions["velocity"].run(["velocity", *HANDOFF_NAMES], feed)
+            self.handoff = dict(zip(HANDOFF_NAMES, handoff))
+
+    def rest(self) -> None:
+        if "state" in self.sessions:
+            (self.state,) = self.sessions["state"].run(["next_state"], {"state": self.state} | self.handoff)
+
+
+class EagerStepper:
+    def __init__(self, model: TFBRT) -> None:
+        self.model = model
+        self.state = model.initial_state(1)
+
+    def velocity(self, window: np.ndarray) -> None:
+        with torch.no_grad():
+            _, self.state = self.model.step(torch.from_numpy(window[None]), self.state)
+
+    def rest(self) -> None:
+        pass
+
+
+def interleaved(steppers: dict, windows: np.ndarray, warmup: int) -> dict[str, dict]:
+    """Per case: time to velocity, whole step and CPU per window, the cases taking turns."""
+    times = {name: ([], [], []) for name in steppers}
+    for i, window in enumerate(windows):
+        for name, stepper in steppers.items():
+            cpu, started = time.process_time(), time.perf_counter()
+            stepper.velocity(window)
+            out = time.perf_counter()
+            stepper.rest()
+            done = time.perf_counter()
+            if i >= warmup:
+                to_velocity, whole, cpu_s = times[name]
+                to_velocity.append(out - started)
+                whole.append(done - started)
+                cpu_s.append(time.process_time() - cpu)
+    return {name: {"to_velocity_ms": percentiles_ms(v), "model_ms": percentiles_ms(w), "cpu_ms_per_window": round(1000.0 * float(np.mean(c)), 3)}
+            for name, (v, w, c) in times.items()}
+
+
+def export_cases(trained: TFBRT, before: TFBRT, tmp: Path) -> dict[str, dict[str, Path]]:
+    paths = {"onnx_before": {"model": tmp / "before.onnx"}, "onnx_heads16": {"model": tmp / "heads16.onnx"},
+             "onnx_staged": {"velocity": tmp / "velocity.onnx", "state": tmp / "state.onnx"}}
+    export_onnx(before, paths["onnx_before"]["model"], None)
+    export_onnx(trained, paths["onnx_heads16"]["model"], None)
+    for stage, path in paths["onnx_staged"].items():
+        export_onnx(trained, path, None, stage=stage)
+    logging.disable(logging.INFO)  # the quantiser logs a line per tensor it leaves alone
+    for name, quant in (("int8_quint8", None), ("int8_qint8", QuantType.QInt8)):
+        paths[name] = {}
+        for stage, path in paths["onnx_staged"].items():
+            target = tmp / f"{stage}.{name}.onnx"
+            if quant is None:
+                quantise_int8(path, target)  # what --int8 ships
+            else:
+                quantize_dynamic(str(path), str(target), weight_type=quant)
+            paths[name][stage] = target
+    logging.disable(logging.NOTSET)
+    return paths
+
+
+def int8_accuracy(checkpoint: Path, data: Path, tmp: Path) -> dict:
+    """fp32 and int8 bundles of the checkpoint scored on the dataset: the ATE int8 costs."""
+    scores = {}
+    for name, int8 in (("fp32", False), ("int8_quint8", True)):
+        export_bundle(checkpoint, tmp / name, int8=int8, data=data, test_metrics=False)
+        metrics = score_bundle(tmp / name, data)
+        scores[name] = {split: round(m["mean"]["ate_m"], 4) for split, m in metrics.items()}
+    scores["ate_change_m"] = {split: round(scores["int8_quint8"][split] - scores["fp32"][split], 4) for split in scores["fp32"]}
+    return scores
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--bundle", default="models/default")
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    return run(args)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", type=Path, help="a trained TF-BRT (default: fresh weights of the paper preset)")
+    parser.add_argument("--data", type=Path, help="score the fp32 and int8 bundles on this dataset (needs --checkpoint)")
     parser.add_argument("--windows", type=int, default=300, help="timed windows per case")
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-write", action="store_true", help="print only; leave benchmarks/results alone")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
 
-    bundle = load_bundle(args.bundle)
-    L, C = bundle.window, bundle.features.num_channels
-    windows = np.random.default_rng(args.seed).normal(0, 1, (args.warmup + args.windows, L, C)).astype(np.float32)
 
-    cases = {}
-    for threads in (1, 2):
-        model = VelocityModel(bundle, threads=threads)
-        cases[f"daemon_session_{threads}_thread{'s' if threads > 1 else ''}"] = summarise(model.step, windows, args.warmup)
-    baseline = VelocityModel(bundle, options=ort.SessionOptions())  # onnxruntime's own defaults
-    cases["baseline_onnxruntime_defaults"] = summarise(baseline.step, windows, args.warmup)
-
-    samples = synthetic_samples(L * (args.warmup + args.windows), bundle.rate_hz, args.seed)
-    stream = FeatureStream(bundle.features)
-    chunks = samples.reshape(-1, L)
-    preprocess = summarise(stream.push, chunks, args.warmup)
-
-    window_ms = 1000.0 * L / bundle.rate_hz
-    result = {
-        "bundle": str(bundle.path),
-        "model_sha256": bundle.manifest["model"]["sha256"],
-        "model_config": bundle.manifest["model_config"],
-        "parameters": bundle.manifest["parameters"],
-        "window_samples": L,
-        "window_ms": window_ms,
-        "onnxruntime": ort.__version__,
-        "timed_windows": args.windows,
-        "step_ms": cases,
-        "preprocess_ms_per_window": preprocess,
-        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
-        "goal": "daemon session p99 < 50 ms per 1000 ms window on 2 cores",
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    if args.checkpoint:
+        trained, _, _ = load_checkpoint(args.checkpoint)
+    else:
+        trained = TFBRT(CONFIGS["paper"]).eval()
+    cfg: TFBRTConfig = trained.cfg
+    before = TFBRT(dataclasses.replace(cfg, attention_head_dim=None)).eval()
+    windows = np.random.default_rng(args.seed).normal(0, 1, (args.warmup + args.windows, cfg.window, cfg.channels)).astype(np.float32)
+    peak = gemm_gflops()
+    log.info("fp32 GEMM in onnxruntime, one thread: %.1f GFLOP/s", peak)
+    with tempfile.TemporaryDirectory(prefix="neurit-latency-") as tmp:
+        paths = export_cases(trained, before, Path(tmp))
+        state_shape = (1, cfg.state_len, cfg.d_model)
+        steppers = {"eager_before": EagerStepper(before), "eager_heads16": EagerStepper(trained)}
+        steppers |= {name: OnnxStepper(p, state_shape) for name, p in paths.items()}
+        flops = {name: sum(graph_flops(p) for p in case.values()) for name, case in paths.items()}
+        flops |= {"eager_before": flops["onnx_before"], "eager_heads16": flops["onnx_heads16"]}
+        cases = interleaved(steppers, windows, args.warmup)
+        accuracy = int8_accuracy(args.checkpoint, args.data, Path(tmp)) if args.checkpoint and args.data else None
+    chain = ["eager_before", "onnx_before", "onnx_heads16", "onnx_staged", "int8_quint8"]
+    for name, case in cases.items():
+        floor_ms = flops[name] / (peak * 1e9) * 1000.0
+        case |= {"gflop_per_window": round(flops[name] / 1e9, 4), "floor_ms": round(floor_ms, 3),
+                 "share_of_gemm_peak": round(floor_ms / case["model_ms"]["p50"], 3),
+                 "vs_floor": round(case["model_ms"]["p50"] / floor_ms, 3),
+                 "p99_over_p50": round(case["model_ms"]["p99"] / case["model_ms"]["p50"], 3),
+                 "to_velocity_share": round(case["to_velocity_ms"]["p50"] / case["model_ms"]["p50"], 3)}
+    bought = {f"{b} vs {a}": round(cases[b]["model_ms"]["p50"] / cases[a]["model_ms"]["p50"], 3) for a, b in zip(chain, chain[1:])}
+    shipped = cases["onnx_staged"]
+    goals = {
+        "cpu_ms_per_window <= 11": [shipped["cpu_ms_per_window"], shipped["cpu_ms_per_window"] <= GOALS["cpu_ms_per_window"]],
+        "onnx_staged / onnx_before <= 0.66": [round(shipped["model_ms"]["p50"] / cases["onnx_before"]["model_ms"]["p50"], 3),
+                                              shipped["model_ms"]["p50"] / cases["onnx_before"]["model_ms"]["p50"] <= GOALS["vs_before"]],
+        "p50 / floor <= 1.15": [shipped["vs_floor"], shipped["vs_floor"] <= GOALS["vs_floor"]],
+        "to_velocity / whole <= 0.6": [shipped["to_velocity_share"], shipped["to_velocity_share"] <= GOALS["to_velocity_share"]],
+        "p99 / p50 <= 1.3": [shipped["p99_over_p50"], shipped["p99_over_p50"] <= GOALS["p99_over_p50"]],
     }
-    for name, stats in cases.items():
-        log.info("%-34s p50 %7.2f ms  p99 %7.2f ms  CPU %6.2f ms/step  (p50 %.1f%% of the window period)", name, stats["p50"],
-                 stats["p99"], stats["cpu_ms_per_step"], 100 * stats["p50"] / window_ms)
-    log.info("%-34s p50 %7.2f ms  p99 %7.2f ms", "preprocessing per window", preprocess["p50"], preprocess["p99"])
-    log.info("peak RSS %.0f MB", result["peak_rss_mb"])
+    result = {
+        "checkpoint": str(args.checkpoint) if args.checkpoint else None,
+        "weights": "trained" if args.checkpoint else "fresh (speed does not depend on them)",
+        "model_config": cfg.to_dict(),
+        "onnxruntime": ort.__version__, "torch": torch.__version__,
+        "threads": 1, "timed_windows": args.windows,
+        "gemm_gflops_per_s": round(peak, 2),
+        "cases": cases, "each_change_p50_ratio": bought, "goals": goals,
+        "int8_accuracy": accuracy,
+        **memory_mb(),
+    }
+    for name, case in cases.items():
+        log.info("%-14s p50 %6.2f ms (to velocity %6.2f)  p99 %6.2f  CPU %6.2f ms  %.3f GFLOP  %4.0f%% of GEMM peak", name,
+                 case["model_ms"]["p50"], case["to_velocity_ms"]["p50"], case["model_ms"]["p99"], case["cpu_ms_per_window"],
+                 case["gflop_per_window"], 100 * case["share_of_gemm_peak"])
+    for goal, (value, met) in goals.items():
+        log.info("goal %-36s %8.3f  %s", goal, value, "met" if met else "NOT met")
+    if accuracy:
+        log.info("int8 ATE change: %s", accuracy["ate_change_m"])
     if not args.no_write:
         log.info("wrote %s", write_result("step_latency", result))
     return 0

@@ -37,7 +37,7 @@ def test_the_benchmark_writes_the_table_the_figures_and_everything_behind_them(f
         assert set(row["splits"]) == {"test-seen", "test-unseen"}, name
         assert row["splits"]["test-unseen"]["sequences"] == 2 and row["step_ms"]["p50"] > 0
     neurit = result["systems"]["neurit"]
-    assert neurit["parameters"] == 1_640_138 and neurit["training"]["train_minutes"] >= 0.02
+    assert neurit["parameters"] == 1_443_530 and neurit["training"]["train_minutes"] >= 0.02
     assert result["systems"]["rfnet"]["training"]["rounds"] >= 1
     gain = result["improvement"]["test-unseen"]["ate_m"]
     assert gain["best_baseline"] in ("ndi", "rfnet")
@@ -69,3 +69,25 @@ def test_a_dataset_without_test_splits_is_refused(tiny_dataset, tmp_path):
     assert result.returncode == 2 and "neither test-seen/ nor test-unseen/" in result.stderr
     unknown = bench("--data", str(tiny_dataset), "--out", str(tmp_path / "out"), "--systems", "kalman")
     assert unknown.returncode == 2 and "unknown system(s) kalman" in unknown.stderr
+
+
+def test_graph_flops_count_every_matrix_product_and_convolution(tmp_path):
+    """The FLOPs the latency benchmark sets against the GEMM floor, on a graph counted by hand."""
+    import torch
+
+    from benchmarks.step_latency import graph_flops
+
+    class Net(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.linear = torch.nn.Linear(9, 32)
+            self.conv = torch.nn.Conv1d(32, 32, 5, padding=2, groups=32)
+
+        def forward(self, x):  # (1, 200, 9)
+            h = self.linear(x)  # 2 * 200 * 9 * 32
+            h = self.conv(h.transpose(1, 2)).transpose(1, 2)  # 2 * 200 * 32 * 5 (depthwise)
+            return torch.matmul(h, h.transpose(1, 2))  # 2 * 200 * 200 * 32
+
+    path = tmp_path / "net.onnx"
+    torch.onnx.export(Net().eval(), (torch.zeros(1, 200, 9),), str(path), opset_version=17, dynamo=False)
+    assert graph_flops(path) == 2 * 200 * 9 * 32 + 2 * 200 * 32 * 5 + 2 * 200 * 200 * 32
