@@ -25,6 +25,9 @@ from torch import nn
 # What the state direction takes over from the token direction: the state's norm, keys and
 # values, and the tokens' keys and values.
 Handoff = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+# The causal mask's value: its exp underflows to exactly 0 in fp32, as -inf does, and it
+# is finite in half precision (an fp16 engine's constants must be; fp32's -finfo.max is not).
+MASKED = -1e4
 HANDOFF_NAMES = ("state_norm", "state_keys", "state_values", "token_keys", "token_values")
 
 
@@ -166,7 +169,7 @@ class BlockRecurrentLayer(nn.Module):
         self.gate_attention = nn.Linear(cfg.d_model, 3 * cfg.d_model)
         self.gate_mlp = nn.Linear(cfg.d_model, 3 * cfg.d_model)
         self.dropout = nn.Dropout(cfg.dropout)
-        causal = torch.full((cfg.window, cfg.window), float("-inf")).triu(1)
+        causal = torch.full((cfg.window, cfg.window), MASKED).triu(1)
         self.register_buffer("causal", causal, persistent=False)
 
     @staticmethod
@@ -226,7 +229,7 @@ class SelfAttentionLayer(nn.Module):
         self.proj = nn.Linear(inner, cfg.d_model)
         self.mlp = nn.Sequential(nn.LayerNorm(cfg.d_model), nn.Linear(cfg.d_model, cfg.ff_hidden), nn.GELU(), nn.Linear(cfg.ff_hidden, cfg.d_model))
         self.dropout = nn.Dropout(cfg.dropout)
-        self.register_buffer("causal", torch.full((cfg.window, cfg.window), float("-inf")).triu(1), persistent=False)
+        self.register_buffer("causal", torch.full((cfg.window, cfg.window), MASKED).triu(1), persistent=False)
 
     def forward(self, e: torch.Tensor) -> torch.Tensor:  # (B, L, d)
         q, k, v = (t.unflatten(-1, (self.heads, -1)).transpose(1, 2) for t in self.qkv(e).chunk(3, dim=-1))
