@@ -1,11 +1,11 @@
 """``neurit-edge``: the tracking daemon and its tools.
 
     neurit-edge run [--config edge.toml] [--port P] [--bundle B] [--robot-id ID] [--listen EP] [--connect EP] [--log-dir D] [--mode cpu|gpu]
-    neurit-edge replay --bundle B --recording SEQ_DIR --out DIR [--mode cpu|gpu] [--align anchor|se2]
+    neurit-edge replay --bundle B --recording SEQ_DIR --out DIR [--mode cpu|gpu] [--backend onnxruntime|tensorrt] [--align anchor|se2]
     neurit-edge watch [--robot ID] [--connect EP] [--json]
     neurit-edge check [--config edge.toml] [--bundle B] [--mode cpu|gpu]
     neurit-edge tum [--log-dir neurit-logs] OUT.tum
-    neurit-edge profile --bundle B [--mode cpu|gpu] [--threads N] [--windows N] [--recording SEQ] [--json] [--out DIR]
+    neurit-edge profile --bundle B [--mode cpu|gpu] [--backend onnxruntime|tensorrt] [--precision fp32|fp16] [--threads N] [--windows N] [--recording SEQ] [--json] [--out DIR]
 """
 from __future__ import annotations
 
@@ -82,8 +82,9 @@ def cmd_check(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from edge.evaluation import EvaluationError
     from edge.pipeline import StreamMismatch
+    from edge.backends import open_model
     from edge.replay import metrics_line, replay, write_outputs
-    from edge.runtime import GpuUnavailable, VelocityModel
+    from edge.runtime import GpuUnavailable
     from firmware_io.recording import RecordingError, read_recording
 
     out = Path(args.out)
@@ -91,9 +92,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         log.error("%s already holds a replay; pass --overwrite or choose another --out", out)
         return 2
     try:
-        model = VelocityModel(load_bundle(args.bundle), mode=args.mode)
+        model = open_model(load_bundle(args.bundle), backend=args.backend, mode=args.mode, precision=args.precision)
         recording = read_recording(args.recording)
-    except (BundleError, GpuUnavailable, RecordingError) as exc:
+    except (BundleError, GpuUnavailable, RecordingError, ValueError) as exc:
         log.error("%s", exc)
         return 2
     name = Path(args.recording).name
@@ -129,8 +130,9 @@ def cmd_profile(args: argparse.Namespace) -> int:
 
     try:
         result = profile(Path(args.bundle), args.mode, args.threads, args.windows, args.warmup,
-                         Path(args.recording) if args.recording else None, args.power, args.allow_cpu_fallback)
-    except (BundleError, GpuUnavailable, RecordingError, ProfileError) as exc:
+                         Path(args.recording) if args.recording else None, args.power, args.allow_cpu_fallback,
+                         args.backend, args.precision)
+    except (BundleError, GpuUnavailable, RecordingError, ProfileError, ValueError) as exc:
         log.error("%s", exc)
         return 2
     if args.out:
@@ -188,6 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--recording", required=True)
     replay.add_argument("--out", required=True)
     replay.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
+    replay.add_argument("--backend", choices=("onnxruntime", "tensorrt"), default="onnxruntime")
+    replay.add_argument("--precision", choices=("fp32", "fp16"), default="fp32")
     replay.add_argument("--overwrite", action="store_true")
     replay.add_argument("--align", choices=("anchor", "se2"), default="anchor",
                         help="anchor: ground truth from the same start (default); se2: also fit rotation and shift")
@@ -201,6 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
     prof = sub.add_parser("profile", help="what a window costs here: model latency, pipeline CPU, memory, power")
     prof.add_argument("--bundle", required=True)
     prof.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
+    prof.add_argument("--backend", choices=("onnxruntime", "tensorrt"), default="onnxruntime")
+    prof.add_argument("--precision", choices=("fp32", "fp16"), default="fp32", help="fp16: GPU mode")
     prof.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (the daemon's model.threads)")
     prof.add_argument("--windows", type=int, default=200, help="timed windows")
     prof.add_argument("--warmup", type=int, default=10)

@@ -17,10 +17,12 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
 
     [model]
     bundle = "models/default"
-    mode = "cpu"              # cpu | gpu (TensorRT, then CUDA)
+    mode = "cpu"              # cpu | gpu
+    backend = "onnxruntime"   # onnxruntime (CPU; in gpu mode its TensorRT, then CUDA provider) | tensorrt (engines built and cached here)
+    precision = "fp32"        # fp32 | fp16 (GPU mode)
     threads = 1               # onnxruntime intra-op threads in CPU mode
     allow_cpu_fallback = false
-    trt_cache_dir = ""
+    trt_cache_dir = ""        # where TensorRT engines are cached (default ~/.cache/neurit/tensorrt)
 
     [pipeline]
     fill_max_s = 0.05         # gaps up to this are interpolated; longer ones reset the state
@@ -87,6 +89,8 @@ class SerialConfig:
 class ModelConfig:
     bundle: str = "models/default"
     mode: str = "cpu"
+    backend: str = "onnxruntime"
+    precision: str = "fp32"
     threads: int = 1
     allow_cpu_fallback: bool = False
     trt_cache_dir: str = ""
@@ -138,6 +142,8 @@ class EdgeConfig:
 
 CHOICES = {
     ("model", "mode"): ("cpu", "gpu"),
+    ("model", "backend"): ("onnxruntime", "tensorrt"),
+    ("model", "precision"): ("fp32", "fp16"),
     ("zenoh", "mode"): ("peer", "client"),
     ("power", "source"): ("auto", "ina3221", "tegrastats", "rapl", "none"),
 }
@@ -239,10 +245,19 @@ def check_environment(config: EdgeConfig, port_may_be_missing: bool = False) -> 
     a path that exists must be a serial device."""
     if not Path(config.model.bundle).is_dir():
         raise ConfigError(f"model.bundle: {config.model.bundle} does not exist")
+    check_model(config.model)
     if not (port_may_be_missing and not os.path.lexists(config.serial.port)):
         check_serial_device(config.serial.port)
     check_zenoh(config.zenoh)
     check_log_dir(Path(config.records.log_dir))
+
+
+def check_model(m: ModelConfig) -> None:
+    """The model keys that only make sense together."""
+    if m.backend == "tensorrt" and m.mode != "gpu":
+        raise ConfigError('model.backend "tensorrt" runs in GPU mode: set model.mode = "gpu"')
+    if m.precision == "fp16" and m.mode != "gpu":
+        raise ConfigError('model.precision "fp16" is for GPU mode; the CPU runs fp32 (or an --int8 bundle)')
 
 
 def check_zenoh(z: ZenohConfig) -> None:

@@ -22,13 +22,13 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from edge.backends import open_model
 from edge.bundle import load_bundle
 from edge.config import EdgeConfig
 from edge.pipeline import StreamMismatch, Tracker, WindowResult
 from edge.power import open_power
 from edge.publish import Publisher, RobotIdTaken, zenoh_config
 from edge.records import Records, RetentionPolicy
-from edge.runtime import VelocityModel
 from edge.sdnotify import Notifier
 from firmware_io.decoder import StreamDecoder
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
@@ -68,10 +68,9 @@ class Daemon:
         self.config = config
         self.stop = threading.Event()
         self.bundle = load_bundle(config.model.bundle)
-        self.model = VelocityModel(
-            self.bundle, mode=config.model.mode, threads=config.model.threads,
-            allow_cpu_fallback=config.model.allow_cpu_fallback, trt_cache_dir=config.model.trt_cache_dir or None,
-        )
+        m = config.model
+        self.model = open_model(self.bundle, backend=m.backend, mode=m.mode, threads=m.threads, precision=m.precision,
+                                allow_cpu_fallback=m.allow_cpu_fallback, trt_cache_dir=m.trt_cache_dir or None)
         if warning := check_baud(config.serial.rate_hz, config.serial.baud):
             log.warning("%s", warning)
         if config.serial.rate_hz != self.bundle.rate_hz:

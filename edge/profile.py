@@ -21,7 +21,8 @@ at rest, which the report says):
   tegrastats, RAPL): standby before the model loads and during the timed steps, with
   the energy per window; else ``unavailable``.
 
-``--json`` prints one object; ``--out DIR`` writes ``profile.json``, ``profile.md`` (the
+The model runs on the backend and precision asked for (``edge.backends``). ``--json``
+prints one object; ``--out DIR`` writes ``profile.json``, ``profile.md`` (the
 paper's power and system-complexity table for this board) and ``latency.png`` (with
 matplotlib, the ``plot`` extra).
 """
@@ -39,13 +40,13 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.backends import Model, open_model
 from edge.bundle import Bundle, load_bundle
 from edge.features import FeatureSpec, sample_features
 from edge.pipeline import Tracker
 from edge.power import open_power
 from edge.publish import Publisher, zenoh_config
 from edge.records import Records, RetentionPolicy
-from edge.runtime import VelocityModel
 from firmware_io.decoder import StreamDecoder, decode_capture
 from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
 from firmware_io.recording import read_recording, to_samples
@@ -148,7 +149,7 @@ class FreeModel:
         pass
 
 
-def time_model(model: VelocityModel, windows: np.ndarray, warmup: int, power) -> dict:
+def time_model(model: Model, windows: np.ndarray, warmup: int, power) -> dict:
     """Each window stepped with the state fed back: time to velocity, then the rest of the step."""
     for window in windows[:warmup]:
         model.step(window)
@@ -216,7 +217,8 @@ def summarise_power(standby: list[dict], running: list[dict], whole_mean_s: floa
 
 
 def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int = 200, warmup: int = 10,
-            recording: Path | None = None, power_source: str = "auto", allow_cpu_fallback: bool = False) -> dict:
+            recording: Path | None = None, power_source: str = "auto", allow_cpu_fallback: bool = False,
+            backend: str = "onnxruntime", precision: str = "fp32") -> dict:
     """Every figure of the profile as one JSON-ready object."""
     if windows < 10:
         raise ProfileError("--windows must be at least 10 for the percentiles to mean something")
@@ -241,7 +243,7 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
         feature_windows = features[: (len(features) // L) * L].reshape(-1, L, features.shape[1])[: windows + warmup]
 
         started = time.perf_counter()
-        model = VelocityModel(bundle, mode=mode, threads=threads, allow_cpu_fallback=allow_cpu_fallback)
+        model = open_model(bundle, backend=backend, mode=mode, threads=threads, precision=precision, allow_cpu_fallback=allow_cpu_fallback)
         model.step(feature_windows[0])
         # The daemon's start: the interpreter and imports, the bundle, the session, one step.
         first_pose_s = None if started_age_s is None else started_age_s + loaded_s + time.perf_counter() - started
@@ -259,7 +261,8 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
         "machine": {"cpu": cpu_name(), "cores": os.cpu_count(), "arch": platform.machine(), "python": platform.python_version()},
         "bundle": {"path": str(bundle.path), "sha256": bundle.manifest["model"]["sha256"],
                    "precision": bundle.manifest["model"].get("precision"), "parameters": bundle.manifest.get("parameters"),
-                   "staged": bool(model.stages)},
+                   "staged": bool(bundle.stages)},
+        "backend": backend, "precision": precision,
         "mode": model.mode, "providers": model.providers, "threads": threads,
         "windows": windows, "window_ms": 1000.0 * L / bundle.rate_hz, "data": source,
         "model_ms": whole, "to_velocity_ms": to_velocity,

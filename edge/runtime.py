@@ -42,12 +42,12 @@ def session_options(threads: int) -> ort.SessionOptions:
     return options
 
 
-def providers_for(mode: str, trt_cache_dir: str | None = None) -> list:
+def providers_for(mode: str, trt_cache_dir: str | None = None, fp16: bool = False) -> list:
     if mode == "cpu":
         return ["CPUExecutionProvider"]
     if mode != "gpu":
         raise ValueError(f"mode {mode!r}: expected cpu or gpu")
-    trt = {"trt_fp16_enable": False}
+    trt = {"trt_fp16_enable": fp16}
     if trt_cache_dir:
         trt |= {"trt_engine_cache_enable": True, "trt_engine_cache_path": trt_cache_dir}
     return [("TensorrtExecutionProvider", trt), "CUDAExecutionProvider"]
@@ -65,12 +65,13 @@ class VelocityModel:
         trt_cache_dir: str | None = None,
         options: ort.SessionOptions | None = None,
         staged: bool = True,
+        fp16: bool = False,
     ) -> None:
         """``options`` replaces the daemon's low-latency session options (``session_options``);
         ``staged`` False runs the whole graph even where the bundle has stages."""
         self.bundle = bundle
         self.mode = mode
-        providers = providers_for(mode, trt_cache_dir)
+        providers = providers_for(mode, trt_cache_dir, fp16)
         if mode == "gpu":
             available = set(ort.get_available_providers())
             if not available & set(GPU_PROVIDERS) and not allow_cpu_fallback:

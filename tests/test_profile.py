@@ -60,6 +60,8 @@ def test_bad_requests_are_one_clear_error(tiny_bundle, tmp_path):
         (("--windows", "5"), "--windows must be at least 10"),
         (("--recording", str(tmp_path / "missing")), "missing"),
         (("--mode", "gpu"), "GPU mode"),
+        (("--backend", "tensorrt"), "GPU mode only"),
+        (("--mode", "gpu", "--backend", "tensorrt"), "the tensorrt Python package is not installed here"),
     ):
         done = profile("--bundle", str(tiny_bundle), *args)
         errors = [line for line in done.stderr.splitlines() if " ERROR " in line]
