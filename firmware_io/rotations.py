@@ -6,21 +6,33 @@ frame a: ``v_a = q_ab v_b q_ab*``. The onboard CH110 quaternion is ``q_nav_senso
 Euler angles are the aerospace ZYX sequence: yaw about z, then pitch about y, then roll
 about x. Angles are wrapped to [-pi, pi).
 
-The arithmetic is ``scipy.spatial.transform.Rotation`` and ``Slerp``; only the sign flip
-of a conjugate and the per-sample gyro recurrence are numpy or plain Python, where a
-Rotation object per step would cost more than the step.
+The arithmetic is ``scipy.spatial.transform.Rotation`` and ``Slerp``, imported where a
+function needs it, except for what the daemon runs: rotating vectors, normalising,
+Euler angles and yaw are closed forms in numpy, because importing scipy.spatial costs a
+board's daemon 34 MB of resident memory (issue 12's goal is 100 MB in all). The sign
+flip of a conjugate and the per-sample gyro recurrence are numpy or plain Python too,
+where a Rotation object per step would cost more than the step.
 """
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
+
+
+def _transform():
+    from scipy.spatial import transform
+
+    return transform
 
 
 def _rotation(q: np.ndarray) -> Rotation:
     # flat stacks: Rotation takes N-d arrays only from scipy 1.17, which needs Python 3.11
-    return Rotation.from_quat(np.asarray(q, dtype=np.float64).reshape(-1, 4), scalar_first=True)
+    return _transform().Rotation.from_quat(np.asarray(q, dtype=np.float64).reshape(-1, 4), scalar_first=True)
 
 
 def _quat(rotation: Rotation, lead: tuple[int, ...]) -> np.ndarray:
@@ -43,11 +55,12 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
 
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4): q v q*."""
-    q, v = np.asarray(q, dtype=np.float64), np.asarray(v, dtype=np.float64)
-    lead = np.broadcast_shapes(q.shape[:-1], v.shape[:-1])
-    vectors = np.broadcast_to(v, lead + (3,)).reshape(-1, 3).copy()  # scipy wants a writable buffer
-    return _rotation(np.broadcast_to(q, lead + (4,))).apply(vectors).reshape(lead + (3,))
+    """Rotate vectors ``v`` (..., 3) by quaternions ``q`` (..., 4), normalised first as
+    scipy's Rotation does: q v q* = v + w t + u x t with u = (x, y, z), t = 2 u x v."""
+    q, v = quat_normalize(q), np.asarray(v, dtype=np.float64)
+    w, u = q[..., :1], q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -59,7 +72,7 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 def quat_from_euler(roll_rad, pitch_rad, yaw_rad) -> np.ndarray:
     """Quaternions from ZYX Euler angles (arrays broadcast together)."""
     yaw, pitch, roll = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (yaw_rad, pitch_rad, roll_rad)))
-    return _quat(Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=-1).reshape(-1, 3)), yaw.shape)
+    return _quat(_transform().Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=-1).reshape(-1, 3)), yaw.shape)
 
 
 def quat_to_euler(q: np.ndarray) -> np.ndarray:
@@ -74,7 +87,7 @@ def quat_to_euler(q: np.ndarray) -> np.ndarray:
 
 def quat_about_z(angle_rad) -> np.ndarray:
     angle = np.asarray(angle_rad, dtype=np.float64)
-    return _quat(Rotation.from_rotvec(angle.reshape(-1, 1) * np.array([0.0, 0.0, 1.0])), angle.shape)
+    return _quat(_transform().Rotation.from_rotvec(angle.reshape(-1, 1) * np.array([0.0, 0.0, 1.0])), angle.shape)
 
 
 def quat_yaw(q: np.ndarray) -> np.ndarray:
@@ -111,12 +124,12 @@ def slerp(t_src: np.ndarray, quat: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
     """Spherical-linear interpolation of (N, 4) quaternions at ``t_dst``, held at the ends."""
     t_src = np.asarray(t_src, dtype=np.float64)
     t_dst = np.asarray(t_dst, dtype=np.float64)
-    return _quat(Slerp(t_src, _rotation(quat))(np.clip(t_dst, t_src[0], t_src[-1])), t_dst.shape)
+    return _quat(_transform().Slerp(t_src, _rotation(quat))(np.clip(t_dst, t_src[0], t_src[-1])), t_dst.shape)
 
 
 def integrate_gyro(q0: np.ndarray, gyro_radps: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
     """Attitude from body rates: q_{k+1} = q_k * exp(w_k dt_k / 2); returns (N+1, 4)."""
-    steps = Rotation.from_rotvec(np.asarray(gyro_radps, dtype=np.float64) * np.asarray(dt_s)[:, None]).as_quat(scalar_first=True)
+    steps = _transform().Rotation.from_rotvec(np.asarray(gyro_radps, dtype=np.float64) * np.asarray(dt_s)[:, None]).as_quat(scalar_first=True)
     out = np.empty((len(steps) + 1, 4))
     w, x, y, z = (float(c) for c in quat_normalize(q0))
     out[0] = w, x, y, z
