@@ -44,7 +44,8 @@ from onnx import helper, numpy_helper
 from onnxruntime.quantization import QuantType, quantize_dynamic
 
 from benchmarks.report import write_result
-from edge.profile import memory_mb, percentiles_ms
+from edge.process import memory_mb
+from edge.profile import percentiles_ms
 from edge.runtime import session_options
 from export.model import CONFIGS, HANDOFF_NAMES, TFBRT, TFBRTConfig
 from export.onnx_export import export_bundle, export_onnx, load_checkpoint, quantise_int8, score_bundle

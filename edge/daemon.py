@@ -27,6 +27,7 @@ from edge.bundle import load_bundle
 from edge.config import EdgeConfig
 from edge.pipeline import StreamMismatch, Tracker, WindowResult
 from edge.power import open_power
+from edge.process import memory_mb
 from edge.publish import Publisher, RobotIdTaken, zenoh_config
 from edge.records import Records, RetentionPolicy
 from edge.sdnotify import Notifier
@@ -219,5 +220,6 @@ class Daemon:
                          "partial_dropped": p.partial_dropped, "invalid_dropped": p.invalid_dropped, "nonfinite_steps": p.nonfinite_steps},
             "latency_ms": {"model": self.model_ms.percentiles(), "end_to_end": self.e2e_ms.percentiles()},
             "power": power.read() or {"source": "pending"},
+            "memory": memory_mb(),
             "records": records.status(),
         }

@@ -87,6 +87,7 @@ def summarise(recording_dir: Path, work: Path, messages: list[dict]) -> dict:
         summary["power"] = f"{power['total_mw'] / 1000:.2f} W ({power['source']})" if "total_mw" in power else power.get("source", "unavailable")
     if statuses:
         summary["mode"] = statuses[-1].get("mode")
+        summary["daemon_memory"] = statuses[-1].get("memory")
         summary["decoder"] = statuses[-1].get("decoder")
     return summary
 
@@ -167,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     if "e2e_latency_ms" in summary:
         e2e, model = summary["e2e_latency_ms"], summary["model_latency_ms"]
         lines += [f"  latency p50/p99  end-to-end {e2e['p50']:.1f}/{e2e['p99']:.1f} ms, model {model['p50']:.1f}/{model['p99']:.1f} ms"]
+    if summary.get("daemon_memory"):
+        lines += [f"  daemon memory    {summary['daemon_memory']['rss_mb']:.0f} MB resident (peak {summary['daemon_memory']['peak_rss_mb']:.0f} MB)"]
     lines += [f"  power            {summary.get('power', 'unavailable')}",
               f"  trajectory       {summary.get('trajectory_png', 'none')}",
               f"  (took {time.monotonic() - started:.0f} s; details in {args.work}/summary.json)", ""]

@@ -33,7 +33,6 @@ import json
 import logging
 import os
 import platform
-import resource
 import tempfile
 import time
 from pathlib import Path
@@ -45,6 +44,7 @@ from edge.bundle import Bundle, load_bundle
 from edge.features import FeatureSpec, sample_features
 from edge.pipeline import Tracker
 from edge.power import open_power
+from edge.process import cpu_name, memory_mb, process_age_s
 from edge.publish import Publisher, zenoh_config
 from edge.records import Records, RetentionPolicy
 from firmware_io.decoder import StreamDecoder, decode_capture
@@ -68,40 +68,6 @@ def percentiles_ms(times_s) -> dict[str, float]:
     p50, p95, p99 = np.percentile(ms, [50, 95, 99])
     return {"p50": round(float(p50), 3), "p95": round(float(p95), 3), "p99": round(float(p99), 3),
             "max": round(float(ms.max()), 3), "mean": round(float(ms.mean()), 3)}
-
-
-def process_age_s() -> float | None:
-    """Seconds since this process started (Linux /proc), None elsewhere."""
-    try:
-        start_ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
-        uptime_s = float(Path("/proc/uptime").read_text().split()[0])
-    except (OSError, ValueError, IndexError):
-        return None
-    return uptime_s - start_ticks / os.sysconf("SC_CLK_TCK")
-
-
-def memory_mb() -> dict[str, float]:
-    """Resident memory now and the peak, MB."""
-    status = {}
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key in ("VmRSS", "VmHWM"):
-                status[key] = float(value.split()[0]) / 1024.0
-    except OSError:
-        pass
-    peak = status.get("VmHWM", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
-    return {"rss_mb": round(status.get("VmRSS", peak), 1), "peak_rss_mb": round(peak, 1)}
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("model name", "Model")):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def resting_samples(count: int, rate_hz: float, seed: int = 0) -> np.ndarray:

@@ -137,6 +137,8 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
     assert {"crc_errors", "resyncs", "dropped_samples"} <= statuses[-1]["decoder"].keys()
     assert statuses[-1]["power"] == {"source": "unavailable"}
     assert statuses[-1]["latency_ms"]["model"]["p50"] > 0
+    memory = statuses[-1]["memory"]
+    assert 0 < memory["rss_mb"] <= memory["peak_rss_mb"]
 
     # Live and replay agree on every window before the gap.
     model = VelocityModel(load_bundle(tiny_bundle))
