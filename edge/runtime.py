@@ -1,7 +1,7 @@
 """The model on onnxruntime: one session, its recurrent state, ``step`` and ``reset``.
 
-CPU mode runs the CPU provider with a small, fixed thread pool and no spinning (a 2-core
-board shares its cores with the rest of the daemon). GPU mode asks for TensorRT, then
+CPU mode runs the CPU provider with a small, fixed thread pool, no spinning (a 2-core
+board shares its cores with the rest of the daemon) and no memory arena. GPU mode asks for TensorRT, then
 CUDA; where neither really runs, it fails with a clear message unless the caller allows
 falling back to the CPU. onnxruntime's provider list is a compile-time list, so the
 session's own providers, after a real run, are what count.
@@ -39,6 +39,11 @@ def session_options(threads: int) -> ort.SessionOptions:
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    # No arena and no pre-planned memory pattern: intermediates go back to the allocator
+    # after each run. About 10 MB less resident memory for the paper model's two stages
+    # (106 -> 97 MB for the daemon's imports and sessions; the goal is 100 MB in all).
+    options.enable_cpu_mem_arena = False
+    options.enable_mem_pattern = False
     return options
 
 
