@@ -28,6 +28,7 @@ matplotlib, the ``plot`` extra).
 """
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import json
 import logging
@@ -41,12 +42,15 @@ import numpy as np
 
 from edge.backends import Model, open_model
 from edge.bundle import Bundle, load_bundle
+from edge.config import EdgeConfig
+from edge.daemon import retention_policy
 from edge.features import FeatureSpec, sample_features
 from edge.pipeline import Tracker
 from edge.power import open_power
 from edge.process import cpu_name, memory_mb, process_age_s
 from edge.publish import Publisher, zenoh_config
-from edge.records import Records, RetentionPolicy
+from edge.records import Records
+from edge.windowing import window_starts
 from firmware_io.decoder import StreamDecoder, decode_capture
 from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
 from firmware_io.recording import read_recording, to_samples
@@ -143,7 +147,8 @@ def time_pipeline(spec: FeatureSpec, data: bytes, batched: bool) -> dict:
     decoder = StreamDecoder(rate_hz=spec.rate_hz)
     with tempfile.TemporaryDirectory(prefix="neurit-profile-") as log_dir, \
             Publisher("profile", zenoh_config("peer", ["tcp/127.0.0.1:0"], [], False), id_check_s=0.1) as publisher:
-        records = Records(Path(log_dir), RetentionPolicy(max_bytes=16 << 20, keep=8, max_age_s=86400.0, min_free_bytes=0))
+        # The daemon's retention, without its free-space floor: a full /tmp must not silence the records timed here.
+        records = Records(Path(log_dir), dataclasses.replace(retention_policy(EdgeConfig()), min_free_bytes=0))
         windows, preprocess_ms = 0, []
         pending = bytearray()
         cpu_started = time.process_time()
@@ -206,7 +211,7 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
         decoded, _ = decode_capture(data)
         features, _ = sample_features(decoded, bundle.features)
         L = bundle.window
-        feature_windows = features[: (len(features) // L) * L].reshape(-1, L, features.shape[1])[: windows + warmup]
+        feature_windows = np.stack([features[i : i + L] for i in window_starts(len(features), L)[: windows + warmup]])
 
         started = time.perf_counter()
         model = open_model(bundle, backend=backend, mode=mode, threads=threads, precision=precision, allow_cpu_fallback=allow_cpu_fallback)

@@ -12,8 +12,8 @@ the pose before it computes the next state. Every export is verified: at least 3
 consecutive windows of a real recording stream through PyTorch and onnxruntime with the
 state fed back each time, through the whole graph and through the stages; the largest
 absolute difference goes into the manifest and fp32 must stay under 1e-4. With
-``--int8`` (dynamic quantisation, unsigned 8-bit weights and activations, which moved
-velocities least) the change against fp32 is recorded instead. With the dataset at hand, the
+``--int8`` (dynamic quantisation with unsigned 8-bit weights, which moved velocities
+least) the change against fp32 is recorded instead. With the dataset at hand, the
 bundle is scored on its validation and test splits through the runtime and the one
 evaluation path (``edge.evaluation``), and the metrics recorded; ``--rescore`` does only
 that, for a bundle made before the evaluation changed (``model.onnx`` is untouched).
@@ -121,9 +121,9 @@ def set_metadata(path: Path, metadata: dict[str, str]) -> None:
 
 
 def quantise_int8(src: Path, dst: Path) -> None:
-    """Dynamic quantisation of the matrix products with unsigned 8-bit weights: on the
-    shipped model signed weights (QInt8) moved velocities by up to 0.09 m/s, unsigned ones
-    by about 0.01 m/s at the same speed (issue 12)."""
+    """Dynamic quantisation of the matrix products with unsigned 8-bit weights: on the model
+    shipped before, issue 12 measured signed weights (QInt8) moving velocities by up to
+    0.09 m/s and unsigned ones by 0.012 m/s, at the same speed."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     quantize_dynamic(str(src), str(dst), weight_type=QuantType.QUInt8)

@@ -120,14 +120,18 @@ def test_an_edited_manifest_is_refused(tiny_bundle, tmp_path):
         load_bundle(tampered(tiny_bundle, tmp_path, lower_std, seal=False))
 
 
-def test_a_changed_model_file_is_refused(tiny_bundle, tmp_path):
-    def flip(copy, manifest):
-        data = bytearray((copy / "model.onnx").read_bytes())
+def flip_a_byte(name: str):
+    """An edit for ``tampered``: one byte of the bundle's file ``name`` flipped."""
+    def edit(copy, manifest):
+        data = bytearray((copy / name).read_bytes())
         data[-10] ^= 0xFF
-        (copy / "model.onnx").write_bytes(bytes(data))
+        (copy / name).write_bytes(bytes(data))
+    return edit
 
+
+def test_a_changed_model_file_is_refused(tiny_bundle, tmp_path):
     with pytest.raises(BundleError, match="sha256"):
-        load_bundle(tampered(tiny_bundle, tmp_path, flip))
+        load_bundle(tampered(tiny_bundle, tmp_path, flip_a_byte("model.onnx")))
 
 
 def test_manifest_shapes_that_disagree_are_refused(tiny_bundle, tmp_path):
@@ -154,13 +158,8 @@ def test_manifest_shapes_that_disagree_are_refused(tiny_bundle, tmp_path):
 
 
 def test_stages_that_do_not_fit_together_are_refused(tiny_bundle, tmp_path):
-    def flip(copy, manifest):
-        data = bytearray((copy / "state.onnx").read_bytes())
-        data[-10] ^= 0xFF
-        (copy / "state.onnx").write_bytes(bytes(data))
-
     with pytest.raises(BundleError, match="state.onnx has sha256"):
-        load_bundle(tampered(tiny_bundle, tmp_path / "a", flip))
+        load_bundle(tampered(tiny_bundle, tmp_path / "a", flip_a_byte("state.onnx")))
 
     def lose_handoff(copy, manifest):
         del manifest["stages"]["state"]["inputs"]["token_keys"]
