@@ -28,6 +28,11 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
     fill_max_s = 0.05         # gaps up to this are interpolated; longer ones reset the state
     window_timeout_s = 30.0   # no window this long: systemd watchdog pings stop, so systemd restarts the daemon
 
+    [imu_mount]               # the IMU's orientation on the body (base_link), as a URDF joint's rpy
+    roll_deg = 0.0
+    pitch_deg = 0.0
+    yaw_deg = 0.0             # e.g. 90 for a board whose x axis points to the robot's left
+
     [zenoh]
     robot_id = "robot"        # keys live under neurit/<robot_id>/
     mode = "peer"             # peer | client
@@ -61,9 +66,11 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from edge.publish import endpoint_problem, zenoh_config
+from firmware_io.rotations import quat_from_euler
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -103,6 +110,18 @@ class PipelineConfig:
 
 
 @dataclass
+class ImuMountConfig:
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+    yaw_deg: float = 0.0
+
+    @property
+    def quat_bs(self) -> np.ndarray:
+        """The mounting as a quaternion sensor -> body."""
+        return quat_from_euler(*np.radians([self.roll_deg, self.pitch_deg, self.yaw_deg]))
+
+
+@dataclass
 class ZenohConfig:
     robot_id: str = "robot"
     mode: str = "peer"
@@ -135,6 +154,7 @@ class EdgeConfig:
     serial: SerialConfig = field(default_factory=SerialConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    imu_mount: ImuMountConfig = field(default_factory=ImuMountConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     records: RecordsConfig = field(default_factory=RecordsConfig)
     power: PowerConfig = field(default_factory=PowerConfig)
@@ -160,6 +180,9 @@ BOUNDS = {
     ("records", "max_age_h"): (0.001, 8760.0),
     ("records", "keep"): (1, 10000),
     ("records", "min_free_mb"): (0.0, 1e7),
+    ("imu_mount", "roll_deg"): (-180.0, 180.0),
+    ("imu_mount", "pitch_deg"): (-90.0, 90.0),
+    ("imu_mount", "yaw_deg"): (-180.0, 180.0),
 }
 
 ROBOT_ID_RULE = "1 to 64 characters: letters, digits, _ and -, starting with a letter or digit"

@@ -96,7 +96,7 @@ class Daemon:
         configurator = DeviceConfigurator(link)
         reader = SerialReader(link, stall_s=cfg.serial.stall_s, restart=self._restarter(configurator) if cfg.serial.restart_stalled else None)
         decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
-        tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s)
+        tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s, mount_quat_bs=cfg.imu_mount.quat_bs)
         try:
             publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect,
                                                                    cfg.zenoh.multicast_scouting, cfg.zenoh.config_file))

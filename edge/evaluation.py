@@ -18,7 +18,7 @@ checkpoint is the number a bundle and the README report. Each step is its own fu
    the vertical and shifted onto the ground truth by least squares (Umeyama without
    scale, in the plane: evo's ``--align`` for a ground robot). It removes the initial
    heading error; every result says which alignment it used.
-5. ``edge.metrics``: ATE, RTE, PDE, AYE and the course error on the associated pair.
+5. ``edge.metrics``: ATE, RTE, PDE, AYE, the course and the heading errors on the associated pair.
 6. ``evaluate_dataset``: the mean of each metric over sequences (every sequence counts
    once, as in the paper's tables), with the per-sequence results kept.
 """
@@ -138,7 +138,7 @@ def evaluate_trajectory(estimate: Trajectory, recording: Recording, name: str = 
     gt = anchor(est, gt)
     if alignment == "se2":
         est = align_se2(est, gt)
-    metrics = trajectory_metrics(est.t_s, est.pos_m, gt.pos_m, est.vel_mps, gt.vel_mps)
+    metrics = trajectory_metrics(est.t_s, est.pos_m, gt.pos_m, est.vel_mps, gt.vel_mps, est.heading_rad, gt.heading_rad)
     return SequenceResult(name, est, gt, metrics, alignment)
 
 

@@ -2,7 +2,7 @@
 
 Every function takes an estimate and its ground truth already associated and anchored
 (``edge.evaluation``): the same N sample times ``t_s`` (s), positions ``(N, 2)`` in metres
-in one navigation frame, velocities ``(N, 2)`` in m/s. Ground truth is the measured
+in one navigation frame, velocities ``(N, 2)`` in m/s, headings ``(N,)`` in radians. Ground truth is the measured
 positions, never positions re-integrated from a smoothed velocity.
 
 - ``ate_m``: absolute trajectory error, ``sqrt(mean_i |p_i - p^g_i|^2)``: the RMS of the
@@ -22,6 +22,8 @@ positions, never positions re-integrated from a smoothed velocity.
   estimate at rest there has the zero vector, an error of 1.
 - ``course_rmse_deg``: the same samples' direction-of-motion error as an angle, wrapped to
   [-180, 180) degrees, then the RMS.
+- ``heading_rmse_deg``: the body's yaw error over every sample, wrapped, then the RMS
+  (in degrees). Unlike the course it is defined at rest and through turns in place.
 """
 from __future__ import annotations
 
@@ -33,7 +35,8 @@ from firmware_io.rotations import wrap_angle
 
 RTE_WINDOW_S = 60.0
 MIN_SPEED_MPS = 0.1
-METRIC_KEYS = ("ate_m", "ate_per_axis_m", "rte_m", "rte_per_axis_m", "pde", "aye", "course_rmse_deg", "length_m", "duration_s")
+METRIC_KEYS = ("ate_m", "ate_per_axis_m", "rte_m", "rte_per_axis_m", "pde", "aye", "course_rmse_deg", "heading_rmse_deg",
+               "length_m", "duration_s")
 
 
 def ate_m(est_m: np.ndarray, gt_m: np.ndarray) -> float:
@@ -98,8 +101,13 @@ def course_rmse_deg(est_vel_mps: np.ndarray, gt_vel_mps: np.ndarray, min_speed_m
     return float(np.degrees(np.sqrt(np.mean(errors**2)))) if errors.size else float("nan")
 
 
+def heading_rmse_deg(est_heading_rad: np.ndarray, gt_heading_rad: np.ndarray) -> float:
+    errors = wrap_angle(np.asarray(est_heading_rad) - np.asarray(gt_heading_rad))
+    return float(np.degrees(np.sqrt(np.mean(errors**2)))) if errors.size else float("nan")
+
+
 def trajectory_metrics(t_s: np.ndarray, est_m: np.ndarray, gt_m: np.ndarray, est_vel_mps: np.ndarray,
-                       gt_vel_mps: np.ndarray) -> dict[str, float]:
+                       gt_vel_mps: np.ndarray, est_heading_rad: np.ndarray, gt_heading_rad: np.ndarray) -> dict[str, float]:
     """Every metric above, under the keys in ``METRIC_KEYS``."""
     ate, rte = ate_m(est_m, gt_m), rte_m(t_s, est_m, gt_m)
     return {
@@ -110,6 +118,7 @@ def trajectory_metrics(t_s: np.ndarray, est_m: np.ndarray, gt_m: np.ndarray, est
         "pde": pde(est_m, gt_m),
         "aye": aye(est_vel_mps, gt_vel_mps),
         "course_rmse_deg": course_rmse_deg(est_vel_mps, gt_vel_mps),
+        "heading_rmse_deg": heading_rmse_deg(est_heading_rad, gt_heading_rad),
         "length_m": path_length_m(gt_m),
         "duration_s": float(t_s[-1] - t_s[0]),
     }

@@ -9,8 +9,9 @@
   one, or time going backwards, drops the partial window, resets the features and the
   model's state, and flags the next window ``state_reset``. Dead reckoning cannot know
   how the robot moved meanwhile: the pose carries on from where it was.
-- Poses: velocity integrated with the real timestamps from the last pose; heading from
-  the direction of motion.
+- Poses: velocity integrated with the real timestamps from the last pose; heading the
+  body's yaw from the device orientation the velocities are expressed in, turned by the
+  IMU's mounting; course the direction of motion (``edge.trajectory``).
 """
 from __future__ import annotations
 
@@ -22,14 +23,15 @@ from typing import Protocol
 import numpy as np
 
 from edge.features import FeatureSpec, FeatureStream
-from edge.trajectory import heading_from_motion, integrate_velocity
+from edge.trajectory import body_yaw_rad, course_from_motion, integrate_velocity
 from edge.windowing import WindowAssembler
-from firmware_io.rotations import quat_normalize
+from firmware_io.rotations import quat_normalize, quat_rotate
 from firmware_io.schema import SAMPLE_DTYPE
 
 log = logging.getLogger(__name__)
 
 CHECK_SAMPLES = 100
+IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 class StepModel(Protocol):
@@ -55,7 +57,9 @@ class WindowResult:
     t_s: np.ndarray  # (L,)
     vel_mps: np.ndarray  # (L, 2)
     pos_m: np.ndarray  # (L, 2)
-    heading_rad: np.ndarray  # (L,)
+    heading_rad: np.ndarray  # (L,) the body's yaw
+    course_rad: np.ndarray  # (L,) the direction of motion
+    gyro_body_radps: np.ndarray  # (L, 3) angular rate in the body frame
     flags: tuple[str, ...]
     last_arrival_s: float  # host receive time (monotonic) of the window's last sample
     preprocess_ms: float
@@ -113,8 +117,11 @@ def _fill(prev: np.void, nxt: np.void, count: int, rate_hz: float) -> np.ndarray
 class Tracker:
     """Turns sample blocks into per-window poses; holds every piece of streaming state."""
 
-    def __init__(self, model: StepModel, fill_max_s: float = 0.05, check: bool = True) -> None:
+    def __init__(self, model: StepModel, fill_max_s: float = 0.05, check: bool = True,
+                 mount_quat_bs: np.ndarray = IDENTITY_QUAT) -> None:
+        """``mount_quat_bs``: the IMU's mounting, sensor -> body (``edge.config.mount_quat``)."""
         self.model = model
+        self.mount_quat_bs = np.asarray(mount_quat_bs, dtype=np.float64)
         self.spec = model.features
         self.fill_max = int(round(fill_max_s * self.spec.rate_hz))
         self.stats = PipelineStats()
@@ -123,7 +130,7 @@ class Tracker:
         self._check_pending: list[np.ndarray] | None = [] if check else None
         self._last: np.void | None = None
         self._pos = np.zeros(2)
-        self._heading = 0.0
+        self._course = 0.0
         self._t_prev: float | None = None
         self._flags: set[str] = set()
         self._preprocess_s = 0.0
@@ -224,14 +231,16 @@ class Tracker:
             log.warning("the model returned a non-finite velocity: window %d held still, state reset", self._seq)
         t = samples["t_s"].astype(np.float64)
         pos = integrate_velocity(t, vel, self._pos, self._t_prev)
-        heading = heading_from_motion(vel, self._heading)
-        self._pos, self._heading, self._t_prev = pos[-1], float(heading[-1]), float(t[-1])
+        course = course_from_motion(vel, self._course)
+        self._pos, self._course, self._t_prev = pos[-1], float(course[-1]), float(t[-1])
         result = WindowResult(
             seq=self._seq,
             t_s=t,
             vel_mps=vel,
             pos_m=pos,
-            heading_rad=heading,
+            heading_rad=body_yaw_rad(samples["quat_wxyz"], self.mount_quat_bs),
+            course_rad=course,
+            gyro_body_radps=quat_rotate(self.mount_quat_bs, samples["gyro_radps"]),
             flags=tuple(sorted(self._flags)),
             last_arrival_s=float(samples["host_t_s"][-1]),
             preprocess_ms=self._preprocess_s * 1000.0,

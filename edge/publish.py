@@ -7,13 +7,15 @@ Key space, under ``neurit/<robot_id>/``:
 - ``status``: rates, decoder and pipeline counters, latency, power, mode, uptime.
 - ``alive``: a liveliness token while the daemon runs.
 
-Encoding, version 1: UTF-8 JSON objects, Zenoh encoding ``application/json`` with the
-schema name (``neurit.pose/1``, ``neurit.track/1``, ``neurit.status/1``) as its schema.
+Encoding: UTF-8 JSON objects, Zenoh encoding ``application/json`` with the
+schema name (``neurit.pose/2``, ``neurit.track/2``, ``neurit.status/1``) as its schema.
 Any JSON reader decodes them; times are the device clock in seconds, positions in metres
-in the navigation frame, angles in radians:
+in the navigation frame, angles in radians about the vertical, counter-clockwise from x:
+``heading`` is where the body points (its yaw), ``course`` the direction of motion
+(``edge.trajectory``):
 
-    neurit.pose/1    {"schema", "robot", "seq", "t", "x", "y", "heading", "speed", "flags"}
-    neurit.track/1   {"schema", "robot", "seq", "t": [...], "x": [...], "y": [...], "heading": [...], "flags"}
+    neurit.pose/2    {"schema", "robot", "seq", "t", "x", "y", "heading", "course", "speed", "flags"}
+    neurit.track/2   {"schema", "robot", "seq", "t": [...], "x": [...], "y": [...], "heading": [...], "flags"}
     neurit.status/1  {"schema", "robot", "uptime_s", "mode", ...}
 
 Publishers use congestion control DROP: with no listener or a slow one, a put returns at
@@ -34,8 +36,8 @@ if TYPE_CHECKING:  # a subscriber needs the schema, not the pipeline
 
 log = logging.getLogger(__name__)
 
-POSE_SCHEMA = "neurit.pose/1"
-TRACK_SCHEMA = "neurit.track/1"
+POSE_SCHEMA = "neurit.pose/2"
+TRACK_SCHEMA = "neurit.track/2"
 STATUS_SCHEMA = "neurit.status/1"
 
 
@@ -93,6 +95,7 @@ def pose_message(robot_id: str, result: WindowResult, source: str | None = None)
         "x": float(result.pos_m[-1, 0]),
         "y": float(result.pos_m[-1, 1]),
         "heading": float(result.heading_rad[-1]),
+        "course": float(result.course_rad[-1]),
         "speed": result.speed_mps,
         "flags": list(result.flags),
     }
@@ -132,7 +135,8 @@ def _flags(value) -> bool:
 
 
 _POSE_FIELDS = {"robot": lambda v: isinstance(v, str), "seq": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
-                "t": _is_number, "x": _is_number, "y": _is_number, "heading": _is_number, "speed": _is_number, "flags": _flags}
+                "t": _is_number, "x": _is_number, "y": _is_number, "heading": _is_number, "course": _is_number,
+                "speed": _is_number, "flags": _flags}
 _TRACK_FIELDS = {"robot": _POSE_FIELDS["robot"], "seq": _POSE_FIELDS["seq"], "t": _numbers, "x": _numbers, "y": _numbers,
                  "heading": _numbers, "flags": _flags}
 _STATUS_FIELDS = {"robot": _POSE_FIELDS["robot"], "uptime_s": _is_number, "mode": lambda v: isinstance(v, str),
@@ -140,7 +144,7 @@ _STATUS_FIELDS = {"robot": _POSE_FIELDS["robot"], "uptime_s": _is_number, "mode"
 
 
 def message_problem(message) -> str | None:
-    """Why a received message is not a valid ``neurit.*/1`` message, or None."""
+    """Why a received message is not a valid ``neurit.*`` message of the current versions, or None."""
     if not isinstance(message, dict):
         return f"not a JSON object but {type(message).__name__}"
     fields = {POSE_SCHEMA: _POSE_FIELDS, TRACK_SCHEMA: _TRACK_FIELDS, STATUS_SCHEMA: _STATUS_FIELDS}.get(message.get("schema"))

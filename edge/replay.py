@@ -50,7 +50,7 @@ def write_outputs(out: Path, trajectory: Trajectory, result: SequenceResult | No
 def metrics_line(metrics: dict) -> str:
     """The headline metrics in one line, units included."""
     return (f"ATE {metrics['ate_m']:.2f} m, RTE {metrics['rte_m']:.2f} m, PDE {metrics['pde']:.4f}, "
-            f"AYE {metrics['aye']:.3f} (course {metrics['course_rmse_deg']:.1f} deg)")
+            f"AYE {metrics['aye']:.3f} (course {metrics['course_rmse_deg']:.1f} deg, heading {metrics['heading_rmse_deg']:.1f} deg)")
 
 
 def plot_paths(path: Path, est_m: np.ndarray, gt_m: np.ndarray | None, metrics: dict, title: str) -> Path:

@@ -2,9 +2,15 @@
 
 Conventions: navigation frame, x and y horizontal (m), velocity in m/s, time in s (the
 device clock). Position integrates each sample's velocity over the interval that ends at
-that sample, ``p_k = p_{k-1} + v_k (t_k - t_{k-1})``, with the real timestamps. Heading is
-the direction of motion, ``atan2(v_y, v_x)``, held at its last value when the speed is
-below a threshold (a robot at rest has no direction of motion).
+that sample, ``p_k = p_{k-1} + v_k (t_k - t_{k-1})``, with the real timestamps.
+
+Two angles about the vertical, counter-clockwise from x, and never confused:
+
+- heading: where the body points, the yaw of the body's orientation (``body_yaw_rad``:
+  the device orientation the velocities are expressed in, turned by the IMU's mounting).
+  It turns with a skid-steer robot turning in place and stays put when it backs up.
+- course: the direction of motion, ``atan2(v_y, v_x)``, held at its last value when the
+  speed is below a threshold (a robot at rest has no direction of motion).
 """
 from __future__ import annotations
 
@@ -12,7 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MIN_SPEED_FOR_HEADING_MPS = 0.05
+from firmware_io.rotations import quat_conjugate, quat_multiply, quat_yaw
+
+MIN_SPEED_FOR_COURSE_MPS = 0.05
 
 
 @dataclass(frozen=True)
@@ -20,7 +28,7 @@ class Trajectory:
     """Samples of a planar trajectory: an estimate, or ground truth at the same times.
 
     ``t_s`` (N,) device time; ``pos_m`` (N, 2) and ``vel_mps`` (N, 2) in the navigation
-    frame; ``heading_rad`` (N,) about the vertical, counter-clockwise from x.
+    frame; ``heading_rad`` (N,) the body's yaw; ``course_rad`` the direction of motion.
     """
 
     t_s: np.ndarray
@@ -33,11 +41,16 @@ class Trajectory:
 
     @classmethod
     def from_positions(cls, t_s: np.ndarray, pos_m: np.ndarray, heading_rad: np.ndarray | None = None) -> "Trajectory":
-        """Velocity by central differences of the positions; heading from it unless given."""
+        """Velocity by central differences of the positions; without a body orientation the
+        heading is taken to be the course (a robot that only drives forwards)."""
         t_s = np.asarray(t_s, dtype=np.float64)
         pos_m = np.asarray(pos_m, dtype=np.float64)[:, :2]
         vel = velocity_from_positions(t_s, pos_m) if len(t_s) > 1 else np.zeros_like(pos_m)
-        return cls(t_s, pos_m, vel, heading_from_motion(vel) if heading_rad is None else np.asarray(heading_rad, dtype=np.float64))
+        return cls(t_s, pos_m, vel, course_from_motion(vel) if heading_rad is None else np.asarray(heading_rad, dtype=np.float64))
+
+    @property
+    def course_rad(self) -> np.ndarray:
+        return course_from_motion(self.vel_mps)
 
     def select(self, index: np.ndarray | slice) -> "Trajectory":
         return Trajectory(self.t_s[index], self.pos_m[index], self.vel_mps[index], self.heading_rad[index])
@@ -61,7 +74,7 @@ def integrate_velocity(t_s: np.ndarray, vel_mps: np.ndarray, pos0_m: np.ndarray,
     return np.asarray(pos0_m, dtype=np.float64) + np.cumsum(vel_mps * dt[:, None], axis=0)
 
 
-def heading_from_motion(vel_mps: np.ndarray, previous_rad: float = 0.0, min_speed_mps: float = MIN_SPEED_FOR_HEADING_MPS) -> np.ndarray:
+def course_from_motion(vel_mps: np.ndarray, previous_rad: float = 0.0, min_speed_mps: float = MIN_SPEED_FOR_COURSE_MPS) -> np.ndarray:
     """Direction of motion per sample (rad), held through slow stretches."""
     speed = np.linalg.norm(vel_mps, axis=1)
     raw = np.arctan2(vel_mps[:, 1], vel_mps[:, 0])
@@ -69,6 +82,12 @@ def heading_from_motion(vel_mps: np.ndarray, previous_rad: float = 0.0, min_spee
     # index of the last moving sample at or before each sample
     last = np.maximum.accumulate(np.where(moving, np.arange(len(speed)), -1))
     return np.where(last >= 0, raw[np.maximum(last, 0)], previous_rad)
+
+
+def body_yaw_rad(quat_nav_sensor: np.ndarray, mount_quat_bs: np.ndarray) -> np.ndarray:
+    """The body's yaw (N,) from the device orientation ``q_nav_sensor`` (N, 4) and the
+    IMU's mounting ``q_bs`` (sensor -> body): ``q_nav_body = q_nav_sensor q_bs*``."""
+    return quat_yaw(quat_multiply(quat_nav_sensor, quat_conjugate(mount_quat_bs)))
 
 
 def velocity_from_positions(t_s: np.ndarray, pos_m: np.ndarray) -> np.ndarray:

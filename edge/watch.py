@@ -30,7 +30,7 @@ def describe(message: dict) -> str:
     if schema.startswith("neurit.pose/"):
         flags = ",".join(message["flags"]) or "-"
         return (f"pose   {message['robot']} #{message['seq']} t={message['t']:.3f}s x={message['x']:+.2f} y={message['y']:+.2f} "
-                f"heading={math.degrees(message['heading']):+.0f}deg speed={message['speed']:.2f}m/s flags={flags}")
+                f"heading={math.degrees(message['heading']):+.0f}deg course={math.degrees(message['course']):+.0f}deg speed={message['speed']:.2f}m/s flags={flags}")
     if schema.startswith("neurit.status/"):
         lat = message.get("latency_ms", {})
         dec = message.get("decoder", {})

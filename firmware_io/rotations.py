@@ -8,7 +8,7 @@ about x. Angles are wrapped to [-pi, pi).
 
 The arithmetic is ``scipy.spatial.transform.Rotation`` and ``Slerp``, imported where a
 function needs it, except for what the daemon runs: rotating vectors, normalising,
-Euler angles and yaw are closed forms in numpy, because importing scipy.spatial costs a
+Euler angles both ways, yaw and the product are closed forms in numpy, because importing scipy.spatial costs a
 board's daemon 34 MB of resident memory (issue 12's goal is 100 MB in all). The sign
 flip of a conjugate and the per-sample gyro recurrence are numpy or plain Python too,
 where a Rotation object per step would cost more than the step.
@@ -40,9 +40,12 @@ def _quat(rotation: Rotation, lead: tuple[int, ...]) -> np.ndarray:
 
 
 def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Hamilton product ``p q`` of (..., 4) quaternions that broadcast together."""
-    p, q = np.broadcast_arrays(np.asarray(p, dtype=np.float64), np.asarray(q, dtype=np.float64))
-    return _quat(_rotation(p) * _rotation(q), p.shape[:-1])
+    """Hamilton product ``p q`` of (..., 4) quaternions that broadcast together, normalised
+    as scipy's Rotation composes them."""
+    p, q = np.broadcast_arrays(quat_normalize(p), quat_normalize(q))
+    pw, pu = p[..., :1], p[..., 1:]
+    qw, qu = q[..., :1], q[..., 1:]
+    return np.concatenate([pw * qw - np.sum(pu * qu, axis=-1, keepdims=True), pw * qu + qw * pu + np.cross(pu, qu)], axis=-1)
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
@@ -70,9 +73,11 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
 
 
 def quat_from_euler(roll_rad, pitch_rad, yaw_rad) -> np.ndarray:
-    """Quaternions from ZYX Euler angles (arrays broadcast together)."""
-    yaw, pitch, roll = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (yaw_rad, pitch_rad, roll_rad)))
-    return _quat(_transform().Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=-1).reshape(-1, 3)), yaw.shape)
+    """Quaternions from ZYX Euler angles (arrays broadcast together): ``q_z(yaw) q_y(pitch) q_x(roll)``."""
+    yaw, pitch, roll = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) / 2.0 for a in (yaw_rad, pitch_rad, roll_rad)))
+    cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], axis=-1)
 
 
 def quat_to_euler(q: np.ndarray) -> np.ndarray:

@@ -112,7 +112,7 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
             alive = [str(r.ok.key_expr) for r in session.liveliness().get("neurit/*/alive", timeout=3.0) if r.ok]
             assert alive == ["neurit/r7/alive"]
             replies = [json.loads(r.ok.payload.to_bytes()) for r in session.get("neurit/r7/pose", timeout=3.0) if r.ok]
-            assert replies and replies[0]["schema"] == "neurit.pose/1" and replies[0]["robot"] == "r7"
+            assert replies and replies[0]["schema"] == "neurit.pose/2" and replies[0]["robot"] == "r7"
 
         wait_for(lambda: any("state_reset" in m["flags"] for m in messages(tmp_path / "watch.jsonl", "neurit.pose/")), 30,
                  "the window after the stall")
@@ -154,7 +154,7 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
     windows = len(tracks)
     pose_lines = read_json_lines(logs, "poses")
     assert [p["seq"] for p in pose_lines] == list(range(len(pose_lines))) and len(pose_lines) >= windows
-    assert pose_lines[-1]["schema"] == "neurit.pose/1"
+    assert pose_lines[-1]["schema"] == "neurit.pose/2"
     tum_cmd = subprocess.run(python("edge.cli", "tum", "--log-dir", str(logs), str(tmp_path / "run.tum")), capture_output=True, text=True)
     assert tum_cmd.returncode == 0, tum_cmd.stderr
     tum = np.loadtxt(tmp_path / "run.tum")

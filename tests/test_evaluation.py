@@ -12,7 +12,7 @@ from edge.bundle import load_bundle
 from edge.evaluation import (EvaluationError, align_se2, anchor, associate, evaluate_dataset, evaluate_recording,
                              evaluate_trajectory, groundtruth_trajectory, track)
 from edge.features import FeatureSpec
-from edge.metrics import aye, course_rmse_deg, pde, rte_m, rte_pairs, trajectory_metrics
+from edge.metrics import aye, course_rmse_deg, heading_rmse_deg, pde, rte_m, rte_pairs, trajectory_metrics
 from edge.runtime import VelocityModel
 from edge.trajectory import Trajectory
 from export.evaluate import TorchStepModel, validate
@@ -31,9 +31,12 @@ def test_metrics_follow_the_papers_definitions():
     gt = np.column_stack([t, np.zeros_like(t)])
     v = np.column_stack([np.ones_like(t), np.zeros_like(t)])
     est = gt + np.array([0.3, 0.4])
-    m = trajectory_metrics(t, est, gt, v, v)
+    heading = np.full_like(t, np.radians(179.0))
+    m = trajectory_metrics(t, est, gt, v, v, heading, heading - np.radians(358.0))
     assert m["ate_m"] == pytest.approx(0.5) and m["ate_per_axis_m"] == pytest.approx(0.5 / np.sqrt(2))
     assert m["rte_m"] == pytest.approx(0.0, abs=1e-9) and m["aye"] == pytest.approx(0.0)
+    assert m["heading_rmse_deg"] == pytest.approx(2.0)  # wrapped: 358 degrees apart is 2
+    assert heading_rmse_deg(np.zeros(3), np.radians([10.0, -10.0, 10.0])) == pytest.approx(10.0)
     assert pde(est, gt) == pytest.approx(0.5 / gt[-1, 0])
     # AYE is the RMS length of the difference of unit vectors, not an angle.
     turned = np.column_stack([np.zeros_like(t), -np.ones_like(t)])
@@ -77,7 +80,7 @@ def test_ate_and_rte_agree_with_evo():
     ape.process_data((ref, traj))
     rpe = evo_metrics.RPE(evo_metrics.PoseRelation.translation_part, delta=12000, delta_unit=evo_metrics.Unit.frames, all_pairs=True)
     rpe.process_data((ref, traj))
-    ours = trajectory_metrics(t, est, gt, np.gradient(est, t, axis=0), np.gradient(gt, t, axis=0))
+    ours = trajectory_metrics(t, est, gt, np.gradient(est, t, axis=0), np.gradient(gt, t, axis=0), np.zeros_like(t), np.zeros_like(t))
     assert ours["ate_m"] == pytest.approx(ape.get_statistic(evo_metrics.StatisticsType.rmse), rel=1e-9)
     assert ours["rte_m"] == pytest.approx(rpe.get_statistic(evo_metrics.StatisticsType.rmse), rel=1e-9)
 

@@ -15,7 +15,7 @@ from edge.features import FeatureSpec, FeatureStream, raw_features, sample_featu
 from edge.pipeline import StreamMismatch, Tracker
 from edge.power import Ina3221, Rapl, Unavailable, open_power, parse_tegrastats
 from edge.runtime import VelocityModel
-from edge.trajectory import heading_from_motion, integrate_velocity
+from edge.trajectory import course_from_motion, integrate_velocity
 from firmware_io.recording import list_sequences, read_recording, wire_samples
 
 
@@ -144,8 +144,8 @@ def test_integration_and_heading():
     vel = np.array([[1.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 2.0]])
     pos = integrate_velocity(t, vel, np.array([10.0, 0.0]), t_prev_s=-0.5)
     np.testing.assert_allclose(pos, [[10.5, 0], [11.0, 0], [11.0, 0], [11.0, 1.0]])
-    np.testing.assert_allclose(heading_from_motion(vel, previous_rad=3.0), [0, 0, 0, np.pi / 2])
-    np.testing.assert_allclose(heading_from_motion(np.zeros((2, 2)), previous_rad=3.0), [3.0, 3.0])
+    np.testing.assert_allclose(course_from_motion(vel, previous_rad=3.0), [0, 0, 0, np.pi / 2])
+    np.testing.assert_allclose(course_from_motion(np.zeros((2, 2)), previous_rad=3.0), [3.0, 3.0])
 
 
 def fake_hwmon(root, rails):
@@ -216,3 +216,48 @@ def test_rapl_wraps(tmp_path):
 def test_power_is_unavailable_here(tmp_path):
     reader = open_power("auto", str(tmp_path), "no-such-tegrastats")
     assert isinstance(reader, Unavailable) and reader.read() == {"source": "unavailable"}
+
+
+class ScriptedModel:
+    """Velocities the test chooses, window by window."""
+
+    def __init__(self, spec: FeatureSpec, velocities: list[np.ndarray]) -> None:
+        self.features = spec
+        self._velocities = iter(velocities)
+
+    def step(self, window: np.ndarray) -> np.ndarray:
+        return next(self._velocities)
+
+    def reset(self) -> None:
+        pass
+
+
+def test_heading_is_the_bodys_yaw_while_turning_in_place_and_backing_up():
+    from edge.config import ImuMountConfig
+    from firmware_io.rotations import quat_about_z
+    from firmware_io.schema import empty_samples
+
+    spec = FeatureSpec(magnetometer=False)
+    n = 4 * spec.window
+    samples = empty_samples(n)
+    samples["t_s"] = np.arange(n) / spec.rate_hz
+    samples["acc_mps2"], samples["gyro_radps"] = [0.0, 0.0, 9.8], [0.0, 0.0, 0.5]
+    wrap = (0.3 + 0.5 * samples["t_s"] + np.pi) % (2 * np.pi) - np.pi  # turning at 0.5 rad/s
+    samples["quat_wxyz"] = quat_about_z(wrap)
+    forward = np.tile([[0.5, 0.0]], (spec.window, 1)).astype(np.float32)
+    still = np.zeros((spec.window, 2), dtype=np.float32)
+    # forwards along x, then turning in place, then backing up along x
+    scripted = ScriptedModel(spec, [forward, still, still, -forward])
+    windows = Tracker(scripted).push(samples)
+    assert len(windows) == 4
+    np.testing.assert_allclose(np.concatenate([w.heading_rad for w in windows]), wrap, atol=1e-5)
+    # the course holds through the turn and flips when backing up; the heading does neither
+    np.testing.assert_allclose(windows[1].course_rad, 0.0)
+    np.testing.assert_allclose(np.abs(windows[3].course_rad), np.pi, rtol=1e-6)
+    np.testing.assert_allclose(windows[0].gyro_body_radps[:, 2], 0.5, rtol=1e-6)
+
+    # an IMU mounted turned by 90 deg about z: the body points 90 deg less than the sensor
+    mounted = Tracker(ScriptedModel(spec, [forward] * 4), mount_quat_bs=ImuMountConfig(yaw_deg=90.0).quat_bs).push(samples)
+    np.testing.assert_allclose(np.concatenate([w.heading_rad for w in mounted]),
+                               (wrap - np.pi / 2 + np.pi) % (2 * np.pi) - np.pi, atol=1e-5)
+    np.testing.assert_allclose(mounted[0].gyro_body_radps[:, 2], 0.5, rtol=1e-6)

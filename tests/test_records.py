@@ -20,7 +20,7 @@ ROOMY = RetentionPolicy(max_bytes=1 << 30, keep=8, max_age_s=3600.0, min_free_by
 def window(records: Records, seq: int, samples: int = 200) -> None:
     t = seq + np.arange(samples) / samples
     pos = np.column_stack([t, -t])
-    records.window({"schema": "neurit.pose/1", "robot": "r", "seq": seq, "t": float(t[-1]), "x": float(pos[-1, 0]),
+    records.window({"schema": "neurit.pose/2", "robot": "r", "seq": seq, "t": float(t[-1]), "x": float(pos[-1, 0]),
                     "y": float(pos[-1, 1]), "heading": 0.5, "speed": 1.0, "flags": []}, t, pos, np.full(samples, 0.5),
                    {"seq": seq, "t": float(t[-1]), "preprocess_ms": 0.123, "model_ms": 16.789, "publish_ms": 0.05,
                     "e2e_ms": 18.321, "flags": [], "power": {"source": "ina3221", "total_mw": 7100, "rails": {"VDD_IN": 7100}}})

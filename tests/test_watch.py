@@ -15,7 +15,7 @@ from edge.publish import POSE_SCHEMA, encode, zenoh_config
 
 def pose(robot: str, seq: int, source: str) -> dict:
     return {"schema": POSE_SCHEMA, "robot": robot, "source": source, "seq": seq, "t": float(seq), "x": 1.0, "y": 2.0,
-            "heading": 0.0, "speed": 0.5, "flags": []}
+            "heading": 0.0, "course": 0.0, "speed": 0.5, "flags": []}
 
 
 def start_watch(endpoint: str, *extra: str) -> subprocess.Popen:
@@ -31,7 +31,7 @@ def test_malformed_messages_are_skipped_and_a_shared_robot_id_is_a_conflict():
     try:
         time.sleep(1.0)
         hostile = sessions[0].declare_publisher("neurit/r1/pose")
-        for payload in (b"[1,2,3]", b'{"schema":"neurit.pose/1","robot":"r1","seq":1,"x":NaN}', b"\xff\xfe",
+        for payload in (b"[1,2,3]", b'{"schema":"neurit.pose/2","robot":"r1","seq":1,"x":NaN}', b"\xff\xfe",
                         json.dumps({"schema": POSE_SCHEMA, "robot": "r1", "seq": "one"}).encode()):
             hostile.put(payload)
         hostile.put(encode(pose("r1", 1, "aaaa")))
