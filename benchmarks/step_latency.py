@@ -189,7 +189,7 @@ def int8_accuracy(checkpoint: Path, data: Path, tmp: Path) -> dict:
     scores = {}
     for name, int8 in (("fp32", False), ("int8_quint8", True)):
         export_bundle(checkpoint, tmp / name, int8=int8, data=data, test_metrics=False)
-        metrics = score_bundle(tmp / name, data)
+        metrics = score_bundle(tmp / name, data)["metrics"]
         scores[name] = {split: round(m["mean"]["ate_m"], 4) for split, m in metrics.items()}
     scores["ate_change_m"] = {split: round(scores["int8_quint8"][split] - scores["fp32"][split], 4) for split in scores["fp32"]}
     return scores

@@ -7,6 +7,10 @@ data and seed, and the validation and test metrics. ``load_bundle`` refuses a bu
 whose files, checksum or declarations do not hold together; ``VelocityModel`` then
 checks the ONNX graph itself against the manifest.
 
+A bundle scored on a dataset also carries a covariance model for its poses (manifest
+``covariance``, ``edge.uncertainty``), fitted on its validation split, with its
+calibration; ``Bundle.covariance`` is None for a bundle without one.
+
 A stateful bundle may also carry the step as two stages (manifest ``stages``): the
 ``velocity`` stage (the model's inputs -> the velocity and a handoff of intermediate
 tensors) and the ``state`` stage (the state inputs and the handoff -> the next state),
@@ -21,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from edge.features import FeatureSpec
+from edge.uncertainty import CovarianceError, CovarianceModel
 
 BUNDLE_FORMAT = "neurit-bundle/1"
 MODEL_FILE = "model.onnx"
@@ -58,6 +63,7 @@ class Bundle:
     outputs: dict[str, tuple[int, ...]]
     states: tuple[StatePair, ...]
     stages: tuple[Stage, ...] = ()
+    covariance: CovarianceModel | None = None
 
     @property
     def files(self) -> tuple[str, ...]:
@@ -181,7 +187,11 @@ def load_bundle(path: Path | str) -> Bundle:
     if set(inputs) != {imu} | {s.input for s in states}:
         raise BundleError(f"{manifest_path}: inputs {sorted(inputs)} are not the IMU window plus the state inputs")
     stages = _stages(path, manifest, inputs, outputs, states) if "stages" in manifest else ()
-    return Bundle(path, manifest, features, inputs, outputs, tuple(states), stages)
+    try:
+        covariance = CovarianceModel.from_dict(manifest["covariance"]) if "covariance" in manifest else None
+    except CovarianceError as exc:
+        raise BundleError(f"{manifest_path}: {exc}") from None
+    return Bundle(path, manifest, features, inputs, outputs, tuple(states), stages, covariance)
 
 
 def _check_file_sha256(path: Path, name: object, declared: object) -> None:

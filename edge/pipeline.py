@@ -24,6 +24,7 @@ import numpy as np
 
 from edge.features import FeatureSpec, FeatureStream
 from edge.trajectory import body_yaw_rad, course_from_motion, integrate_velocity
+from edge.uncertainty import Extent, extent_along
 from edge.windowing import WindowAssembler
 from firmware_io.rotations import quat_normalize, quat_rotate
 from firmware_io.schema import SAMPLE_DTYPE
@@ -60,6 +61,7 @@ class WindowResult:
     heading_rad: np.ndarray  # (L,) the body's yaw
     course_rad: np.ndarray  # (L,) the direction of motion
     gyro_body_radps: np.ndarray  # (L, 3) angular rate in the body frame
+    extent: np.ndarray  # (L, 3) elapsed_s, distance_m, turned_rad since the track started (edge.uncertainty)
     flags: tuple[str, ...]
     last_arrival_s: float  # host receive time (monotonic) of the window's last sample
     preprocess_ms: float
@@ -131,6 +133,7 @@ class Tracker:
         self._last: np.void | None = None
         self._pos = np.zeros(2)
         self._course = 0.0
+        self._extent: Extent | None = None
         self._t_prev: float | None = None
         self._flags: set[str] = set()
         self._preprocess_s = 0.0
@@ -232,15 +235,18 @@ class Tracker:
         t = samples["t_s"].astype(np.float64)
         pos = integrate_velocity(t, vel, self._pos, self._t_prev)
         course = course_from_motion(vel, self._course)
+        heading = body_yaw_rad(samples["quat_wxyz"], self.mount_quat_bs)
+        extent, self._extent = extent_along(t, pos, heading, self._extent)
         self._pos, self._course, self._t_prev = pos[-1], float(course[-1]), float(t[-1])
         result = WindowResult(
             seq=self._seq,
             t_s=t,
             vel_mps=vel,
             pos_m=pos,
-            heading_rad=body_yaw_rad(samples["quat_wxyz"], self.mount_quat_bs),
+            heading_rad=heading,
             course_rad=course,
             gyro_body_radps=quat_rotate(self.mount_quat_bs, samples["gyro_radps"]),
+            extent=extent,
             flags=tuple(sorted(self._flags)),
             last_arrival_s=float(samples["host_t_s"][-1]),
             preprocess_ms=self._preprocess_s * 1000.0,

@@ -15,8 +15,10 @@ absolute difference goes into the manifest and fp32 must stay under 1e-4. With
 ``--int8`` (dynamic quantisation with unsigned 8-bit weights, which moved velocities
 least) the change against fp32 is recorded instead. With the dataset at hand, the
 bundle is scored on its validation and test splits through the runtime and the one
-evaluation path (``edge.evaluation``), and the metrics recorded; ``--rescore`` does only
-that, for a bundle made before the evaluation changed (``model.onnx`` is untouched).
+evaluation path (``edge.evaluation``), and the metrics recorded, with the covariance model
+fitted on the validation split and its calibration on every split (``export.covariance``);
+``--rescore`` does only that, for a bundle made before the evaluation changed
+(``model.onnx`` is untouched).
 """
 from __future__ import annotations
 
@@ -41,6 +43,7 @@ from edge.features import FeatureSpec, sample_features
 from edge.runtime import VelocityModel, session_options
 from edge.windowing import window_starts
 from export.architectures import build_network, config_from_dict
+from export.covariance import covariance_report, fit_covariance
 from export.model import HANDOFF_NAMES, StateStage, StepModule, VelocityStage, parameter_count
 from firmware_io.recording import list_sequences, read_recording, read_split, wire_samples
 
@@ -307,7 +310,7 @@ def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: i
                 manifest["stages"] = {name: stage_entry(staging / f"{name}.onnx") for name in STAGE_NAMES}
             write_manifest(staging, manifest)
             if test_metrics:
-                manifest["metrics"] = score_bundle(staging, data or Path(ckpt.get("data", {}).get("root", ""))) or manifest["metrics"]
+                manifest.update(score_bundle(staging, data or Path(ckpt.get("data", {}).get("root", ""))))
                 write_manifest(staging, manifest)
             load_bundle(staging)
             if out.exists():
@@ -334,34 +337,45 @@ def stage_entry(path: Path) -> dict:
 
 def score_bundle(bundle_dir: Path, data: Path) -> dict:
     """Mean and per-sequence metrics of the bundle on each split of ``data`` it was not
-    trained on, through the runtime and ``edge.evaluation``: the numbers the README shows."""
-    metrics = {}
+    trained on, through the runtime and ``edge.evaluation``: the numbers the README shows.
+    With a validation split, also the covariance model fitted there and its calibration on
+    every split. Keys ``metrics`` and, where fitted, ``covariance``; empty without data."""
     if not data or not data.is_dir():
-        return metrics
-    model = None
+        return {}
+    model, results = None, {}
     for split in EVALUATED_SPLITS:
         recordings = read_split(data, split)
         if not recordings:
             continue
         model = model or VelocityModel(load_bundle(bundle_dir))
-        result = evaluate_dataset(model, recordings)
-        metrics[split] = result.to_dict()
-        log.info("%s: ATE %.2f m, RTE %.2f m over %d sequences", split, result.mean["ate_m"], result.mean["rte_m"], len(recordings))
-    return metrics
+        results[split] = evaluate_dataset(model, recordings)
+        log.info("%s: ATE %.2f m, RTE %.2f m over %d sequences", split, results[split].mean["ate_m"],
+                 results[split].mean["rte_m"], len(recordings))
+    if not results:
+        return {}
+    report = {"metrics": {split: result.to_dict() for split, result in results.items()}}
+    if "val" in results:
+        fitted = results["val"].sequences
+        tests = {split: r.sequences for split, r in results.items() if split != "val"}
+        report["covariance"] = covariance_report(fit_covariance(fitted), "val", fitted, tests)
+        for split, shares in report["covariance"]["calibration"].items():
+            log.info("%s: covariance calibration: %.0f %% within 1 sigma, %.0f %% within 2 sigma (goal 68, 95)", split,
+                     100 * shares["position"]["within_1_sigma"], 100 * shares["position"]["within_2_sigma"])
+    return report
 
 
 def rescore(bundle_dir: Path, data: Path) -> dict:
-    """Replace a bundle's manifest metrics with a fresh evaluation; the model is not touched."""
+    """Replace a bundle's manifest metrics and covariance with a fresh evaluation; the model is not touched."""
     load_bundle(bundle_dir)
-    metrics = score_bundle(bundle_dir, data)
-    if not metrics:
+    report = score_bundle(bundle_dir, data)
+    if not report:
         raise ExportError(f"{data} holds none of the splits {', '.join(EVALUATED_SPLITS)}")
     manifest_path = bundle_dir / MANIFEST_FILE
     manifest = json.loads(manifest_path.read_text())
-    manifest["metrics"] = metrics
+    manifest.update(report)
     manifest["metrics_scored"] = {"utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "data": str(data)}
     write_manifest(bundle_dir, manifest)
-    return metrics
+    return report
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,88 @@
+"""The pose covariance: the track's extent, the fit, its calibration, and what a bundle carries."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from edge.bundle import BundleError, load_bundle, write_manifest
+from edge.evaluation import SequenceResult
+from edge.trajectory import Trajectory
+from edge.uncertainty import SIGMA_RADIUS_2D, CovarianceModel, calibration, extent_along
+from export.covariance import fit_covariance, sequence_errors
+
+TRUE = CovarianceModel(position_floor_m2=0.01, position_per_m_m2=0.02, position_per_m2=1e-4, position_per_s_m2=0.001,
+                       heading_floor_rad2=1e-4, heading_per_s_rad2=2e-5, heading_per_rad_rad2=1e-3,
+                       velocity_forward_m2ps2=0.01, velocity_lateral_m2ps2=0.004, yaw_rate_rad2ps2=0.002)
+
+
+def test_the_extent_streams_window_by_window_as_over_the_whole_track():
+    rng = np.random.default_rng(0)
+    t = np.arange(2000) * 0.005
+    pos = np.cumsum(rng.normal(0, 0.01, (2000, 2)), axis=0)
+    heading = np.cumsum(rng.normal(0, 0.02, 2000))
+    whole, _ = extent_along(t, pos, heading)
+    parts, previous = [], None
+    for piece in np.split(np.arange(2000), [200, 400, 1400]):
+        part, previous = extent_along(t[piece], pos[piece], heading[piece], previous)
+        parts.append(part)
+    np.testing.assert_allclose(np.concatenate(parts), whole, atol=1e-9)
+    np.testing.assert_allclose(whole[-1], [t[-1], np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)),
+                                           np.sum(np.abs(np.diff(heading)))], rtol=1e-9)
+    # a heading that wraps from +179 to -179 degrees turned 2 degrees, not 358
+    wrapped, _ = extent_along(t[:2], pos[:2], np.radians([179.0, -179.0]))
+    assert wrapped[-1, 2] == pytest.approx(np.radians(2.0))
+
+
+def synthetic_results(model: CovarianceModel, sequences: int, seed: int) -> list[SequenceResult]:
+    """Straight drives whose position and heading errors are Gaussian with the model's variance
+    at every sample (one unit draw per sequence, so each estimate is a smooth path)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, 60.0, 0.1)
+    results = []
+    for i in range(sequences):
+        speed = rng.uniform(0.3, 1.5)
+        gt_pos = np.column_stack([speed * t, np.zeros_like(t)])
+        gt_heading = 0.2 * np.sin(0.1 * t)
+        extent, _ = extent_along(t, gt_pos, gt_heading)
+        pos = gt_pos + np.sqrt(model.position_variance_m2(extent))[:, None] * rng.standard_normal(2)
+        heading = gt_heading + np.sqrt(model.heading_variance_rad2(extent)) * rng.standard_normal()
+        results.append(SequenceResult(f"s{i}", Trajectory.from_positions(t, pos, heading),
+                                      Trajectory.from_positions(t, gt_pos, gt_heading), {}, "anchor"))
+    return results
+
+
+def test_the_fit_recovers_a_known_model_and_is_calibrated_on_fresh_data():
+    fitted = fit_covariance(synthetic_results(TRUE, 1000, seed=1))
+    extent = np.array([[30.0, 30.0, 0.5], [60.0, 80.0, 1.0]])
+    np.testing.assert_allclose(fitted.position_variance_m2(extent), TRUE.position_variance_m2(extent), rtol=0.25)
+    np.testing.assert_allclose(fitted.heading_variance_rad2(extent), TRUE.heading_variance_rad2(extent), rtol=0.25)
+    fresh = [sequence_errors(r) for r in synthetic_results(TRUE, 1000, seed=2)]
+    shares = calibration(fitted, fresh)
+    assert shares["position"]["within_1_sigma"] == pytest.approx(0.683, abs=0.05)
+    assert shares["position"]["within_2_sigma"] == pytest.approx(0.954, abs=0.05)
+    assert shares["position_unit_ellipses"]["within_1_sigma"] == pytest.approx(0.393, abs=0.05)
+    assert shares["heading"]["within_1_sigma"] == pytest.approx(0.683, abs=0.06)
+    # a model that claims half the variance is caught out
+    overconfident = CovarianceModel(**{k: v / 4 for k, v in TRUE.to_dict().items() if k != "schema"})
+    assert calibration(overconfident, fresh)["position"]["within_1_sigma"] < 0.45
+    assert SIGMA_RADIUS_2D[1] == pytest.approx(1.515, abs=1e-3) and SIGMA_RADIUS_2D[2] == pytest.approx(2.486, abs=1e-3)
+
+
+def test_a_bundle_carries_its_covariance_and_refuses_a_broken_one(tiny_bundle, tmp_path):
+    bundle = load_bundle(tiny_bundle)
+    assert bundle.covariance is not None
+    report = bundle.manifest["covariance"]
+    assert report["fitted_on"]["split"] == "val"
+    for split in ("val", "test-seen", "test-unseen"):
+        shares = report["calibration"][split]["position"]
+        assert 0.0 <= shares["within_1_sigma"] <= shares["within_2_sigma"] <= 1.0
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_bundle, broken)
+    manifest = json.loads((broken / "manifest.json").read_text())
+    manifest["covariance"]["position_per_m_m2"] = -1.0
+    write_manifest(broken, manifest)
+    with pytest.raises(BundleError, match=r"covariance\.position_per_m_m2 must be a finite number >= 0"):
+        load_bundle(broken)
