@@ -98,9 +98,11 @@ def stage(staging: Path, bundle_dir: Path, config: Path) -> dict:
     except BundleError as exc:
         raise DeployError(f"refusing to deploy: {exc}") from None
     try:
-        load_config(config)
+        edge_config = load_config(config)
     except ConfigError as exc:
         raise DeployError(f"refusing to deploy: {exc}") from None
+    if edge_config.ros2.enabled and bundle.covariance is None:
+        raise DeployError(f"refusing to deploy: ros2.enabled, but {bundle_dir} has no covariance model for the odometry")
     staging.mkdir(parents=True)
     wheel = build_wheel(staging)
     (staging / "bundle").mkdir()
@@ -123,6 +125,8 @@ def stage(staging: Path, bundle_dir: Path, config: Path) -> dict:
         "manifest_sha256": bundle.manifest["manifest_sha256"],
         "bundle": Path(bundle_dir).resolve().name,
         "config": Path(config).name,
+        # what the board installs beside the edge extra
+        "extras": ["ros2"] if edge_config.ros2.enabled else [],
     }
     (staging / "release.json").write_text(json.dumps(info, indent=2) + "\n")
     return info

@@ -42,6 +42,20 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
     status_interval_s = 1.0
     config_file = ""          # a Zenoh JSON5 config (TLS, mTLS, user/password, access control); the keys above go on top
 
+    [ros2]                    # ROS 2 over Zenoh as rmw_zenoh speaks it (edge.ros2; the ros2 extra)
+    enabled = false
+    domain_id = 0             # ROS_DOMAIN_ID
+    namespace = ""            # e.g. "/robot1"
+    node = "neurit_edge"
+    odom_topic = "odom"       # nav_msgs/msg/Odometry; relative names resolve in the namespace
+    tf = true                 # also the odom -> base_link transform ...
+    tf_topic = "/tf"          # ... on this topic (tf2_msgs/msg/TFMessage)
+    imu = false               # also every raw sample as sensor_msgs/msg/Imu ...
+    imu_topic = "imu/data"    # ... on this topic
+    odom_frame = "odom"
+    base_frame = "base_link"
+    imu_frame = "imu_link"
+
     [records]
     log_dir = "neurit-logs"   # poses, per-sample track, telemetry (see edge.records)
     capture = false           # also keep the raw serial bytes, a new capture file per run (neurit-import --format ch110)
@@ -70,6 +84,7 @@ import numpy as np
 import zenoh
 
 from edge.publish import endpoint_problem, zenoh_config
+from edge.ros_names import fully_qualified
 from firmware_io.rotations import quat_from_euler
 
 if sys.version_info >= (3, 11):
@@ -133,6 +148,22 @@ class ZenohConfig:
 
 
 @dataclass
+class Ros2Config:
+    enabled: bool = False
+    domain_id: int = 0
+    namespace: str = ""
+    node: str = "neurit_edge"
+    odom_topic: str = "odom"
+    tf: bool = True
+    tf_topic: str = "/tf"
+    imu: bool = False
+    imu_topic: str = "imu/data"
+    odom_frame: str = "odom"
+    base_frame: str = "base_link"
+    imu_frame: str = "imu_link"
+
+
+@dataclass
 class RecordsConfig:
     log_dir: str = "neurit-logs"
     capture: bool = False
@@ -156,6 +187,7 @@ class EdgeConfig:
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     imu_mount: ImuMountConfig = field(default_factory=ImuMountConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    ros2: Ros2Config = field(default_factory=Ros2Config)
     records: RecordsConfig = field(default_factory=RecordsConfig)
     power: PowerConfig = field(default_factory=PowerConfig)
 
@@ -180,6 +212,7 @@ BOUNDS = {
     ("records", "max_age_h"): (0.001, 8760.0),
     ("records", "keep"): (1, 10000),
     ("records", "min_free_mb"): (0.0, 1e7),
+    ("ros2", "domain_id"): (0, 232),
     ("imu_mount", "roll_deg"): (-180.0, 180.0),
     ("imu_mount", "pitch_deg"): (-90.0, 90.0),
     ("imu_mount", "yaw_deg"): (-180.0, 180.0),
@@ -187,6 +220,20 @@ BOUNDS = {
 
 ROBOT_ID_RULE = "1 to 64 characters: letters, digits, _ and -, starting with a letter or digit"
 _ROBOT_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+
+# ROS 2 names (design.ros2.org, "Topic and Service names"): tokens of letters, digits and
+# underscores, not starting with a digit, joined by "/"; a node name is a single token.
+ROS_TOKEN = r"[A-Za-z_][A-Za-z0-9_]*"
+_ROS_NAMES = {
+    "namespace": (re.compile(rf"(/{ROS_TOKEN})*"), 'empty or absolute, e.g. "/robot1"'),
+    "node": (re.compile(ROS_TOKEN), "letters, digits and _, not starting with a digit"),
+    "odom_topic": (re.compile(rf"/?{ROS_TOKEN}(/{ROS_TOKEN})*"), 'a topic name, e.g. "odom" or "/robot1/odom"'),
+    "tf_topic": (re.compile(rf"/?{ROS_TOKEN}(/{ROS_TOKEN})*"), 'a topic name, e.g. "/tf"'),
+    "imu_topic": (re.compile(rf"/?{ROS_TOKEN}(/{ROS_TOKEN})*"), 'a topic name, e.g. "imu/data"'),
+    "odom_frame": (re.compile(r"[A-Za-z0-9_][A-Za-z0-9_/.-]{0,127}"), "a frame id: letters, digits, _ . - /"),
+    "base_frame": (re.compile(r"[A-Za-z0-9_][A-Za-z0-9_/.-]{0,127}"), "a frame id: letters, digits, _ . - /"),
+    "imu_frame": (re.compile(r"[A-Za-z0-9_][A-Za-z0-9_/.-]{0,127}"), "a frame id: letters, digits, _ . - /"),
+}
 
 _TYPE_NAMES = {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list of strings"}
 
@@ -209,6 +256,8 @@ def _coerce(section: str, key: str, value, expected):
         low, high = BOUNDS[(section, key)]
         if not low <= value <= high:
             raise ConfigError(f"{where} must be between {low:g} and {high:g}, got {value!r}")
+    if section == "ros2" and key in _ROS_NAMES and not _ROS_NAMES[key][0].fullmatch(value):
+        raise ConfigError(f"{where} must be {_ROS_NAMES[key][1]}, got {value[:80]!r}")
     if (section, key) == ("zenoh", "robot_id") and not _ROBOT_ID.fullmatch(value):
         raise ConfigError(f"{where} must be {ROBOT_ID_RULE}, got {value[:80]!r}")
     return value
@@ -272,6 +321,7 @@ def check_environment(config: EdgeConfig, port_may_be_missing: bool = False) -> 
     if not (port_may_be_missing and not os.path.lexists(config.serial.port)):
         check_serial_device(config.serial.port)
     check_zenoh(config.zenoh)
+    check_ros2(config.ros2)
     check_log_dir(Path(config.records.log_dir))
 
 
@@ -295,6 +345,20 @@ def check_zenoh(z: ZenohConfig) -> None:
         zenoh_config(z.mode, z.listen, z.connect, z.multicast_scouting, z.config_file)
     except zenoh.ZError as exc:
         raise ConfigError(f"zenoh.config_file: {z.config_file}: {str(exc).splitlines()[0][:200]}") from None
+
+
+def check_ros2(r: Ros2Config) -> None:
+    """ROS 2 needs the ros2 extra, and its publishers distinct topics."""
+    if not r.enabled:
+        return
+    try:
+        import rosbags  # noqa: F401  (the ros2 extra; only checked for here)
+    except ModuleNotFoundError:
+        raise ConfigError("ros2.enabled needs the ros2 extra: pip install 'neurit-edge[ros2]'") from None
+    topics = [r.odom_topic] + ([r.tf_topic] if r.tf else []) + ([r.imu_topic] if r.imu else [])
+    resolved = [fully_qualified(r.namespace, t) for t in topics]
+    if len(set(resolved)) != len(resolved):
+        raise ConfigError(f"ros2: the topics {', '.join(topics)} must be distinct")
 
 
 def check_serial_device(port: str) -> None:

@@ -2,6 +2,9 @@
 
     read (its own thread) -> decode -> preprocess and step (Tracker) -> integrate -> publish and record
 
+Publishing is our own JSON on Zenoh (``edge.publish``) and, with ``[ros2] enabled``, the same
+poses as ROS 2 odometry and tf on the same Zenoh session, as rmw_zenoh speaks it (``edge.ros2``).
+
 It starts only with a valid configuration, a loadable bundle and a serial device; it
 checks the stream against the bundle before the first window; it survives the serial
 device going away, and re-enables one that stays connected but silent; writing records
@@ -24,7 +27,7 @@ import zenoh
 
 from edge.backends import open_model
 from edge.bundle import load_bundle
-from edge.config import EdgeConfig
+from edge.config import ConfigError, EdgeConfig
 from edge.pipeline import StreamMismatch, Tracker, WindowResult
 from edge.power import open_power
 from edge.process import memory_mb
@@ -77,7 +80,12 @@ class Daemon:
         if config.serial.rate_hz != self.bundle.rate_hz:
             log.warning("serial.rate_hz %d differs from the bundle's %g Hz; the stream check will decide",
                         config.serial.rate_hz, self.bundle.rate_hz)
+        if config.ros2.enabled and self.bundle.covariance is None:
+            raise ConfigError(f"ros2.enabled: the bundle {config.model.bundle} has no covariance model for the odometry; "
+                              "score it on a dataset (neurit-export --rescore BUNDLE --data DIR)")
         self.started = time.monotonic()
+        # ROS stamps are wall-clock time; samples carry the host's monotonic arrival time.
+        self.wall_minus_monotonic_ns = time.time_ns() - time.monotonic_ns()
         self.model_ms, self.e2e_ms = LatencyWindow(), LatencyWindow()
         self.windows = 0
 
@@ -103,6 +111,7 @@ class Daemon:
         except (zenoh.ZError, RobotIdTaken) as exc:
             log.error("zenoh: %s", str(exc).splitlines()[0][:300])
             return EXIT_CONFIG
+        ros = self._ros_bridge(publisher)
         power = open_power(cfg.power.source, cfg.power.sysfs_root, cfg.power.tegrastats)
         records = Records(Path(cfg.records.log_dir), retention_policy(cfg), capture=cfg.records.capture)
         exit_code = EXIT_OK
@@ -135,8 +144,12 @@ class Daemon:
                     batch_started = time.monotonic()
                     if decoder.stats.frames > frames:
                         reader.frames_seen()
+                    if ros is not None and len(samples):
+                        ros.publish_imu(samples, self._stamp_ns(samples["host_t_s"]))
                     for result in tracker.push(samples) if len(samples) else ():
                         self._emit(result, publisher, records, power)
+                        if ros is not None:
+                            ros.publish_window(result, int(self._stamp_ns(result.last_arrival_s)))
                         last_window = time.monotonic()
                 publisher.answer_queries()
                 if time.monotonic() - last_window < cfg.pipeline.window_timeout_s:
@@ -164,10 +177,27 @@ class Daemon:
                           "decoder": decoder.stats.as_dict()})
             records.close()
             link.close()
+            if ros is not None:
+                ros.close()
             publisher.close()
             power.close()
             notifier.close()
         return exit_code
+
+    def _ros_bridge(self, publisher: Publisher):
+        """The ROS 2 node on the daemon's Zenoh session, or None when ``ros2.enabled`` is false."""
+        if not self.config.ros2.enabled:
+            return None
+        from edge.ros2 import Ros2Bridge  # the ros2 extra, loaded only when asked for
+
+        bridge = Ros2Bridge(publisher.session, self.config.ros2, self.bundle.covariance, self.bundle.features.magnetometer)
+        log.info("ROS 2 (rmw_zenoh, domain %d): node %s publishing %s", self.config.ros2.domain_id, bridge.node_token_key,
+                 ", ".join(p.topic for p in (bridge.odometry, bridge.tf, bridge.imu) if p is not None))
+        return bridge
+
+    def _stamp_ns(self, host_t_s):
+        """Wall-clock ns of host monotonic times in s (scalar or array)."""
+        return (np.asarray(host_t_s, dtype=np.float64) * 1e9).astype(np.int64) + self.wall_minus_monotonic_ns
 
     def _configure_device(self, link: SerialLink, configurator: DeviceConfigurator) -> bytes:
         """Set the device's rate; returns the stream's first bytes, read with the last reply."""

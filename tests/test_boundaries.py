@@ -65,7 +65,8 @@ def test_imports_point_one_way():
 
 def test_the_daemon_and_its_tools_run_without_loading_scipy(tiny_bundle, recording_dir):
     """scipy.spatial alone costs a board 34 MB of resident memory: the daemon, profile and
-    watch import, load a bundle and push a recording through the pipeline without it."""
+    watch import, load a bundle and push a recording through the pipeline without it (and
+    without rosbags, the ros2 extra, while ROS 2 is off)."""
     code = (
         "import json, sys\n"
         "import edge.daemon, edge.profile, edge.watch, edge.cli\n"
@@ -75,7 +76,7 @@ def test_the_daemon_and_its_tools_run_without_loading_scipy(tiny_bundle, recordi
         "from firmware_io.recording import read_recording, wire_samples\n"
         f"tracker = Tracker(open_model(load_bundle({str(tiny_bundle)!r})))\n"
         f"results = tracker.push(wire_samples(read_recording({str(recording_dir)!r})))\n"
-        "print(json.dumps([len(results), sorted(k for k in sys.modules if k.split('.')[0] == 'scipy')]))\n"
+        "print(json.dumps([len(results), sorted(k for k in sys.modules if k.split('.')[0] in ('scipy', 'rosbags'))]))\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert done.returncode == 0, done.stderr

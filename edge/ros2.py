@@ -1,0 +1,254 @@
+"""ROS 2 over Zenoh, in the wire format of ROS 2's Zenoh middleware, rmw_zenoh.
+
+With ``[ros2] enabled``, the daemon's Zenoh session also appears to a ROS 2 graph as one
+node publishing ``nav_msgs/msg/Odometry`` (``odom`` -> ``base_link``), the same transform
+on ``/tf`` (``tf2_msgs/msg/TFMessage``) and, optionally, the raw ``sensor_msgs/msg/Imu``.
+What rmw_zenoh specifies (``ros2/rmw_zenoh`` ``docs/design.md``), and what this module does:
+
+- Data key expression: ``<domain_id>/<fully qualified topic, no leading slash>/<DDS type
+  name>/<type hash>``, e.g. ``0/odom/nav_msgs::msg::dds_::Odometry_/RIHS01_3cc9...``.
+- Payload: the message in CDR (little-endian, the 4-byte encapsulation header first).
+- Attachment on every put: the publisher's sequence number (int64 LE), the source time in
+  ns since the UNIX epoch (int64 LE), the GID's length (one byte, 16) and the 16-byte GID.
+  rmw_zenoh derives its GIDs from an XXH3 hash of the entity's token; any 16 bytes unique to
+  the publisher serve, and ours are the first 16 bytes of the token's SHA-256.
+- Liveliness tokens, under the hermetic prefix ``@ros2_lv``, that put the node and its
+  publishers in ``ros2 node list`` and ``ros2 topic list``:
+  ``@ros2_lv/<domain>/<zid>/<node id>/<node id>/NN/<enclave>/<namespace>/<node>`` and
+  ``@ros2_lv/<domain>/<zid>/<node id>/<entity id>/MP/<enclave>/<namespace>/<node>/<topic>/<type>/<hash>/<qos>``,
+  names mangled (``/`` -> ``%``, ``%`` alone for an empty one), the QoS as
+  ``reliability:durability:history,depth:deadline s,ns:lifespan s,ns:liveliness,lease s,ns``
+  with every policy we set written out (empty fields are rmw_zenoh's defaults: infinite).
+
+Types and their RIHS01 hashes (REP 2016) come from ``rosbags``' ROS 2 Jazzy type store,
+which also serialises the messages; ``std_msgs/msg/String`` hashes to the value in
+rmw_zenoh's design document. ``rosbags`` is the ``ros2`` extra: a board without ROS never
+imports this module.
+
+Conventions (REP 103, REP 105): the odometry frame is the navigation frame the model's
+velocities are in (origin where tracking started); the pose is planar (z = 0, orientation
+the body's yaw); the twist is in the child frame: forward and lateral velocity, and the
+IMU's angular rate turned into the body frame. Covariances come from the bundle's covariance
+model (``edge.uncertainty``); what the odometry does not estimate (z, roll, pitch and their
+rates) has variance ``UNOBSERVED_VARIANCE``. The IMU message is the device's own: its frame,
+its orientation (``orientation_covariance`` from the device class, ``-1`` in element 0 when
+the stream has no orientation), rates and specific force in SI units (REP 145), and
+covariance zeros ("unknown", the message's convention) for rates and accelerations.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+from rosbags.typesys import Stores, get_typestore
+
+from edge.config import Ros2Config
+from edge.pipeline import WindowResult
+from edge.ros_names import fully_qualified, mangle
+from edge.uncertainty import CovarianceModel
+
+log = logging.getLogger(__name__)
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+ROS_DISTRO = "jazzy"
+ODOMETRY, TF_MESSAGE, IMU = "nav_msgs/msg/Odometry", "tf2_msgs/msg/TFMessage", "sensor_msgs/msg/Imu"
+LIVELINESS_PREFIX = "@ros2_lv"
+UNOBSERVED_VARIANCE = 1e6
+GID_BYTES = 16
+
+# rmw_qos_*_policy_e values
+RELIABLE, VOLATILE, KEEP_LAST = 1, 2, 1
+
+# The CH110's class (HiPNUC datasheet, dynamic accuracy): roll and pitch 0.8 deg, heading
+# 2 deg with the magnetometer; without one the heading drifts without bound.
+ORIENTATION_STD_RAD = {"roll": math.radians(0.8), "pitch": math.radians(0.8), "yaw_9axis": math.radians(2.0),
+                       "yaw_6axis": math.radians(30.0)}
+
+_T = TYPESTORE.types
+
+
+def dds_type_name(ros_type: str) -> str:
+    """``nav_msgs/msg/Odometry`` -> ``nav_msgs::msg::dds_::Odometry_``, the name rmw_zenoh keys on."""
+    package, kind, name = ros_type.split("/")
+    return f"{package}::{kind}::dds_::{name}_"
+
+
+def type_hash(ros_type: str) -> str:
+    return TYPESTORE.hash_rihs01(ros_type)
+
+
+def topic_key(domain_id: int, topic: str, ros_type: str) -> str:
+    return f"{domain_id}/{topic.strip('/')}/{dds_type_name(ros_type)}/{type_hash(ros_type)}"
+
+
+def qos_key(depth: int, reliability: int = RELIABLE, durability: int = VOLATILE, history: int = KEEP_LAST) -> str:
+    return f"{reliability}:{durability}:{history},{depth}:,:,:,,"
+
+
+def node_token(domain_id: int, zid: str, node_id: int, namespace: str, node: str) -> str:
+    return f"{LIVELINESS_PREFIX}/{domain_id}/{zid}/{node_id}/{node_id}/NN/%/{mangle(namespace)}/{node}"
+
+
+def publisher_token(domain_id: int, zid: str, node_id: int, entity_id: int, namespace: str, node: str, topic: str,
+                    ros_type: str, depth: int) -> str:
+    return (f"{LIVELINESS_PREFIX}/{domain_id}/{zid}/{node_id}/{entity_id}/MP/%/{mangle(namespace)}/{node}/"
+            f"{mangle(topic)}/{dds_type_name(ros_type)}/{type_hash(ros_type)}/{qos_key(depth)}")
+
+
+def attachment(sequence: int, source_time_ns: int, gid: bytes) -> bytes:
+    return struct.pack("<qqB", sequence, source_time_ns, len(gid)) + gid
+
+
+def serialize(message, ros_type: str) -> bytes:
+    return bytes(TYPESTORE.serialize_cdr(message, ros_type))
+
+
+def _stamp(time_ns: int):
+    return _T["builtin_interfaces/msg/Time"](sec=time_ns // 1_000_000_000, nanosec=time_ns % 1_000_000_000)
+
+
+def _header(time_ns: int, frame_id: str):
+    return _T["std_msgs/msg/Header"](stamp=_stamp(time_ns), frame_id=frame_id)
+
+
+def _vector(v) -> object:
+    return _T["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
+
+
+def _yaw_quaternion(yaw_rad: float):
+    return _T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw_rad / 2), w=math.cos(yaw_rad / 2))
+
+
+def _diagonal(values) -> np.ndarray:
+    return np.diag(np.asarray(values, dtype=np.float64)).reshape(36)
+
+
+@dataclass(frozen=True)
+class OdometryState:
+    """The pose and twist one odometry message carries, in SI units."""
+
+    x_m: float
+    y_m: float
+    yaw_rad: float
+    vel_body_mps: tuple[float, float]  # forward, lateral
+    gyro_body_radps: tuple[float, float, float]
+    extent: np.ndarray  # (3,) elapsed_s, distance_m, turned_rad
+
+    @classmethod
+    def from_window(cls, result: WindowResult, index: int = -1) -> "OdometryState":
+        yaw = float(result.heading_rad[index])
+        c, s = math.cos(yaw), math.sin(yaw)
+        vx, vy = (float(v) for v in result.vel_mps[index])
+        return cls(float(result.pos_m[index, 0]), float(result.pos_m[index, 1]), yaw, (c * vx + s * vy, -s * vx + c * vy),
+                   tuple(float(g) for g in result.gyro_body_radps[index]), np.asarray(result.extent[index]))
+
+
+def odometry_message(state: OdometryState, time_ns: int, odom_frame: str, base_frame: str, covariance: CovarianceModel):
+    pos_var = float(covariance.position_variance_m2(state.extent))
+    yaw_var = float(covariance.heading_variance_rad2(state.extent))
+    pose = _T["geometry_msgs/msg/Pose"](position=_T["geometry_msgs/msg/Point"](x=state.x_m, y=state.y_m, z=0.0),
+                                        orientation=_yaw_quaternion(state.yaw_rad))
+    twist = _T["geometry_msgs/msg/Twist"](linear=_vector((*state.vel_body_mps, 0.0)), angular=_vector(state.gyro_body_radps))
+    u = UNOBSERVED_VARIANCE
+    return _T[ODOMETRY](
+        header=_header(time_ns, odom_frame),
+        child_frame_id=base_frame,
+        pose=_T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=_diagonal([pos_var, pos_var, u, u, u, yaw_var])),
+        twist=_T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=_diagonal([
+            covariance.velocity_forward_m2ps2, covariance.velocity_lateral_m2ps2, u, u, u, covariance.yaw_rate_rad2ps2])),
+    )
+
+
+def tf_message(state: OdometryState, time_ns: int, odom_frame: str, base_frame: str):
+    transform = _T["geometry_msgs/msg/Transform"](translation=_vector((state.x_m, state.y_m, 0.0)),
+                                                  rotation=_yaw_quaternion(state.yaw_rad))
+    stamped = _T["geometry_msgs/msg/TransformStamped"](header=_header(time_ns, odom_frame), child_frame_id=base_frame,
+                                                       transform=transform)
+    return _T[TF_MESSAGE](transforms=[stamped])
+
+
+def imu_message(sample: np.void, time_ns: int, frame_id: str, magnetometer: bool):
+    """One sample of the device as ``sensor_msgs/msg/Imu`` in its own frame (REP 145)."""
+    q = np.asarray(sample["quat_wxyz"], dtype=np.float64)
+    if np.isfinite(q).all():
+        yaw_std = ORIENTATION_STD_RAD["yaw_9axis" if magnetometer else "yaw_6axis"]
+        orientation = _T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0])
+        orientation_cov = np.diag([ORIENTATION_STD_RAD["roll"] ** 2, ORIENTATION_STD_RAD["pitch"] ** 2, yaw_std**2]).reshape(9)
+    else:
+        orientation = _T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
+        orientation_cov = np.zeros(9)
+        orientation_cov[0] = -1.0
+    return _T[IMU](header=_header(time_ns, frame_id), orientation=orientation, orientation_covariance=orientation_cov,
+                   angular_velocity=_vector(sample["gyro_radps"]), angular_velocity_covariance=np.zeros(9),
+                   linear_acceleration=_vector(sample["acc_mps2"]), linear_acceleration_covariance=np.zeros(9))
+
+
+class _RosPublisher:
+    """One rmw_zenoh publisher: its key, its liveliness token, its sequence and GID."""
+
+    def __init__(self, session: zenoh.Session, names: Ros2Config, zid: str, entity_id: int, topic: str, ros_type: str,
+                 depth: int) -> None:
+        self.ros_type = ros_type
+        self.topic = fully_qualified(names.namespace, topic)
+        self.key = topic_key(names.domain_id, self.topic, ros_type)
+        self.token_key = publisher_token(names.domain_id, zid, 0, entity_id, names.namespace, names.node, self.topic, ros_type, depth)
+        self.gid = hashlib.sha256(self.token_key.encode()).digest()[:GID_BYTES]
+        self._publisher = session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.DROP)
+        self._token = session.liveliness().declare_token(self.token_key)
+        self._sequence = 0
+
+    def put(self, message, time_ns: int) -> None:
+        self._sequence += 1
+        self._publisher.put(serialize(message, self.ros_type), attachment=attachment(self._sequence, time_ns, self.gid))
+
+    def close(self) -> None:
+        for entity in (self._token, self._publisher):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as exc:
+                log.debug("undeclare: %s", exc)
+
+
+class Ros2Bridge:
+    """The daemon's poses (and, if asked, its IMU samples) as a ROS 2 node on a Zenoh session."""
+
+    def __init__(self, session: zenoh.Session, config: Ros2Config, covariance: CovarianceModel, magnetometer: bool = True) -> None:
+        self.config = config
+        self.covariance = covariance
+        self.magnetometer = magnetometer
+        zid = str(session.info.zid())
+        self.node_token_key = node_token(config.domain_id, zid, 0, config.namespace, config.node)
+        self._node_token = session.liveliness().declare_token(self.node_token_key)
+        self.odometry = _RosPublisher(session, config, zid, 1, config.odom_topic, ODOMETRY, depth=10)
+        self.tf = _RosPublisher(session, config, zid, 2, config.tf_topic, TF_MESSAGE, depth=100) if config.tf else None
+        self.imu = _RosPublisher(session, config, zid, 3, config.imu_topic, IMU, depth=10) if config.imu else None
+
+    def publish_window(self, result: WindowResult, time_ns: int) -> None:
+        """The window's last pose as odometry (and tf), stamped ``time_ns``."""
+        self.publish_odometry(OdometryState.from_window(result), time_ns)
+
+    def publish_odometry(self, state: OdometryState, time_ns: int) -> None:
+        c = self.config
+        self.odometry.put(odometry_message(state, time_ns, c.odom_frame, c.base_frame, self.covariance), time_ns)
+        if self.tf is not None:
+            self.tf.put(tf_message(state, time_ns, c.odom_frame, c.base_frame), time_ns)
+
+    def publish_imu(self, samples: np.ndarray, time_ns: np.ndarray) -> None:
+        if self.imu is None:
+            return
+        for sample, stamp in zip(samples, time_ns):
+            self.imu.put(imu_message(sample, int(stamp), self.config.imu_frame, self.magnetometer), int(stamp))
+
+    def close(self) -> None:
+        for publisher in (self.odometry, self.tf, self.imu):
+            if publisher is not None:
+                publisher.close()
+        try:
+            self._node_token.undeclare()
+        except zenoh.ZError as exc:
+            log.debug("undeclare: %s", exc)

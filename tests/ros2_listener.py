@@ -1,0 +1,66 @@
+"""A ROS 2 subscriber's view of a Zenoh network, for tests, in its own process: every rmw_zenoh
+data sample under a domain decoded with mcap_ros2's CDR reader (not the rosbags serialiser
+the daemon uses), its attachment read with Zenoh's own deserialiser, the ``@ros2_lv``
+liveliness tokens, and the daemon's own JSON poses for comparison. Prints one JSON object.
+
+    python ros2_listener.py ENDPOINT DOMAIN SECONDS
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import zenoh
+import zenoh.ext
+from mcap_ros2._dynamic import generate_dynamic
+from rosbags.typesys import Stores, get_typestore
+
+DEFINITIONS = get_typestore(Stores.ROS2_JAZZY)  # message definitions (text) only; decoding is mcap_ros2's
+
+
+def plain(value):
+    if isinstance(value, (int, float, str, bool)) or value is None:
+        return value
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if hasattr(value, "__slots__"):
+        return {name: plain(getattr(value, name)) for name in value.__slots__}
+    return [plain(v) for v in value]
+
+
+def main() -> None:
+    endpoint, domain, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+    config = zenoh.Config()
+    config.insert_json5("mode", '"peer"')
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    decoders, received, poses = {}, [], []
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        dds_type, type_hash = key.split("/")[-2:]
+        package, kind, _, name = dds_type.split("::")
+        ros_type = f"{package}/{kind}/{name.rstrip('_')}"
+        if ros_type not in decoders:
+            text, _ = DEFINITIONS.generate_msgdef(ros_type, ros_version=2)
+            decoders[ros_type] = generate_dynamic(ros_type, text)[ros_type]
+        attachment = sample.attachment.to_bytes() if sample.attachment is not None else b""
+        seq, stamp_ns, gid = zenoh.ext.z_deserialize(tuple[zenoh.ext.Int64, zenoh.ext.Int64, list[zenoh.ext.UInt8]],
+                                                     zenoh.ZBytes(attachment))
+        received.append({"key": key, "type": ros_type, "hash": type_hash, "attachment_bytes": len(attachment),
+                         "seq": seq, "stamp_ns": stamp_ns, "gid": bytes(gid).hex(), "received_ns": time.time_ns(),
+                         "message": plain(decoders[ros_type](sample.payload.to_bytes()))})
+
+    with zenoh.open(config) as session:
+        data = session.declare_subscriber(f"{domain}/**", on_sample)
+        own = session.declare_subscriber("neurit/*/pose", lambda s: poses.append(json.loads(s.payload.to_bytes())))
+        time.sleep(seconds)
+        tokens = sorted(str(r.ok.key_expr) for r in session.liveliness().get(f"@ros2_lv/{domain}/**", timeout=3.0) if r.ok)
+        data.undeclare()
+        own.undeclare()
+    print(json.dumps({"messages": received, "tokens": tokens, "poses": poses}))
+
+
+if __name__ == "__main__":
+    main()

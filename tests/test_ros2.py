@@ -1,0 +1,171 @@
+"""ROS 2 over Zenoh: what the daemon publishes, decoded in another process by an independent
+CDR reader, against rmw_zenoh's specification (ros2/rmw_zenoh docs/design.md)."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import free_port
+from edge.config import ConfigError, parse_config
+from firmware_io.recording import list_sequences
+
+pytest.importorskip("rosbags")
+pytest.importorskip("mcap_ros2")
+
+# RIHS01 type hashes of ROS 2 Jazzy (rosbags' Jazzy store; String's is the design document's example)
+HASHES = {
+    "nav_msgs::msg::dds_::Odometry_": "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0",
+    "tf2_msgs::msg::dds_::TFMessage_": "RIHS01_e369d0f05a23ae52508854b66f6aa0437f3449d652e8cbf22d5abe85d020f087",
+    "sensor_msgs::msg::dds_::Imu_": "RIHS01_7d9a00ff131080897a5ec7e26e315954b8eae3353c3f995c55faf71574000b5b",
+}
+DOMAIN = 7
+
+
+def test_type_hashes_are_jazzys():
+    from edge.ros2 import type_hash
+
+    assert type_hash("std_msgs/msg/String") == "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
+    for dds, expected in HASHES.items():
+        package, kind, _, name = dds.split("::")
+        assert type_hash(f"{package}/{kind}/{name[:-1]}") == expected
+
+
+def qos_from_key(qos: str) -> dict:
+    """rmw_zenoh's keyexpr_to_qos: six ':'-separated policies, the timed ones ','-separated."""
+    parts = qos.split(":")
+    assert len(parts) == 6
+    history, depth = parts[2].split(",")
+    assert len(parts[3].split(",")) == 2 and len(parts[4].split(",")) == 2 and len(parts[5].split(",")) == 3
+    return {"reliability": parts[0], "durability": parts[1], "history": history, "depth": depth}
+
+
+def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, tiny_dataset, tmp_path):
+    link, endpoint = tmp_path / "ch110", f"tcp/127.0.0.1:{free_port()}"
+    config = tmp_path / "edge.toml"
+    config.write_text(
+        f'[serial]\nport = "{link}"\n\n[model]\nbundle = "{tiny_bundle}"\n\n'
+        f'[zenoh]\nrobot_id = "r1"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\n\n'
+        f'[ros2]\nenabled = true\ndomain_id = {DOMAIN}\nnamespace = "/robot1"\nimu = true\n\n'
+        f'[records]\nlog_dir = "{tmp_path / "logs"}"\n'
+    )
+    recording = list_sequences(tiny_dataset, "test-unseen")[0]
+    emulator = subprocess.Popen([sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(recording),
+                                 "--link", str(link), "--speed", "2"], stderr=subprocess.DEVNULL)
+    listener = subprocess.Popen([sys.executable, str(Path(__file__).with_name("ros2_listener.py")), endpoint, str(DOMAIN), "14"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 20
+    while not os.path.lexists(link) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    daemon_log = open(tmp_path / "daemon.log", "w")
+    daemon = subprocess.Popen([sys.executable, "-m", "edge.cli", "run", "--config", str(config)], stderr=daemon_log)
+    try:
+        out, err = listener.communicate(timeout=60)
+        assert listener.returncode == 0, err
+        daemon.send_signal(signal.SIGTERM)
+        assert daemon.wait(20) == 0
+    finally:
+        for process in (daemon, emulator, listener):
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+        daemon_log.close()
+    seen = json.loads(out)
+    messages, tokens, poses = seen["messages"], seen["tokens"], seen["poses"]
+
+    # The graph: one node, three publishers, under the daemon's Zenoh session id.
+    zid = poses[0]["source"]
+    node = f"@ros2_lv/{DOMAIN}/{zid}/0/0/NN/%/%robot1/neurit_edge"
+    assert node in tokens and len(tokens) == 4
+    publishers = {}
+    for token in tokens:
+        if token == node:
+            continue
+        m = re.fullmatch(rf"@ros2_lv/{DOMAIN}/{zid}/0/(\d+)/MP/%/%robot1/neurit_edge/([^/]+)/([^/]+)/([^/]+)/([^/]+)", token)
+        assert m, token
+        publishers[m.group(2).replace("%", "/")] = (m.group(3), m.group(4), qos_from_key(m.group(5)))
+    assert {t: (dds, h) for t, (dds, h, _) in publishers.items()} == {
+        "/robot1/odom": ("nav_msgs::msg::dds_::Odometry_", HASHES["nav_msgs::msg::dds_::Odometry_"]),
+        "/tf": ("tf2_msgs::msg::dds_::TFMessage_", HASHES["tf2_msgs::msg::dds_::TFMessage_"]),
+        "/robot1/imu/data": ("sensor_msgs::msg::dds_::Imu_", HASHES["sensor_msgs::msg::dds_::Imu_"]),
+    }
+    assert publishers["/robot1/odom"][2] == {"reliability": "1", "durability": "2", "history": "1", "depth": "10"}
+    assert publishers["/tf"][2]["depth"] == "100"
+
+    by_key: dict[str, list[dict]] = {}
+    for message in messages:
+        by_key.setdefault(message["key"], []).append(message)
+    odom_key = f"{DOMAIN}/robot1/odom/nav_msgs::msg::dds_::Odometry_/{HASHES['nav_msgs::msg::dds_::Odometry_']}"
+    tf_key = f"{DOMAIN}/tf/tf2_msgs::msg::dds_::TFMessage_/{HASHES['tf2_msgs::msg::dds_::TFMessage_']}"
+    imu_key = f"{DOMAIN}/robot1/imu/data/sensor_msgs::msg::dds_::Imu_/{HASHES['sensor_msgs::msg::dds_::Imu_']}"
+    assert set(by_key) == {odom_key, tf_key, imu_key}
+    odometry, tf, imu = by_key[odom_key], by_key[tf_key], by_key[imu_key]
+    assert len(odometry) >= 8 and len(tf) == len(odometry) and len(imu) >= 150 * len(odometry)
+
+    # Attachments: 8 + 8 + 1 + 16 bytes, sequence numbers counting up by one per publisher, the
+    # source time equal to the header's stamp, one GID per publisher.
+    for stream in (odometry, tf, imu):
+        assert all(m["attachment_bytes"] == 33 for m in stream)
+        seqs = [m["seq"] for m in stream]
+        assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+        assert len({m["gid"] for m in stream}) == 1 and len(bytes.fromhex(stream[0]["gid"])) == 16
+    assert len({odometry[0]["gid"], tf[0]["gid"], imu[0]["gid"]}) == 3
+
+    pose_by_seq = {p["seq"]: p for p in poses}
+    variances = []
+    for message, transform in zip(odometry, tf):
+        odom = message["message"]
+        stamp = odom["header"]["stamp"]
+        stamp_ns = stamp["sec"] * 1_000_000_000 + stamp["nanosec"]
+        assert message["stamp_ns"] == stamp_ns and abs(message["received_ns"] - stamp_ns) < 2e9  # wall clock, and recent
+        assert odom["header"]["frame_id"] == "odom" and odom["child_frame_id"] == "base_link"
+        pose = pose_by_seq[message["seq"] - 1]  # the window the odometry carries
+        position, q = odom["pose"]["pose"]["position"], odom["pose"]["pose"]["orientation"]
+        assert (position["x"], position["y"], position["z"]) == pytest.approx((pose["x"], pose["y"], 0.0), abs=1e-9)
+        assert math.atan2(2 * q["w"] * q["z"], 1 - 2 * q["z"] ** 2) == pytest.approx(pose["heading"], abs=1e-9)
+        assert q["x"] == q["y"] == 0.0
+        linear = odom["twist"]["twist"]["linear"]
+        assert math.hypot(linear["x"], linear["y"]) == pytest.approx(pose["speed"], abs=1e-6) and linear["z"] == 0.0
+        cov = np.array(odom["pose"]["covariance"]).reshape(6, 6)
+        assert np.count_nonzero(cov - np.diag(np.diag(cov))) == 0
+        assert cov[0, 0] == cov[1, 1] > 0 and cov[2, 2] == cov[3, 3] == cov[4, 4] == 1e6 and cov[5, 5] > 0
+        variances.append(cov[0, 0])
+        twist_cov = np.diag(np.array(odom["twist"]["covariance"]).reshape(6, 6))
+        assert twist_cov[0] > 0 and twist_cov[1] > 0 and twist_cov[5] > 0
+        (stamped,) = transform["message"]["transforms"]
+        assert stamped["header"] == odom["header"] and stamped["child_frame_id"] == "base_link"
+        assert stamped["transform"]["translation"] == {"x": position["x"], "y": position["y"], "z": 0.0}
+        assert stamped["transform"]["rotation"] == q
+    assert variances[-1] > variances[0]  # dead reckoning grows less certain
+
+    # specific force in m/s^2, gravity included: about 9.8 on average
+    acc = np.array([[m["message"]["linear_acceleration"][a] for a in "xyz"] for m in imu])
+    assert np.linalg.norm(acc, axis=1).mean() == pytest.approx(9.8, abs=0.3)
+    for message in imu[:: max(1, len(imu) // 50)]:
+        sample = message["message"]
+        assert sample["header"]["frame_id"] == "imu_link"
+        q = sample["orientation"]
+        assert math.isclose(math.sqrt(q["w"] ** 2 + q["x"] ** 2 + q["y"] ** 2 + q["z"] ** 2), 1.0, abs_tol=1e-5)
+        assert sample["orientation_covariance"][0] > 0 and sample["angular_velocity_covariance"] == [0.0] * 9
+
+
+def test_ros2_configuration_is_checked():
+    with pytest.raises(ConfigError, match=r"ros2\.namespace must be empty or absolute"):
+        parse_config({"ros2": {"namespace": "robot1"}})
+    with pytest.raises(ConfigError, match=r"ros2\.node must be letters"):
+        parse_config({"ros2": {"node": "neurit-edge"}})
+    with pytest.raises(ConfigError, match=r"ros2\.domain_id must be between 0 and 232"):
+        parse_config({"ros2": {"domain_id": 300}})
+    from edge.config import check_ros2
+
+    with pytest.raises(ConfigError, match="must be distinct"):
+        check_ros2(parse_config({"ros2": {"enabled": True, "odom_topic": "/tf"}}).ros2)
