@@ -1,7 +1,7 @@
 """``neurit-edge``: the tracking daemon and its tools.
 
-    neurit-edge run [--config edge.toml] [--port P] [--bundle B] [--robot-id ID] [--listen EP] [--connect EP] [--log-dir D] [--mode cpu|gpu]
-    neurit-edge replay --bundle B --recording SEQ_DIR --out DIR [--mode cpu|gpu] [--backend onnxruntime|tensorrt] [--align anchor|se2]
+    neurit-edge run [--config edge.toml] [--port P] [--bundle B] [--robot-id ID] [--listen EP] [--connect EP] [--log-dir D] [--mode cpu|gpu] [--mcap FILE]
+    neurit-edge replay --bundle B --recording SEQ_DIR --out DIR [--mode cpu|gpu] [--backend onnxruntime|tensorrt] [--align anchor|se2] [--mcap FILE]
     neurit-edge watch [--robot ID] [--connect EP] [--json]
     neurit-edge check [--config edge.toml] [--bundle B] [--mode cpu|gpu]
     neurit-edge tum [--log-dir neurit-logs] OUT.tum
@@ -41,7 +41,7 @@ def daemon_config(args: argparse.Namespace, port_may_be_missing: bool = False) -
     apply_overrides(config, {
         "serial.port": args.port, "model.bundle": args.bundle, "zenoh.robot_id": args.robot_id,
         "zenoh.listen": args.listen, "zenoh.connect": args.connect, "records.log_dir": args.log_dir,
-        "model.mode": args.mode, "zenoh.mode": args.zenoh_mode,
+        "model.mode": args.mode, "zenoh.mode": args.zenoh_mode, "records.mcap": args.mcap,
     })
     check_environment(config, port_may_be_missing)
     if port_may_be_missing and not os.path.lexists(config.serial.port):
@@ -91,16 +91,20 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if (out / "trajectory.tum").exists() and not args.overwrite:
         log.error("%s already holds a replay; pass --overwrite or choose another --out", out)
         return 2
+    if args.mcap and Path(args.mcap).exists():
+        log.error("%s exists; choose another --mcap (a recording is never written over)", args.mcap)
+        return 2
     try:
-        model = open_model(load_bundle(args.bundle), backend=args.backend, mode=args.mode, precision=args.precision)
+        bundle = load_bundle(args.bundle)
+        model = open_model(bundle, backend=args.backend, mode=args.mode, precision=args.precision)
         recording = read_recording(args.recording)
     except (BundleError, GpuUnavailable, RecordingError, ValueError) as exc:
         log.error("%s", exc)
         return 2
     name = Path(args.recording).name
     try:
-        trajectory, result = replay(model, recording, name, args.align)
-    except (StreamMismatch, EvaluationError) as exc:
+        trajectory, result = replay(model, recording, name, args.align, Path(args.mcap) if args.mcap else None, bundle.covariance)
+    except (StreamMismatch, EvaluationError, ValueError, OSError) as exc:
         log.error("%s: %s", args.recording, exc)
         return 2
     written = write_outputs(out, trajectory, result, name)
@@ -182,6 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
         command.add_argument("--zenoh-mode", choices=("peer", "client"))
         command.add_argument("--log-dir")
         command.add_argument("--mode", choices=("cpu", "gpu"))
+        command.add_argument("--mcap", help="also record the raw IMU, odometry, tf and status as MCAP here (records.mcap)")
     run.set_defaults(func=cmd_run)
     check.set_defaults(func=cmd_check)
 
@@ -193,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--backend", choices=("onnxruntime", "tensorrt"), default="onnxruntime")
     replay.add_argument("--precision", choices=("fp32", "fp16"), default="fp32")
     replay.add_argument("--overwrite", action="store_true")
+    replay.add_argument("--mcap", help="also record the samples, odometry, tf and status as MCAP (ROS 2 messages) here")
     replay.add_argument("--align", choices=("anchor", "se2"), default="anchor",
                         help="anchor: ground truth from the same start (default); se2: also fit rotation and shift")
     replay.set_defaults(func=cmd_replay)

@@ -59,6 +59,7 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
     [records]
     log_dir = "neurit-logs"   # poses, per-sample track, telemetry (see edge.records)
     capture = false           # also keep the raw serial bytes, a new capture file per run (neurit-import --format ch110)
+    mcap = ""                 # also record IMU, odometry, tf and status as MCAP here (ROS 2 messages; the ros2 extra)
     max_mb = 16.0             # a file is rotated before it passes this size ...
     max_age_h = 24.0          # ... or this age
     keep = 8                  # files kept per stream: at most 4 x keep x max_mb on disk
@@ -167,6 +168,7 @@ class Ros2Config:
 class RecordsConfig:
     log_dir: str = "neurit-logs"
     capture: bool = False
+    mcap: str = ""
     max_mb: float = 16.0
     max_age_h: float = 24.0
     keep: int = 8
@@ -321,8 +323,10 @@ def check_environment(config: EdgeConfig, port_may_be_missing: bool = False) -> 
     if not (port_may_be_missing and not os.path.lexists(config.serial.port)):
         check_serial_device(config.serial.port)
     check_zenoh(config.zenoh)
-    check_ros2(config.ros2)
+    check_ros2(config.ros2, config.records.mcap)
     check_log_dir(Path(config.records.log_dir))
+    if config.records.mcap:
+        check_log_dir(Path(config.records.mcap).parent)
 
 
 def check_model(m: ModelConfig) -> None:
@@ -347,14 +351,14 @@ def check_zenoh(z: ZenohConfig) -> None:
         raise ConfigError(f"zenoh.config_file: {z.config_file}: {str(exc).splitlines()[0][:200]}") from None
 
 
-def check_ros2(r: Ros2Config) -> None:
-    """ROS 2 needs the ros2 extra, and its publishers distinct topics."""
-    if not r.enabled:
+def check_ros2(r: Ros2Config, mcap: str = "") -> None:
+    """ROS 2 and MCAP records need the ros2 extra, and the publishers distinct topics."""
+    if not (r.enabled or mcap):
         return
     try:
         import rosbags  # noqa: F401  (the ros2 extra; only checked for here)
     except ModuleNotFoundError:
-        raise ConfigError("ros2.enabled needs the ros2 extra: pip install 'neurit-edge[ros2]'") from None
+        raise ConfigError("ros2.enabled and records.mcap need the ros2 extra: pip install 'neurit-edge[ros2]'") from None
     topics = [r.odom_topic] + ([r.tf_topic] if r.tf else []) + ([r.imu_topic] if r.imu else [])
     resolved = [fully_qualified(r.namespace, t) for t in topics]
     if len(set(resolved)) != len(resolved):

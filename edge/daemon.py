@@ -80,9 +80,9 @@ class Daemon:
         if config.serial.rate_hz != self.bundle.rate_hz:
             log.warning("serial.rate_hz %d differs from the bundle's %g Hz; the stream check will decide",
                         config.serial.rate_hz, self.bundle.rate_hz)
-        if config.ros2.enabled and self.bundle.covariance is None:
-            raise ConfigError(f"ros2.enabled: the bundle {config.model.bundle} has no covariance model for the odometry; "
-                              "score it on a dataset (neurit-export --rescore BUNDLE --data DIR)")
+        if (config.ros2.enabled or config.records.mcap) and self.bundle.covariance is None:
+            raise ConfigError(f"ros2.enabled / records.mcap: the bundle {config.model.bundle} has no covariance model for the "
+                              "odometry; score it on a dataset (neurit-export --rescore BUNDLE --data DIR)")
         self.started = time.monotonic()
         # ROS stamps are wall-clock time; samples carry the host's monotonic arrival time.
         self.wall_minus_monotonic_ns = time.time_ns() - time.monotonic_ns()
@@ -112,6 +112,7 @@ class Daemon:
             log.error("zenoh: %s", str(exc).splitlines()[0][:300])
             return EXIT_CONFIG
         ros = self._ros_bridge(publisher)
+        mcap = self._mcap_recorder()
         power = open_power(cfg.power.source, cfg.power.sysfs_root, cfg.power.tegrastats)
         records = Records(Path(cfg.records.log_dir), retention_policy(cfg), capture=cfg.records.capture)
         exit_code = EXIT_OK
@@ -144,12 +145,19 @@ class Daemon:
                     batch_started = time.monotonic()
                     if decoder.stats.frames > frames:
                         reader.frames_seen()
-                    if ros is not None and len(samples):
-                        ros.publish_imu(samples, self._stamp_ns(samples["host_t_s"]))
+                    if len(samples) and (ros is not None or mcap is not None):
+                        stamps = self._stamp_ns(samples["host_t_s"])
+                        if ros is not None:
+                            ros.publish_imu(samples, stamps)
+                        if mcap is not None:
+                            mcap.imu(samples, stamps)
                     for result in tracker.push(samples) if len(samples) else ():
                         self._emit(result, publisher, records, power)
+                        stamp = int(self._stamp_ns(result.last_arrival_s))
                         if ros is not None:
-                            ros.publish_window(result, int(self._stamp_ns(result.last_arrival_s)))
+                            ros.publish_window(result, stamp)
+                        if mcap is not None:
+                            mcap.window(result, stamp)
                         last_window = time.monotonic()
                 publisher.answer_queries()
                 if time.monotonic() - last_window < cfg.pipeline.window_timeout_s:
@@ -160,7 +168,10 @@ class Daemon:
                     log.error("no window for %.0f s: watchdog pings stopped, so that systemd restarts the daemon",
                               cfg.pipeline.window_timeout_s)
                 if time.monotonic() >= next_status:
-                    publisher.publish_status(self._status(decoder, tracker, link, reader, power, records))
+                    status = self._status(decoder, tracker, link, reader, power, records)
+                    publisher.publish_status(status)
+                    if mcap is not None:
+                        mcap.status(status, time.time_ns())
                     # A power cut loses at most one status interval of records.
                     records.flush()
                     next_status = time.monotonic() + cfg.zenoh.status_interval_s
@@ -176,6 +187,8 @@ class Daemon:
             records.note({"event": "stop", "utc": time.time(), "windows": self.windows, "partial_window_dropped_samples": dropped,
                           "decoder": decoder.stats.as_dict()})
             records.close()
+            if mcap is not None:
+                mcap.close()
             link.close()
             if ros is not None:
                 ros.close()
@@ -194,6 +207,16 @@ class Daemon:
         log.info("ROS 2 (rmw_zenoh, domain %d): node %s publishing %s", self.config.ros2.domain_id, bridge.node_token_key,
                  ", ".join(p.topic for p in (bridge.odometry, bridge.tf, bridge.imu) if p is not None))
         return bridge
+
+    def _mcap_recorder(self):
+        """The MCAP recording of ``records.mcap``, or None when it is not set."""
+        if not self.config.records.mcap:
+            return None
+        from edge.mcap_record import McapRecorder  # the ros2 extra, loaded only when asked for
+
+        r = self.config.records
+        return McapRecorder(Path(r.mcap), self.config.ros2, self.bundle.covariance, self.bundle.features.magnetometer,
+                            max_bytes=int(r.max_mb * 2**20), keep=r.keep)
 
     def _stamp_ns(self, host_t_s):
         """Wall-clock ns of host monotonic times in s (scalar or array)."""

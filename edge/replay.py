@@ -12,21 +12,58 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.evaluation import SequenceResult, evaluate_trajectory, track
-from edge.pipeline import StepModel
+from edge.evaluation import SequenceResult, evaluate_trajectory, track_windows, trajectory_from_windows
+from edge.pipeline import StepModel, WindowResult
 from edge.records import tum_lines
 from edge.trajectory import Trajectory
-from firmware_io.recording import Recording
+from edge.uncertainty import CovarianceModel
+from firmware_io.recording import Recording, wire_samples
 
 log = logging.getLogger(__name__)
 
 
-def replay(model: StepModel, recording: Recording, name: str, alignment: str = "anchor") -> tuple[Trajectory, SequenceResult | None]:
-    """The estimated trajectory, and its evaluation where the recording has ground truth."""
-    trajectory = track(model, recording)
+def replay(model: StepModel, recording: Recording, name: str, alignment: str = "anchor", mcap: Path | None = None,
+           covariance: CovarianceModel | None = None) -> tuple[Trajectory, SequenceResult | None]:
+    """The estimated trajectory, and its evaluation where the recording has ground truth;
+    with ``mcap``, the samples and windows also recorded there (``edge.mcap_record``)."""
+    samples = wire_samples(recording)
+    windows = track_windows(model, samples)
+    if mcap is not None:
+        write_mcap(mcap, samples, windows, covariance, model.features.magnetometer)
+    trajectory = trajectory_from_windows(windows)
     if recording.groundtruth is None or len(trajectory) < 2:
         return trajectory, None
     return trajectory, evaluate_trajectory(trajectory, recording, name, alignment)
+
+
+def write_mcap(path: Path, samples: np.ndarray, windows: list[WindowResult], covariance: CovarianceModel | None,
+               magnetometer: bool) -> None:
+    """The replay as the daemon would have recorded it, stamped with the device clock: every
+    sample, each window's odometry and tf, and a status per window."""
+    from edge.config import EdgeConfig
+    from edge.mcap_record import McapRecorder  # the ros2 extra
+
+    if covariance is None:
+        raise ValueError("--mcap records odometry with a covariance, and this bundle has none "
+                         "(neurit-export --rescore BUNDLE --data DIR fits it)")
+    config = EdgeConfig()
+    recorder = McapRecorder(path, config.ros2, covariance, magnetometer, max_bytes=int(config.records.max_mb * 2**20),
+                            keep=config.records.keep)
+    stamps = (samples["t_s"] * 1e9).astype(np.int64)
+    done = 0
+    for window in windows:
+        until = int(np.searchsorted(samples["t_s"], window.t_s[-1], side="right"))
+        recorder.imu(samples[done:until], stamps[done:until])
+        done = until
+        stamp = int(window.t_s[-1] * 1e9)
+        recorder.window(window, stamp)
+        recorder.status({"windows": window.seq + 1, "flags": ",".join(window.flags) or "-",
+                         "model_ms": round(window.model_ms, 3), "preprocess_ms": round(window.preprocess_ms, 3)}, stamp)
+    recorder.imu(samples[done:], stamps[done:])
+    recorder.close()
+    if recorder.failed:
+        raise OSError(f"{path}: {recorder.failed}")
+    log.info("wrote %d messages to %s", recorder.messages, ", ".join(str(p) for p in recorder.files))
 
 
 def write_outputs(out: Path, trajectory: Trajectory, result: SequenceResult | None, name: str) -> list[Path]:

@@ -57,6 +57,7 @@ log = logging.getLogger(__name__)
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 ROS_DISTRO = "jazzy"
 ODOMETRY, TF_MESSAGE, IMU = "nav_msgs/msg/Odometry", "tf2_msgs/msg/TFMessage", "sensor_msgs/msg/Imu"
+DIAGNOSTICS = "diagnostic_msgs/msg/DiagnosticArray"
 LIVELINESS_PREFIX = "@ros2_lv"
 UNOBSERVED_VARIANCE = 1e6
 GID_BYTES = 16
@@ -108,6 +109,12 @@ def serialize(message, ros_type: str) -> bytes:
     return bytes(TYPESTORE.serialize_cdr(message, ros_type))
 
 
+def message_definition(ros_type: str) -> str:
+    """The type's ``.msg`` text with its dependencies, as rosbag2 and MCAP's ``ros2msg`` schemas hold it."""
+    text, _ = TYPESTORE.generate_msgdef(ros_type, ros_version=2)
+    return text
+
+
 def _stamp(time_ns: int):
     return _T["builtin_interfaces/msg/Time"](sec=time_ns // 1_000_000_000, nanosec=time_ns % 1_000_000_000)
 
@@ -126,6 +133,27 @@ def _yaw_quaternion(yaw_rad: float):
 
 def _diagonal(values) -> np.ndarray:
     return np.diag(np.asarray(values, dtype=np.float64)).reshape(36)
+
+
+def _flatten(table: dict, prefix: str = "") -> list[tuple[str, str]]:
+    pairs = []
+    for key, value in table.items():
+        name = f"{prefix}{key}"
+        pairs += _flatten(value, f"{name}.") if isinstance(value, dict) else [(name, str(value))]
+    return pairs
+
+
+def diagnostics_message(status: dict, time_ns: int, node: str):
+    """The daemon's status as one ``diagnostic_msgs/DiagnosticStatus``: every field a key/value
+    (nested keys joined by dots); WARN once the model's state was reset or the stream dropped samples."""
+    pipeline, decoder = status.get("pipeline", {}), status.get("decoder", {})
+    troubled = pipeline.get("state_resets", 0) or decoder.get("dropped_samples", 0)
+    level = 1 if troubled else 0  # DiagnosticStatus.WARN, .OK (a byte)
+    summary = (f"{status.get('windows', 0)} windows, {pipeline.get('state_resets', 0)} state resets, "
+               f"{decoder.get('dropped_samples', 0)} samples dropped")
+    values = [_T["diagnostic_msgs/msg/KeyValue"](key=k, value=v) for k, v in _flatten(status)]
+    entry = _T["diagnostic_msgs/msg/DiagnosticStatus"](level=level, name=node, message=summary, hardware_id="ch110", values=values)
+    return _T[DIAGNOSTICS](header=_header(time_ns, ""), status=[entry])
 
 
 @dataclass(frozen=True)

@@ -56,7 +56,7 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
         f'[serial]\nport = "{link}"\n\n[model]\nbundle = "{tiny_bundle}"\n\n'
         f'[zenoh]\nrobot_id = "r1"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\n\n'
         f'[ros2]\nenabled = true\ndomain_id = {DOMAIN}\nnamespace = "/robot1"\nimu = true\n\n'
-        f'[records]\nlog_dir = "{tmp_path / "logs"}"\n'
+        f'[records]\nlog_dir = "{tmp_path / "logs"}"\nmcap = "{tmp_path / "run.mcap"}"\n'
     )
     recording = list_sequences(tiny_dataset, "test-unseen")[0]
     emulator = subprocess.Popen([sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(recording),
@@ -156,6 +156,19 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
         q = sample["orientation"]
         assert math.isclose(math.sqrt(q["w"] ** 2 + q["x"] ** 2 + q["y"] ** 2 + q["z"] ** 2), 1.0, abs_tol=1e-5)
         assert sample["orientation_covariance"][0] > 0 and sample["angular_velocity_covariance"] == [0.0] * 9
+
+    # The same run recorded as MCAP, finished cleanly at SIGTERM: what went out is what was recorded.
+    from test_mcap import read_mcap
+
+    recorded = read_mcap(tmp_path / "run.mcap")
+    assert set(recorded) - {"profile"} == {"/robot1/odom", "/tf", "/robot1/imu/data", "/diagnostics"}
+    published = {m["seq"]: m for m in odometry}
+    for sequence, (log_time, _, odom) in enumerate(recorded["/robot1/odom"], start=1):
+        if sequence in published:
+            sent = published[sequence]["message"]["pose"]["pose"]["position"]
+            assert log_time == published[sequence]["stamp_ns"]
+            assert (odom.pose.pose.position.x, odom.pose.pose.position.y) == (sent["x"], sent["y"])
+    assert len(recorded["/robot1/odom"]) >= len(odometry) and len(recorded["/diagnostics"]) >= 5
 
 
 def test_ros2_configuration_is_checked():

@@ -1,0 +1,154 @@
+"""Recordings in MCAP, as ROS 2 and Foxglove read them (``run --mcap``, ``replay --mcap``).
+
+One MCAP file per segment, profile ``ros2``, schemas ``ros2msg`` (the ``.msg`` text with its
+dependencies), messages CDR: what rosbag2's MCAP storage writes, so ``ros2 bag play -s mcap
+FILE`` and Foxglove open a file directly. Topics are the ROS 2 ones the daemon publishes
+(``edge.ros2``, names resolved in ``ros2.namespace``):
+
+- ``/imu/data`` (``sensor_msgs/msg/Imu``): every raw sample;
+- ``/odom`` (``nav_msgs/msg/Odometry``) and ``/tf`` (``tf2_msgs/msg/TFMessage``): every window;
+- ``/diagnostics`` (``diagnostic_msgs/msg/DiagnosticArray``): the daemon's status.
+
+Times: the daemon stamps with the wall clock (a sample's arrival), replay with the device
+clock (seconds since the device started, as ns).
+
+Rotation by size like the other records: when a file would pass ``max_bytes`` it is finished
+(summary and index written) and ``<stem>_1.mcap``, ``<stem>_2.mcap``, ... follow, the
+newest ``keep`` files of this run kept. A file that exists is never written over: a run
+starts at the first free name. Chunks of 256 kB: a power cut loses at most the open chunk, and
+the rest of the file reads in streaming mode. A write that fails is logged and counted and
+the recording stops; tracking never does.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+
+from edge.config import Ros2Config
+from edge.pipeline import WindowResult
+from edge.ros2 import (DIAGNOSTICS, IMU, ODOMETRY, TF_MESSAGE, OdometryState, diagnostics_message, imu_message, message_definition,
+                       odometry_message, serialize, tf_message)
+from edge.ros_names import fully_qualified
+from edge.uncertainty import CovarianceModel
+
+log = logging.getLogger(__name__)
+
+CHUNK_BYTES = 256 * 1024
+DIAGNOSTICS_TOPIC = "/diagnostics"
+
+
+class McapRecorder:
+    def __init__(self, path: Path, names: Ros2Config, covariance: CovarianceModel, magnetometer: bool,
+                 max_bytes: int, keep: int) -> None:
+        self.path = Path(path)
+        self.names = names
+        self.covariance = covariance
+        self.magnetometer = magnetometer
+        self.max_bytes = max_bytes
+        self.keep = keep
+        self.files: list[Path] = []
+        self.messages = 0
+        self.failed: str | None = None
+        self._topics = {ODOMETRY: fully_qualified(names.namespace, names.odom_topic),
+                        TF_MESSAGE: fully_qualified(names.namespace, names.tf_topic),
+                        IMU: fully_qualified(names.namespace, names.imu_topic),
+                        DIAGNOSTICS: DIAGNOSTICS_TOPIC}
+        self._writer: Writer | None = None
+        self._stream = None
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[str, int] = {}
+        self._segment = 0
+        self._open(self._next_free())
+
+    def imu(self, samples: np.ndarray, time_ns: np.ndarray) -> None:
+        for sample, stamp in zip(samples, time_ns):
+            self._add(IMU, imu_message(sample, int(stamp), self.names.imu_frame, self.magnetometer), int(stamp))
+
+    def window(self, result: WindowResult, time_ns: int) -> None:
+        state = OdometryState.from_window(result)
+        n = self.names
+        self._add(ODOMETRY, odometry_message(state, time_ns, n.odom_frame, n.base_frame, self.covariance), time_ns)
+        self._add(TF_MESSAGE, tf_message(state, time_ns, n.odom_frame, n.base_frame), time_ns)
+
+    def status(self, status: dict, time_ns: int) -> None:
+        self._add(DIAGNOSTICS, diagnostics_message(status, time_ns, self.names.node), time_ns)
+
+    def close(self) -> None:
+        self._finish()
+
+    def _add(self, ros_type: str, message, time_ns: int) -> None:
+        if self._writer is None:
+            return
+        data = serialize(message, ros_type)
+        try:
+            # The writer holds the open chunk in memory: count it, uncompressed, as written.
+            if self._stream.tell() != self._flushed_at:
+                self._flushed_at, self._chunk_bytes = self._stream.tell(), 0
+            if self._flushed_at + self._chunk_bytes + len(data) > self.max_bytes and self._chunk_bytes:
+                self._rotate()
+            self._chunk_bytes += len(data)
+            sequence = self._sequence[ros_type] = self._sequence.get(ros_type, 0) + 1
+            self._writer.add_message(self._channel(ros_type), log_time=time_ns, data=data, publish_time=time_ns, sequence=sequence)
+            self.messages += 1
+        except OSError as exc:
+            self._fail(exc)
+
+    def _channel(self, ros_type: str) -> int:
+        if ros_type not in self._channels:
+            schema = self._writer.register_schema(ros_type, SchemaEncoding.ROS2, message_definition(ros_type).encode())
+            self._channels[ros_type] = self._writer.register_channel(self._topics[ros_type], MessageEncoding.CDR, schema)
+        return self._channels[ros_type]
+
+    def _open(self, path: Path) -> None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._stream = open(path, "wb")
+            self._writer = Writer(self._stream, chunk_size=min(CHUNK_BYTES, self.max_bytes // 4), compression=CompressionType.LZ4)
+            self._writer.start(profile=Profile.ROS2, library="neurit-edge")
+            self._flushed_at, self._chunk_bytes = self._stream.tell(), 0
+        except OSError as exc:
+            self._fail(exc)
+            return
+        self._channels = {}
+        self.files.append(path)
+        log.info("recording MCAP to %s", path)
+
+    def _finish(self) -> None:
+        if self._writer is None:
+            return
+        try:
+            self._writer.finish()
+            self._stream.close()
+        except OSError as exc:
+            self._fail(exc)
+        self._writer = None
+
+    def _next_free(self) -> Path:
+        """The path for the next segment: FILE, then ``<stem>_1``, ... never one that exists."""
+        while True:
+            path = self.path if self._segment == 0 else self.path.with_name(f"{self.path.stem}_{self._segment}{self.path.suffix}")
+            self._segment += 1
+            if not path.exists():
+                return path
+
+    def _rotate(self) -> None:
+        self._finish()
+        self._open(self._next_free())
+        while len(self.files) > self.keep:
+            old = self.files.pop(0)
+            old.unlink(missing_ok=True)
+            log.info("removed old MCAP segment %s (records.keep = %d)", old, self.keep)
+
+    def _fail(self, exc: OSError) -> None:
+        self.failed = f"{exc.strerror or exc}"
+        log.error("MCAP recording stopped: %s", self.failed)
+        self._writer = None
+        if self._stream is not None:
+            try:
+                self._stream.close()
+            except OSError:
+                pass

@@ -1,0 +1,90 @@
+"""MCAP recordings (ROS 2 messages), read back with the mcap library's reader and mcap_ros2's
+decoder, not with the rosbags serialiser that wrote them."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge.bundle import load_bundle
+from edge.config import Ros2Config
+from edge.evaluation import track_windows
+from edge.runtime import VelocityModel
+from firmware_io.recording import list_sequences, read_recording, wire_samples
+
+pytest.importorskip("mcap_ros2")
+
+
+def read_mcap(path: Path) -> dict[str, list]:
+    """Topic -> [(log_time_ns, decoded message)], and the file's profile under ``profile``."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    out: dict[str, list] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        out["profile"] = reader.get_header().profile
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+            out.setdefault(channel.topic, []).append((message.log_time, schema.name, decoded))
+    return out
+
+
+def test_replay_writes_an_mcap_that_ros2_tools_read(tiny_bundle, tiny_dataset, tmp_path):
+    sequence = list_sequences(tiny_dataset, "test-unseen")[0]
+    mcap = tmp_path / "replay.mcap"
+    done = subprocess.run([sys.executable, "-m", "edge.cli", "replay", "--bundle", str(tiny_bundle), "--recording", str(sequence),
+                           "--out", str(tmp_path / "out"), "--mcap", str(mcap)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    recorded = read_mcap(mcap)
+    assert recorded.pop("profile") == "ros2"
+    assert set(recorded) == {"/imu/data", "/odom", "/tf", "/diagnostics"}
+    samples = wire_samples(read_recording(sequence))
+    windows = track_windows(VelocityModel(load_bundle(tiny_bundle)), samples)
+    assert len(recorded["/imu/data"]) == len(samples)
+    assert len(recorded["/odom"]) == len(recorded["/tf"]) == len(recorded["/diagnostics"]) == len(windows)
+    assert {m[1] for m in recorded["/odom"]} == {"nav_msgs/msg/Odometry"}
+    for (log_time, _, odom), window in zip(recorded["/odom"], windows):
+        assert log_time == int(window.t_s[-1] * 1e9)  # replay stamps with the device clock
+        assert odom.header.stamp.sec + odom.header.stamp.nanosec * 1e-9 == pytest.approx(window.t_s[-1], abs=1e-6)
+        assert (odom.pose.pose.position.x, odom.pose.pose.position.y) == pytest.approx(tuple(window.pos_m[-1]), abs=1e-9)
+        assert odom.pose.covariance[0] > 0
+    for kind in ("/imu/data", "/odom", "/tf"):
+        times = [m[0] for m in recorded[kind]]
+        assert times == sorted(times)
+    imu = recorded["/imu/data"][100][2]
+    np.testing.assert_allclose([imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z],
+                               samples["gyro_radps"][100], rtol=1e-6)
+    status = recorded["/diagnostics"][-1][2].status[0]
+    assert status.name == "neurit_edge" and {v.key for v in status.values} >= {"windows", "model_ms"}
+    again = subprocess.run([sys.executable, "-m", "edge.cli", "replay", "--bundle", str(tiny_bundle), "--recording", str(sequence),
+                            "--out", str(tmp_path / "out2"), "--mcap", str(mcap)], capture_output=True, text=True, timeout=300)
+    assert again.returncode == 2 and "never written over" in again.stderr
+
+
+def test_segments_rotate_by_size_each_readable_and_the_oldest_go(tiny_bundle, tiny_dataset, tmp_path):
+    from edge.mcap_record import McapRecorder
+
+    sequence = list_sequences(tiny_dataset, "test-seen")[0]
+    samples = wire_samples(read_recording(sequence))
+    bundle = load_bundle(tiny_bundle)
+    path = tmp_path / "run.mcap"
+    path.write_bytes(b"an earlier run")  # never written over
+    recorder = McapRecorder(path, Ros2Config(), bundle.covariance, True, max_bytes=100_000, keep=3)
+    stamps = np.arange(len(samples), dtype=np.int64) * 5_000_000
+    for start in range(0, len(samples), 100):
+        recorder.imu(samples[start : start + 100], stamps[start : start + 100])
+    recorder.close()
+    assert path.read_bytes() == b"an earlier run"
+    assert len(recorder.files) == 3 and all(f.exists() for f in recorder.files)
+    assert not (tmp_path / "run_1.mcap").exists()  # the oldest segment was removed (keep = 3)
+    counts = []
+    for f in recorder.files:
+        assert f.stat().st_size <= 100_000 + 16 * 1024  # the limit, and room for the summary
+        counts.append(len(read_mcap(f)["/imu/data"]))
+    assert sum(counts) < len(samples) and counts[-1] > 0
+    last = read_mcap(recorder.files[-1])["/imu/data"]
+    assert last[-1][0] == stamps[-1]  # the newest sample is in the newest segment
