@@ -28,6 +28,10 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
     fill_max_s = 0.05         # gaps up to this are interpolated; longer ones reset the state
     window_timeout_s = 30.0   # no window this long: systemd watchdog pings stop, so systemd restarts the daemon
 
+    [odometry]                # poses between windows (edge.highrate)
+    rate_hz = 50.0            # 0: a pose per window only; at most the sample rate
+    blend_s = 0.5             # a window's correction fades in over this
+
     [imu_mount]               # the IMU's orientation on the body (base_link), as a URDF joint's rpy
     roll_deg = 0.0
     pitch_deg = 0.0
@@ -126,6 +130,12 @@ class PipelineConfig:
 
 
 @dataclass
+class OdometryConfig:
+    rate_hz: float = 50.0
+    blend_s: float = 0.5
+
+
+@dataclass
 class ImuMountConfig:
     roll_deg: float = 0.0
     pitch_deg: float = 0.0
@@ -187,6 +197,7 @@ class EdgeConfig:
     serial: SerialConfig = field(default_factory=SerialConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
     imu_mount: ImuMountConfig = field(default_factory=ImuMountConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     ros2: Ros2Config = field(default_factory=Ros2Config)
@@ -215,6 +226,8 @@ BOUNDS = {
     ("records", "keep"): (1, 10000),
     ("records", "min_free_mb"): (0.0, 1e7),
     ("ros2", "domain_id"): (0, 232),
+    ("odometry", "rate_hz"): (0.0, 1000.0),
+    ("odometry", "blend_s"): (0.0, 10.0),
     ("imu_mount", "roll_deg"): (-180.0, 180.0),
     ("imu_mount", "pitch_deg"): (-90.0, 90.0),
     ("imu_mount", "yaw_deg"): (-180.0, 180.0),

@@ -28,6 +28,7 @@ import zenoh
 from edge.backends import open_model
 from edge.bundle import load_bundle
 from edge.config import ConfigError, EdgeConfig
+from edge.highrate import HighRateOdometry, HighRatePose
 from edge.pipeline import StreamMismatch, Tracker, WindowResult
 from edge.power import open_power
 from edge.process import memory_mb
@@ -50,15 +51,18 @@ class LatencyWindow:
 
     def __init__(self, size: int = 600) -> None:
         self.values: deque[float] = deque(maxlen=size)
+        self.count = 0
 
     def add(self, value: float) -> None:
         self.values.append(value)
+        self.count += 1
 
     def percentiles(self) -> dict[str, float | None]:
         if not self.values:
-            return {"p50": None, "p99": None}
-        p50, p99 = np.percentile(np.asarray(self.values), [50, 99])
-        return {"p50": round(float(p50), 3), "p99": round(float(p99), 3)}
+            return {"p50": None, "p99": None, "max": None}
+        values = np.asarray(self.values)
+        p50, p99 = np.percentile(values, [50, 99])
+        return {"p50": round(float(p50), 3), "p99": round(float(p99), 3), "max": round(float(values.max()), 3)}
 
 
 def retention_policy(config: EdgeConfig) -> RetentionPolicy:
@@ -87,6 +91,8 @@ class Daemon:
         # ROS stamps are wall-clock time; samples carry the host's monotonic arrival time.
         self.wall_minus_monotonic_ns = time.time_ns() - time.monotonic_ns()
         self.model_ms, self.e2e_ms = LatencyWindow(), LatencyWindow()
+        self.odom_ms = LatencyWindow(size=30_000)  # ten minutes of poses at 50 Hz
+        self.odometry = self._highrate()
         self.windows = 0
 
     def install_signal_handlers(self) -> None:
@@ -104,7 +110,10 @@ class Daemon:
         configurator = DeviceConfigurator(link)
         reader = SerialReader(link, stall_s=cfg.serial.stall_s, restart=self._restarter(configurator) if cfg.serial.restart_stalled else None)
         decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
-        tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s, mount_quat_bs=cfg.imu_mount.quat_bs)
+        # The model steps on a worker thread: meanwhile this loop goes on reading, decoding and
+        # publishing high-rate odometry (a step is ~20 ms here, a pose due every 20 ms).
+        tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s, mount_quat_bs=cfg.imu_mount.quat_bs,
+                          step_in_background=True)
         try:
             publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect,
                                                                    cfg.zenoh.multicast_scouting, cfg.zenoh.config_file))
@@ -137,28 +146,30 @@ class Daemon:
                 # A CH110 at 200 Hz arrives a frame per read, and each decode and push costs
                 # about 0.1 ms of numpy overhead: frame by frame that was 20 ms a window. So
                 # decode once the bytes can complete the next window, or every BATCH_S.
-                if pending and (len(pending) >= tracker.samples_to_window() * IMUSOL_FRAME_LEN
-                                or time.monotonic() - batch_started >= BATCH_S):
+                # With high-rate odometry, also as soon as the bytes hold the next pose's sample.
+                due = tracker.samples_to_window() if self.odometry is None else min(tracker.samples_to_window(),
+                                                                                    self.odometry.samples_to_pose())
+                finished: list[WindowResult] = []  # windows come out here, or later from poll
+                if pending and (len(pending) >= due * IMUSOL_FRAME_LEN or time.monotonic() - batch_started >= BATCH_S):
                     frames = decoder.stats.frames
                     samples = decoder.feed(bytes(pending), arrived_s)
                     pending.clear()
                     batch_started = time.monotonic()
                     if decoder.stats.frames > frames:
                         reader.frames_seen()
+                    if self.odometry is not None:
+                        for pose in self.odometry.push(samples):
+                            self._emit_odometry(pose, publisher, ros, mcap)
                     if len(samples) and (ros is not None or mcap is not None):
                         stamps = self._stamp_ns(samples["host_t_s"])
                         if ros is not None:
                             ros.publish_imu(samples, stamps)
                         if mcap is not None:
                             mcap.imu(samples, stamps)
-                    for result in tracker.push(samples) if len(samples) else ():
-                        self._emit(result, publisher, records, power)
-                        stamp = int(self._stamp_ns(result.last_arrival_s))
-                        if ros is not None:
-                            ros.publish_window(result, stamp)
-                        if mcap is not None:
-                            mcap.window(result, stamp)
-                        last_window = time.monotonic()
+                    finished = tracker.push(samples) if len(samples) else []
+                for result in finished + tracker.poll():
+                    self._emit_window(result, publisher, records, power, ros, mcap)
+                    last_window = time.monotonic()
                 publisher.answer_queries()
                 if time.monotonic() - last_window < cfg.pipeline.window_timeout_s:
                     notifier.watchdog()
@@ -182,6 +193,8 @@ class Daemon:
             self.stop.set()
             reader.join()
             notifier.stopping()
+            for result in tracker.close():
+                self._emit_window(result, publisher, records, power, ros, mcap)
             dropped = tracker.drop_partial()
             log.info("stopped: %d windows published; partial window of %d samples dropped", self.windows, dropped)
             records.note({"event": "stop", "utc": time.time(), "windows": self.windows, "partial_window_dropped_samples": dropped,
@@ -207,6 +220,25 @@ class Daemon:
         log.info("ROS 2 (rmw_zenoh, domain %d): node %s publishing %s", self.config.ros2.domain_id, bridge.node_token_key,
                  ", ".join(p.topic for p in (bridge.odometry, bridge.tf, bridge.imu) if p is not None))
         return bridge
+
+    def _highrate(self):
+        """High-rate odometry (``odometry.rate_hz`` > 0), or None."""
+        o = self.config.odometry
+        if o.rate_hz <= 0:
+            return None
+        if o.rate_hz > self.bundle.rate_hz:
+            raise ConfigError(f"odometry.rate_hz {o.rate_hz:g} is above the bundle's sample rate of {self.bundle.rate_hz:g} Hz")
+        return HighRateOdometry(o.rate_hz, self.bundle.rate_hz, o.blend_s, self.config.imu_mount.quat_bs)
+
+    def _emit_odometry(self, pose: HighRatePose, publisher: Publisher, ros, mcap) -> None:
+        """A pose between windows, out as soon as its sample is in; the latency is from its arrival."""
+        publisher.publish_odom(pose)
+        stamp = int(self._stamp_ns(pose.arrival_s))
+        if ros is not None:
+            ros.publish_odometry(pose.state, stamp)
+        if mcap is not None:
+            mcap.odometry(pose.state, stamp)
+        self.odom_ms.add((time.monotonic() - pose.arrival_s) * 1000.0)
 
     def _mcap_recorder(self):
         """The MCAP recording of ``records.mcap``, or None when it is not set."""
@@ -240,6 +272,18 @@ class Daemon:
             return configurator.last_raw
         return restart
 
+    def _emit_window(self, result: WindowResult, publisher: Publisher, records: Records, power, ros, mcap) -> None:
+        """A window's pose out everywhere; with high-rate odometry, its correction in."""
+        self._emit(result, publisher, records, power)
+        if self.odometry is not None:
+            self.odometry.on_window(result)
+            return
+        stamp = int(self._stamp_ns(result.last_arrival_s))
+        if ros is not None:
+            ros.publish_window(result, stamp)
+        if mcap is not None:
+            mcap.window(result, stamp)
+
     def _emit(self, result: WindowResult, publisher: Publisher, records: Records, power) -> None:
         started = time.perf_counter()
         pose = publisher.publish_window(result)
@@ -271,7 +315,10 @@ class Daemon:
                         "frames_rejected": stats.frames_rejected},
             "pipeline": {"gaps_filled": p.gaps_filled, "samples_filled": p.samples_filled, "state_resets": p.state_resets,
                          "partial_dropped": p.partial_dropped, "invalid_dropped": p.invalid_dropped, "nonfinite_steps": p.nonfinite_steps},
-            "latency_ms": {"model": self.model_ms.percentiles(), "end_to_end": self.e2e_ms.percentiles()},
+            "latency_ms": {"model": self.model_ms.percentiles(), "end_to_end": self.e2e_ms.percentiles(),
+                           "odometry": self.odom_ms.percentiles()},
+            "odometry": {"rate_hz": self.config.odometry.rate_hz, "poses": self.odom_ms.count,
+                         "largest_correction_step_m": round(self.odometry.largest_step_m, 4) if self.odometry else None},
             "power": power.read() or {"source": "pending"},
             "memory": memory_mb(),
             "records": records.status(),

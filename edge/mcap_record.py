@@ -6,7 +6,8 @@ FILE`` and Foxglove open a file directly. Topics are the ROS 2 ones the daemon p
 (``edge.ros2``, names resolved in ``ros2.namespace``):
 
 - ``/imu/data`` (``sensor_msgs/msg/Imu``): every raw sample;
-- ``/odom`` (``nav_msgs/msg/Odometry``) and ``/tf`` (``tf2_msgs/msg/TFMessage``): every window;
+- ``/odom`` (``nav_msgs/msg/Odometry``) and ``/tf`` (``tf2_msgs/msg/TFMessage``): what the
+  daemon publishes, the high-rate poses (``odometry.rate_hz``) or else a pose per window;
 - ``/diagnostics`` (``diagnostic_msgs/msg/DiagnosticArray``): the daemon's status.
 
 Times: the daemon stamps with the wall clock (a sample's arrival), replay with the device
@@ -30,7 +31,8 @@ from mcap.writer import CompressionType, Writer
 
 from edge.config import Ros2Config
 from edge.pipeline import WindowResult
-from edge.ros2 import (DIAGNOSTICS, IMU, ODOMETRY, TF_MESSAGE, OdometryState, diagnostics_message, imu_message, message_definition,
+from edge.highrate import OdometryState
+from edge.ros2 import (DIAGNOSTICS, IMU, ODOMETRY, TF_MESSAGE, diagnostics_message, imu_message, message_definition,
                        odometry_message, serialize, tf_message)
 from edge.ros_names import fully_qualified
 from edge.uncertainty import CovarianceModel
@@ -69,7 +71,9 @@ class McapRecorder:
             self._add(IMU, imu_message(sample, int(stamp), self.names.imu_frame, self.magnetometer), int(stamp))
 
     def window(self, result: WindowResult, time_ns: int) -> None:
-        state = OdometryState.from_window(result)
+        self.odometry(OdometryState.from_window(result), time_ns)
+
+    def odometry(self, state: OdometryState, time_ns: int) -> None:
         n = self.names
         self._add(ODOMETRY, odometry_message(state, time_ns, n.odom_frame, n.base_frame, self.covariance), time_ns)
         self._add(TF_MESSAGE, tf_message(state, time_ns, n.odom_frame, n.base_frame), time_ns)

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from functools import partial
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -116,12 +118,37 @@ def _fill(prev: np.void, nxt: np.void, count: int, rate_hz: float) -> np.ndarray
     return out
 
 
+@dataclass
+class _Step:
+    """A window whose model step is in flight."""
+
+    samples: np.ndarray
+    future: Future
+    flags: tuple[str, ...]
+    preprocess_s: float
+
+
+def _timed(step, window: np.ndarray) -> tuple[np.ndarray, float]:
+    started = time.perf_counter()
+    vel = step(window)
+    return vel, (time.perf_counter() - started) * 1000.0
+
+
+def _done(step) -> Future:
+    future: Future = Future()
+    future.set_result(step())
+    return future
+
+
 class Tracker:
     """Turns sample blocks into per-window poses; holds every piece of streaming state."""
 
     def __init__(self, model: StepModel, fill_max_s: float = 0.05, check: bool = True,
-                 mount_quat_bs: np.ndarray = IDENTITY_QUAT) -> None:
-        """``mount_quat_bs``: the IMU's mounting, sensor -> body (``edge.config.mount_quat``)."""
+                 mount_quat_bs: np.ndarray = IDENTITY_QUAT, step_in_background: bool = False) -> None:
+        """``mount_quat_bs``: the IMU's mounting, sensor -> body (``ImuMountConfig.quat_bs``).
+        ``step_in_background``: the model steps on a worker thread while the caller goes on
+        (the daemon keeps decoding and publishing high-rate odometry meanwhile); a window then
+        comes out of a later ``push`` or ``poll``, in order, one step in flight at a time."""
         self.model = model
         self.mount_quat_bs = np.asarray(mount_quat_bs, dtype=np.float64)
         self.spec = model.features
@@ -138,9 +165,13 @@ class Tracker:
         self._flags: set[str] = set()
         self._preprocess_s = 0.0
         self._seq = 0
+        self._worker = ThreadPoolExecutor(1, thread_name_prefix="model-step") if step_in_background else None
+        self._in_flight: _Step | None = None
+        self._finished: list[WindowResult] = []
 
     def reset(self, reason: str) -> int:
         """Drop the partial window and start the stream afresh (the pose carries on)."""
+        self._complete_in_flight()  # the state it leaves is the one reset
         dropped = self._windows.drop()
         self.stats.partial_dropped += dropped
         self._features.reset()
@@ -167,14 +198,30 @@ class Tracker:
             self._check_pending = None
             check_stream(samples, self.spec)
         started = time.perf_counter()
-        results = []
         for segment in self._segments(samples):
             for window_samples in self._windows.push(segment):
                 self._preprocess_s += time.perf_counter() - started
-                results.append(self._step(window_samples))
+                self._complete_in_flight()
+                self._submit(window_samples)
+                if self._worker is None:
+                    self._complete_in_flight()
                 started = time.perf_counter()
         self._preprocess_s += time.perf_counter() - started
-        return results
+        return self.poll()
+
+    def poll(self) -> list[WindowResult]:
+        """The windows finished since the last ``push`` or ``poll``."""
+        if self._in_flight is not None and self._in_flight.future.done():
+            self._complete_in_flight()
+        finished, self._finished = self._finished, []
+        return finished
+
+    def close(self) -> list[WindowResult]:
+        """At shutdown: wait for the step in flight; the windows not yet returned."""
+        self._complete_in_flight()
+        if self._worker is not None:
+            self._worker.shutdown()
+        return self.poll()
 
     def _segments(self, samples: np.ndarray):
         """Split at long gaps (resetting between), fill short ones, drop bad samples."""
@@ -215,19 +262,31 @@ class Tracker:
             self._last = samples[-1].copy()
         yield from pieces
 
-    def _step(self, samples: np.ndarray) -> WindowResult:
+    def _submit(self, samples: np.ndarray) -> None:
         started = time.perf_counter()
         window = self._features.push(samples)  # features a window at a time: one numpy pass
         self._preprocess_s += time.perf_counter() - started
-        started = time.perf_counter()
-        vel = self.model.step(window)
-        model_ms = (time.perf_counter() - started) * 1000.0
+        step = partial(_timed, self.model.step, window)
+        future = self._worker.submit(step) if self._worker is not None else _done(step)
+        self._in_flight = _Step(samples, future, tuple(sorted(self._flags)), self._preprocess_s)
+        self._flags = set()
+        self._preprocess_s = 0.0
+
+    def _complete_in_flight(self) -> None:
+        if self._in_flight is None:
+            return
+        step, self._in_flight = self._in_flight, None
+        vel, model_ms = step.future.result()
+        self._finished.append(self._finish(step, vel, model_ms))
+
+    def _finish(self, step: _Step, vel: np.ndarray, model_ms: float) -> WindowResult:
+        samples, flags = step.samples, set(step.flags)
         if not np.isfinite(vel).all():
             # One non-finite velocity would poison the pose for good: hold the pose still
             # for this window and start the model's state afresh.
             vel = np.zeros(vel.shape, dtype=np.float32)
             self.model.reset()
-            self._flags |= {"nonfinite_output", "state_reset"}
+            flags |= {"nonfinite_output", "state_reset"}
             self.stats.nonfinite_steps += 1
             self.stats.state_resets += 1
             self.stats.resets_by_reason["non-finite model output"] = self.stats.resets_by_reason.get("non-finite model output", 0) + 1
@@ -247,14 +306,12 @@ class Tracker:
             course_rad=course,
             gyro_body_radps=quat_rotate(self.mount_quat_bs, samples["gyro_radps"]),
             extent=extent,
-            flags=tuple(sorted(self._flags)),
+            flags=tuple(sorted(flags)),
             last_arrival_s=float(samples["host_t_s"][-1]),
-            preprocess_ms=self._preprocess_s * 1000.0,
+            preprocess_ms=step.preprocess_s * 1000.0,
             model_ms=model_ms,
         )
         self._seq += 1
-        self._flags = set()
-        self._preprocess_s = 0.0
         self.stats.windows += 1
         return result
 

@@ -4,6 +4,7 @@ Key space, under ``neurit/<robot_id>/``:
 
 - ``pose``: the latest pose, once per window; also answered by a queryable.
 - ``track``: every sample's pose of the window.
+- ``odom``: the pose between windows at ``odometry.rate_hz`` (``edge.highrate``).
 - ``status``: rates, decoder and pipeline counters, latency, power, mode, uptime.
 - ``alive``: a liveliness token while the daemon runs.
 
@@ -16,6 +17,9 @@ in the navigation frame, angles in radians about the vertical, counter-clockwise
 
     neurit.pose/2    {"schema", "robot", "seq", "t", "x", "y", "heading", "course", "speed", "flags"}
     neurit.track/2   {"schema", "robot", "seq", "t": [...], "x": [...], "y": [...], "heading": [...], "flags"}
+    neurit.odom/1    {"schema", "robot", "t", "x", "y", "heading", "forward", "lateral", "yaw_rate", "correction"}
+                     (forward and lateral velocity in the body frame, m/s; yaw rate rad/s;
+                     correction: m of the last window's correction still being faded in)
     neurit.status/1  {"schema", "robot", "uptime_s", "mode", ...}
 
 Publishers use congestion control DROP: with no listener or a slow one, a put returns at
@@ -32,6 +36,7 @@ import numpy as np
 import zenoh
 
 if TYPE_CHECKING:  # a subscriber needs the schema, not the pipeline
+    from edge.highrate import HighRatePose
     from edge.pipeline import WindowResult
 
 log = logging.getLogger(__name__)
@@ -39,6 +44,7 @@ log = logging.getLogger(__name__)
 POSE_SCHEMA = "neurit.pose/2"
 TRACK_SCHEMA = "neurit.track/2"
 STATUS_SCHEMA = "neurit.status/1"
+ODOM_SCHEMA = "neurit.odom/1"
 
 
 def key(robot_id: str, leaf: str) -> str:
@@ -117,6 +123,22 @@ def track_message(robot_id: str, result: WindowResult, source: str | None = None
     }
 
 
+def odom_message(robot_id: str, pose: HighRatePose, source: str | None = None) -> dict:
+    return {
+        "schema": ODOM_SCHEMA,
+        "robot": robot_id,
+        **({"source": source} if source else {}),
+        "t": pose.t_s,
+        "x": pose.state.x_m,
+        "y": pose.state.y_m,
+        "heading": pose.state.yaw_rad,
+        "forward": pose.state.vel_body_mps[0],
+        "lateral": pose.state.vel_body_mps[1],
+        "yaw_rate": pose.state.gyro_body_radps[2],
+        "correction": pose.correction_m,
+    }
+
+
 def encode(message: dict) -> bytes:
     """Strict JSON: a non-finite number here is a bug upstream, never sent."""
     return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
@@ -139,6 +161,8 @@ _POSE_FIELDS = {"robot": lambda v: isinstance(v, str), "seq": lambda v: isinstan
                 "speed": _is_number, "flags": _flags}
 _TRACK_FIELDS = {"robot": _POSE_FIELDS["robot"], "seq": _POSE_FIELDS["seq"], "t": _numbers, "x": _numbers, "y": _numbers,
                  "heading": _numbers, "flags": _flags}
+_ODOM_FIELDS = {"robot": _POSE_FIELDS["robot"], **{k: _is_number for k in ("t", "x", "y", "heading", "forward", "lateral",
+                                                                          "yaw_rate", "correction")}}
 _STATUS_FIELDS = {"robot": _POSE_FIELDS["robot"], "uptime_s": _is_number, "mode": lambda v: isinstance(v, str),
                   "windows": _POSE_FIELDS["seq"]}
 
@@ -147,7 +171,8 @@ def message_problem(message) -> str | None:
     """Why a received message is not a valid ``neurit.*`` message of the current versions, or None."""
     if not isinstance(message, dict):
         return f"not a JSON object but {type(message).__name__}"
-    fields = {POSE_SCHEMA: _POSE_FIELDS, TRACK_SCHEMA: _TRACK_FIELDS, STATUS_SCHEMA: _STATUS_FIELDS}.get(message.get("schema"))
+    fields = {POSE_SCHEMA: _POSE_FIELDS, TRACK_SCHEMA: _TRACK_FIELDS, STATUS_SCHEMA: _STATUS_FIELDS,
+              ODOM_SCHEMA: _ODOM_FIELDS}.get(message.get("schema"))
     if fields is None:
         return f"unknown schema {str(message.get('schema'))[:40]!r}"
     for name, valid in fields.items():
@@ -178,10 +203,12 @@ class Publisher:
                 raise RobotIdTaken(f"zenoh.robot_id {robot_id!r} is taken: another daemon is alive under neurit/{robot_id}/; "
                                    "give each robot its own id")
         drop = zenoh.CongestionControl.DROP
-        self._encodings = {s: zenoh.Encoding.APPLICATION_JSON.with_schema(s) for s in (POSE_SCHEMA, TRACK_SCHEMA, STATUS_SCHEMA)}
+        self._encodings = {s: zenoh.Encoding.APPLICATION_JSON.with_schema(s)
+                           for s in (POSE_SCHEMA, TRACK_SCHEMA, STATUS_SCHEMA, ODOM_SCHEMA)}
         self._pose = self.session.declare_publisher(key(robot_id, "pose"), encoding=self._encodings[POSE_SCHEMA], congestion_control=drop)
         self._track = self.session.declare_publisher(key(robot_id, "track"), encoding=self._encodings[TRACK_SCHEMA], congestion_control=drop)
         self._status = self.session.declare_publisher(key(robot_id, "status"), encoding=self._encodings[STATUS_SCHEMA], congestion_control=drop)
+        self._odom = self.session.declare_publisher(key(robot_id, "odom"), encoding=self._encodings[ODOM_SCHEMA], congestion_control=drop)
         self._latest: bytes | None = None
         # Queries wait in a channel and are answered from the daemon's loop: Zenoh's own
         # threads must not call back into the Zenoh API.
@@ -203,11 +230,14 @@ class Publisher:
         self._track.put(encode(track_message(self.robot_id, result, self.source)))
         return message
 
+    def publish_odom(self, pose: HighRatePose) -> None:
+        self._odom.put(encode(odom_message(self.robot_id, pose, self.source)))
+
     def publish_status(self, status: dict) -> None:
         self._status.put(encode({"schema": STATUS_SCHEMA, "robot": self.robot_id, "source": self.source} | status))
 
     def close(self) -> None:
-        for entity in (self._token, self._queryable, self._pose, self._track, self._status):
+        for entity in (self._token, self._queryable, self._pose, self._track, self._status, self._odom):
             try:
                 entity.undeclare()
             except zenoh.ZError as exc:

@@ -41,13 +41,12 @@ import hashlib
 import logging
 import math
 import struct
-from dataclasses import dataclass
-
 import numpy as np
 import zenoh
 from rosbags.typesys import Stores, get_typestore
 
 from edge.config import Ros2Config
+from edge.highrate import OdometryState
 from edge.pipeline import WindowResult
 from edge.ros_names import fully_qualified, mangle
 from edge.uncertainty import CovarianceModel
@@ -156,26 +155,6 @@ def diagnostics_message(status: dict, time_ns: int, node: str):
     return _T[DIAGNOSTICS](header=_header(time_ns, ""), status=[entry])
 
 
-@dataclass(frozen=True)
-class OdometryState:
-    """The pose and twist one odometry message carries, in SI units."""
-
-    x_m: float
-    y_m: float
-    yaw_rad: float
-    vel_body_mps: tuple[float, float]  # forward, lateral
-    gyro_body_radps: tuple[float, float, float]
-    extent: np.ndarray  # (3,) elapsed_s, distance_m, turned_rad
-
-    @classmethod
-    def from_window(cls, result: WindowResult, index: int = -1) -> "OdometryState":
-        yaw = float(result.heading_rad[index])
-        c, s = math.cos(yaw), math.sin(yaw)
-        vx, vy = (float(v) for v in result.vel_mps[index])
-        return cls(float(result.pos_m[index, 0]), float(result.pos_m[index, 1]), yaw, (c * vx + s * vy, -s * vx + c * vy),
-                   tuple(float(g) for g in result.gyro_body_radps[index]), np.asarray(result.extent[index]))
-
-
 def odometry_message(state: OdometryState, time_ns: int, odom_frame: str, base_frame: str, covariance: CovarianceModel):
     pos_var = float(covariance.position_variance_m2(state.extent))
     yaw_var = float(covariance.heading_variance_rad2(state.extent))
@@ -257,7 +236,7 @@ class Ros2Bridge:
         self.imu = _RosPublisher(session, config, zid, 3, config.imu_topic, IMU, depth=10) if config.imu else None
 
     def publish_window(self, result: WindowResult, time_ns: int) -> None:
-        """The window's last pose as odometry (and tf), stamped ``time_ns``."""
+        """The window's last pose as odometry (and tf), stamped ``time_ns`` (without high-rate odometry)."""
         self.publish_odometry(OdometryState.from_window(result), time_ns)
 
     def publish_odometry(self, state: OdometryState, time_ns: int) -> None:

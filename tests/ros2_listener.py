@@ -1,7 +1,7 @@
 """A ROS 2 subscriber's view of a Zenoh network, for tests, in its own process: every rmw_zenoh
 data sample under a domain decoded with mcap_ros2's CDR reader (not the rosbags serialiser
 the daemon uses), its attachment read with Zenoh's own deserialiser, the ``@ros2_lv``
-liveliness tokens, and the daemon's own JSON poses for comparison. Prints one JSON object.
+liveliness tokens, and the daemon's own JSON messages (poses, odometry, status) for comparison. Prints one JSON object.
 
     python ros2_listener.py ENDPOINT DOMAIN SECONDS
 """
@@ -54,7 +54,7 @@ def main() -> None:
 
     with zenoh.open(config) as session:
         data = session.declare_subscriber(f"{domain}/**", on_sample)
-        own = session.declare_subscriber("neurit/*/pose", lambda s: poses.append(json.loads(s.payload.to_bytes())))
+        own = session.declare_subscriber("neurit/*/*", lambda s: poses.append(json.loads(s.payload.to_bytes())))
         time.sleep(seconds)
         tokens = sorted(str(r.ok.key_expr) for r in session.liveliness().get(f"@ros2_lv/{domain}/**", timeout=3.0) if r.ok)
         data.undeclare()

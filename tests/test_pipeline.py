@@ -261,3 +261,20 @@ def test_heading_is_the_bodys_yaw_while_turning_in_place_and_backing_up():
     np.testing.assert_allclose(np.concatenate([w.heading_rad for w in mounted]),
                                (wrap - np.pi / 2 + np.pi) % (2 * np.pi) - np.pi, atol=1e-5)
     np.testing.assert_allclose(mounted[0].gyro_body_radps[:, 2], 0.5, rtol=1e-6)
+
+
+def test_stepping_in_the_background_gives_the_same_windows_in_order(model, samples):
+    gappy = np.concatenate([samples[:1500], samples[1700:4000]])  # a 1 s gap resets the state midway
+    model.reset()
+    expected = Tracker(model).push(gappy)
+    model.reset()
+    background = Tracker(model, step_in_background=True)
+    got = []
+    for start in range(0, len(gappy), 37):
+        got += background.push(gappy[start : start + 37])
+        got += background.poll()
+    got += background.close()
+    assert [w.seq for w in got] == [w.seq for w in expected] and any("state_reset" in w.flags for w in got)
+    for a, b in zip(got, expected):
+        assert a.flags == b.flags
+        np.testing.assert_allclose(a.pos_m, b.pos_m, atol=1e-6)

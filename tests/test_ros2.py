@@ -80,7 +80,12 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
                 process.wait()
         daemon_log.close()
     seen = json.loads(out)
-    messages, tokens, poses = seen["messages"], seen["tokens"], seen["poses"]
+    messages, tokens, own = seen["messages"], seen["tokens"], seen["poses"]
+    poses = [m for m in own if m["schema"].startswith("neurit.pose/")]
+    odom_json: dict[tuple, list[dict]] = {}
+    for m in own:
+        if m["schema"] == "neurit.odom/1":
+            odom_json.setdefault((m["x"], m["y"]), []).append(m)
 
     # The graph: one node, three publishers, under the daemon's Zenoh session id.
     zid = poses[0]["source"]
@@ -109,7 +114,8 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
     imu_key = f"{DOMAIN}/robot1/imu/data/sensor_msgs::msg::dds_::Imu_/{HASHES['sensor_msgs::msg::dds_::Imu_']}"
     assert set(by_key) == {odom_key, tf_key, imu_key}
     odometry, tf, imu = by_key[odom_key], by_key[tf_key], by_key[imu_key]
-    assert len(odometry) >= 8 and len(tf) == len(odometry) and len(imu) >= 150 * len(odometry)
+    # high-rate odometry: a pose every 4th sample of 200 Hz
+    assert len(odometry) >= 200 and len(tf) == len(odometry) and len(imu) / len(odometry) == pytest.approx(4.0, rel=0.1)
 
     # Attachments: 8 + 8 + 1 + 16 bytes, sequence numbers counting up by one per publisher, the
     # source time equal to the header's stamp, one GID per publisher.
@@ -120,7 +126,6 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
         assert len({m["gid"] for m in stream}) == 1 and len(bytes.fromhex(stream[0]["gid"])) == 16
     assert len({odometry[0]["gid"], tf[0]["gid"], imu[0]["gid"]}) == 3
 
-    pose_by_seq = {p["seq"]: p for p in poses}
     variances = []
     for message, transform in zip(odometry, tf):
         odom = message["message"]
@@ -128,13 +133,16 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
         stamp_ns = stamp["sec"] * 1_000_000_000 + stamp["nanosec"]
         assert message["stamp_ns"] == stamp_ns and abs(message["received_ns"] - stamp_ns) < 2e9  # wall clock, and recent
         assert odom["header"]["frame_id"] == "odom" and odom["child_frame_id"] == "base_link"
-        pose = pose_by_seq[message["seq"] - 1]  # the window the odometry carries
         position, q = odom["pose"]["pose"]["position"], odom["pose"]["pose"]["orientation"]
-        assert (position["x"], position["y"], position["z"]) == pytest.approx((pose["x"], pose["y"], 0.0), abs=1e-9)
-        assert math.atan2(2 * q["w"] * q["z"], 1 - 2 * q["z"] ** 2) == pytest.approx(pose["heading"], abs=1e-9)
-        assert q["x"] == q["y"] == 0.0
-        linear = odom["twist"]["twist"]["linear"]
-        assert math.hypot(linear["x"], linear["y"]) == pytest.approx(pose["speed"], abs=1e-6) and linear["z"] == 0.0
+        assert position["z"] == 0.0 and q["x"] == q["y"] == 0.0
+        same = odom_json[(position["x"], position["y"])]  # the same pose on our own key
+        if len(same) > 1:
+            continue  # standing at the origin before the first window: several poses share a position
+        sent = same[0]
+        assert math.atan2(2 * q["w"] * q["z"], 1 - 2 * q["z"] ** 2) == pytest.approx(sent["heading"], abs=1e-9)
+        linear, angular = odom["twist"]["twist"]["linear"], odom["twist"]["twist"]["angular"]
+        assert (linear["x"], linear["y"], linear["z"]) == (sent["forward"], sent["lateral"], 0.0)  # body frame
+        assert angular["z"] == sent["yaw_rate"]
         cov = np.array(odom["pose"]["covariance"]).reshape(6, 6)
         assert np.count_nonzero(cov - np.diag(np.diag(cov))) == 0
         assert cov[0, 0] == cov[1, 1] > 0 and cov[2, 2] == cov[3, 3] == cov[4, 4] == 1e6 and cov[5, 5] > 0
@@ -145,6 +153,12 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
         assert stamped["header"] == odom["header"] and stamped["child_frame_id"] == "base_link"
         assert stamped["transform"]["translation"] == {"x": position["x"], "y": position["y"], "z": 0.0}
         assert stamped["transform"]["rotation"] == q
+    # the high-rate poses meet each window's pose without a jump: within a few cm of it
+    by_time = sorted((m for same in odom_json.values() for m in same), key=lambda m: m["t"])
+    for pose in poses[2:]:
+        nearest = min(by_time, key=lambda m: abs(m["t"] - pose["t"]))
+        if abs(nearest["t"] - pose["t"]) < 0.011:
+            assert math.hypot(nearest["x"] - pose["x"], nearest["y"] - pose["y"]) < 0.5
     assert variances[-1] > variances[0]  # dead reckoning grows less certain
 
     # specific force in m/s^2, gravity included: about 9.8 on average
@@ -162,12 +176,13 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
 
     recorded = read_mcap(tmp_path / "run.mcap")
     assert set(recorded) - {"profile"} == {"/robot1/odom", "/tf", "/robot1/imu/data", "/diagnostics"}
-    published = {m["seq"]: m for m in odometry}
-    for sequence, (log_time, _, odom) in enumerate(recorded["/robot1/odom"], start=1):
-        if sequence in published:
-            sent = published[sequence]["message"]["pose"]["pose"]["position"]
-            assert log_time == published[sequence]["stamp_ns"]
-            assert (odom.pose.pose.position.x, odom.pose.pose.position.y) == (sent["x"], sent["y"])
+    published = {m["stamp_ns"]: m["message"]["pose"]["pose"]["position"] for m in odometry}
+    matched = 0
+    for log_time, _, odom in recorded["/robot1/odom"]:
+        if log_time in published:
+            assert (odom.pose.pose.position.x, odom.pose.pose.position.y) == (published[log_time]["x"], published[log_time]["y"])
+            matched += 1
+    assert matched >= len(odometry) - 2
     assert len(recorded["/robot1/odom"]) >= len(odometry) and len(recorded["/diagnostics"]) >= 5
 
 
