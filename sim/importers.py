@@ -13,6 +13,9 @@ Formats
 ``ch110``   a raw CH110 byte stream (``neurit-ch110 record``, or the daemon's capture),
             decoded with the daemon's decoder; the device clock and the onboard
             orientation are kept.
+``rosbag2`` a ROS 2 bag (SQLite 3 or MCAP storage) or an ``.mcap`` file: an IMU topic, an
+            optional magnetometer topic and ground-truth topic (``sim.rosbag_import``;
+            ``--imu-topic``, ``--mag-topic``, ``--gt-topic``, guessed when one fits).
 
 Generic layout
 --------------
@@ -88,7 +91,7 @@ from sim.plausibility import CHECKS, ImplausibleData, check_heading_residual, ch
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("neurit", "ronin", "ridi", "generic", "ch110")
+FORMATS = ("neurit", "ronin", "ridi", "generic", "ch110", "rosbag2")
 
 
 class ImportFormatError(ValueError):
@@ -283,6 +286,20 @@ def read_ch110_capture(path: Path, rate_hz: float | None = None) -> RawImu:
     return RawImu(t.astype(np.float64), as_float["gyro_radps"], as_float["acc_mps2"], _absent_if_nan(as_float["mag_uT"]),
                   _absent_if_nan(as_float["quat_wxyz"]),
                   columns={"t": f"{path.name}: device clock", "gyro": f"{path.name}: gyroscope", "acc": f"{path.name}: accelerometer"})
+
+
+def read_rosbag2(src: Path, imu_topic: str | None, mag_topic: str | None, gt_topic: str | None) -> RawImu:
+    from sim.rosbag_import import BagError, read_bag
+
+    try:
+        bag = read_bag(src, imu_topic, mag_topic, gt_topic)
+    except BagError as exc:
+        raise ImportFormatError(str(exc)) from None
+    topics = bag["topics"]
+    return RawImu(bag["t_s"], bag["gyro_radps"], bag["acc_mps2"], bag["mag_uT"], bag["quat_wxyz"], bag["gt_t_s"],
+                  bag["gt_pos_m"], bag["gt_quat_wxyz"],
+                  columns={"t": f"{topics['imu']}: header stamps", "gyro": f"{topics['imu']}: angular_velocity",
+                           "acc": f"{topics['imu']}: linear_acceleration"})
 
 
 def _h5(path: Path):
@@ -492,9 +509,11 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
 
 def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = "6axis",
                      source_rate_hz: float | None = None, allow: Set[str] = frozenset(), gt_frame: str = "enu",
-                     groundtruth: Path | None = None, gt_clock_offset_s: float | None = None) -> Recording:
+                     groundtruth: Path | None = None, gt_clock_offset_s: float | None = None,
+                     topics: dict[str, str | None] | None = None) -> Recording:
     """``gt_clock_offset_s`` applies to ground truth from another system (the generic and
-    ch110 formats): None estimates it; the other formats share one clock by construction."""
+    ch110 formats): None estimates it; the other formats share one clock by construction.
+    ``topics`` (rosbag2): ``imu``, ``mag``, ``gt`` topic names, None to guess."""
     src = Path(src)
     if not src.exists():
         raise ImportFormatError(f"{src}: no such file or directory")
@@ -517,6 +536,9 @@ def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = 
         groundtruth = groundtruth or (_find(src, "groundtruth") if src.is_dir() else None)
     elif fmt == "ch110":
         raw = read_ch110_capture(src, source_rate_hz)
+    elif fmt == "rosbag2":
+        topics = topics or {}
+        raw = read_rosbag2(src, topics.get("imu"), topics.get("mag"), topics.get("gt"))
     else:
         raise ImportFormatError(f"unknown format {fmt!r}; known: {', '.join(FORMATS)}")
     if groundtruth is not None:
@@ -548,12 +570,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="seconds to add to the ground truth's times (generic, ch110); auto (default) estimates it")
     parser.add_argument("--gt-frame", choices=GT_FRAMES, default="enu",
                         help="the ground truth's frame: pos_{x,y,z}_m in ENU or NED, or lat_deg, lon_deg, height_m")
+    parser.add_argument("--imu-topic", help="rosbag2: the sensor_msgs/msg/Imu topic (guessed when the bag has one)")
+    parser.add_argument("--mag-topic", help="rosbag2: the sensor_msgs/msg/MagneticField topic, or none")
+    parser.add_argument("--gt-topic", help="rosbag2: the ground truth (Odometry, PoseStamped or PoseWithCovarianceStamped), or none")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
     try:
         recording = import_recording(args.format, args.src, args.rate, args.fusion, args.source_rate, frozenset(args.allow),
-                                     args.gt_frame, args.groundtruth, args.gt_clock_offset)
+                                     args.gt_frame, args.groundtruth, args.gt_clock_offset,
+                                     {"imu": args.imu_topic, "mag": args.mag_topic, "gt": args.gt_topic})
         if args.format == "neurit" and args.src.is_dir():
             if args.out.resolve() != args.src.resolve():
                 write_recording(args.out, recording, overwrite=args.overwrite)
