@@ -38,7 +38,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[edge,export,sim,bench,ros2,dev]'
+	$(PY) -m pip install --quiet -e '.[edge,export,sim,bench,ros2,view,dev]'
 	touch $(STAMP)
 
 # The deploy tests talk to a real sshd on loopback and copy with rsync; the Zenoh

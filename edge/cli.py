@@ -2,7 +2,7 @@
 
     neurit-edge run [--config edge.toml] [--port P] [--bundle B] [--robot-id ID] [--listen EP] [--connect EP] [--log-dir D] [--mode cpu|gpu] [--mcap FILE]
     neurit-edge replay --bundle B --recording SEQ_DIR --out DIR [--mode cpu|gpu] [--backend onnxruntime|tensorrt] [--align anchor|se2] [--mcap FILE]
-    neurit-edge watch [--robot ID] [--connect EP] [--json]
+    neurit-edge watch [--robot ID] [--connect EP] [--json] [--foxglove [--port 8765]]
     neurit-edge check [--config edge.toml] [--bundle B] [--mode cpu|gpu]
     neurit-edge tum [--log-dir neurit-logs] OUT.tum
     neurit-edge profile --bundle B [--mode cpu|gpu] [--backend onnxruntime|tensorrt] [--precision fp32|fp16] [--threads N] [--windows N] [--recording SEQ] [--json] [--out DIR]
@@ -160,12 +160,27 @@ def cmd_watch(args: argparse.Namespace) -> int:
         except ConfigError as exc:
             log.error("--robot: %s", exc)
             return 2
+    view = None
+    if args.foxglove:
+        try:
+            from edge.foxglove_view import FoxgloveView  # the view extra
+        except ModuleNotFoundError:
+            log.error("--foxglove needs the view extra: pip install 'neurit-edge[view]'")
+            return 2
+        try:
+            view = FoxgloveView(args.foxglove_host, args.port)
+        except RuntimeError as exc:
+            log.error("--foxglove: cannot serve on %s:%d: %s", args.foxglove_host, args.port, exc)
+            return 2
     try:
         return watch(args.robot, args.zenoh_mode, args.listen or [], args.connect or [], not args.no_multicast,
-                     args.duration, args.json, args.tracks, stop, config_file=args.zenoh_config or "")
+                     args.duration, args.json, args.tracks, stop, config_file=args.zenoh_config or "", view=view)
     except zenoh.ZError as exc:
         log.error("zenoh: %s", str(exc).splitlines()[0][:300])
         return 2
+    finally:
+        if view is not None:
+            view.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -233,6 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
     watch.add_argument("--duration", type=float, help="stop after this many seconds")
     watch.add_argument("--json", action="store_true", help="one JSON message per line")
     watch.add_argument("--tracks", action="store_true", help="also the per-sample tracks")
+    watch.add_argument("--foxglove", action="store_true", help="also serve poses, trajectory, odometry and status to Foxglove")
+    watch.add_argument("--port", type=int, default=8765, help="the Foxglove WebSocket port (0: any free one)")
+    watch.add_argument("--foxglove-host", default="127.0.0.1", help="the address to serve Foxglove on (0.0.0.0: every interface)")
     watch.set_defaults(func=cmd_watch)
     return parser
 

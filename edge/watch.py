@@ -67,9 +67,11 @@ class SourceTracker:
 
 def watch(robot: str | None, mode: str, listen: list[str], connect: list[str], multicast: bool,
           duration_s: float | None, as_json: bool, tracks: bool, stop: threading.Event, out=sys.stdout,
-          config_file: str = "") -> int:
+          config_file: str = "", view=None) -> int:
+    """Print poses and status; with ``view`` (``edge.foxglove_view.FoxgloveView``) also show
+    them, the tracks and the high-rate odometry there."""
     who = robot or "*"
-    leaves = ["pose", "status"] + (["track"] if tracks else [])
+    leaves = ["pose", "status"] + (["track"] if tracks or view is not None else []) + (["odom"] if view is not None else [])
     skipped = 0
     sources = SourceTracker()
     with zenoh.open(zenoh_config(mode, listen, connect, multicast, config_file)) as session:
@@ -95,6 +97,10 @@ def watch(robot: str | None, mode: str, listen: list[str], connect: list[str], m
                         if (both := sources.observe(message["robot"], message["source"], time.monotonic())) is not None:
                             log.warning("conflict: robot %s has poses from %d sources at once (%s): two daemons share the id, "
                                         "or someone else publishes under it", message["robot"], len(both), ", ".join(both))
+                    if view is not None:
+                        view.show(message)
+                    if message["schema"].startswith("neurit.odom/") or (message["schema"].startswith("neurit.track/") and not tracks):
+                        continue  # for the view only: 50 lines a second would drown the text
                     out.write((json.dumps(message) if as_json else describe(message)) + "\n")
                 out.flush()
         finally:

@@ -1,0 +1,113 @@
+"""``watch --foxglove``: a real WebSocket client speaking the Foxglove protocol receives the
+advertised channels and messages it decodes with protobuf from the advertised schemas."""
+from __future__ import annotations
+
+import base64
+import json
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+import zenoh
+
+from conftest import free_port
+from edge.publish import ODOM_SCHEMA, POSE_SCHEMA, STATUS_SCHEMA, TRACK_SCHEMA, encode, zenoh_config
+
+pytest.importorskip("foxglove")
+websockets_sync = pytest.importorskip("websockets.sync.client")
+descriptor_pb2 = pytest.importorskip("google.protobuf.descriptor_pb2")
+from google.protobuf import descriptor_pool, message_factory  # noqa: E402
+
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+
+
+def decoder(channel: dict):
+    """A protobuf message class from the channel's advertised FileDescriptorSet."""
+    files = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    for f in files.file:
+        pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+
+
+def publish_robot(session: zenoh.Session, seconds: float) -> None:
+    pubs = {leaf: session.declare_publisher(f"neurit/r1/{leaf}") for leaf in ("pose", "track", "odom", "status")}
+    end, seq = time.monotonic() + seconds, 0
+    while time.monotonic() < end:
+        t = 10.0 + seq
+        pubs["track"].put(encode({"schema": TRACK_SCHEMA, "robot": "r1", "seq": seq, "t": [t - 0.1 * i for i in range(20, 0, -1)],
+                                  "x": [0.1 * seq] * 20, "y": [2.0] * 20, "heading": [0.5] * 20, "flags": []}))
+        pubs["pose"].put(encode({"schema": POSE_SCHEMA, "robot": "r1", "seq": seq, "t": t, "x": 0.1 * seq, "y": 2.0, "heading": 0.5,
+                                 "course": 0.5, "speed": 0.4, "flags": []}))
+        for k in range(10):
+            pubs["odom"].put(encode({"schema": ODOM_SCHEMA, "robot": "r1", "t": t + 0.02 * k, "x": 0.1 * seq + 0.002 * k, "y": 2.0,
+                                     "heading": 0.5, "forward": 0.4, "lateral": 0.01, "yaw_rate": 0.2, "correction": 0.0}))
+        pubs["status"].put(encode({"schema": STATUS_SCHEMA, "robot": "r1", "uptime_s": float(seq), "mode": "cpu", "windows": seq}))
+        seq += 1
+        time.sleep(0.2)
+
+
+def test_foxglove_clients_see_the_robot(tmp_path):
+    endpoint, port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    watcher = subprocess.Popen([sys.executable, "-m", "edge.cli", "watch", "--listen", endpoint, "--no-multicast", "--robot", "r1",
+                                "--foxglove", "--port", str(port), "--duration", "14"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    channels, received = {}, {}
+    try:
+        deadline = time.monotonic() + 10
+        while True:
+            try:
+                client = websockets_sync.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=2)
+                break
+            except OSError:
+                assert time.monotonic() < deadline, "the Foxglove server never came up"
+                time.sleep(0.2)
+        with client, zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
+            time.sleep(1.0)
+            publisher = threading.Thread(target=publish_robot, args=(session, 5.0))
+            publisher.start()
+            subscribed = {}
+            stop_at = time.monotonic() + 7
+            while time.monotonic() < stop_at:
+                try:
+                    frame = client.recv(timeout=0.5)
+                except TimeoutError:
+                    continue
+                if isinstance(frame, str):
+                    op = json.loads(frame)
+                    if op["op"] == "advertise":
+                        new = [c for c in op["channels"] if c["id"] not in channels]
+                        channels.update({c["id"]: c for c in new})
+                        subs = [{"id": 100 + c["id"], "channelId": c["id"]} for c in new]
+                        subscribed.update({s["id"]: s["channelId"] for s in subs})
+                        client.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    continue
+                assert frame[0] == 0x01  # message data
+                subscription, log_time = struct.unpack_from("<IQ", frame, 1)
+                received.setdefault(channels[subscribed[subscription]]["topic"], []).append((log_time, frame[13:]))
+            publisher.join()
+    finally:
+        watcher.terminate()
+        watcher.communicate(timeout=20)
+    by_topic = {c["topic"]: c for c in channels.values()}
+    assert set(by_topic) == {"/neurit/r1/pose", "/neurit/r1/odom", "/neurit/r1/trajectory", "/neurit/r1/status", "/tf"}
+    assert by_topic["/neurit/r1/pose"]["schemaName"] == "foxglove.PoseInFrame"
+    assert by_topic["/neurit/r1/odom"]["schemaName"] == "foxglove.Odometry"
+    assert set(received) == set(by_topic)
+
+    pose = decoder(by_topic["/neurit/r1/pose"]).FromString(received["/neurit/r1/pose"][-1][1])
+    assert pose.frame_id == "r1/odom" and pose.pose.position.y == pytest.approx(2.0)
+    assert pose.pose.orientation.z == pytest.approx(0.247404, abs=1e-6)  # sin(0.25): yaw 0.5 rad
+    odom = decoder(by_topic["/neurit/r1/odom"]).FromString(received["/neurit/r1/odom"][-1][1])
+    assert odom.body_frame_id == "r1/base_link" and odom.linear_velocity.x == pytest.approx(0.4) and odom.angular_velocity.z == pytest.approx(0.2)
+    assert len(received["/neurit/r1/odom"]) >= 5 * len(received["/neurit/r1/pose"])
+    trajectories = [decoder(by_topic["/neurit/r1/trajectory"]).FromString(p) for _, p in received["/neurit/r1/trajectory"]]
+    assert len(trajectories[-1].poses) > len(trajectories[0].poses)  # the trajectory so far grows
+    tf = decoder(by_topic["/tf"]).FromString(received["/tf"][-1][1])
+    assert tf.transforms[0].parent_frame_id == "r1/odom" and tf.transforms[0].child_frame_id == "r1/base_link"
+    status = json.loads(received["/neurit/r1/status"][-1][1])
+    assert status["schema"] == STATUS_SCHEMA and status["robot"] == "r1"
+    assert watcher.returncode == 0
