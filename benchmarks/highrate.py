@@ -35,6 +35,7 @@ from edge.highrate import HighRateOdometry, highrate_track
 from edge.publish import zenoh_config
 from edge.trajectory import Trajectory
 from firmware_io.recording import list_sequences, read_recording, wire_samples
+from firmware_io.rotations import rotate_planar
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +48,7 @@ def window_poses(windows) -> Trajectory:
 def highrate_poses(poses) -> Trajectory:
     yaw = np.array([p.state.yaw_rad for p in poses])
     body = np.array([p.state.vel_body_mps for p in poses])
-    vel = np.column_stack([np.cos(yaw) * body[:, 0] - np.sin(yaw) * body[:, 1], np.sin(yaw) * body[:, 0] + np.cos(yaw) * body[:, 1]])
+    vel = rotate_planar(body, yaw)
     return Trajectory(np.array([p.t_s for p in poses]), np.array([[p.state.x_m, p.state.y_m] for p in poses]), vel, yaw)
 
 

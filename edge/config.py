@@ -77,6 +77,7 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 import os
 import re
@@ -368,10 +369,8 @@ def check_ros2(r: Ros2Config, mcap: str = "") -> None:
     """ROS 2 and MCAP records need the ros2 extra, and the publishers distinct topics."""
     if not (r.enabled or mcap):
         return
-    try:
-        import rosbags  # noqa: F401  (the ros2 extra; only checked for here)
-    except ModuleNotFoundError:
-        raise ConfigError("ros2.enabled and records.mcap need the ros2 extra: pip install 'neurit-edge[ros2]'") from None
+    if importlib.util.find_spec("rosbags") is None or importlib.util.find_spec("mcap") is None:
+        raise ConfigError("ros2.enabled and records.mcap need the ros2 extra: pip install 'neurit-edge[ros2]'")
     topics = [r.odom_topic] + ([r.tf_topic] if r.tf else []) + ([r.imu_topic] if r.imu else [])
     resolved = [fully_qualified(r.namespace, t) for t in topics]
     if len(set(resolved)) != len(resolved):

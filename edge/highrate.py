@@ -19,15 +19,14 @@ twist in the body frame (forward, lateral).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from edge.pipeline import WindowResult
+from edge.pipeline import IDENTITY_QUAT, WindowResult
 from edge.trajectory import body_yaw_rad
 from edge.uncertainty import Extent, extent_along
-from firmware_io.rotations import quat_rotate
+from firmware_io.rotations import quat_rotate, rotate_planar
 
 VELOCITY_AVERAGE_S = 0.1
 
@@ -47,9 +46,8 @@ class OdometryState:
     @classmethod
     def from_window(cls, result: WindowResult, index: int = -1) -> "OdometryState":
         yaw = float(result.heading_rad[index])
-        c, s = math.cos(yaw), math.sin(yaw)
-        vx, vy = (float(v) for v in result.vel_mps[index])
-        return cls(float(result.pos_m[index, 0]), float(result.pos_m[index, 1]), yaw, (c * vx + s * vy, -s * vx + c * vy),
+        forward, lateral = rotate_planar(result.vel_mps[index], -yaw)
+        return cls(float(result.pos_m[index, 0]), float(result.pos_m[index, 1]), yaw, (float(forward), float(lateral)),
                    tuple(float(g) for g in result.gyro_body_radps[index]), np.asarray(result.extent[index]))
 
 
@@ -63,7 +61,7 @@ class HighRatePose:
 
 class HighRateOdometry:
     def __init__(self, rate_hz: float, sample_rate_hz: float, blend_s: float = 0.5,
-                 mount_quat_bs: np.ndarray = np.array([1.0, 0.0, 0.0, 0.0])) -> None:
+                 mount_quat_bs: np.ndarray = IDENTITY_QUAT) -> None:
         self.every = max(1, int(round(sample_rate_hz / rate_hz)))
         self.blend_s = blend_s
         self.mount_quat_bs = np.asarray(mount_quat_bs, dtype=np.float64)
@@ -113,9 +111,7 @@ class HighRateOdometry:
         self._since_t = [self._since_t[i] for i in keep]
         self._since_yaw = [self._since_yaw[i] for i in keep]
         recent = result.t_s >= t_end - VELOCITY_AVERAGE_S
-        c, s = np.cos(result.heading_rad[recent]), np.sin(result.heading_rad[recent])
-        v = result.vel_mps[recent].astype(np.float64)
-        self._vel_body = np.array([np.mean(c * v[:, 0] + s * v[:, 1]), np.mean(-s * v[:, 0] + c * v[:, 1])])
+        self._vel_body = rotate_planar(result.vel_mps[recent], -result.heading_rad[recent]).mean(axis=0)
         self._base_t, self._base_pos = t_end, result.pos_m[-1].astype(np.float64)
         self._base_extent = Extent(t_end, (float(self._base_pos[0]), float(self._base_pos[1])), float(result.heading_rad[-1]),
                                    *(float(v) for v in result.extent[-1]))
@@ -130,8 +126,7 @@ class HighRateOdometry:
         t = np.asarray([self._base_t] + self._since_t[:n])
         yaw = np.asarray(self._since_yaw[:n])
         dt = np.diff(t)
-        vel = np.column_stack([np.cos(yaw) * self._vel_body[0] - np.sin(yaw) * self._vel_body[1],
-                               np.sin(yaw) * self._vel_body[0] + np.cos(yaw) * self._vel_body[1]])
+        vel = rotate_planar(self._vel_body, yaw) if len(yaw) else np.zeros((0, 2))
         return self._base_pos + np.sum(vel * dt[:, None], axis=0)
 
     def _left_correction(self) -> np.ndarray:

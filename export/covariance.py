@@ -14,7 +14,7 @@ from scipy.optimize import minimize
 
 from edge.evaluation import SequenceResult
 from edge.uncertainty import CovarianceModel, calibration, extent_along
-from firmware_io.rotations import wrap_angle
+from firmware_io.rotations import rotate_planar, wrap_angle
 
 # Coefficients below this are zero for any robot's purposes; the bound keeps the logarithm finite.
 MIN_COEFFICIENT = 1e-12
@@ -30,9 +30,7 @@ def sequence_errors(result: SequenceResult) -> tuple[np.ndarray, np.ndarray, np.
 def _twist_errors(result: SequenceResult) -> tuple[np.ndarray, np.ndarray]:
     """Body-frame velocity errors (N, 2) and yaw-rate errors (N,)."""
     est, gt = result.estimate, result.groundtruth
-    c, s = np.cos(est.heading_rad), np.sin(est.heading_rad)
-    error = est.vel_mps - gt.vel_mps
-    body = np.column_stack([c * error[:, 0] + s * error[:, 1], -s * error[:, 0] + c * error[:, 1]])
+    body = rotate_planar(est.vel_mps - gt.vel_mps, -est.heading_rad)
     rate = np.gradient(np.unwrap(est.heading_rad), est.t_s) - np.gradient(np.unwrap(gt.heading_rad), est.t_s)
     return body, rate
 

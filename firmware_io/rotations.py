@@ -115,6 +115,14 @@ def tilt_rad(q_estimate: np.ndarray, q_truth: np.ndarray) -> np.ndarray:
     return angle_between_rad(vertical_in_sensor(q_estimate), vertical_in_sensor(q_truth))
 
 
+def rotate_planar(v: np.ndarray, angle_rad) -> np.ndarray:
+    """Planar vectors (..., 2) turned counter-clockwise by ``angle_rad`` (broadcast): a body
+    frame's vector into the navigation frame by the body's yaw, or back by minus it."""
+    v = np.asarray(v, dtype=np.float64)
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
 def wrap_angle(angle_rad) -> np.ndarray:
     """Wrap to [-pi, pi)."""
     return (np.asarray(angle_rad) + np.pi) % (2 * np.pi) - np.pi

@@ -66,3 +66,15 @@ def test_gyro_integration_of_a_constant_rate_matches_the_closed_form():
     q = integrate_gyro(np.array([1.0, 0, 0, 0]), np.tile(rate, (1000, 1)), np.full(1000, 0.005))
     np.testing.assert_allclose(quat_to_euler(q[-1])[2], 0.3 * 5.0, atol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
+
+
+def test_planar_rotation_turns_counter_clockwise_and_back():
+    from firmware_io.rotations import rotate_planar
+
+    np.testing.assert_allclose(rotate_planar([1.0, 0.0], np.pi / 2), [0.0, 1.0], atol=1e-12)
+    v = np.random.default_rng(0).standard_normal((50, 2))
+    yaw = np.linspace(-3, 3, 50)
+    turned = rotate_planar(v, yaw)
+    assert turned.shape == (50, 2)
+    np.testing.assert_allclose(rotate_planar(turned, -yaw), v, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(turned, axis=1), np.linalg.norm(v, axis=1))
