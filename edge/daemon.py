@@ -35,6 +35,7 @@ from edge.process import memory_mb
 from edge.publish import Publisher, RobotIdTaken, zenoh_config
 from edge.records import Records, RetentionPolicy
 from edge.sdnotify import Notifier
+from edge.stamps import SampleStamps
 from firmware_io.decoder import StreamDecoder
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
 from firmware_io.link import SerialLink, SerialReader, check_baud
@@ -88,8 +89,7 @@ class Daemon:
             raise ConfigError(f"ros2.enabled / records.mcap: the bundle {config.model.bundle} has no covariance model for the "
                               "odometry; score it on a dataset (neurit-export --rescore BUNDLE --data DIR)")
         self.started = time.monotonic()
-        # ROS stamps are wall-clock time; samples carry the host's monotonic arrival time.
-        self.wall_minus_monotonic_ns = time.time_ns() - time.monotonic_ns()
+        self.stamps = SampleStamps()  # ROS and MCAP stamps: wall-clock time of the device's sample times
         self.model_ms, self.e2e_ms = LatencyWindow(), LatencyWindow()
         self.odom_ms = LatencyWindow(size=30_000)  # ten minutes of poses at 50 Hz
         self.odometry = self._highrate()
@@ -157,11 +157,12 @@ class Daemon:
                     batch_started = time.monotonic()
                     if decoder.stats.frames > frames:
                         reader.frames_seen()
+                    self.stamps.observe(samples["t_s"], samples["host_t_s"])
                     if self.odometry is not None:
                         for pose in self.odometry.push(samples):
                             self._emit_odometry(pose, publisher, ros, mcap)
                     if len(samples) and (ros is not None or mcap is not None):
-                        stamps = self._stamp_ns(samples["host_t_s"])
+                        stamps = self.stamps.stamp_ns(samples["t_s"])
                         if ros is not None:
                             ros.publish_imu(samples, stamps)
                         if mcap is not None:
@@ -179,7 +180,7 @@ class Daemon:
                     log.error("no window for %.0f s: watchdog pings stopped, so that systemd restarts the daemon",
                               cfg.pipeline.window_timeout_s)
                 if time.monotonic() >= next_status:
-                    status = self._status(decoder, tracker, link, reader, power, records)
+                    status = self._status(decoder, tracker, link, reader, power, records, mcap)
                     publisher.publish_status(status)
                     if mcap is not None:
                         mcap.status(status, time.time_ns())
@@ -233,7 +234,7 @@ class Daemon:
     def _emit_odometry(self, pose: HighRatePose, publisher: Publisher, ros, mcap) -> None:
         """A pose between windows, out as soon as its sample is in; the latency is from its arrival."""
         publisher.publish_odom(pose)
-        stamp = int(self._stamp_ns(pose.arrival_s))
+        stamp = int(self.stamps.stamp_ns(pose.t_s))
         if ros is not None:
             ros.publish_odometry(pose.state, stamp)
         if mcap is not None:
@@ -249,10 +250,6 @@ class Daemon:
         r = self.config.records
         return McapRecorder(Path(r.mcap), self.config.ros2, self.bundle.covariance, self.bundle.features.magnetometer,
                             max_bytes=int(r.max_mb * 2**20), keep=r.keep)
-
-    def _stamp_ns(self, host_t_s):
-        """Wall-clock ns of host monotonic times in s (scalar or array)."""
-        return (np.asarray(host_t_s, dtype=np.float64) * 1e9).astype(np.int64) + self.wall_minus_monotonic_ns
 
     def _configure_device(self, link: SerialLink, configurator: DeviceConfigurator) -> bytes:
         """Set the device's rate; returns the stream's first bytes, read with the last reply."""
@@ -278,7 +275,7 @@ class Daemon:
         if self.odometry is not None:
             self.odometry.on_window(result)
             return
-        stamp = int(self._stamp_ns(result.last_arrival_s))
+        stamp = int(self.stamps.stamp_ns(result.t_s[-1]))
         if ros is not None:
             ros.publish_window(result, stamp)
         if mcap is not None:
@@ -298,7 +295,8 @@ class Daemon:
             "flags": list(result.flags), "power": power.read() or {"source": "pending"},
         })
 
-    def _status(self, decoder: StreamDecoder, tracker: Tracker, link: SerialLink, reader: SerialReader, power, records: Records) -> dict:
+    def _status(self, decoder: StreamDecoder, tracker: Tracker, link: SerialLink, reader: SerialReader, power, records: Records,
+                mcap=None) -> dict:
         stats = decoder.stats
         p = tracker.stats
         return {
@@ -322,4 +320,6 @@ class Daemon:
             "power": power.read() or {"source": "pending"},
             "memory": memory_mb(),
             "records": records.status(),
+            **({"mcap": {"files": [str(p) for p in mcap.files], "messages": mcap.messages, "failed": mcap.failed}}
+               if mcap is not None else {}),
         }

@@ -215,3 +215,22 @@ def test_a_release_carries_only_the_bundles_own_files_and_no_local_paths(tiny_bu
     (bundle / "model.onnx").symlink_to(tiny_bundle / "model.onnx")
     with pytest.raises(DeployError, match="is a symlink"):
         stage(tmp_path / "release2", bundle, board_config)
+
+
+def test_a_release_with_ros2_asks_the_board_for_the_ros2_extra(tiny_bundle, board_config, tmp_path):
+    from deploy.ship import DeployError, stage
+
+    assert stage(tmp_path / "plain", tiny_bundle, board_config)["extras"] == []
+    ros_config = tmp_path / "ros.toml"
+    ros_config.write_text(board_config.read_text() + "\n[ros2]\nenabled = true\n")
+    assert stage(tmp_path / "ros", tiny_bundle, ros_config)["extras"] == ["ros2"]
+    # without a covariance model the odometry would have none: refused before anything ships
+    bare = tmp_path / "bare"
+    shutil.copytree(tiny_bundle, bare)
+    manifest = json.loads((bare / "manifest.json").read_text())
+    del manifest["covariance"]
+    from edge.bundle import write_manifest
+
+    write_manifest(bare, manifest)
+    with pytest.raises(DeployError, match="no covariance model"):
+        stage(tmp_path / "ros-bare", bare, ros_config)

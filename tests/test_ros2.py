@@ -184,6 +184,8 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
             matched += 1
     assert matched >= len(odometry) - 2
     assert len(recorded["/robot1/odom"]) >= len(odometry) and len(recorded["/diagnostics"]) >= 5
+    status = json.loads(next(v.value for v in recorded["/diagnostics"][-1][2].status[0].values if v.key == "mcap.messages"))
+    assert status > 0
 
 
 def test_ros2_configuration_is_checked():

@@ -1,0 +1,56 @@
+"""Wall-clock stamps for samples timed by the device, for ROS messages and MCAP records.
+
+A ROS stamp is wall-clock time, but samples are timed by the device's clock and arrive in
+batches (a serial read holds several frames, all received at once), so the arrival time
+would give several samples, and several 50 Hz poses, one stamp. Instead each sample is
+stamped ``device time + offset``, the offset tracking the least ``wall arrival - device
+time`` seen over the last ``window_s``: the sample that waited least on its way in. Stamps
+are then distinct and as evenly spaced as the device clock. They never go back: when a
+batch that waited less lowers the estimate, the offset follows at ``SLEW`` (5 ms a second,
+far less than a sample interval between two batches); when the estimate rises it follows at
+once. A jump of more than ``JUMP_NS`` (the device restarted, or its clock was reset) starts
+afresh. Every stream (IMU, odometry, tf) is stamped with the same offset.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import numpy as np
+
+JUMP_NS = 1_000_000_000
+SLEW = 0.005  # s of offset per s
+
+
+class SampleStamps:
+    def __init__(self, window_s: float = 10.0) -> None:
+        self.window_s = window_s
+        self.wall_minus_monotonic_ns = time.time_ns() - time.monotonic_ns()
+        self._offsets: deque[tuple[float, int]] = deque()  # (host monotonic s, wall - device ns) per batch
+        self.offset_ns: int | None = None
+        self._updated_s = 0.0
+
+    def observe(self, t_s: np.ndarray, host_t_s: np.ndarray) -> None:
+        """A batch of samples: their device times and host monotonic arrival times (s)."""
+        if not len(t_s):
+            return
+        now = float(host_t_s[-1])
+        self._offsets.append((now, int(np.min(np.round((np.asarray(host_t_s) - np.asarray(t_s)) * 1e9))) + self.wall_minus_monotonic_ns))
+        while self._offsets[0][0] < now - self.window_s:
+            self._offsets.popleft()
+        newest = self._offsets[-1][1]
+        if self.offset_ns is None or abs(newest - self.offset_ns) > JUMP_NS:
+            self._offsets = deque([self._offsets[-1]])
+            self.offset_ns = newest
+            self._updated_s = now
+            return
+        least = min(offset for _, offset in self._offsets)
+        if least >= self.offset_ns:
+            self.offset_ns = least
+        else:
+            self.offset_ns = max(least, self.offset_ns - int(SLEW * (now - self._updated_s) * 1e9))
+        self._updated_s = now
+
+    def stamp_ns(self, t_s) -> np.ndarray:
+        """Wall-clock ns of device times (a scalar or an array)."""
+        return np.round(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64) + self.offset_ns
