@@ -74,11 +74,12 @@ def fit_covariance(results: list[SequenceResult]) -> CovarianceModel:
                            float(np.mean(body[:, 0] ** 2)), float(np.mean(body[:, 1] ** 2)), float(np.mean(rate**2)))
 
 
-def covariance_report(model: CovarianceModel, fitted_on: str, fitted: list[SequenceResult],
+def covariance_report(model: CovarianceModel, fitted_on: list[str], fitted: list[SequenceResult],
                       tests: dict[str, list[SequenceResult]]) -> dict:
-    """What the manifest keeps: the model, where it was fitted, and its calibration there and on each test split."""
+    """What the manifest keeps: the model, where it was fitted (split names or directories),
+    and its calibration there (``fitted``) and on each split of ``tests``."""
     return model.to_dict() | {
-        "fitted_on": {"split": fitted_on, "sequences": len(fitted)},
-        "calibration": {split: calibration(model, [sequence_errors(r) for r in results])
-                        for split, results in {fitted_on: fitted, **tests}.items() if results},
+        "fitted_on": {"splits": fitted_on, "sequences": len(fitted)},
+        "calibration": {"fitted": calibration(model, [sequence_errors(r) for r in fitted])}
+                       | {split: calibration(model, [sequence_errors(r) for r in results]) for split, results in tests.items() if results},
     }

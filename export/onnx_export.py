@@ -1,7 +1,7 @@
 """``neurit-export``: a training checkpoint to a self-contained, verified model bundle.
 
     neurit-export CHECKPOINT --out BUNDLE_DIR [--int8] [--ir-version N] [--data DIR]
-    neurit-export --rescore BUNDLE_DIR --data DIR
+    neurit-export --rescore BUNDLE_DIR --data DIR [--covariance-from SPLIT_DIR ...]
 
 Writes ``model.onnx`` (one file, weights inside, metadata in the model) with inputs
 ``imu`` (1, L, C) and ``state`` and outputs ``velocity`` (1, L, 2) and ``next_state``
@@ -45,7 +45,7 @@ from edge.windowing import window_starts
 from export.architectures import build_network, config_from_dict
 from export.covariance import covariance_report, fit_covariance
 from export.model import HANDOFF_NAMES, StateStage, StepModule, VelocityStage, parameter_count
-from firmware_io.recording import list_sequences, read_recording, read_split, wire_samples
+from firmware_io.recording import SPLITS, list_sequences, read_recording, read_split, wire_samples
 
 log = logging.getLogger("neurit-export")
 
@@ -335,11 +335,13 @@ def stage_entry(path: Path) -> dict:
     return {"file": path.name, "sha256": sha256_file(path), "bytes": path.stat().st_size, "inputs": inputs, "outputs": outputs}
 
 
-def score_bundle(bundle_dir: Path, data: Path) -> dict:
+def score_bundle(bundle_dir: Path, data: Path, covariance_from: list[Path] | None = None) -> dict:
     """Mean and per-sequence metrics of the bundle on each split of ``data`` it was not
     trained on, through the runtime and ``edge.evaluation``: the numbers the README shows.
-    With a validation split, also the covariance model fitted there and its calibration on
-    every split. Keys ``metrics`` and, where fitted, ``covariance``; empty without data."""
+    Also the covariance model, fitted on the split directories ``covariance_from`` (default:
+    ``data``'s validation split; recordings the model never trained on), and its calibration
+    there and on every split of ``data``. Keys ``metrics`` and, where fitted, ``covariance``;
+    empty without data."""
     if not data or not data.is_dir():
         return {}
     model, results = None, {}
@@ -354,20 +356,31 @@ def score_bundle(bundle_dir: Path, data: Path) -> dict:
     if not results:
         return {}
     report = {"metrics": {split: result.to_dict() for split, result in results.items()}}
-    if "val" in results:
-        fitted = results["val"].sequences
+    if covariance_from:
+        fitted = []
+        for split_dir in covariance_from:
+            if split_dir.name not in SPLITS:
+                raise ExportError(f"--covariance-from {split_dir}: not a split directory (DATASET/{'|'.join(SPLITS)})")
+            recordings = read_split(split_dir.parent, split_dir.name)
+            if not recordings:
+                raise ExportError(f"--covariance-from {split_dir}: no recordings there")
+            fitted += evaluate_dataset(model, recordings).sequences
+        where, tests = [str(p) for p in covariance_from], {split: r.sequences for split, r in results.items()}
+    elif "val" in results:
+        fitted, where = results["val"].sequences, ["val"]
         tests = {split: r.sequences for split, r in results.items() if split != "val"}
-        report["covariance"] = covariance_report(fit_covariance(fitted), "val", fitted, tests)
+    if covariance_from or "val" in results:
+        report["covariance"] = covariance_report(fit_covariance(fitted), where, fitted, tests)
         for split, shares in report["covariance"]["calibration"].items():
             log.info("%s: covariance calibration: %.0f %% within 1 sigma, %.0f %% within 2 sigma (goal 68, 95)", split,
                      100 * shares["position"]["within_1_sigma"], 100 * shares["position"]["within_2_sigma"])
     return report
 
 
-def rescore(bundle_dir: Path, data: Path) -> dict:
+def rescore(bundle_dir: Path, data: Path, covariance_from: list[Path] | None = None) -> dict:
     """Replace a bundle's manifest metrics and covariance with a fresh evaluation; the model is not touched."""
     load_bundle(bundle_dir)
-    report = score_bundle(bundle_dir, data)
+    report = score_bundle(bundle_dir, data, covariance_from)
     if not report:
         raise ExportError(f"{data} holds none of the splits {', '.join(EVALUATED_SPLITS)}")
     manifest_path = bundle_dir / MANIFEST_FILE
@@ -389,6 +402,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--verify-recording", type=Path, help="sequence directory to verify the export with")
     parser.add_argument("--verify-windows", type=int, default=MIN_VERIFY_WINDOWS)
     parser.add_argument("--no-test-metrics", action="store_true", help="skip scoring the bundle on the dataset's splits")
+    parser.add_argument("--covariance-from", type=Path, action="append", metavar="SPLIT_DIR",
+                        help="fit the pose covariance on this split directory of recordings the model never trained on "
+                             "(repeatable; default: the dataset's val split)")
     parser.add_argument("--exporter", choices=("torchscript", "dynamo"), default="torchscript")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
@@ -396,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.checkpoint or args.out or not args.data:
             parser.error("--rescore BUNDLE_DIR takes --data DIR and no checkpoint or --out")
         try:
-            rescore(args.rescore, args.data)
+            rescore(args.rescore, args.data, args.covariance_from)
         except (ExportError, BundleError) as exc:
             log.error("%s", exc)
             return 2

@@ -75,8 +75,8 @@ def test_a_bundle_carries_its_covariance_and_refuses_a_broken_one(tiny_bundle, t
     bundle = load_bundle(tiny_bundle)
     assert bundle.covariance is not None
     report = bundle.manifest["covariance"]
-    assert report["fitted_on"]["split"] == "val"
-    for split in ("val", "test-seen", "test-unseen"):
+    assert report["fitted_on"]["splits"] == ["val"]
+    for split in ("fitted", "test-seen", "test-unseen"):
         shares = report["calibration"][split]["position"]
         assert 0.0 <= shares["within_1_sigma"] <= shares["within_2_sigma"] <= 1.0
     broken = tmp_path / "broken"
@@ -86,3 +86,17 @@ def test_a_bundle_carries_its_covariance_and_refuses_a_broken_one(tiny_bundle, t
     write_manifest(broken, manifest)
     with pytest.raises(BundleError, match=r"covariance\.position_per_m_m2 must be a finite number >= 0"):
         load_bundle(broken)
+
+
+def test_the_covariance_may_be_fitted_on_other_recordings(tiny_bundle, tiny_dataset, tmp_path):
+    from export.onnx_export import ExportError, score_bundle
+
+    report = score_bundle(tiny_bundle, tiny_dataset, [tiny_dataset / "test-seen"])
+    covariance = report["covariance"]
+    assert covariance["fitted_on"] == {"splits": [str(tiny_dataset / "test-seen")], "sequences": len(report["metrics"]["test-seen"]["per_sequence"])}
+    assert {"fitted", "val", "test-seen", "test-unseen"} <= covariance["calibration"].keys()
+    (tmp_path / "other" / "val").mkdir(parents=True)
+    with pytest.raises(ExportError, match="no recordings there"):
+        score_bundle(tiny_bundle, tiny_dataset, [tmp_path / "other" / "val"])
+    with pytest.raises(ExportError, match="not a split directory"):
+        score_bundle(tiny_bundle, tiny_dataset, [tmp_path / "other"])
