@@ -89,6 +89,7 @@ def summarise(recording_dir: Path, work: Path, messages: list[dict]) -> dict:
         summary["mode"] = statuses[-1].get("mode")
         summary["daemon_memory"] = statuses[-1].get("memory")
         summary["decoder"] = statuses[-1].get("decoder")
+        summary["odometry"] = statuses[-1].get("odometry", {}) | {"latency_ms": statuses[-1].get("latency_ms", {}).get("odometry")}
     return summary
 
 
@@ -168,6 +169,11 @@ def main(argv: list[str] | None = None) -> int:
     if "e2e_latency_ms" in summary:
         e2e, model = summary["e2e_latency_ms"], summary["model_latency_ms"]
         lines += [f"  latency p50/p99  end-to-end {e2e['p50']:.1f}/{e2e['p99']:.1f} ms, model {model['p50']:.1f}/{model['p99']:.1f} ms"]
+    odometry = summary.get("odometry", {})
+    if odometry.get("poses"):
+        latency = odometry["latency_ms"]
+        lines += [f"  odometry         {odometry['poses']} poses at {odometry['rate_hz']:g} Hz of device time, sample to publication "
+                  f"p50/p99 {latency['p50']:.1f}/{latency['p99']:.1f} ms, largest correction step {odometry['largest_correction_step_m']:.3f} m"]
     if summary.get("daemon_memory"):
         lines += [f"  daemon memory    {summary['daemon_memory']['rss_mb']:.0f} MB resident (peak {summary['daemon_memory']['peak_rss_mb']:.0f} MB)"]
     lines += [f"  power            {summary.get('power', 'unavailable')}",
