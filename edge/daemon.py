@@ -29,7 +29,7 @@ from edge.backends import open_model
 from edge.bundle import load_bundle
 from edge.config import ConfigError, EdgeConfig
 from edge.highrate import HighRateOdometry, HighRatePose
-from edge.pipeline import StreamMismatch, Tracker, WindowResult
+from edge.pipeline import StreamMismatch, Tracker, WindowResult, valid_samples
 from edge.power import open_power
 from edge.process import memory_mb
 from edge.publish import Publisher, RobotIdTaken, zenoh_config
@@ -157,16 +157,18 @@ class Daemon:
                     batch_started = time.monotonic()
                     if decoder.stats.frames > frames:
                         reader.frames_seen()
-                    self.stamps.observe(samples["t_s"], samples["host_t_s"])
+                    # what goes out at once; the Tracker drops and counts the rest
+                    usable = samples[valid_samples(samples, self.bundle.features.magnetometer)]
+                    self.stamps.observe(usable["t_s"], usable["host_t_s"])
                     if self.odometry is not None:
-                        for pose in self.odometry.push(samples):
+                        for pose in self.odometry.push(usable):
                             self._emit_odometry(pose, publisher, ros, mcap)
-                    if len(samples) and (ros is not None or mcap is not None):
-                        stamps = self.stamps.stamp_ns(samples["t_s"])
+                    if len(usable) and (ros is not None or mcap is not None):
+                        stamps = self.stamps.stamp_ns(usable["t_s"])
                         if ros is not None:
-                            ros.publish_imu(samples, stamps)
+                            ros.publish_imu(usable, stamps)
                         if mcap is not None:
-                            mcap.imu(samples, stamps)
+                            mcap.imu(usable, stamps)
                     finished = tracker.push(samples) if len(samples) else []
                 for result in finished + tracker.poll():
                     self._emit_window(result, publisher, records, power, ros, mcap)

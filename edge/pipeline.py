@@ -106,6 +106,16 @@ def check_stream(samples: np.ndarray, spec: FeatureSpec) -> None:
         raise StreamMismatch("the stream carries no orientation quaternion; the device must send 0x91 (or 0xD1) packets")
 
 
+def valid_samples(samples: np.ndarray, magnetometer: bool) -> np.ndarray:
+    """Which samples carry a finite time, acceleration, angular rate, orientation (and
+    magnetic field, when the model reads it): the others are dropped and counted."""
+    valid = np.isfinite(samples["t_s"]) & np.isfinite(samples["acc_mps2"]).all(axis=1) & np.isfinite(samples["gyro_radps"]).all(axis=1)
+    valid &= np.isfinite(samples["quat_wxyz"]).all(axis=1)
+    if magnetometer:
+        valid &= np.isfinite(samples["mag_uT"]).all(axis=1)
+    return valid
+
+
 def _fill(prev: np.void, nxt: np.void, count: int, rate_hz: float) -> np.ndarray:
     """``count`` samples interpolated between two neighbours at the nominal rate."""
     out = np.repeat(np.asarray(prev).reshape(1), count)
@@ -225,10 +235,7 @@ class Tracker:
 
     def _segments(self, samples: np.ndarray):
         """Split at long gaps (resetting between), fill short ones, drop bad samples."""
-        valid = np.isfinite(samples["t_s"]) & np.isfinite(samples["acc_mps2"]).all(axis=1) & np.isfinite(samples["gyro_radps"]).all(axis=1)
-        valid &= np.isfinite(samples["quat_wxyz"]).all(axis=1)
-        if self.spec.magnetometer:
-            valid &= np.isfinite(samples["mag_uT"]).all(axis=1)
+        valid = valid_samples(samples, self.spec.magnetometer)
         self.stats.invalid_dropped += int((~valid).sum())
         samples = samples[valid]
         nominal = 1.0 / self.spec.rate_hz
