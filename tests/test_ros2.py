@@ -199,3 +199,40 @@ def test_ros2_configuration_is_checked():
 
     with pytest.raises(ConfigError, match="must be distinct"):
         check_ros2(parse_config({"ros2": {"enabled": True, "odom_topic": "/tf"}}).ros2)
+
+
+def test_without_high_rate_odometry_each_window_goes_out_as_odometry(tiny_bundle, tiny_dataset):
+    """``odometry.rate_hz = 0``: the bridge publishes each window's last pose, decoded here by mcap_ros2."""
+    import zenoh
+    from mcap_ros2._dynamic import generate_dynamic
+
+    from edge.bundle import load_bundle
+    from edge.config import Ros2Config
+    from edge.evaluation import track_windows
+    from edge.publish import zenoh_config
+    from edge.ros2 import ODOMETRY, Ros2Bridge, message_definition
+    from edge.runtime import VelocityModel
+    from firmware_io.recording import read_recording, wire_samples
+
+    bundle = load_bundle(tiny_bundle)
+    windows = track_windows(VelocityModel(bundle), wire_samples(read_recording(list_sequences(tiny_dataset, "test-seen")[0])))
+    decode = generate_dynamic(ODOMETRY, message_definition(ODOMETRY))[ODOMETRY]
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    received = []
+    with zenoh.open(zenoh_config("peer", [endpoint], [], False)) as daemon_side, \
+            zenoh.open(zenoh_config("peer", [], [endpoint], False)) as listener:
+        sub = listener.declare_subscriber(f"{DOMAIN}/odom/**", lambda s: received.append(decode(s.payload.to_bytes())))
+        bridge = Ros2Bridge(daemon_side, Ros2Config(enabled=True, domain_id=DOMAIN, tf=False), bundle.covariance)
+        time.sleep(1.0)
+        for k, window in enumerate(windows[:3]):
+            bridge.publish_window(window, 1_765_000_000_000_000_000 + k)
+        time.sleep(0.5)
+        bridge.close()
+        sub.undeclare()
+    assert len(received) == 3
+    for odom, window in zip(received, windows):
+        assert (odom.pose.pose.position.x, odom.pose.pose.position.y) == pytest.approx(tuple(window.pos_m[-1]), abs=1e-9)
+        forward = odom.twist.twist.linear.x
+        lateral = odom.twist.twist.linear.y
+        assert math.hypot(forward, lateral) == pytest.approx(float(np.linalg.norm(window.vel_mps[-1])), rel=1e-5)
+        assert odom.pose.covariance[0] == pytest.approx(float(bundle.covariance.position_variance_m2(window.extent[-1])))
