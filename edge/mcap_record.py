@@ -33,7 +33,7 @@ from edge.config import Ros2Config
 from edge.pipeline import WindowResult
 from edge.highrate import OdometryState
 from edge.ros2 import (DIAGNOSTICS, IMU, ODOMETRY, TF_MESSAGE, diagnostics_message, imu_message, message_definition,
-                       odometry_message, serialize, tf_message)
+                       odometry_message, prepare_serialisers, serialize, tf_message)
 from edge.ros_names import fully_qualified
 from edge.uncertainty import CovarianceModel
 
@@ -64,6 +64,7 @@ class McapRecorder:
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
         self._segment = 0
+        prepare_serialisers(covariance)
         self._open(self._next_free())
 
     def imu(self, samples: np.ndarray, time_ns: np.ndarray) -> None:

@@ -108,6 +108,17 @@ def serialize(message, ros_type: str) -> bytes:
     return bytes(TYPESTORE.serialize_cdr(message, ros_type))
 
 
+def prepare_serialisers(covariance: CovarianceModel) -> None:
+    """Serialise one message of each type: rosbags generates a type's serialiser at its first
+    use (~40 ms), which would otherwise delay the first poses the daemon publishes."""
+    state = OdometryState(0.0, 0.0, 0.0, (0.0, 0.0), (0.0, 0.0, 0.0), np.zeros(3))
+    sample = np.zeros((), dtype=[("quat_wxyz", "<f4", (4,)), ("gyro_radps", "<f4", (3,)), ("acc_mps2", "<f4", (3,))])
+    serialize(odometry_message(state, 0, "odom", "base_link", covariance), ODOMETRY)
+    serialize(tf_message(state, 0, "odom", "base_link"), TF_MESSAGE)
+    serialize(imu_message(sample, 0, "imu_link", True), IMU)
+    serialize(diagnostics_message({}, 0, "neurit_edge"), DIAGNOSTICS)
+
+
 def message_definition(ros_type: str) -> str:
     """The type's ``.msg`` text with its dependencies, as rosbag2 and MCAP's ``ros2msg`` schemas hold it."""
     text, _ = TYPESTORE.generate_msgdef(ros_type, ros_version=2)
@@ -228,6 +239,7 @@ class Ros2Bridge:
         self.config = config
         self.covariance = covariance
         self.magnetometer = magnetometer
+        prepare_serialisers(covariance)
         zid = str(session.info.zid())
         self.node_token_key = node_token(config.domain_id, zid, 0, config.namespace, config.node)
         self._node_token = session.liveliness().declare_token(self.node_token_key)
