@@ -39,13 +39,21 @@ def _quat(rotation: Rotation, lead: tuple[int, ...]) -> np.ndarray:
     return rotation.as_quat(scalar_first=True).reshape(lead + (4,))
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of (..., 3) vectors, written out: np.cross's axis handling costs more than
+    the arithmetic for the few samples the daemon rotates at a time (34 against 19 us for 4)."""
+    a1, a2, a3 = a[..., 0], a[..., 1], a[..., 2]
+    b1, b2, b3 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack(np.broadcast_arrays(a2 * b3 - a3 * b2, a3 * b1 - a1 * b3, a1 * b2 - a2 * b1), axis=-1)
+
+
 def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Hamilton product ``p q`` of (..., 4) quaternions that broadcast together, normalised
     as scipy's Rotation composes them."""
     p, q = np.broadcast_arrays(quat_normalize(p), quat_normalize(q))
     pw, pu = p[..., :1], p[..., 1:]
     qw, qu = q[..., :1], q[..., 1:]
-    return np.concatenate([pw * qw - np.sum(pu * qu, axis=-1, keepdims=True), pw * qu + qw * pu + np.cross(pu, qu)], axis=-1)
+    return np.concatenate([pw * qw - np.sum(pu * qu, axis=-1, keepdims=True), pw * qu + qw * pu + _cross(pu, qu)], axis=-1)
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
@@ -62,8 +70,8 @@ def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     scipy's Rotation does: q v q* = v + w t + u x t with u = (x, y, z), t = 2 u x v."""
     q, v = quat_normalize(q), np.asarray(v, dtype=np.float64)
     w, u = q[..., :1], q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = 2.0 * _cross(u, v)
+    return v + w * t + _cross(u, t)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -82,7 +90,8 @@ def quat_from_euler(roll_rad, pitch_rad, yaw_rad) -> np.ndarray:
 
 def quat_to_euler(q: np.ndarray) -> np.ndarray:
     """Roll, pitch, yaw (rad, ZYX) of (..., 4) unit quaternions, stacked in the last axis."""
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     # closed form rather than Rotation.as_euler, which warns at +-90 deg of pitch
     roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
