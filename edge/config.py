@@ -240,15 +240,13 @@ _ROBOT_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
 # ROS 2 names (design.ros2.org, "Topic and Service names"): tokens of letters, digits and
 # underscores, not starting with a digit, joined by "/"; a node name is a single token.
 ROS_TOKEN = r"[A-Za-z_][A-Za-z0-9_]*"
+_ROS_TOPIC = (re.compile(rf"/?{ROS_TOKEN}(/{ROS_TOKEN})*"), 'a topic name, e.g. "odom", "imu/data" or "/tf"')
+_ROS_FRAME = (re.compile(r"[A-Za-z0-9_][A-Za-z0-9_/.-]{0,127}"), "a frame id: letters, digits, _ . - /")
 _ROS_NAMES = {
     "namespace": (re.compile(rf"(/{ROS_TOKEN})*"), 'empty or absolute, e.g. "/robot1"'),
     "node": (re.compile(ROS_TOKEN), "letters, digits and _, not starting with a digit"),
-    "odom_topic": (re.compile(rf"/?{ROS_TOKEN}(/{ROS_TOKEN})*"), 'a topic name, e.g. "odom" or "/robot1/odom"'),
-    "tf_topic": (re.compile(rf"/?{ROS_TOKEN}(/{ROS_TOKEN})*"), 'a topic name, e.g. "/tf"'),
-    "imu_topic": (re.compile(rf"/?{ROS_TOKEN}(/{ROS_TOKEN})*"), 'a topic name, e.g. "imu/data"'),
-    "odom_frame": (re.compile(r"[A-Za-z0-9_][A-Za-z0-9_/.-]{0,127}"), "a frame id: letters, digits, _ . - /"),
-    "base_frame": (re.compile(r"[A-Za-z0-9_][A-Za-z0-9_/.-]{0,127}"), "a frame id: letters, digits, _ . - /"),
-    "imu_frame": (re.compile(r"[A-Za-z0-9_][A-Za-z0-9_/.-]{0,127}"), "a frame id: letters, digits, _ . - /"),
+    "odom_topic": _ROS_TOPIC, "tf_topic": _ROS_TOPIC, "imu_topic": _ROS_TOPIC,
+    "odom_frame": _ROS_FRAME, "base_frame": _ROS_FRAME, "imu_frame": _ROS_FRAME,
 }
 
 _TYPE_NAMES = {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list of strings"}

@@ -83,6 +83,20 @@ def tiny_bundle(tiny_run, tiny_dataset, tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="session")
+def replay_mcap(tiny_bundle, tiny_dataset, tmp_path_factory) -> tuple[Path, Path]:
+    """``neurit-edge replay --mcap`` of the first test-unseen recording, as a user runs it:
+    (the recording's directory, the MCAP file)."""
+    from firmware_io.recording import list_sequences
+
+    sequence = list_sequences(tiny_dataset, "test-unseen")[0]
+    work = tmp_path_factory.mktemp("replay-mcap")
+    done = subprocess.run([sys.executable, "-m", "edge.cli", "replay", "--bundle", str(tiny_bundle), "--recording", str(sequence),
+                           "--out", str(work / "out"), "--mcap", str(work / "replay.mcap")], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return sequence, work / "replay.mcap"
+
+
 def record_from_emulator(sequence: Path, link: Path, capture: Path, record_s: float, *emulate_args: str,
                          stop_emulator: bool = True) -> str:
     """``neurit-ch110 emulate`` a recording on a pseudo-terminal and ``neurit-ch110 record`` it

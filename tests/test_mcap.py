@@ -33,12 +33,8 @@ def read_mcap(path: Path) -> dict[str, list]:
     return out
 
 
-def test_replay_writes_an_mcap_that_ros2_tools_read(tiny_bundle, tiny_dataset, tmp_path):
-    sequence = list_sequences(tiny_dataset, "test-unseen")[0]
-    mcap = tmp_path / "replay.mcap"
-    done = subprocess.run([sys.executable, "-m", "edge.cli", "replay", "--bundle", str(tiny_bundle), "--recording", str(sequence),
-                           "--out", str(tmp_path / "out"), "--mcap", str(mcap)], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+def test_replay_writes_an_mcap_that_ros2_tools_read(tiny_bundle, replay_mcap, tmp_path):
+    sequence, mcap = replay_mcap
     recorded = read_mcap(mcap)
     assert recorded.pop("profile") == "ros2"
     assert set(recorded) == {"/imu/data", "/odom", "/tf", "/diagnostics"}

@@ -110,12 +110,8 @@ def test_topics_are_guessed_only_when_one_fits_and_named_otherwise(recording, tm
     assert bad.returncode == 2 and "not a readable rosbag2 bag or MCAP file" in bad.stderr
 
 
-def test_the_daemons_own_mcap_imports_back(tiny_bundle, tiny_dataset, tmp_path):
-    sequence = list_sequences(tiny_dataset, "test-unseen")[0]
-    mcap = tmp_path / "replay.mcap"
-    done = subprocess.run([sys.executable, "-m", "edge.cli", "replay", "--bundle", str(tiny_bundle), "--recording", str(sequence),
-                           "--out", str(tmp_path / "out"), "--mcap", str(mcap)], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+def test_the_daemons_own_mcap_imports_back(replay_mcap, tmp_path):
+    sequence, mcap = replay_mcap
     back = neurit_import(mcap, tmp_path / "seq", "--gt-topic", "none")
     assert back.returncode == 0, back.stderr
     original, imported = read_recording(sequence), read_recording(tmp_path / "seq")
