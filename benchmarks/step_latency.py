@@ -13,13 +13,17 @@ change against the one before:
 3. ``onnx_heads16``: conformer heads of d_model / heads, as the research code;
 4. ``onnx_staged``: the same graph as two stages; time to velocity is the velocity stage,
    the whole step both stages;
-5. ``int8_quint8`` and ``int8_qint8``: the staged graphs with dynamic int8 matrix products,
-   unsigned and signed weights (``--int8`` exports the first);
+5. ``onnx_flushed``: the same stages in the runtime's sessions, which flush denormals to
+   zero (the causal mask's exp underflows into them); the cases before it run on a thread
+   that honours denormals, as the runtime did before, and each case records which it had;
+6. ``int8_quint8`` and ``int8_qint8``: the staged graphs with dynamic int8 matrix products,
+   unsigned and signed weights (``--int8`` exports the first), denormals flushed;
 plus ``eager_heads16``, PyTorch eager of the network being shipped.
 
 The trained network is ``--checkpoint``'s (the ``before`` cases then have its shape
-with fresh weights: speed does not depend on the weights); without one every case has
-fresh weights. Each case reports its FLOPs per window (MatMul, Gemm and Conv in the
+with fresh weights); without one every case has fresh weights. The windows are
+``--data``'s first unseen test recording, else Gaussian noise: how many scores the
+causal mask pushes into denormals depends on the weights and the data. Each case reports its FLOPs per window (MatMul, Gemm and Conv in the
 graph), the floor those FLOPs set at this core's fp32 GEMM throughput (measured here on
 a 1024-cube MatMul in onnxruntime), and the share of that throughput it reaches. With
 ``--data`` and ``--checkpoint`` the fp32 and int8 bundles are also scored on the
@@ -33,6 +37,7 @@ import dataclasses
 import logging
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable
 
@@ -48,7 +53,7 @@ from edge.process import memory_mb
 from edge.profile import percentiles_ms
 from edge.runtime import session_options
 from export.model import CONFIGS, HANDOFF_NAMES, TFBRT, TFBRTConfig
-from export.onnx_export import export_bundle, export_onnx, load_checkpoint, quantise_int8, score_bundle
+from export.onnx_export import export_bundle, export_onnx, load_checkpoint, quantise_int8, recording_windows, score_bundle
 
 log = logging.getLogger(__name__)
 
@@ -112,8 +117,8 @@ def graph_flops(path: Path) -> float:
 class OnnxStepper:
     """One graph, or the two stages run one after the other, with the state fed back."""
 
-    def __init__(self, paths: dict[str, Path], state_shape: tuple[int, ...]) -> None:
-        self.sessions = {name: ort.InferenceSession(str(p), session_options(1), providers=["CPUExecutionProvider"])
+    def __init__(self, paths: dict[str, Path], state_shape: tuple[int, ...], flush_denormals: bool = True) -> None:
+        self.sessions = {name: ort.InferenceSession(str(p), session_options(1, flush_denormals), providers=["CPUExecutionProvider"])
                          for name, p in paths.items()}
         self.state = np.zeros(state_shape, dtype=np.float32)
         self.handoff: dict[str, np.ndarray] = {}
@@ -144,22 +149,35 @@ class EagerStepper:
         pass
 
 
-def interleaved(steppers: dict, windows: np.ndarray, warmup: int) -> dict[str, dict]:
-    """Per case: time to velocity, whole step and CPU per window, the cases taking turns."""
+def timed_step(stepper, window: np.ndarray) -> tuple[float, float, float]:
+    """Seconds to the velocity, for the whole step, and of CPU."""
+    cpu, started = time.process_time(), time.perf_counter()
+    stepper.velocity(window)
+    out = time.perf_counter()
+    stepper.rest()
+    return out - started, time.perf_counter() - started, time.process_time() - cpu
+
+
+def flushes_denormals() -> bool:
+    """Whether this thread's floating point flushes denormals to zero (1e-39 is one)."""
+    return bool(np.float32(1e-39) * np.float32(2.0) == 0.0)
+
+
+def interleaved(steppers: dict, windows: np.ndarray, warmup: int, honouring: ThreadPoolExecutor, honoured: set[str]) -> dict[str, dict]:
+    """Per case: time to velocity, whole step and CPU per window, the cases taking turns;
+    the ``honoured`` cases step on the ``honouring`` thread."""
+    def on_its_thread(name: str, fn, *args):
+        return honouring.submit(fn, *args).result() if name in honoured else fn(*args)
+
     times = {name: ([], [], []) for name in steppers}
     for i, window in enumerate(windows):
         for name, stepper in steppers.items():
-            cpu, started = time.process_time(), time.perf_counter()
-            stepper.velocity(window)
-            out = time.perf_counter()
-            stepper.rest()
-            done = time.perf_counter()
+            step = on_its_thread(name, timed_step, stepper, window)
             if i >= warmup:
-                to_velocity, whole, cpu_s = times[name]
-                to_velocity.append(out - started)
-                whole.append(done - started)
-                cpu_s.append(time.process_time() - cpu)
-    return {name: {"to_velocity_ms": percentiles_ms(v), "model_ms": percentiles_ms(w), "cpu_ms_per_window": round(1000.0 * float(np.mean(c)), 3)}
+                for series, seconds in zip(times[name], step):
+                    series.append(seconds)
+    return {name: {"to_velocity_ms": percentiles_ms(v), "model_ms": percentiles_ms(w), "cpu_ms_per_window": round(1000.0 * float(np.mean(c)), 3),
+                   "denormals": "flushed" if on_its_thread(name, flushes_denormals) else "honoured"}
             for name, (v, w, c) in times.items()}
 
 
@@ -170,6 +188,7 @@ def export_cases(trained: TFBRT, before: TFBRT, tmp: Path) -> dict[str, dict[str
     export_onnx(trained, paths["onnx_heads16"]["model"], None)
     for stage, path in paths["onnx_staged"].items():
         export_onnx(trained, path, None, stage=stage)
+    paths["onnx_flushed"] = dict(paths["onnx_staged"])
     logging.disable(logging.INFO)  # the quantiser logs a line per tensor it leaves alone
     for name, quant in (("int8_quint8", None), ("int8_qint8", QuantType.QInt8)):
         paths[name] = {}
@@ -212,28 +231,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-write", action="store_true", help="print only; leave benchmarks/results alone")
 
 
+def benchmark_windows(args: argparse.Namespace, trained: TFBRT, spec) -> tuple[np.ndarray, str]:
+    count = args.warmup + args.windows
+    if args.data and spec is not None:
+        recording = sorted((args.data / "test-unseen").iterdir())[0]
+        recorded = recording_windows(recording, spec)[:count]  # repeated when shorter
+        return np.resize(recorded, (count, *recorded.shape[1:])).astype(np.float32), str(recording)
+    cfg = trained.cfg
+    return np.random.default_rng(args.seed).normal(0, 1, (count, cfg.window, cfg.channels)).astype(np.float32), "Gaussian noise"
+
+
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
+    # Started before the first session, whose options flush denormals in the threads
+    # that exist from then on: this one keeps the hardware's default.
+    honouring = ThreadPoolExecutor(1, thread_name_prefix="denormals-honoured")
+    honouring.submit(lambda: None).result()
+    spec = None
     if args.checkpoint:
-        trained, _, _ = load_checkpoint(args.checkpoint)
+        trained, spec, _ = load_checkpoint(args.checkpoint)
     else:
         trained = TFBRT(CONFIGS["paper"]).eval()
     cfg: TFBRTConfig = trained.cfg
     before = TFBRT(dataclasses.replace(cfg, attention_head_dim=None)).eval()
-    windows = np.random.default_rng(args.seed).normal(0, 1, (args.warmup + args.windows, cfg.window, cfg.channels)).astype(np.float32)
+    windows, windows_from = benchmark_windows(args, trained, spec)
     peak = gemm_gflops()
     log.info("fp32 GEMM in onnxruntime, one thread: %.1f GFLOP/s", peak)
     with tempfile.TemporaryDirectory(prefix="neurit-latency-") as tmp:
         paths = export_cases(trained, before, Path(tmp))
         state_shape = (1, cfg.state_len, cfg.d_model)
+        honoured = {"eager_before", "eager_heads16", "onnx_before", "onnx_heads16", "onnx_staged"}
         steppers = {"eager_before": EagerStepper(before), "eager_heads16": EagerStepper(trained)}
-        steppers |= {name: OnnxStepper(p, state_shape) for name, p in paths.items()}
+        steppers |= {name: OnnxStepper(p, state_shape, flush_denormals=name not in honoured) for name, p in paths.items()}
         flops = {name: sum(graph_flops(p) for p in case.values()) for name, case in paths.items()}
         flops |= {"eager_before": flops["onnx_before"], "eager_heads16": flops["onnx_heads16"]}
-        cases = interleaved(steppers, windows, args.warmup)
+        cases = interleaved(steppers, windows, args.warmup, honouring, honoured)
         accuracy = int8_accuracy(args.checkpoint, args.data, Path(tmp)) if args.checkpoint and args.data else None
-    chain = ["eager_before", "onnx_before", "onnx_heads16", "onnx_staged", "int8_quint8"]
+    chain = ["eager_before", "onnx_before", "onnx_heads16", "onnx_staged", "onnx_flushed", "int8_quint8"]
     for name, case in cases.items():
         floor_ms = flops[name] / (peak * 1e9) * 1000.0
         case |= {"gflop_per_window": round(flops[name] / 1e9, 4), "floor_ms": round(floor_ms, 3),
@@ -242,10 +277,10 @@ def run(args: argparse.Namespace) -> int:
                  "p99_over_p50": round(case["model_ms"]["p99"] / case["model_ms"]["p50"], 3),
                  "to_velocity_share": round(case["to_velocity_ms"]["p50"] / case["model_ms"]["p50"], 3)}
     bought = {f"{b} vs {a}": round(cases[b]["model_ms"]["p50"] / cases[a]["model_ms"]["p50"], 3) for a, b in zip(chain, chain[1:])}
-    shipped = cases["onnx_staged"]
+    shipped = cases["onnx_flushed"]
     goals = {
         "cpu_ms_per_window <= 11": [shipped["cpu_ms_per_window"], shipped["cpu_ms_per_window"] <= GOALS["cpu_ms_per_window"]],
-        "onnx_staged / onnx_before <= 0.66": [round(shipped["model_ms"]["p50"] / cases["onnx_before"]["model_ms"]["p50"], 3),
+        "onnx_flushed / onnx_before <= 0.66": [round(shipped["model_ms"]["p50"] / cases["onnx_before"]["model_ms"]["p50"], 3),
                                               shipped["model_ms"]["p50"] / cases["onnx_before"]["model_ms"]["p50"] <= GOALS["vs_before"]],
         "p50 / floor <= 1.15": [shipped["vs_floor"], shipped["vs_floor"] <= GOALS["vs_floor"]],
         "to_velocity / whole <= 0.6": [shipped["to_velocity_share"], shipped["to_velocity_share"] <= GOALS["to_velocity_share"]],
@@ -256,16 +291,16 @@ def run(args: argparse.Namespace) -> int:
         "weights": "trained" if args.checkpoint else "fresh (speed does not depend on them)",
         "model_config": cfg.to_dict(),
         "onnxruntime": ort.__version__, "torch": torch.__version__,
-        "threads": 1, "timed_windows": args.windows,
+        "threads": 1, "timed_windows": args.windows, "windows_from": windows_from,
         "gemm_gflops_per_s": round(peak, 2),
         "cases": cases, "each_change_p50_ratio": bought, "goals": goals,
         "int8_accuracy": accuracy,
         **memory_mb(),
     }
     for name, case in cases.items():
-        log.info("%-14s p50 %6.2f ms (to velocity %6.2f)  p99 %6.2f  CPU %6.2f ms  %.3f GFLOP  %4.0f%% of GEMM peak", name,
+        log.info("%-14s p50 %6.2f ms (to velocity %6.2f)  p99 %6.2f  CPU %6.2f ms  %.3f GFLOP  %4.0f%% of GEMM peak  denormals %s", name,
                  case["model_ms"]["p50"], case["to_velocity_ms"]["p50"], case["model_ms"]["p99"], case["cpu_ms_per_window"],
-                 case["gflop_per_window"], 100 * case["share_of_gemm_peak"])
+                 case["gflop_per_window"], 100 * case["share_of_gemm_peak"], case["denormals"])
     for goal, (value, met) in goals.items():
         log.info("goal %-36s %8.3f  %s", goal, value, "met" if met else "NOT met")
     if accuracy:

@@ -32,7 +32,7 @@ class GpuUnavailable(RuntimeError):
     pass
 
 
-def session_options(threads: int) -> ort.SessionOptions:
+def session_options(threads: int, flush_denormals: bool = True) -> ort.SessionOptions:
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
@@ -44,6 +44,12 @@ def session_options(threads: int) -> ort.SessionOptions:
     # (106 -> 97 MB for the daemon's imports and sessions; the goal is 100 MB in all).
     options.enable_cpu_mem_arena = False
     options.enable_mem_pattern = False
+    # The causal mask's exp lands in fp32's denormal range, where x86 arithmetic is ~6 x
+    # slower: 1.5 -> 0.26 ms per causal softmax, ~2.5 ms of a paper-size step on this
+    # Xeon. Flushed to zero, as GPUs do; onnxruntime applies it to the thread that creates
+    # the process's first session and to threads started after it (ours all are).
+    if flush_denormals:
+        options.add_session_config_entry("session.set_denormal_as_zero", "1")
     return options
 
 

@@ -132,13 +132,18 @@ def quantise_int8(src: Path, dst: Path) -> None:
     quantize_dynamic(str(src), str(dst), weight_type=QuantType.QUInt8)
 
 
-def verification_windows(recording_dir: Path, spec: FeatureSpec, count: int) -> np.ndarray:
-    """``count`` consecutive normalised windows (W, L, C) from a real recording."""
+def recording_windows(recording_dir: Path, spec: FeatureSpec) -> np.ndarray:
+    """A real recording's consecutive normalised windows (W, L, C), as the daemon forms them."""
     features, _ = sample_features(wire_samples(read_recording(recording_dir)), spec)
-    starts = window_starts(len(features), spec.window)
-    if len(starts) < count:
-        raise ExportError(f"{recording_dir} holds {len(starts)} windows; verification needs {count}")
-    return np.stack([features[s : s + spec.window] for s in starts[:count]])
+    return np.stack([features[s : s + spec.window] for s in window_starts(len(features), spec.window)])
+
+
+def verification_windows(recording_dir: Path, spec: FeatureSpec, count: int) -> np.ndarray:
+    """The first ``count`` of ``recording_windows``."""
+    windows = recording_windows(recording_dir, spec)
+    if len(windows) < count:
+        raise ExportError(f"{recording_dir} holds {len(windows)} windows; verification needs {count}")
+    return windows[:count]
 
 
 def stream_torch(model: nn.Module, windows: np.ndarray) -> np.ndarray:

@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import importlib.util
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -20,6 +23,43 @@ def test_onnxruntime_is_the_default_backend(tiny_bundle):
     window = np.zeros((200, 9), dtype=np.float32)
     assert model.step(window).shape == (200, 2)
     model.wait_state()
+
+
+# exp(-100) = 3.7e-44 is denormal in fp32: honoured it comes out > 0, flushed it is 0.
+SOFTMAX_OF_A_DENORMAL = textwrap.dedent("""
+    import sys, threading
+    import numpy as np, onnxruntime as ort
+    from onnx import TensorProto, helper
+    if sys.argv[1] == "runtime":
+        from edge.backends import open_model
+        from edge.bundle import load_bundle
+        open_model(load_bundle(sys.argv[2]))
+    graph = helper.make_graph([helper.make_node("Softmax", ["x"], ["y"], axis=-1)], "softmax",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2])])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    x = np.array([[0.0, -100.0]], dtype=np.float32)
+    out = {}
+    out["main"] = float(session.run(None, {"x": x})[0][0, 1])
+    worker = threading.Thread(target=lambda: out.__setitem__("worker", float(session.run(None, {"x": x})[0][0, 1])))
+    worker.start(); worker.join()
+    print(out["main"], out["worker"])
+""")
+
+
+def test_the_runtime_flushes_denormals_on_its_threads(tiny_bundle):
+    """The causal mask's exp underflows into fp32's denormal range, which x86 computes
+    several times slower: the runtime's sessions flush it to zero, in the thread that
+    opened the model and in threads started after (the state stage's, the Tracker's)."""
+    def softmax_tail(how: str) -> list[float]:
+        done = subprocess.run([sys.executable, "-c", SOFTMAX_OF_A_DENORMAL, how, str(tiny_bundle)],
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr
+        return [float(v) for v in done.stdout.split()]
+
+    assert all(0.0 < v < 1e-38 for v in softmax_tail("plain"))  # the check can tell the two apart
+    assert softmax_tail("runtime") == [0.0, 0.0]
 
 
 def test_a_backend_that_cannot_run_is_refused_or_falls_back_when_allowed(tiny_bundle):
