@@ -31,7 +31,7 @@ from edge.config import ConfigError, EdgeConfig
 from edge.highrate import HighRateOdometry, HighRatePose
 from edge.pipeline import StreamMismatch, Tracker, WindowResult, valid_samples
 from edge.power import open_power
-from edge.process import memory_mb
+from edge.process import memory_mb, return_freed_memory, share_one_malloc_arena
 from edge.publish import Publisher, RobotIdTaken, zenoh_config
 from edge.records import Records, RetentionPolicy
 from edge.sdnotify import Notifier
@@ -76,10 +76,12 @@ class Daemon:
     def __init__(self, config: EdgeConfig) -> None:
         self.config = config
         self.stop = threading.Event()
+        share_one_malloc_arena()
         self.bundle = load_bundle(config.model.bundle)
         m = config.model
         self.model = open_model(self.bundle, backend=m.backend, mode=m.mode, threads=m.threads, precision=m.precision,
                                 allow_cpu_fallback=m.allow_cpu_fallback, trt_cache_dir=m.trt_cache_dir or None)
+        return_freed_memory()
         if warning := check_baud(config.serial.rate_hz, config.serial.baud):
             log.warning("%s", warning)
         if config.serial.rate_hz != self.bundle.rate_hz:

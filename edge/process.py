@@ -1,6 +1,8 @@
-"""What this process is and costs: the CPU it runs on, its resident memory, its age."""
+"""What this process is and costs: the CPU it runs on, its resident memory, its age, and
+how its allocator holds memory."""
 from __future__ import annotations
 
+import ctypes
 import os
 import platform
 import resource
@@ -39,3 +41,33 @@ def process_age_s() -> float | None:
     except (OSError, ValueError, IndexError):
         return None
     return uptime_s - start_ticks / os.sysconf("SC_CLK_TCK")
+
+
+# mallopt's parameter for the most arenas glibc keeps (malloc.h).
+M_ARENA_MAX = -8
+
+
+def _glibc_malloc() -> ctypes.CDLL | None:
+    """The process's C library when it is glibc (mallopt and malloc_trim), else None."""
+    try:
+        libc = ctypes.CDLL(None)
+    except OSError:
+        return None
+    return libc if hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") else None
+
+
+def share_one_malloc_arena() -> bool:
+    """Have every thread allocate from one glibc arena; call before threads start. glibc
+    gives threads arenas of their own (up to eight per core), and each keeps what its
+    thread frees: the daemon's model threads held ~16 MB that way (125 -> 109 MB), at no
+    measurable cost in step time. False where the C library is not glibc."""
+    libc = _glibc_malloc()
+    return bool(libc and libc.mallopt(M_ARENA_MAX, 1))
+
+
+def return_freed_memory() -> bool:
+    """Give the memory malloc holds free back to the system (glibc's malloc_trim): once the
+    model's sessions are built, the graph optimiser's scratch (~15 MB here) is free but
+    still resident. False where the C library is not glibc."""
+    libc = _glibc_malloc()
+    return bool(libc and libc.malloc_trim(0))

@@ -47,7 +47,7 @@ from edge.daemon import retention_policy
 from edge.features import FeatureSpec, sample_features
 from edge.pipeline import Tracker
 from edge.power import open_power
-from edge.process import cpu_name, memory_mb, process_age_s
+from edge.process import cpu_name, memory_mb, process_age_s, return_freed_memory, share_one_malloc_arena
 from edge.publish import Publisher, zenoh_config
 from edge.records import Records
 from edge.windowing import window_starts
@@ -193,6 +193,7 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
     """Every figure of the profile as one JSON-ready object."""
     if windows < 10:
         raise ProfileError("--windows must be at least 10 for the percentiles to mean something")
+    share_one_malloc_arena()  # as the daemon does, so the memory figure is the daemon's
     power = open_power(power_source)
     try:
         standby = []
@@ -215,6 +216,7 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
 
         started = time.perf_counter()
         model = open_model(bundle, backend=backend, mode=mode, threads=threads, precision=precision, allow_cpu_fallback=allow_cpu_fallback)
+        return_freed_memory()
         model.step(feature_windows[0])
         # The daemon's start: the interpreter and imports, the bundle, the session, one step.
         first_pose_s = None if started_age_s is None else started_age_s + loaded_s + time.perf_counter() - started

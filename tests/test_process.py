@@ -1,0 +1,63 @@
+"""How the daemon's process holds memory: one malloc arena for its threads, freed memory returned."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from edge.process import _glibc_malloc
+
+# Threads that allocate, then glibc's own account of its heaps (malloc_info's XML).
+HEAPS_AFTER_THREADS = textwrap.dedent("""
+    import ctypes, sys, tempfile, threading
+    from edge.process import share_one_malloc_arena
+    if sys.argv[1] == "shared":
+        assert share_one_malloc_arena()
+    kept = []
+    threads = [threading.Thread(target=lambda: kept.append([bytearray(10_000) for _ in range(100)])) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    libc = ctypes.CDLL(None)
+    libc.fopen.restype = ctypes.c_void_p
+    with tempfile.NamedTemporaryFile("r") as out:
+        stream = ctypes.c_void_p(libc.fopen(out.name.encode(), b"w"))
+        libc.malloc_info(0, stream)
+        libc.fclose(stream)
+        print(out.read().count("<heap nr="))
+""")
+
+
+@pytest.mark.skipif(_glibc_malloc() is None, reason="the allocator settings are glibc's")
+def test_threads_share_one_malloc_arena():
+    def heaps(how: str) -> int:
+        done = subprocess.run([sys.executable, "-c", HEAPS_AFTER_THREADS, how], capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+        return int(done.stdout)
+
+    assert heaps("default") > 1  # glibc's default gives threads arenas of their own
+    assert heaps("shared") == 1
+
+
+# 50 MB in 10 kB blocks, all but every 50th freed: free pages between kept blocks, which
+# glibc does not give back by itself.
+RSS_AFTER_FREEING = textwrap.dedent("""
+    from edge.process import memory_mb, return_freed_memory
+    blocks = [bytearray(10_000) for _ in range(5000)]
+    kept = blocks[::50]
+    del blocks
+    before = memory_mb()["rss_mb"]
+    assert return_freed_memory()
+    print(before, memory_mb()["rss_mb"])
+""")
+
+
+@pytest.mark.skipif(_glibc_malloc() is None, reason="malloc_trim is glibc's")
+def test_freed_memory_goes_back_to_the_system():
+    done = subprocess.run([sys.executable, "-c", RSS_AFTER_FREEING], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    before_mb, after_mb = (float(v) for v in done.stdout.split())
+    assert before_mb - after_mb > 30
