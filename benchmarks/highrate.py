@@ -17,22 +17,17 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
+from benchmarks.live_daemon import live_statuses
 from benchmarks.report import write_result
 from edge.backends import open_model
 from edge.bundle import load_bundle
 from edge.evaluation import evaluate_trajectory, track_windows
 from edge.highrate import HighRateOdometry, highrate_track
-from edge.publish import zenoh_config
 from edge.trajectory import Trajectory
 from firmware_io.recording import list_sequences, read_recording, wire_samples
 from firmware_io.rotations import rotate_planar
@@ -76,36 +71,11 @@ def accuracy(bundle_dir: Path, data: Path, splits: list[str], rate_hz: float, bl
 
 def live_latency(bundle_dir: Path, sequence: Path, seconds: float, rate_hz: float) -> dict:
     """The running daemon's own measure of sample arrival -> pose publication."""
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        link, port = tmp / "ch110", 17447 + os.getpid() % 1000
-        endpoint = f"tcp/127.0.0.1:{port}"
-        (tmp / "edge.toml").write_text(
-            f'[serial]\nport = "{link}"\n\n[model]\nbundle = "{bundle_dir}"\n\n[odometry]\nrate_hz = {rate_hz}\n\n'
-            f'[zenoh]\nrobot_id = "bench"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\n\n'
-            f'[ros2]\nenabled = true\n\n[records]\nlog_dir = "{tmp / "logs"}"\n')
-        emulator = subprocess.Popen([sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(sequence), "--link", str(link)],
-                                    stderr=subprocess.DEVNULL)
-        while not os.path.lexists(link):
-            time.sleep(0.05)
-        daemon = subprocess.Popen([sys.executable, "-m", "edge.cli", "run", "--config", str(tmp / "edge.toml")], stderr=subprocess.DEVNULL)
-        statuses = []
-        try:
-            with zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
-                sub = session.declare_subscriber("neurit/bench/status", lambda s: statuses.append(json.loads(s.payload.to_bytes())))
-                time.sleep(seconds)
-                sub.undeclare()
-        finally:
-            daemon.terminate()
-            daemon.wait(20)
-            emulator.terminate()
-            emulator.wait(10)
-    if not statuses:
-        raise RuntimeError("no status from the daemon")
-    last = statuses[-1]
+    last = live_statuses(bundle_dir, sequence, seconds, f"[odometry]\nrate_hz = {rate_hz}\n\n[ros2]\nenabled = true\n")[-1]
     return {"seconds": seconds, "poses": last["odometry"]["poses"], "windows": last["windows"],
             "latency_ms": last["latency_ms"]["odometry"], "window_latency_ms": last["latency_ms"]["end_to_end"],
-            "largest_correction_step_m": last["odometry"]["largest_correction_step_m"]}
+            "largest_correction_step_m": last["odometry"]["largest_correction_step_m"],
+            "cpu_ms_per_window": last.get("cpu_ms_per_window")}
 
 
 def main(argv: list[str] | None = None) -> int:

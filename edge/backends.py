@@ -28,6 +28,7 @@ class Model(StepModel, Protocol):
     bundle: Bundle
     mode: str  # what really runs: cpu or gpu
     providers: list[str]
+    cpu_s: float  # CPU seconds spent in steps so far, every thread of the model's
 
     def wait_state(self) -> None:
         """Block until the last step's state update is done."""

@@ -47,6 +47,28 @@ EXIT_OK, EXIT_CONFIG, EXIT_STREAM = 0, 2, 3
 BATCH_S = 0.1  # the longest bytes wait to be decoded (stall detection and status stay current)
 
 
+class CpuPerWindow:
+    """The process's CPU per window from the first window on, as the model's steps and the
+    rest (the pipeline: reading, decoding, features, odometry, publishing, records)."""
+
+    def __init__(self, model) -> None:
+        self.model = model
+        self._first: tuple[float, float, int] | None = None  # process CPU s, model CPU s, windows
+
+    def window(self, windows: int) -> None:
+        if self._first is None:
+            self._first = (time.process_time(), self.model.cpu_s, windows)
+
+    def summary(self, windows: int) -> dict[str, float | None]:
+        if self._first is None or windows <= self._first[2]:
+            return {"process": None, "model": None, "pipeline": None}
+        process_s, model_s, first = self._first
+        n = windows - first
+        process = (time.process_time() - process_s) * 1000.0 / n
+        model = (self.model.cpu_s - model_s) * 1000.0 / n
+        return {"process": round(process, 3), "model": round(model, 3), "pipeline": round(process - model, 3)}
+
+
 class LatencyWindow:
     """Rolling percentiles of the last ``size`` values."""
 
@@ -96,6 +118,7 @@ class Daemon:
         self.odom_ms = LatencyWindow(size=30_000)  # ten minutes of poses at 50 Hz
         self.odometry = self._highrate()
         self.windows = 0
+        self.cpu = CpuPerWindow(self.model)
 
     def install_signal_handlers(self) -> None:
         for signum in (signal.SIGTERM, signal.SIGINT):
@@ -203,7 +226,7 @@ class Daemon:
             dropped = tracker.drop_partial()
             log.info("stopped: %d windows published; partial window of %d samples dropped", self.windows, dropped)
             records.note({"event": "stop", "utc": time.time(), "windows": self.windows, "partial_window_dropped_samples": dropped,
-                          "decoder": decoder.stats.as_dict()})
+                          "decoder": decoder.stats.as_dict(), "cpu_ms_per_window": self.cpu.summary(self.windows)})
             records.close()
             if mcap is not None:
                 mcap.close()
@@ -291,6 +314,7 @@ class Daemon:
         publish_ms = (time.perf_counter() - started) * 1000.0
         e2e_ms = (time.monotonic() - result.last_arrival_s) * 1000.0
         self.windows += 1
+        self.cpu.window(self.windows)
         self.model_ms.add(result.model_ms)
         self.e2e_ms.add(e2e_ms)
         records.window(pose, result.t_s, result.pos_m, result.heading_rad, {
@@ -317,6 +341,7 @@ class Daemon:
                         "frames_rejected": stats.frames_rejected},
             "pipeline": {"gaps_filled": p.gaps_filled, "samples_filled": p.samples_filled, "state_resets": p.state_resets,
                          "partial_dropped": p.partial_dropped, "invalid_dropped": p.invalid_dropped, "nonfinite_steps": p.nonfinite_steps},
+            "cpu_ms_per_window": self.cpu.summary(self.windows),
             "latency_ms": {"model": self.model_ms.percentiles(), "end_to_end": self.e2e_ms.percentiles(),
                            "odometry": self.odom_ms.percentiles()},
             "odometry": {"rate_hz": self.config.odometry.rate_hz, "poses": self.odom_ms.count,

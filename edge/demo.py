@@ -88,6 +88,7 @@ def summarise(recording_dir: Path, work: Path, messages: list[dict]) -> dict:
     if statuses:
         summary["mode"] = statuses[-1].get("mode")
         summary["daemon_memory"] = statuses[-1].get("memory")
+        summary["daemon_cpu_ms_per_window"] = statuses[-1].get("cpu_ms_per_window")
         summary["decoder"] = statuses[-1].get("decoder")
         summary["odometry"] = statuses[-1].get("odometry", {}) | {"latency_ms": statuses[-1].get("latency_ms", {}).get("odometry")}
     return summary
@@ -174,6 +175,9 @@ def main(argv: list[str] | None = None) -> int:
         latency = odometry["latency_ms"]
         lines += [f"  odometry         {odometry['poses']} poses at {odometry['rate_hz']:g} Hz of device time, sample to publication "
                   f"p50/p99 {latency['p50']:.1f}/{latency['p99']:.1f} ms, largest correction step {odometry['largest_correction_step_m']:.3f} m"]
+    if (cpu := summary.get("daemon_cpu_ms_per_window")) and cpu.get("process") is not None:
+        lines += [f"  daemon CPU       {cpu['process']:.1f} ms per window: the model {cpu['model']:.1f}, "
+                  f"the pipeline around it {cpu['pipeline']:.1f}"]
     if summary.get("daemon_memory"):
         lines += [f"  daemon memory    {summary['daemon_memory']['rss_mb']:.0f} MB resident (peak {summary['daemon_memory']['peak_rss_mb']:.0f} MB)"]
     lines += [f"  power            {summary.get('power', 'unavailable')}",

@@ -14,6 +14,7 @@ releases the GIL) while the caller integrates and publishes; the next ``step`` o
 from __future__ import annotations
 
 import logging
+import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
@@ -109,6 +110,9 @@ class VelocityModel:
             self._check_graph(self.session, bundle.inputs, bundle.outputs, bundle.model_path)
         self._outputs = [bundle.velocity_output] + ([*self._handoff] if self.stages else [s.output for s in bundle.states])
         self._pending: Future | None = None
+        # CPU of the session runs, each stage's on its own thread: what the model costs
+        # the process, apart from the pipeline around it.
+        self._velocity_cpu_s = self._state_cpu_s = 0.0
         self.state = {}
         self.reset()
         # Prove the providers run, and that the graph computes something usable.
@@ -149,6 +153,11 @@ class VelocityModel:
                 if graph[name].type != "tensor(float)":
                     raise BundleError(f"{path}: {kind} {name!r} is {graph[name].type}, expected float32")
 
+    @property
+    def cpu_s(self) -> float:
+        """CPU seconds spent in the model's steps so far, both stages."""
+        return self._velocity_cpu_s + self._state_cpu_s
+
     def reset(self) -> None:
         """Back to the initial (zero) state, as at the start of a stream."""
         self.wait_state()
@@ -163,9 +172,11 @@ class VelocityModel:
     def step(self, window: np.ndarray) -> np.ndarray:
         """Velocity (L, 2) in m/s for one normalised feature window (L, C); advances the state."""
         self.wait_state()
+        started = time.thread_time()
         feed = {self.bundle.imu_input: np.ascontiguousarray(window, dtype=np.float32).reshape(self.bundle.inputs[self.bundle.imu_input])}
         feed.update(self.state)
         velocity, *rest = self.session.run(self._outputs, feed)
+        self._velocity_cpu_s += time.thread_time() - started
         if self.stages:
             self._pending = self._worker.submit(self._advance, dict(zip(self._handoff, rest)))
         else:
@@ -173,7 +184,9 @@ class VelocityModel:
         return velocity[0]
 
     def _advance(self, handoff: dict[str, np.ndarray]) -> None:
+        started = time.thread_time()
         self._store_state(self.state_session.run(self._state_outputs, self.state | handoff))
+        self._state_cpu_s += time.thread_time() - started
 
     def _store_state(self, next_state: list[np.ndarray]) -> None:
         for pair, value in zip(self.bundle.states, next_state):

@@ -21,6 +21,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -172,6 +173,7 @@ class TensorRTModel:
                 if name not in self.buffers:
                     self.buffers[name] = self.cuda.malloc(4 * int(np.prod(shape)))
         self.velocity = np.zeros(bundle.outputs[bundle.velocity_output], dtype=np.float32)
+        self.cpu_s = 0.0  # CPU seconds spent in steps so far
         self.reset()
         if not np.isfinite(self.step(np.zeros((bundle.window, bundle.features.num_channels), dtype=np.float32))).all():
             raise GpuUnavailable(f"TensorRT ({precision}): the first step on a zero window gave non-finite velocities")
@@ -196,6 +198,7 @@ class TensorRTModel:
 
     def step(self, window: np.ndarray) -> np.ndarray:
         """Velocity (L, 2) in m/s for one normalised feature window (L, C); advances the state."""
+        started = time.thread_time()
         b = self.bundle
         self.cuda.upload(self.buffers[b.imu_input], np.ascontiguousarray(window, dtype=np.float32))
         first, *rest = self.engines
@@ -207,6 +210,7 @@ class TensorRTModel:
         # The next state becomes the state: swap the buffers, queued behind the engines.
         for pair in b.states:
             self.buffers[pair.input], self.buffers[pair.output] = self.buffers[pair.output], self.buffers[pair.input]
+        self.cpu_s += time.thread_time() - started
         return self.velocity[0].copy()
 
     def close(self) -> None:

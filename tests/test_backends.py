@@ -25,6 +25,17 @@ def test_onnxruntime_is_the_default_backend(tiny_bundle):
     model.wait_state()
 
 
+def test_the_model_counts_the_cpu_of_both_stages(tiny_bundle):
+    model = open_model(load_bundle(tiny_bundle))
+    window = np.zeros((200, 9), dtype=np.float32)
+    before_s, velocity_before_s = model.cpu_s, model._velocity_cpu_s
+    for _ in range(20):
+        model.step(window)
+    model.wait_state()
+    assert model._velocity_cpu_s > velocity_before_s and model._state_cpu_s > 0  # each stage on its own thread
+    assert model.cpu_s == pytest.approx(model._velocity_cpu_s + model._state_cpu_s) and model.cpu_s > before_s
+
+
 # exp(-100) = 3.7e-44 is denormal in fp32: honoured it comes out > 0, flushed it is 0.
 SOFTMAX_OF_A_DENORMAL = textwrap.dedent("""
     import sys, threading
