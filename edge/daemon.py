@@ -133,7 +133,8 @@ class Daemon:
         notifier = Notifier()
         link = SerialLink(cfg.serial.port, baud=cfg.serial.baud, stop=self.stop)
         configurator = DeviceConfigurator(link)
-        reader = SerialReader(link, stall_s=cfg.serial.stall_s, restart=self._restarter(configurator) if cfg.serial.restart_stalled else None)
+        reader = SerialReader(link, stall_s=cfg.serial.stall_s, restart=self._restarter(configurator) if cfg.serial.restart_stalled else None,
+                              hold_s=BATCH_S, bytes_per_s=IMUSOL_FRAME_LEN * self.bundle.rate_hz)
         decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
         # The model steps on a worker thread: meanwhile this loop goes on reading, decoding and
         # publishing high-rate odometry (a step is ~20 ms here, a pose due every 20 ms).
@@ -172,8 +173,7 @@ class Daemon:
                 # about 0.1 ms of numpy overhead: frame by frame that was 20 ms a window. So
                 # decode once the bytes can complete the next window, or every BATCH_S.
                 # With high-rate odometry, also as soon as the bytes hold the next pose's sample.
-                due = tracker.samples_to_window() if self.odometry is None else min(tracker.samples_to_window(),
-                                                                                    self.odometry.samples_to_pose())
+                due = self._samples_due(tracker)
                 finished: list[WindowResult] = []  # windows come out here, or later from poll
                 if pending and (len(pending) >= due * IMUSOL_FRAME_LEN or time.monotonic() - batch_started >= BATCH_S):
                     frames = decoder.stats.frames
@@ -198,6 +198,7 @@ class Daemon:
                 for result in finished + tracker.poll():
                     self._emit_window(result, publisher, records, power, ros, mcap)
                     last_window = time.monotonic()
+                reader.wanted_bytes = max(1, self._samples_due(tracker) * IMUSOL_FRAME_LEN - len(pending))
                 publisher.answer_queries()
                 if time.monotonic() - last_window < cfg.pipeline.window_timeout_s:
                     notifier.watchdog()
@@ -248,6 +249,12 @@ class Daemon:
         log.info("ROS 2 (rmw_zenoh, domain %d): node %s publishing %s", self.config.ros2.domain_id, bridge.node_token_key,
                  ", ".join(p.topic for p in (bridge.odometry, bridge.tf, bridge.imu) if p is not None))
         return bridge
+
+    def _samples_due(self, tracker: Tracker) -> int:
+        """Samples until the next one that completes something: a window, or a pose due."""
+        if self.odometry is None:
+            return tracker.samples_to_window()
+        return min(tracker.samples_to_window(), self.odometry.samples_to_pose())
 
     def _highrate(self):
         """High-rate odometry (``odometry.rate_hz`` > 0), or None."""

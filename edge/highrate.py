@@ -65,6 +65,7 @@ class HighRateOdometry:
         self.every = max(1, int(round(sample_rate_hz / rate_hz)))
         self.blend_s = blend_s
         self.mount_quat_bs = np.asarray(mount_quat_bs, dtype=np.float64)
+        self._mounted = not np.array_equal(self.mount_quat_bs, IDENTITY_QUAT)
         self.largest_step_m = 0.0
         self._vel_body = np.zeros(2)
         self._base_t: float | None = None  # the last window's end: where propagation starts
@@ -73,6 +74,7 @@ class HighRateOdometry:
         # Samples since the last window's end: (t_s, yaw_rad), so that a new window re-propagates them.
         self._since_t: list[float] = []
         self._since_yaw: list[float] = []
+        self._pos = np.zeros(2)  # propagated from the base through them
         self._count = 0
         self._correction = np.zeros(2)
         self._correction_t = 0.0
@@ -87,26 +89,40 @@ class HighRateOdometry:
         """Propagate over these samples; the poses due among them."""
         if not len(samples):
             return []
-        yaw = body_yaw_rad(samples["quat_wxyz"], self.mount_quat_bs)
-        gyro = quat_rotate(self.mount_quat_bs, samples["gyro_radps"])
+        t = samples["t_s"].tolist()
+        if self._base_t is None:  # before the first window: at rest at the origin
+            self._base_t = t[0]
+        accepted, dt = [], []
+        last = self._since_t[-1] if self._since_t else self._base_t
+        for i, t_i in enumerate(t):
+            if t_i > last:  # else a duplicate or a sample from before the window end
+                accepted.append(i)
+                dt.append(t_i - last)
+                last = t_i
+        if not accepted:
+            return []
+        # One numpy pass per batch: a serial read holds a few samples, and per-sample numpy
+        # calls were most of the daemon's CPU at 50 Hz.
+        yaw = body_yaw_rad(samples["quat_wxyz"][accepted], self.mount_quat_bs)
+        gyro = samples["gyro_radps"][accepted]
+        if self._mounted:
+            gyro = quat_rotate(self.mount_quat_bs, gyro)
+        path = self._pos + np.cumsum(rotate_planar(self._vel_body, yaw) * np.asarray(dt)[:, None], axis=0)
+        self._pos = path[-1]
+        arrival = samples["host_t_s"][accepted].tolist()
         poses = []
-        for i in range(len(samples)):
-            t = float(samples["t_s"][i])
-            if self._base_t is None:  # before the first window: at rest at the origin
-                self._base_t = t
-            if t <= (self._since_t[-1] if self._since_t else self._base_t):
-                continue  # a duplicate or a sample from before the window end
-            self._since_t.append(t)
-            self._since_yaw.append(float(yaw[i]))
+        for k, i in enumerate(accepted):
+            self._since_t.append(t[i])
+            self._since_yaw.append(float(yaw[k]))
             self._count += 1
             if self._count % self.every == 0:
-                poses.append(self._emit(float(samples["host_t_s"][i]), gyro[i]))
+                poses.append(self._emit(arrival[k], gyro[k], path[k]))
         return poses
 
     def on_window(self, result: WindowResult) -> None:
         """Re-base on the window's pose at its last sample; the correction fades from here."""
         t_end = float(result.t_s[-1])
-        shown = self._propagated(len(self._since_t)) + self._left_correction() if self._since_t else None
+        shown = self._pos + self._left_correction() if self._since_t else None
         keep = [i for i, t in enumerate(self._since_t) if t > t_end]
         self._since_t = [self._since_t[i] for i in keep]
         self._since_yaw = [self._since_yaw[i] for i in keep]
@@ -115,28 +131,26 @@ class HighRateOdometry:
         self._base_t, self._base_pos = t_end, result.pos_m[-1].astype(np.float64)
         self._base_extent = Extent(t_end, (float(self._base_pos[0]), float(self._base_pos[1])), float(result.heading_rad[-1]),
                                    *(float(v) for v in result.extent[-1]))
+        self._pos = self._propagated() if self._since_t else self._base_pos.copy()
         if shown is not None:
-            self._correction = shown - (self._propagated(len(self._since_t)) if self._since_t else self._base_pos)
+            self._correction = shown - self._pos
             self._correction_t = self._since_t[-1] if self._since_t else t_end
             # on the new base the pose last shown sits at the whole correction: steps count from there
             self._last_correction = self._correction
 
-    def _propagated(self, n: int) -> np.ndarray:
-        """The position after the first ``n`` samples since the base."""
-        t = np.asarray([self._base_t] + self._since_t[:n])
-        yaw = np.asarray(self._since_yaw[:n])
-        dt = np.diff(t)
-        vel = rotate_planar(self._vel_body, yaw) if len(yaw) else np.zeros((0, 2))
-        return self._base_pos + np.sum(vel * dt[:, None], axis=0)
+    def _propagated(self) -> np.ndarray:
+        """The position after the samples since the base, propagated afresh from it."""
+        dt = np.diff(np.asarray([self._base_t] + self._since_t))
+        return self._base_pos + np.sum(rotate_planar(self._vel_body, np.asarray(self._since_yaw)) * dt[:, None], axis=0)
 
     def _left_correction(self) -> np.ndarray:
         t = self._since_t[-1] if self._since_t else self._base_t
         fade = max(0.0, 1.0 - (t - self._correction_t) / self.blend_s) if self.blend_s > 0 else 0.0
         return self._correction * fade
 
-    def _emit(self, arrival_s: float, gyro_body: np.ndarray) -> HighRatePose:
+    def _emit(self, arrival_s: float, gyro_body: np.ndarray, propagated: np.ndarray) -> HighRatePose:
         correction = self._left_correction()
-        pos = self._propagated(len(self._since_t)) + correction
+        pos = propagated + correction
         if self._last_emitted is not None:
             self.largest_step_m = max(self.largest_step_m, float(np.linalg.norm(correction - self._last_correction)))
         self._last_emitted, self._last_correction = pos, correction

@@ -26,7 +26,9 @@ class SampleStamps:
     def __init__(self, window_s: float = 10.0) -> None:
         self.window_s = window_s
         self.wall_minus_monotonic_ns = time.time_ns() - time.monotonic_ns()
-        self._offsets: deque[tuple[float, int]] = deque()  # (host monotonic s, wall - device ns) per batch
+        # (host monotonic s, wall - device ns) of the batches in the window that may still be
+        # its least: each later than the one before and with a larger offset, the least first
+        self._offsets: deque[tuple[float, int]] = deque()
         self.offset_ns: int | None = None
         self._updated_s = 0.0
 
@@ -35,16 +37,18 @@ class SampleStamps:
         if not len(t_s):
             return
         now = float(host_t_s[-1])
-        self._offsets.append((now, int(np.min(np.round((np.asarray(host_t_s) - np.asarray(t_s)) * 1e9))) + self.wall_minus_monotonic_ns))
-        while self._offsets[0][0] < now - self.window_s:
-            self._offsets.popleft()
-        newest = self._offsets[-1][1]
+        newest = int(np.min(np.round((np.asarray(host_t_s) - np.asarray(t_s)) * 1e9))) + self.wall_minus_monotonic_ns
         if self.offset_ns is None or abs(newest - self.offset_ns) > JUMP_NS:
-            self._offsets = deque([self._offsets[-1]])
+            self._offsets = deque([(now, newest)])
             self.offset_ns = newest
             self._updated_s = now
             return
-        least = min(offset for _, offset in self._offsets)
+        while self._offsets and self._offsets[-1][1] >= newest:
+            self._offsets.pop()  # never the least again: this batch is later and waited less
+        self._offsets.append((now, newest))
+        while self._offsets[0][0] < now - self.window_s:
+            self._offsets.popleft()
+        least = self._offsets[0][1]
         if least >= self.offset_ns:
             self.offset_ns = least
         else:

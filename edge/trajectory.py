@@ -87,6 +87,8 @@ def course_from_motion(vel_mps: np.ndarray, previous_rad: float = 0.0, min_speed
 def body_yaw_rad(quat_nav_sensor: np.ndarray, mount_quat_bs: np.ndarray) -> np.ndarray:
     """The body's yaw (N,) from the device orientation ``q_nav_sensor`` (N, 4) and the
     IMU's mounting ``q_bs`` (sensor -> body): ``q_nav_body = q_nav_sensor q_bs*``."""
+    if np.array_equal(mount_quat_bs, (1.0, 0.0, 0.0, 0.0)):  # mounted as the body: skip the product (1e-15 rad apart)
+        return quat_yaw(quat_nav_sensor)
     return quat_yaw(quat_multiply(quat_nav_sensor, quat_conjugate(mount_quat_bs)))
 
 

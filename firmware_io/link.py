@@ -154,6 +154,14 @@ class SerialReader:
     """Reads a ``SerialLink`` on its own thread into a bounded queue, so that a model step
     never leaves the kernel's small buffer to overflow.
 
+    Bytes are handed over once there are ``wanted_bytes`` of them (the consumer sets it to
+    what completes the next sample it has a use for) or the oldest has waited ``hold_s``:
+    a CH110 sends a frame every 5 ms, and a hand-over per frame woke the consumer 200 times
+    a second for nothing. Each hand-over carries the time its last bytes arrived. Knowing
+    the stream's ``bytes_per_s``, the reader also naps until shortly (``early_s``) before
+    the wanted bytes are due instead of waking for every frame on the way: a read and a
+    wake-up cost ~0.1 ms of CPU each here.
+
     The consumer calls ``frames_seen()`` whenever frames decode. Connected but without
     frames for ``stall_s``, the stream counts as stalled: the reader warns and calls
     ``restart(link)`` (every ``stall_s`` until frames come), which re-enables the device
@@ -161,9 +169,14 @@ class SerialReader:
     """
 
     def __init__(self, link: SerialLink, max_queued_bytes: int = 8 << 20, stall_s: float = 1.0,
-                 restart: Callable[[SerialLink], bytes] | None = None) -> None:
+                 restart: Callable[[SerialLink], bytes] | None = None, hold_s: float = 0.1,
+                 bytes_per_s: float | None = None, early_s: float = 0.0075) -> None:
         self.link = link
         self.max_queued_bytes = max_queued_bytes
+        self.hold_s = hold_s
+        self.bytes_per_s = bytes_per_s
+        self.early_s = early_s
+        self.wanted_bytes = 1
         self.stall_s = stall_s
         self.restart = restart
         self.stats = ReaderStats()
@@ -198,20 +211,32 @@ class SerialReader:
             self.stats.stalled = False
             log.warning("serial %s: frames again", self.link.path)
 
-    def _put(self, chunk: bytes) -> None:
+    def _put(self, chunk: bytes, arrived_s: float | None = None) -> None:
         with self._lock:
             if self.stats.queued_bytes + len(chunk) > self.max_queued_bytes:
                 self.stats.overrun_bytes += len(chunk)
                 return
             self.stats.queued_bytes += len(chunk)
-        self._chunks.put((chunk, time.monotonic()))
+        self._chunks.put((chunk, time.monotonic() if arrived_s is None else arrived_s))
 
     def _run(self) -> None:
+        held, held_since_s = bytearray(), 0.0
         while not self.link.stop.is_set():
+            if self.bytes_per_s and self.link.connected and not self.stats.stalled:
+                nap_s = (self.wanted_bytes - len(held)) / self.bytes_per_s - self.early_s
+                if held:
+                    nap_s = min(nap_s, held_since_s + self.hold_s - time.monotonic())
+                if nap_s > 0:
+                    self.link.stop.wait(min(nap_s, self.hold_s))
             chunk = self.link.read()
-            if chunk:
-                self._put(chunk)
             now = time.monotonic()
+            if chunk:
+                if not held:
+                    held_since_s = now
+                held += chunk
+            if held and (len(held) >= self.wanted_bytes or now - held_since_s >= self.hold_s):
+                self._put(bytes(held), now)
+                held.clear()
             if not self.link.connected:
                 self._connected_at = None
                 continue

@@ -13,10 +13,10 @@ import pytest
 
 from conftest import record_from_emulator, synthetic_recording
 from firmware_io.decoder import StreamDecoder, decode_capture
-from firmware_io.protocol import encode_imusol_frames
+from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
 from firmware_io.emulator import Ch110Emulator, FaultSpec, FaultSpecError
-from firmware_io.link import SerialLink, check_baud
+from firmware_io.link import SerialLink, SerialReader, check_baud
 from firmware_io.recording import to_samples, write_recording
 
 
@@ -224,3 +224,34 @@ def test_a_muted_device_stays_silent_until_enabled(tmp_path):
     assert emulator.stats.mutes == 1
     assert before["t_s"][-1] - before["t_s"][0] < 1.05  # nothing after the mute at 1 s
     assert len(after) > 100 and after["t_s"][0] > 1.9  # the clock ran on while the output was off
+
+
+def test_the_reader_hands_bytes_over_when_the_consumer_wants_them(tmp_path):
+    """Real time through a pty: with four frames wanted, the reader hands over once per four
+    frames, not once per frame, and loses nothing."""
+    recording = synthetic_recording(seconds=2)
+    link_path = str(tmp_path / "ch110")
+    wanted = 4 * IMUSOL_FRAME_LEN
+    handed, data = [], bytearray()
+    with Running(Ch110Emulator(recording, link_path, speed=1.0)) as emulator:
+        with SerialLink(link_path) as link:
+            reader = SerialReader(link, hold_s=0.1, bytes_per_s=IMUSOL_FRAME_LEN * 200.0)
+            reader.wanted_bytes = wanted
+            reader.start()
+            quiet_since = None
+            while quiet_since is None or time.monotonic() - quiet_since < 0.5:  # the last bytes wait hold_s
+                chunk, _ = reader.get(timeout_s=0.2)
+                if chunk:
+                    handed.append(len(chunk))
+                    data += chunk
+                elif emulator.finished.is_set() and quiet_since is None:
+                    quiet_since = time.monotonic()
+            link.stop.set()
+            reader.join()
+    samples, _ = decode_capture(bytes(data))
+    # From the first frame after the port opened (the emulator streams from its start) to the last.
+    assert len(samples) >= len(recording.t_s) - 2
+    np.testing.assert_allclose(samples["t_s"], recording.t_s[-len(samples):], atol=1e-9)
+    frames = len(samples)
+    assert len(handed) <= frames / 3  # a hand-over per frame would be `frames`
+    assert sum(size >= wanted for size in handed) >= len(handed) - 2  # the first bytes and the last may be fewer
