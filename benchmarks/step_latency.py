@@ -14,8 +14,10 @@ change against the one before:
 4. ``onnx_staged``: the same graph as two stages; time to velocity is the velocity stage,
    the whole step both stages;
 5. ``onnx_flushed``: the same stages in the runtime's sessions, which flush denormals to
-   zero (the causal mask's exp underflows into them); the cases before it run on a thread
-   that honours denormals, as the runtime did before, and each case records which it had;
+   zero (the causal mask's exp underflows into them); the cases before it run on threads
+   that honour denormals, as the runtime did before (PyTorch on one, onnxruntime on
+   another: eager steps between them sped the honoured sessions up by ~0.4 ms), and each
+   case records which it had;
 6. ``int8_quint8`` and ``int8_qint8``: the staged graphs with dynamic int8 matrix products,
    unsigned and signed weights (``--int8`` exports the first), denormals flushed;
 plus ``eager_heads16``, PyTorch eager of the network being shipped.
@@ -104,7 +106,7 @@ def graph_flops(path: Path) -> float:
     shapes = dict(zip(names, (list(v.shape) for v in session.run(names, feed)))) | weights
     flops = 0.0
     for node in counted:
-        a, b, out = shapes[node.input[0]], shapes[node.input[1]], shapes[node.output[0]]
+        b, out = shapes[node.input[1]], shapes[node.output[0]]
         if node.op_type == "Conv":
             flops += 2.0 * float(np.prod(out)) * float(np.prod(b[1:]))
             continue
@@ -163,11 +165,11 @@ def flushes_denormals() -> bool:
     return bool(np.float32(1e-39) * np.float32(2.0) == 0.0)
 
 
-def interleaved(steppers: dict, windows: np.ndarray, warmup: int, honouring: ThreadPoolExecutor, honoured: set[str]) -> dict[str, dict]:
+def interleaved(steppers: dict, windows: np.ndarray, warmup: int, threads: dict[str, ThreadPoolExecutor]) -> dict[str, dict]:
     """Per case: time to velocity, whole step and CPU per window, the cases taking turns;
-    the ``honoured`` cases step on the ``honouring`` thread."""
+    a case named in ``threads`` steps on that thread, the others on this one."""
     def on_its_thread(name: str, fn, *args):
-        return honouring.submit(fn, *args).result() if name in honoured else fn(*args)
+        return threads[name].submit(fn, *args).result() if name in threads else fn(*args)
 
     times = {name: ([], [], []) for name in steppers}
     for i, window in enumerate(windows):
@@ -245,9 +247,10 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     # Started before the first session, whose options flush denormals in the threads
-    # that exist from then on: this one keeps the hardware's default.
-    honouring = ThreadPoolExecutor(1, thread_name_prefix="denormals-honoured")
-    honouring.submit(lambda: None).result()
+    # that exist from then on: these keep the hardware's default.
+    eager_thread, onnx_thread = (ThreadPoolExecutor(1, thread_name_prefix="denormals-honoured") for _ in range(2))
+    for thread in (eager_thread, onnx_thread):
+        thread.submit(lambda: None).result()
     spec = None
     if args.checkpoint:
         trained, spec, _ = load_checkpoint(args.checkpoint)
@@ -261,12 +264,13 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="neurit-latency-") as tmp:
         paths = export_cases(trained, before, Path(tmp))
         state_shape = (1, cfg.state_len, cfg.d_model)
-        honoured = {"eager_before", "eager_heads16", "onnx_before", "onnx_heads16", "onnx_staged"}
+        threads = {"eager_before": eager_thread, "eager_heads16": eager_thread,
+                   "onnx_before": onnx_thread, "onnx_heads16": onnx_thread, "onnx_staged": onnx_thread}
         steppers = {"eager_before": EagerStepper(before), "eager_heads16": EagerStepper(trained)}
-        steppers |= {name: OnnxStepper(p, state_shape, flush_denormals=name not in honoured) for name, p in paths.items()}
+        steppers |= {name: OnnxStepper(p, state_shape, flush_denormals=name not in threads) for name, p in paths.items()}
         flops = {name: sum(graph_flops(p) for p in case.values()) for name, case in paths.items()}
         flops |= {"eager_before": flops["onnx_before"], "eager_heads16": flops["onnx_heads16"]}
-        cases = interleaved(steppers, windows, args.warmup, honouring, honoured)
+        cases = interleaved(steppers, windows, args.warmup, threads)
         accuracy = int8_accuracy(args.checkpoint, args.data, Path(tmp)) if args.checkpoint and args.data else None
     chain = ["eager_before", "onnx_before", "onnx_heads16", "onnx_staged", "onnx_flushed", "int8_quint8"]
     for name, case in cases.items():

@@ -46,9 +46,10 @@ def session_options(threads: int, flush_denormals: bool = True) -> ort.SessionOp
     options.enable_cpu_mem_arena = False
     options.enable_mem_pattern = False
     # The causal mask's exp lands in fp32's denormal range, where x86 arithmetic is ~6 x
-    # slower: 1.5 -> 0.26 ms per causal softmax, ~2.5 ms of a paper-size step on this
-    # Xeon. Flushed to zero, as GPUs do; onnxruntime applies it to the thread that creates
-    # the process's first session and to threads started after it (ours all are).
+    # slower: 1.5 -> 0.26 ms per causal softmax alone, 12.0 -> 10.9 ms for the paper
+    # model's velocity stage on recorded windows on this Xeon. Flushed to zero, as GPUs
+    # do; onnxruntime applies it to the thread that creates the process's first session
+    # and to threads started after it (ours all are).
     if flush_denormals:
         options.add_session_config_entry("session.set_denormal_as_zero", "1")
     return options
