@@ -73,7 +73,8 @@ def live_latency(bundle_dir: Path, sequence: Path, seconds: float, rate_hz: floa
     """The running daemon's own measure of sample arrival -> pose publication."""
     last = live_statuses(bundle_dir, sequence, seconds, f"[odometry]\nrate_hz = {rate_hz}\n\n[ros2]\nenabled = true\n")[-1]
     return {"seconds": seconds, "poses": last["odometry"]["poses"], "windows": last["windows"],
-            "latency_ms": last["latency_ms"]["odometry"], "window_latency_ms": last["latency_ms"]["end_to_end"],
+            "latency_ms": last["latency_ms"]["odometry"], "latency_from_stamp_ms": last["latency_ms"]["odometry_from_stamp"],
+            "window_latency_ms": last["latency_ms"]["end_to_end"],
             "largest_correction_step_m": last["odometry"]["largest_correction_step_m"],
             "cpu_ms_per_window": last.get("cpu_ms_per_window")}
 
@@ -100,6 +101,9 @@ def main(argv: list[str] | None = None) -> int:
         **({"latency_p99_under_10_ms": {"measured": result["live"]["latency_ms"]["p99"],
                                          "met": result["live"]["latency_ms"]["p99"] < 10.0}} if "live" in result else {}),
     }
+    if "live" in result:
+        stamp = result["live"]["latency_from_stamp_ms"]
+        log.info("odometry latency from the sample's stamp (its least-delay arrival): p50 %.1f, p99 %.1f ms", stamp["p50"], stamp["p99"])
     log.info("wrote %s", write_result("highrate", result))
     sys.stdout.write(json.dumps(result["goals"], indent=2) + "\n")
     return 0

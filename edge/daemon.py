@@ -116,6 +116,9 @@ class Daemon:
         self.stamps = SampleStamps()  # ROS and MCAP stamps: wall-clock time of the device's sample times
         self.model_ms, self.e2e_ms = LatencyWindow(), LatencyWindow()
         self.odom_ms = LatencyWindow(size=30_000)  # ten minutes of poses at 50 Hz
+        # From the sample's stamp (its device time at the least delay seen): what any wait
+        # before the reader took the bytes adds, which the arrival time cannot show.
+        self.odom_stamp_ms = LatencyWindow(size=30_000)
         self.odometry = self._highrate()
         self.windows = 0
         self.cpu = CpuPerWindow(self.model)
@@ -266,7 +269,8 @@ class Daemon:
         return HighRateOdometry(o.rate_hz, self.bundle.rate_hz, o.blend_s, self.config.imu_mount.quat_bs)
 
     def _emit_odometry(self, pose: HighRatePose, publisher: Publisher, ros, mcap) -> None:
-        """A pose between windows, out as soon as its sample is in; the latency is from its arrival."""
+        """A pose between windows, out as soon as its sample is in; the latency is from its
+        arrival, and from its stamp."""
         publisher.publish_odom(pose)
         stamp = int(self.stamps.stamp_ns(pose.t_s))
         if ros is not None:
@@ -274,6 +278,7 @@ class Daemon:
         if mcap is not None:
             mcap.odometry(pose.state, stamp)
         self.odom_ms.add((time.monotonic() - pose.arrival_s) * 1000.0)
+        self.odom_stamp_ms.add((time.time_ns() - stamp) / 1e6)
 
     def _mcap_recorder(self):
         """The MCAP recording of ``records.mcap``, or None when it is not set."""
@@ -350,7 +355,7 @@ class Daemon:
                          "partial_dropped": p.partial_dropped, "invalid_dropped": p.invalid_dropped, "nonfinite_steps": p.nonfinite_steps},
             "cpu_ms_per_window": self.cpu.summary(self.windows),
             "latency_ms": {"model": self.model_ms.percentiles(), "end_to_end": self.e2e_ms.percentiles(),
-                           "odometry": self.odom_ms.percentiles()},
+                           "odometry": self.odom_ms.percentiles(), "odometry_from_stamp": self.odom_stamp_ms.percentiles()},
             "odometry": {"rate_hz": self.config.odometry.rate_hz, "poses": self.odom_ms.count,
                          "largest_correction_step_m": round(self.odometry.largest_step_m, 4) if self.odometry else None},
             "power": power.read() or {"source": "pending"},

@@ -137,6 +137,10 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
     assert {"crc_errors", "resyncs", "dropped_samples"} <= statuses[-1]["decoder"].keys()
     assert statuses[-1]["power"] == {"source": "unavailable"}
     assert statuses[-1]["latency_ms"]["model"]["p50"] > 0
+    # the 50 Hz odometry's latency from its sample's arrival, and from its stamp (a real-time
+    # figure: at 4x the device clock outruns the wall clock the stamps follow)
+    latency = statuses[-1]["latency_ms"]
+    assert latency["odometry"]["p50"] > 0 and isinstance(latency["odometry_from_stamp"]["p50"], float)
     memory = statuses[-1]["memory"]
     assert 0 < memory["rss_mb"] <= memory["peak_rss_mb"]
     cpu = statuses[-1]["cpu_ms_per_window"]  # the model's steps and the rest of the process
