@@ -13,7 +13,9 @@ at rest, which the report says):
   published on a Zenoh session without peers and written to records in a temporary
   directory, with a model that costs nothing; fed twice, in the daemon's batches (the
   bytes that complete the next window) and a frame per read, as a serial port delivers
-  them: CPU ms per window, and the features' share of it;
+  them: CPU ms per window, and the features' share of it. Offline and without the 50 Hz
+  odometry or the serial reader's wake-ups: the running daemon's own account is its
+  status's ``cpu_ms_per_window`` (``benchmarks/daemon_cpu.py`` runs it live);
 - resident memory (now and the peak), start to first pose (what the daemon's start
   costs before its first full window's velocity: interpreter, imports, bundle, session,
   a step; the waiting for data and the profile's own preparation left out),
@@ -284,7 +286,8 @@ def markdown_report(result: dict) -> str:
         "",
         f"- CPU per window, model: {result['cpu_ms_per_window']:.2f} ms (every thread of the process)",
         f"- CPU per window, the pipeline around the model (decode, gaps, windows, features, integration, publish, records): "
-        f"{batches['cpu_ms_per_window']:.2f} ms in the daemon's batches, {per_frame['cpu_ms_per_window']:.2f} ms a frame per read",
+        f"{batches['cpu_ms_per_window']:.2f} ms in the daemon's batches, {per_frame['cpu_ms_per_window']:.2f} ms a frame per read "
+        "(offline, without the 50 Hz odometry: the running daemon's own figure is its status's cpu_ms_per_window)",
         f"- time to velocity / whole step (p50): {result['to_velocity_share']:.2f}; p99 / p50 of the whole step: {result['p99_over_p50']:.2f}",
         f"- start to first pose: {_w(result['start_to_first_pose_s'])} s (process start to the first window's velocity, data waiting excluded)",
         f"- energy per window: {_w(power.get('energy_mj_per_window'))}{' mJ' if power.get('energy_mj_per_window') else ''} "
