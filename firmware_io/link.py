@@ -234,7 +234,10 @@ class SerialReader:
                 if not held:
                     held_since_s = now
                 held += chunk
-            if held and (len(held) >= self.wanted_bytes or now - held_since_s >= self.hold_s):
+            quiet_s = now - max(self._frames_at, self._connected_at or now)
+            stalling = self.link.connected and quiet_s > self.stall_s and now - self._restart_at >= self.stall_s
+            # What is held goes first when the port drops or a restart brings its own bytes.
+            if held and (len(held) >= self.wanted_bytes or now - held_since_s >= self.hold_s or not self.link.connected or stalling):
                 self._put(bytes(held), now)
                 held.clear()
             if not self.link.connected:
@@ -242,9 +245,10 @@ class SerialReader:
                 continue
             if self._connected_at is None:
                 self._connected_at = now
-            quiet_s = now - max(self._frames_at, self._connected_at)
-            if quiet_s > self.stall_s and now - self._restart_at >= self.stall_s:
+            if stalling:
                 self._on_stall(quiet_s)
+        if held:  # stopping: nothing read is left behind
+            self._put(bytes(held), time.monotonic())
 
     def _on_stall(self, quiet_s: float) -> None:
         if not self.stats.stalled:

@@ -255,3 +255,26 @@ def test_the_reader_hands_bytes_over_when_the_consumer_wants_them(tmp_path):
     frames = len(samples)
     assert len(handed) <= frames / 3  # a hand-over per frame would be `frames`
     assert sum(size >= wanted for size in handed) >= len(handed) - 2  # the first bytes and the last may be fewer
+
+
+def test_the_reader_hands_over_what_it_holds_when_it_stops(tmp_path):
+    """Bytes held for a hand-over that never came due still reach the consumer at stop."""
+    master, slave = os.openpty()
+    try:
+        with SerialLink(os.ttyname(slave)) as link:
+            reader = SerialReader(link, hold_s=30.0)
+            reader.wanted_bytes = 1 << 20  # never due
+            reader.start()
+            sent = encode_imusol_frames(to_samples(synthetic_recording(seconds=0.05)), np.arange(10))
+            os.write(master, sent)
+            time.sleep(0.3)  # read and held
+            assert reader.get(timeout_s=0.01)[0] == b""
+            link.stop.set()
+            reader.join()
+            received = bytearray()
+            while chunk := reader.get(timeout_s=0.1)[0]:
+                received += chunk
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert bytes(received) == sent
