@@ -101,8 +101,8 @@ class HighRateOdometry:
                 last = t_i
         if not accepted:
             return []
-        # One numpy pass per batch: a serial read holds a few samples, and per-sample numpy
-        # calls were most of the daemon's CPU at 50 Hz.
+        # One numpy pass per batch, the path kept as it grows: re-summing every sample since
+        # the window at each pose was most of the daemon's odometry CPU at 50 Hz.
         yaw = body_yaw_rad(samples["quat_wxyz"][accepted], self.mount_quat_bs)
         gyro = samples["gyro_radps"][accepted]
         if self._mounted:
