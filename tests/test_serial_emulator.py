@@ -1,10 +1,13 @@
 """End to end through a real pseudo-terminal and pyserial against the CH110 emulator."""
 from __future__ import annotations
 
+import array
+import fcntl
 import json
 import os
 import subprocess
 import sys
+import termios
 import threading
 import time
 
@@ -257,17 +260,28 @@ def test_the_reader_hands_bytes_over_when_the_consumer_wants_them(tmp_path):
     assert sum(size >= wanted for size in handed) >= len(handed) - 2  # the first bytes and the last may be fewer
 
 
+def _bytes_waiting(fd: int) -> int:
+    count = array.array("i", [0])
+    fcntl.ioctl(fd, termios.FIONREAD, count)
+    return count[0]
+
+
 def test_the_reader_hands_over_what_it_holds_when_it_stops(tmp_path):
     """Bytes held for a hand-over that never came due still reach the consumer at stop."""
     master, slave = os.openpty()
     try:
         with SerialLink(os.ttyname(slave)) as link:
+            link.open()  # opening flushes the port's input: open before the bytes are written
             reader = SerialReader(link, hold_s=30.0)
             reader.wanted_bytes = 1 << 20  # never due
             reader.start()
             sent = encode_imusol_frames(to_samples(synthetic_recording(seconds=0.05)), np.arange(10))
             os.write(master, sent)
-            time.sleep(0.3)  # read and held
+            time.sleep(0.1)  # the pty hands them to the port's input on a kernel worker
+            deadline = time.monotonic() + 5.0
+            while _bytes_waiting(slave) and time.monotonic() < deadline:  # until the reader read them
+                time.sleep(0.01)
+            assert _bytes_waiting(slave) == 0
             assert reader.get(timeout_s=0.01)[0] == b""
             link.stop.set()
             reader.join()
