@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import select
 import threading
 import time
 from collections.abc import Callable
@@ -24,6 +25,9 @@ log = logging.getLogger(__name__)
 
 DEFAULT_BAUD = 921600
 BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit
+# What Linux's tty layer (N_TTY) holds unread; beyond it a device's bytes are lost, so the
+# reader never naps for more than half of it (0.12 s at 200 Hz of IMUSOL frames).
+TTY_BUFFER_BYTES = 4096
 
 
 def max_frame_rate_hz(baud: int, frame_bytes: int = IMUSOL_FRAME_LEN) -> float:
@@ -85,17 +89,26 @@ class SerialLink:
         self._backoff_s = self.backoff_initial_s
 
     def read(self, max_bytes: int = 4096) -> bytes:
+        """What has arrived, waiting up to ``read_timeout_s`` for the first byte.
+
+        One select and one read on the port's descriptor (pyserial opened it non-blocking):
+        pyserial's own read takes two of each and an ioctl for the same bytes, and the reader
+        wakes for this 50 times a second with the 50 Hz odometry."""
         if self._port is None and not self._try_reopen():
             return b""
         try:
-            first = self._port.read(1)
-            if not first:
+            ready, _, _ = select.select([self._port.fd], [], [], self.read_timeout_s)
+            if not ready:
                 return b""
-            waiting = self._port.in_waiting
-            return first + (self._port.read(min(waiting, max_bytes - 1)) if waiting else b"")
-        except (serial.SerialException, OSError) as exc:
+            data = os.read(self._port.fd, max_bytes)
+        except (BlockingIOError, InterruptedError):
+            return b""
+        except (serial.SerialException, OSError, ValueError) as exc:  # ValueError: the port closed under us
             self._lost(exc)
             return b""
+        if not data:  # readable yet empty: Linux's sign of a device that went away
+            self._lost(OSError("the device reports data but returned none (disconnected?)"))
+        return data
 
     def write(self, data: bytes) -> None:
         if self._port is None and not self._try_reopen():
@@ -159,8 +172,8 @@ class SerialReader:
     a CH110 sends a frame every 5 ms, and a hand-over per frame woke the consumer 200 times
     a second for nothing. Each hand-over carries the time its last bytes arrived. Knowing
     the stream's ``bytes_per_s``, the reader also naps until shortly (``early_s``) before
-    the wanted bytes are due instead of waking for every frame on the way: a read and a
-    wake-up cost ~0.1 ms of CPU each here.
+    the wanted bytes are due instead of waking for every frame on the way (a read and a
+    wake-up cost ~0.1 ms of CPU each here), but never so long that the tty's buffer fills.
 
     The consumer calls ``frames_seen()`` whenever frames decode. Connected but without
     frames for ``stall_s``, the stream counts as stalled: the reader warns and calls
@@ -170,7 +183,7 @@ class SerialReader:
 
     def __init__(self, link: SerialLink, max_queued_bytes: int = 8 << 20, stall_s: float = 1.0,
                  restart: Callable[[SerialLink], bytes] | None = None, hold_s: float = 0.1,
-                 bytes_per_s: float | None = None, early_s: float = 0.0075) -> None:
+                 bytes_per_s: float | None = None, early_s: float = 0.001) -> None:
         self.link = link
         self.max_queued_bytes = max_queued_bytes
         self.hold_s = hold_s
@@ -205,6 +218,11 @@ class SerialReader:
             self.stats.queued_bytes -= len(chunk)
         return chunk, arrived_s
 
+    def wake(self) -> None:
+        """Make the consumer's waiting ``get`` return now, with no bytes: something other than
+        the port has work for it (a model step finished, a query came)."""
+        self._chunks.put((b"", time.monotonic()))
+
     def frames_seen(self) -> None:
         self._frames_at = time.monotonic()
         if self.stats.stalled:
@@ -227,7 +245,7 @@ class SerialReader:
                 if held:
                     nap_s = min(nap_s, held_since_s + self.hold_s - time.monotonic())
                 if nap_s > 0:
-                    self.link.stop.wait(min(nap_s, self.hold_s))
+                    self.link.stop.wait(min(nap_s, TTY_BUFFER_BYTES / 2 / self.bytes_per_s))
             chunk = self.link.read()
             now = time.monotonic()
             if chunk:

@@ -260,6 +260,51 @@ def test_the_reader_hands_bytes_over_when_the_consumer_wants_them(tmp_path):
     assert sum(size >= wanted for size in handed) >= len(handed) - 2  # the first bytes and the last may be fewer
 
 
+def test_a_reader_waiting_for_a_whole_window_loses_nothing(tmp_path):
+    """Real time through a pty: with a window's frames wanted and half a second of hold, the
+    reader hands over a few times a second, and still reads often enough that the tty's 4 KB
+    buffer never overflows (its naps are capped by it, not by the hold)."""
+    recording = synthetic_recording(seconds=3)
+    link_path = str(tmp_path / "ch110")
+    handed, data = 0, bytearray()
+    with Running(Ch110Emulator(recording, link_path, speed=1.0)) as emulator:
+        with SerialLink(link_path) as link:
+            reader = SerialReader(link, hold_s=0.5, bytes_per_s=IMUSOL_FRAME_LEN * 200.0)
+            reader.wanted_bytes = 200 * IMUSOL_FRAME_LEN
+            reader.start()
+            quiet_since = None
+            while quiet_since is None or time.monotonic() - quiet_since < 1.0:
+                chunk, _ = reader.get(timeout_s=0.2)
+                if chunk:
+                    handed += 1
+                    data += chunk
+                    reader.frames_seen()
+                elif emulator.finished.is_set() and quiet_since is None:
+                    quiet_since = time.monotonic()
+            link.stop.set()
+            reader.join()
+    samples, stats = decode_capture(bytes(data), rate_hz=200)
+    assert stats.dropped_samples == 0 and len(samples) >= len(recording.t_s) - 2
+    assert handed <= 3 * 2 + 2  # every half second, not per read
+
+
+def test_a_woken_reader_hands_the_consumer_nothing_at_once():
+    master, slave = os.openpty()
+    try:
+        with SerialLink(os.ttyname(slave)) as link:
+            reader = SerialReader(link)
+            reader.start()
+            threading.Timer(0.2, reader.wake).start()
+            started = time.monotonic()
+            assert reader.get(timeout_s=30.0)[0] == b""
+            assert time.monotonic() - started < 10.0  # woken, not timed out
+            link.stop.set()
+            reader.join()
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
 def _bytes_waiting(fd: int) -> int:
     count = array.array("i", [0])
     fcntl.ioctl(fd, termios.FIONREAD, count)
