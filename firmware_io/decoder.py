@@ -70,22 +70,35 @@ class DeviceClock:
     def assign(self, samples: np.ndarray, time_ms: np.ndarray, host_t_s: float, stats: DecoderStats) -> None:
         """Fill ``t_s`` and ``host_t_s``; ``time_ms`` is -1 for frames without device time."""
         samples["host_t_s"] = host_t_s
-        timed = time_ms >= 0
-        samples["t_s"][~timed] = host_t_s
-        if not timed.any():
+        if not len(time_ms):
             return
-        raw = time_ms[timed]
+        # The live daemon decodes a few frames at a time, 50 times a second: the usual case
+        # (every frame timed, time going forward) skips the masks and the repairs.
+        timed = time_ms >= 0
+        every_timed = bool(timed.all())
+        if not every_timed:
+            samples["t_s"][~timed] = host_t_s
+            if not timed.any():
+                return
+        raw = time_ms if every_timed else time_ms[timed]
         if self._last_raw_ms is None:
             self._last_raw_ms = self._last_ms = int(raw[0])
-        steps = np.diff(raw, prepend=self._last_raw_ms)
-        wraps = steps < -(_WRAP_MS // 2)
-        steps[wraps] += _WRAP_MS
-        stats.time_wraps += int(wraps.sum())
-        stats.time_resets += int((steps < 0).sum())
-        unwrapped_ms = self._last_ms + np.cumsum(steps)
+        steps = np.empty_like(raw)
+        steps[0] = raw[0] - self._last_raw_ms
+        np.subtract(raw[1:], raw[:-1], out=steps[1:])
+        if steps.min() < 0:
+            wraps = steps < -(_WRAP_MS // 2)
+            steps[wraps] += _WRAP_MS
+            stats.time_wraps += int(wraps.sum())
+            stats.time_resets += int((steps < 0).sum())
+        unwrapped_ms = np.cumsum(steps)
+        unwrapped_ms += self._last_ms
         self._last_raw_ms, self._last_ms = int(raw[-1]), int(unwrapped_ms[-1])
-        samples["t_s"][timed] = unwrapped_ms / 1000.0
-        if self.rate_hz:
+        if every_timed:
+            samples["t_s"] = unwrapped_ms / 1000.0
+        else:
+            samples["t_s"][timed] = unwrapped_ms / 1000.0
+        if self.rate_hz and steps.max() * self.rate_hz >= 1500.0:  # a step of 1.5 periods or more
             missing = np.rint(steps * self.rate_hz / 1000.0).astype(np.int64) - 1
             stats.dropped_samples += int(missing[missing > 0].sum())
 
@@ -169,7 +182,8 @@ class StreamDecoder:
         self.stats.unknown_tags = self._counts.unknown_tags
         self.stats.truncated_packets = self._counts.truncated_packets
         self.stats.frames_rejected = self._counts.frames_rejected
-        samples, time_ms = samples[usable], time_ms[usable]
+        if not usable.all():
+            samples, time_ms = samples[usable], time_ms[usable]
         self.clock.assign(samples, time_ms, host_t_s, self.stats)
         return samples
 

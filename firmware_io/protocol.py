@@ -147,6 +147,9 @@ def decode_payloads(payloads: list[bytes], counts: PayloadCounts) -> tuple[np.nd
         dtype=bool,
         count=len(payloads),
     )
+    if imusol_only.all():  # the usual stream: plain slices rather than index arrays
+        time_ms[:] = _fill_from_imusol(samples, slice(None), np.frombuffer(b"".join(payloads), dtype=IMUSOL_DTYPE))
+        return samples, time_ms, usable
     idx = np.flatnonzero(imusol_only)
     if idx.size:
         packets = np.frombuffer(b"".join(payloads[i] for i in idx), dtype=IMUSOL_DTYPE)
