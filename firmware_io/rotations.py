@@ -105,7 +105,10 @@ def quat_about_z(angle_rad) -> np.ndarray:
 
 
 def quat_yaw(q: np.ndarray) -> np.ndarray:
-    return quat_to_euler(q)[..., 2]
+    """Yaw (rad, ZYX) of (..., 4) unit quaternions: ``quat_to_euler``'s third angle alone."""
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def angle_between_rad(a: np.ndarray, b: np.ndarray) -> np.ndarray:
