@@ -29,7 +29,7 @@ from edge.backends import open_model
 from edge.bundle import load_bundle
 from edge.config import ConfigError, EdgeConfig
 from edge.highrate import HighRateOdometry, HighRatePose
-from edge.pipeline import StreamMismatch, Tracker, WindowResult, valid_samples
+from edge.pipeline import StreamMismatch, Tracker, TrackerFeed, WindowResult, valid_samples
 from edge.power import open_power
 from edge.process import memory_mb, return_freed_memory, share_one_malloc_arena
 from edge.publish import Publisher, RobotIdTaken, zenoh_config
@@ -44,7 +44,10 @@ from firmware_io.protocol import IMUSOL_FRAME_LEN
 log = logging.getLogger("neurit-edge")
 
 EXIT_OK, EXIT_CONFIG, EXIT_STREAM = 0, 2, 3
-BATCH_S = 0.1  # the longest bytes wait to be decoded (stall detection and status stay current)
+# The longest bytes wait to be decoded: each batch costs ~0.5 ms of numpy and wake-ups here,
+# and the reader's stall detection counts from the last decoded frames, so at most half of it.
+BATCH_S = 0.5
+IDLE_WAKE_S = 0.25  # the loop's longest sleep without bytes (status, watchdog, a silent device)
 
 
 class CpuPerWindow:
@@ -136,16 +139,20 @@ class Daemon:
         notifier = Notifier()
         link = SerialLink(cfg.serial.port, baud=cfg.serial.baud, stop=self.stop)
         configurator = DeviceConfigurator(link)
+        batch_s = min(BATCH_S, cfg.serial.stall_s / 2)
         reader = SerialReader(link, stall_s=cfg.serial.stall_s, restart=self._restarter(configurator) if cfg.serial.restart_stalled else None,
-                              hold_s=BATCH_S, bytes_per_s=IMUSOL_FRAME_LEN * self.bundle.rate_hz)
+                              hold_s=batch_s, bytes_per_s=IMUSOL_FRAME_LEN * self.bundle.rate_hz)
         decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
         # The model steps on a worker thread: meanwhile this loop goes on reading, decoding and
         # publishing high-rate odometry (a step is ~20 ms here, a pose due every 20 ms).
+        # The loop sleeps in the reader's queue; a finished step or a pose query wakes it there.
         tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s, mount_quat_bs=cfg.imu_mount.quat_bs,
-                          step_in_background=True)
+                          step_in_background=True, on_step_done=reader.wake)
+        feed = TrackerFeed(tracker)
         try:
             publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect,
-                                                                   cfg.zenoh.multicast_scouting, cfg.zenoh.config_file))
+                                                                   cfg.zenoh.multicast_scouting, cfg.zenoh.config_file),
+                                  on_query=reader.wake)
         except (zenoh.ZError, RobotIdTaken) as exc:
             log.error("zenoh: %s", str(exc).splitlines()[0][:300])
             return EXIT_CONFIG
@@ -167,18 +174,21 @@ class Daemon:
             watchdog_stopped = False
             pending, arrived_s = bytearray(), 0.0
             while not self.stop.is_set():
-                chunk, chunk_arrived_s = reader.get(timeout_s=0.05)
+                wait_s = next_status - time.monotonic()
+                if pending:
+                    wait_s = min(wait_s, batch_started + batch_s - time.monotonic())
+                chunk, chunk_arrived_s = reader.get(timeout_s=min(max(wait_s, 0.001), IDLE_WAKE_S))
                 if chunk:
                     records.raw(chunk)
                     pending += chunk
                     arrived_s = chunk_arrived_s
                 # A CH110 at 200 Hz arrives a frame per read, and each decode and push costs
                 # about 0.1 ms of numpy overhead: frame by frame that was 20 ms a window. So
-                # decode once the bytes can complete the next window, or every BATCH_S.
+                # decode once the bytes can complete the next window, or every batch_s.
                 # With high-rate odometry, also as soon as the bytes hold the next pose's sample.
-                due = self._samples_due(tracker)
+                due = self._samples_due(feed)
                 finished: list[WindowResult] = []  # windows come out here, or later from poll
-                if pending and (len(pending) >= due * IMUSOL_FRAME_LEN or time.monotonic() - batch_started >= BATCH_S):
+                if pending and (len(pending) >= due * IMUSOL_FRAME_LEN or time.monotonic() - batch_started >= batch_s):
                     frames = decoder.stats.frames
                     samples = decoder.feed(bytes(pending), arrived_s)
                     pending.clear()
@@ -197,11 +207,14 @@ class Daemon:
                             ros.publish_imu(usable, stamps)
                         if mcap is not None:
                             mcap.imu(usable, stamps)
-                    finished = tracker.push(samples) if len(samples) else []
+                    finished = feed.add(samples)
+                status_due = time.monotonic() >= next_status
+                if status_due:  # the status counts every sample decoded
+                    finished += feed.push_held()
                 for result in finished + tracker.poll():
                     self._emit_window(result, publisher, records, power, ros, mcap)
                     last_window = time.monotonic()
-                reader.wanted_bytes = max(1, self._samples_due(tracker) * IMUSOL_FRAME_LEN - len(pending))
+                reader.wanted_bytes = max(1, self._samples_due(feed) * IMUSOL_FRAME_LEN - len(pending))
                 publisher.answer_queries()
                 if time.monotonic() - last_window < cfg.pipeline.window_timeout_s:
                     notifier.watchdog()
@@ -210,7 +223,7 @@ class Daemon:
                     watchdog_stopped = True
                     log.error("no window for %.0f s: watchdog pings stopped, so that systemd restarts the daemon",
                               cfg.pipeline.window_timeout_s)
-                if time.monotonic() >= next_status:
+                if status_due:
                     status = self._status(decoder, tracker, link, reader, power, records, mcap)
                     publisher.publish_status(status)
                     if mcap is not None:
@@ -225,7 +238,7 @@ class Daemon:
             self.stop.set()
             reader.join()
             notifier.stopping()
-            for result in tracker.close():
+            for result in feed.push_held() + tracker.close():
                 self._emit_window(result, publisher, records, power, ros, mcap)
             dropped = tracker.drop_partial()
             log.info("stopped: %d windows published; partial window of %d samples dropped", self.windows, dropped)
@@ -253,11 +266,11 @@ class Daemon:
                  ", ".join(p.topic for p in (bridge.odometry, bridge.tf, bridge.imu) if p is not None))
         return bridge
 
-    def _samples_due(self, tracker: Tracker) -> int:
+    def _samples_due(self, feed: TrackerFeed) -> int:
         """Samples until the next one that completes something: a window, or a pose due."""
         if self.odometry is None:
-            return tracker.samples_to_window()
-        return min(tracker.samples_to_window(), self.odometry.samples_to_pose())
+            return feed.samples_to_window()
+        return min(feed.samples_to_window(), self.odometry.samples_to_pose())
 
     def _highrate(self):
         """High-rate odometry (``odometry.rate_hz`` > 0), or None."""

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from functools import partial
 from dataclasses import dataclass, field
@@ -154,11 +155,13 @@ class Tracker:
     """Turns sample blocks into per-window poses; holds every piece of streaming state."""
 
     def __init__(self, model: StepModel, fill_max_s: float = 0.05, check: bool = True,
-                 mount_quat_bs: np.ndarray = IDENTITY_QUAT, step_in_background: bool = False) -> None:
+                 mount_quat_bs: np.ndarray = IDENTITY_QUAT, step_in_background: bool = False,
+                 on_step_done: Callable[[], None] | None = None) -> None:
         """``mount_quat_bs``: the IMU's mounting, sensor -> body (``ImuMountConfig.quat_bs``).
         ``step_in_background``: the model steps on a worker thread while the caller goes on
         (the daemon keeps decoding and publishing high-rate odometry meanwhile); a window then
-        comes out of a later ``push`` or ``poll``, in order, one step in flight at a time."""
+        comes out of a later ``push`` or ``poll``, in order, one step in flight at a time;
+        ``on_step_done`` is called on the worker when a step finishes, to wake the caller."""
         self.model = model
         self.mount_quat_bs = np.asarray(mount_quat_bs, dtype=np.float64)
         self.spec = model.features
@@ -176,6 +179,7 @@ class Tracker:
         self._preprocess_s = 0.0
         self._seq = 0
         self._worker = ThreadPoolExecutor(1, thread_name_prefix="model-step") if step_in_background else None
+        self.on_step_done = on_step_done
         self._in_flight: _Step | None = None
         self._finished: list[WindowResult] = []
 
@@ -242,11 +246,12 @@ class Tracker:
         t = samples["t_s"]
         prev_t = np.concatenate([[self._last["t_s"] if self._last is not None else (t[0] - nominal if len(t) else 0.0)], t[:-1]])
         dt = t - prev_t
-        pieces: list[np.ndarray] = []
+        # Pieces go out as they are cut, so that a gap's flag lands on the window holding it,
+        # not on the first window this block completes.
         start = 0
         for i in np.flatnonzero((dt <= 0.5 * nominal) | (dt >= 1.5 * nominal)):
             prev = self._last if i == 0 else samples[i - 1]
-            pieces.append(samples[start:i])
+            yield samples[start:i]
             start = i
             if 0 <= dt[i] <= 0.5 * nominal:
                 self.stats.duplicates_dropped += 1
@@ -254,27 +259,29 @@ class Tracker:
                 continue
             missing = int(round(dt[i] / nominal)) - 1
             if 0 < missing <= self.fill_max:
-                pieces.append(_fill(prev, samples[i], missing, self.spec.rate_hz))
                 self.stats.gaps_filled += 1
                 self.stats.samples_filled += missing
                 self._flags.add("gap_filled")
+                yield _fill(prev, samples[i], missing, self.spec.rate_hz)
             else:
                 self.stats.last_gap_s = float(dt[i])
-                yield from pieces
-                pieces = []
                 self.reset("time went backwards" if dt[i] < 0 else f"gap of {dt[i]:.3f} s")
-        pieces.append(samples[start:])
         self.stats.samples += len(samples)
         if len(samples):
             self._last = samples[-1].copy()
-        yield from pieces
+        yield samples[start:]
 
     def _submit(self, samples: np.ndarray) -> None:
         started = time.perf_counter()
         window = self._features.push(samples)  # features a window at a time: one numpy pass
         self._preprocess_s += time.perf_counter() - started
         step = partial(_timed, self.model.step, window)
-        future = self._worker.submit(step) if self._worker is not None else _done(step)
+        if self._worker is None:
+            future = _done(step)
+        else:
+            future = self._worker.submit(step)
+            if self.on_step_done is not None:
+                future.add_done_callback(lambda _: self.on_step_done())
         self._in_flight = _Step(samples, future, tuple(sorted(self._flags)), self._preprocess_s)
         self._flags = set()
         self._preprocess_s = 0.0
@@ -327,6 +334,34 @@ class Tracker:
         dropped = self._windows.drop()
         self.stats.partial_dropped += dropped
         return dropped
+
+
+class TrackerFeed:
+    """Decoded samples on their way to a ``Tracker``, pushed once they can complete its next
+    window, or when ``push_held`` is called (before a status reads the Tracker's counters, and
+    at stop). With the 50 Hz odometry the daemon decodes a few samples 50 times a second, and
+    the Tracker's gap and window bookkeeping costs about as much per push whatever its size."""
+
+    def __init__(self, tracker: Tracker) -> None:
+        self.tracker = tracker
+        self._held: list[np.ndarray] = []
+        self._count = 0
+
+    def add(self, samples: np.ndarray) -> list[WindowResult]:
+        if len(samples):
+            self._held.append(samples)
+            self._count += len(samples)
+        return self.push_held() if self._count >= self.tracker.samples_to_window() else []
+
+    def push_held(self) -> list[WindowResult]:
+        if not self._held:
+            return []
+        samples = self._held[0] if len(self._held) == 1 else np.concatenate(self._held)
+        self._held, self._count = [], 0
+        return self.tracker.push(samples)
+
+    def samples_to_window(self) -> int:
+        return max(1, self.tracker.samples_to_window() - self._count)
 
 
 def empty_block() -> np.ndarray:

@@ -30,6 +30,8 @@ from __future__ import annotations
 import json
 import logging
 import math
+import queue
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -191,8 +193,12 @@ class Publisher:
     peer still being scouted, cannot be seen; ``watch`` reports those as a conflict.)
     """
 
-    def __init__(self, robot_id: str, config: zenoh.Config, id_check_s: float = 1.0) -> None:
+    def __init__(self, robot_id: str, config: zenoh.Config, id_check_s: float = 1.0,
+                 on_query: Callable[[], None] | None = None) -> None:
+        """``on_query`` is called (on a Zenoh thread) when a pose query arrives, so that the
+        daemon's loop wakes to answer it rather than polling for queries."""
         self.robot_id = robot_id
+        self.on_query = on_query
         self.session = zenoh.open(config)
         # Which session sent a message: two daemons under one robot id show as a conflict.
         self.source = str(self.session.info.zid())
@@ -210,17 +216,23 @@ class Publisher:
         self._status = self.session.declare_publisher(key(robot_id, "status"), encoding=self._encodings[STATUS_SCHEMA], congestion_control=drop)
         self._odom = self.session.declare_publisher(key(robot_id, "odom"), encoding=self._encodings[ODOM_SCHEMA], congestion_control=drop)
         self._latest: bytes | None = None
-        # Queries wait in a channel and are answered from the daemon's loop: Zenoh's own
+        # Queries wait in a queue and are answered from the daemon's loop: Zenoh's own
         # threads must not call back into the Zenoh API.
-        self._queryable = self.session.declare_queryable(key(robot_id, "pose"), zenoh.handlers.FifoChannel(64))
+        self._queries: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
+        self._queryable = self.session.declare_queryable(key(robot_id, "pose"), self._on_query)
         self._token = self.session.liveliness().declare_token(key(robot_id, "alive"))
 
     def answer_queries(self) -> None:
         """Reply to the pose queries waiting now, with the latest pose."""
-        while (query := self._queryable.try_recv()) is not None:
-            with query:
+        while not self._queries.empty():
+            with self._queries.get_nowait() as query:
                 if self._latest is not None:
                     query.reply(key(self.robot_id, "pose"), self._latest, encoding=self._encodings[POSE_SCHEMA])
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        self._queries.put(query)
+        if self.on_query is not None:
+            self.on_query()
 
     def publish_window(self, result: WindowResult) -> dict:
         """Put the window's pose and track; returns the pose message."""

@@ -12,7 +12,7 @@ import pytest
 
 from edge.bundle import load_bundle
 from edge.features import FeatureSpec, FeatureStream, raw_features, sample_features
-from edge.pipeline import StreamMismatch, Tracker
+from edge.pipeline import StreamMismatch, Tracker, TrackerFeed
 from edge.power import Ina3221, Rapl, Unavailable, open_power, parse_tegrastats
 from edge.runtime import VelocityModel
 from edge.trajectory import course_from_motion, integrate_velocity
@@ -278,3 +278,32 @@ def test_stepping_in_the_background_gives_the_same_windows_in_order(model, sampl
     for a, b in zip(got, expected):
         assert a.flags == b.flags
         np.testing.assert_allclose(a.pos_m, b.pos_m, atol=1e-6)
+
+
+def test_a_feed_pushes_once_its_samples_can_complete_a_window(model, samples):
+    """The daemon hands the Tracker what it decodes through a feed: four samples at a time in,
+    one push per window out, the same windows, and counters made current on demand."""
+    gapped = np.concatenate([samples[:1000], samples[1004:3000]])  # a short gap, filled
+    model.reset()
+    expected = Tracker(model).push(gapped)
+    model.reset()
+    tracker = Tracker(model)
+    pushes = []
+    push = tracker.push
+    tracker.push = lambda block: pushes.append(len(block)) or push(block)
+    feed = TrackerFeed(tracker)
+    got = []
+    for start in range(0, 1012, 4):
+        got += feed.add(gapped[start : start + 4])
+    assert len(pushes) <= 1012 // 200 + 1  # not one per block of four
+    assert tracker.stats.gaps_filled == 0 and feed.samples_to_window() < tracker.samples_to_window()
+    got += feed.push_held()  # what a status does before it reads the counters
+    assert tracker.stats.gaps_filled == 1 and feed.samples_to_window() == tracker.samples_to_window()
+    for start in range(1012, len(gapped), 4):
+        got += feed.add(gapped[start : start + 4])
+    got += feed.push_held()
+    assert [w.seq for w in got] == [w.seq for w in expected]
+    for a, b in zip(got, expected):
+        assert a.flags == b.flags
+        np.testing.assert_allclose(a.pos_m, b.pos_m, atol=1e-6)
+
