@@ -19,6 +19,7 @@ twist in the body frame (forward, lateral).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,18 +103,21 @@ class HighRateOdometry:
         if not accepted:
             return []
         # One numpy pass per batch, the path kept as it grows: re-summing every sample since
-        # the window at each pose was most of the daemon's odometry CPU at 50 Hz.
-        yaw = body_yaw_rad(samples["quat_wxyz"][accepted], self.mount_quat_bs)
-        gyro = samples["gyro_radps"][accepted]
+        # the window at each pose was most of the daemon's odometry CPU at 50 Hz. The batch
+        # is a few samples, so numpy's cost is per call: slices where every sample counts.
+        rows = slice(None) if len(accepted) == len(t) else accepted
+        yaw = body_yaw_rad(samples["quat_wxyz"][rows], self.mount_quat_bs)
+        gyro = samples["gyro_radps"][rows]
         if self._mounted:
             gyro = quat_rotate(self.mount_quat_bs, gyro)
         path = self._pos + np.cumsum(rotate_planar(self._vel_body, yaw) * np.asarray(dt)[:, None], axis=0)
         self._pos = path[-1]
-        arrival = samples["host_t_s"][accepted].tolist()
+        arrival = samples["host_t_s"][rows].tolist()
+        yaw_list = yaw.tolist()
         poses = []
         for k, i in enumerate(accepted):
             self._since_t.append(t[i])
-            self._since_yaw.append(float(yaw[k]))
+            self._since_yaw.append(yaw_list[k])
             self._count += 1
             if self._count % self.every == 0:
                 poses.append(self._emit(arrival[k], gyro[k], path[k]))
@@ -152,13 +156,14 @@ class HighRateOdometry:
         correction = self._left_correction()
         pos = propagated + correction
         if self._last_emitted is not None:
-            self.largest_step_m = max(self.largest_step_m, float(np.linalg.norm(correction - self._last_correction)))
+            step = correction - self._last_correction
+            self.largest_step_m = max(self.largest_step_m, math.hypot(step[0], step[1]))
         self._last_emitted, self._last_correction = pos, correction
         yaw = self._since_yaw[-1]
         extent = self._extent_now(pos, yaw)
-        state = OdometryState(float(pos[0]), float(pos[1]), yaw, (float(self._vel_body[0]), float(self._vel_body[1])),
-                              tuple(float(g) for g in gyro_body), extent)
-        return HighRatePose(self._since_t[-1], arrival_s, state, float(np.linalg.norm(correction)))
+        forward, lateral = self._vel_body.tolist()
+        state = OdometryState(float(pos[0]), float(pos[1]), yaw, (forward, lateral), tuple(gyro_body.tolist()), extent)
+        return HighRatePose(self._since_t[-1], arrival_s, state, math.hypot(correction[0], correction[1]))
 
     def _extent_now(self, pos: np.ndarray, yaw: float) -> np.ndarray:
         extent, _ = extent_along(np.array([self._since_t[-1]]), pos[None], np.array([yaw]), self._base_extent)

@@ -57,4 +57,6 @@ class SampleStamps:
 
     def stamp_ns(self, t_s) -> np.ndarray:
         """Wall-clock ns of device times (a scalar or an array)."""
+        if isinstance(t_s, float):  # the 50 Hz odometry's one pose: no array round trip
+            return round(t_s * 1e9) + self.offset_ns
         return np.round(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64) + self.offset_ns
