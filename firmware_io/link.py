@@ -28,6 +28,7 @@ BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit
 # What Linux's tty layer (N_TTY) holds unread; beyond it a device's bytes are lost, so the
 # reader never naps for more than half of it (0.12 s at 200 Hz of IMUSOL frames).
 TTY_BUFFER_BYTES = 4096
+RATE_SPAN_S = 0.02  # the shortest time between reads from which the reader estimates the stream's rate
 
 
 def max_frame_rate_hz(baud: int, frame_bytes: int = IMUSOL_FRAME_LEN) -> float:
@@ -239,15 +240,23 @@ class SerialReader:
 
     def _run(self) -> None:
         held, held_since_s = bytearray(), 0.0
+        read_s, observed_bps = time.monotonic(), 0.0
         while not self.link.stop.is_set():
             if self.bytes_per_s and self.link.connected and not self.stats.stalled:
-                nap_s = (self.wanted_bytes - len(held)) / self.bytes_per_s - self.early_s
+                # Naps trust the stream's nominal rate unless it was seen clearly faster (an
+                # emulator at 4x): then the buffer would fill. (Frames make the rate seen over
+                # a nap a little above the nominal one now and then; that is not "faster".)
+                bytes_per_s = observed_bps if observed_bps > 1.5 * self.bytes_per_s else self.bytes_per_s
+                nap_s = (self.wanted_bytes - len(held)) / bytes_per_s - self.early_s
                 if held:
                     nap_s = min(nap_s, held_since_s + self.hold_s - time.monotonic())
                 if nap_s > 0:
-                    self.link.stop.wait(min(nap_s, TTY_BUFFER_BYTES / 2 / self.bytes_per_s))
+                    self.link.stop.wait(min(nap_s, TTY_BUFFER_BYTES / 2 / bytes_per_s))
             chunk = self.link.read()
             now = time.monotonic()
+            if now - read_s >= RATE_SPAN_S:  # shorter spans measure one frame's burst, not the stream
+                observed_bps = len(chunk) / (now - read_s)
+            read_s = now
             if chunk:
                 if not held:
                     held_since_s = now

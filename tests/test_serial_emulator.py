@@ -260,14 +260,16 @@ def test_the_reader_hands_bytes_over_when_the_consumer_wants_them(tmp_path):
     assert sum(size >= wanted for size in handed) >= len(handed) - 2  # the first bytes and the last may be fewer
 
 
-def test_a_reader_waiting_for_a_whole_window_loses_nothing(tmp_path):
+@pytest.mark.parametrize("speed", [1.0, 4.0])
+def test_a_reader_waiting_for_a_whole_window_loses_nothing(tmp_path, speed):
     """Real time through a pty: with a window's frames wanted and half a second of hold, the
     reader hands over a few times a second, and still reads often enough that the tty's 4 KB
-    buffer never overflows (its naps are capped by it, not by the hold)."""
+    buffer never overflows (its naps are capped by it, not by the hold), also when the
+    stream runs faster than its nominal rate (an emulator at 4x)."""
     recording = synthetic_recording(seconds=3)
     link_path = str(tmp_path / "ch110")
     handed, data = 0, bytearray()
-    with Running(Ch110Emulator(recording, link_path, speed=1.0)) as emulator:
+    with Running(Ch110Emulator(recording, link_path, speed=speed)) as emulator:
         with SerialLink(link_path) as link:
             reader = SerialReader(link, hold_s=0.5, bytes_per_s=IMUSOL_FRAME_LEN * 200.0)
             reader.wanted_bytes = 200 * IMUSOL_FRAME_LEN
