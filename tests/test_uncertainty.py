@@ -100,3 +100,24 @@ def test_the_covariance_may_be_fitted_on_other_recordings(tiny_bundle, tiny_data
         score_bundle(tiny_bundle, tiny_dataset, [tmp_path / "other" / "val"])
     with pytest.raises(ExportError, match="not a split directory"):
         score_bundle(tiny_bundle, tiny_dataset, [tmp_path / "other"])
+
+
+def test_the_calibration_benchmark_scores_the_shipped_covariance_as_the_manifest_does(tiny_bundle, tiny_dataset):
+    """benchmarks/covariance.py takes the same evaluation path as the bundle's scoring: on the
+    split the manifest scored, the pooled shares are the manifest's; per sequence they spread
+    around them."""
+    from benchmarks.covariance import split_calibration
+    from edge.runtime import VelocityModel
+    from firmware_io.recording import list_sequences
+
+    bundle = load_bundle(tiny_bundle)
+    sequences = list_sequences(tiny_dataset, "test-unseen")
+    result = split_calibration(VelocityModel(bundle), sequences)
+    shipped = bundle.manifest["covariance"]["calibration"]["test-unseen"]
+    assert result["sequences"] == len(sequences) and result["samples"] == shipped["samples"]
+    assert result["position"] == pytest.approx(shipped["position"], abs=1e-9)
+    for share, spread in result["per_sequence_position"].items():
+        assert spread["min"] - 1e-3 <= result["position"][share] <= spread["max"] + 1e-3
+        assert (spread["standard_error_of_mean"] is None) == (len(sequences) < 2)
+    goal = result["goal"]
+    assert result["goal_met"] == all(abs(result["position"][k] - goal[k]) <= 0.05 for k in goal)
