@@ -185,6 +185,9 @@ def message_problem(message) -> str | None:
     return None
 
 
+MAX_WAITING_QUERIES = 64  # pose queries held for the daemon's loop; beyond, a peer's flood is dropped
+
+
 class Publisher:
     """One Zenoh session with the daemon's publishers, queryable and liveliness token.
 
@@ -230,6 +233,8 @@ class Publisher:
                     query.reply(key(self.robot_id, "pose"), self._latest, encoding=self._encodings[POSE_SCHEMA])
 
     def _on_query(self, query: zenoh.Query) -> None:
+        if self._queries.qsize() >= MAX_WAITING_QUERIES:
+            return  # a flood of queries: these go unanswered (finalised empty) rather than queued
         self._queries.put(query)
         if self.on_query is not None:
             self.on_query()

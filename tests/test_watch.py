@@ -84,3 +84,33 @@ def test_a_second_daemon_under_a_taken_robot_id_is_refused():
             assert "zenoh.robot_id 'r1' is taken" in str(exc)
         else:
             raise AssertionError("a second publisher under r1 was allowed")
+
+
+def test_pose_queries_wake_the_loop_and_a_flood_of_them_stays_bounded():
+    """Each pose query calls ``on_query`` (the daemon's loop wakes for it); beyond
+    MAX_WAITING_QUERIES unanswered ones, further queries are finalised at once, unanswered,
+    instead of queueing without bound; the loop's answer drains the rest."""
+    from edge.publish import MAX_WAITING_QUERIES, Publisher
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    woken = []
+    with Publisher("flood", zenoh_config("peer", [endpoint], [], False), id_check_s=0.1, on_query=lambda: woken.append(1)) as publisher:
+        with zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
+            time.sleep(0.5)
+            for _ in range(MAX_WAITING_QUERIES + 36):
+                session.get("neurit/flood/pose", timeout=30.0)
+            deadline = time.monotonic() + 10.0
+            while len(woken) < MAX_WAITING_QUERIES and time.monotonic() < deadline:
+                time.sleep(0.01)
+            time.sleep(0.5)  # the flood's tail arrives too
+            assert len(woken) == MAX_WAITING_QUERIES  # the 36 beyond were dropped, not queued
+            started = time.monotonic()
+            late = session.get("neurit/flood/pose", timeout=30.0)
+            assert list(late) == [] and time.monotonic() - started < 10.0  # finalised, not left to time out
+            publisher.answer_queries()
+            started = time.monotonic()
+            answered = session.get("neurit/flood/pose", timeout=30.0)
+            time.sleep(0.3)
+            publisher.answer_queries()
+            assert list(answered) == [] and time.monotonic() - started < 10.0  # no pose yet: an empty final reply
+            assert len(woken) == MAX_WAITING_QUERIES + 1
