@@ -174,7 +174,8 @@ class SerialReader:
     a second for nothing. Each hand-over carries the time its last bytes arrived. Knowing
     the stream's ``bytes_per_s``, the reader also naps until shortly (``early_s``) before
     the wanted bytes are due instead of waking for every frame on the way (a read and a
-    wake-up cost ~0.1 ms of CPU each here), but never so long that the tty's buffer fills.
+    wake-up cost ~0.1 ms of CPU each here), but never so long that the tty's buffer fills,
+    also when the stream comes faster than ``bytes_per_s`` (an emulator at 4x).
 
     The consumer calls ``frames_seen()`` whenever frames decode. Connected but without
     frames for ``stall_s``, the stream counts as stalled: the reader warns and calls

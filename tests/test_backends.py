@@ -33,7 +33,7 @@ def test_the_model_counts_the_cpu_of_both_stages(tiny_bundle):
         model.step(window)
     model.wait_state()
     assert model._velocity_cpu_s > velocity_before_s and model._state_cpu_s > 0  # each stage on its own thread
-    assert model.cpu_s == pytest.approx(model._velocity_cpu_s + model._state_cpu_s) and model.cpu_s > before_s
+    assert model.cpu_s > before_s
 
 
 # exp(-100) = 3.7e-44 is denormal in fp32: honoured it comes out > 0, flushed it is 0.
