@@ -11,8 +11,9 @@ change against the one before:
    heads in the conformer's self-attention too);
 2. ``onnx_before``: the same network exported to one ONNX graph, the daemon's session;
 3. ``onnx_heads16``: conformer heads of d_model / heads, as the research code;
-4. ``onnx_staged``: the same graph as two stages; time to velocity is the velocity stage,
-   the whole step both stages;
+4. ``onnx_staged``: the same graph as the bundle's stages (``edge.bundle``); time to
+   velocity is the velocity stage, the whole step with the state stage, which also derives
+   the next state's keys and values;
 5. ``onnx_flushed``: the same stages in the runtime's sessions, which flush denormals to
    zero (the causal mask's exp underflows into them); the cases before it run on threads
    that honour denormals, as the runtime did before (PyTorch on one, onnxruntime on
@@ -20,7 +21,10 @@ change against the one before:
    case records which it had;
 6. ``int8_quint8`` and ``int8_qint8``: the staged graphs with dynamic int8 matrix products,
    unsigned and signed weights (``--int8`` exports the first), denormals flushed;
-plus ``eager_heads16``, PyTorch eager of the network being shipped.
+plus ``eager_heads16``, PyTorch eager of the network being shipped, and with
+``--previous BUNDLE`` that bundle as the runtime steps it (``previous_bundle``; a bundle of
+the earlier two-stage form runs whole), to show what a re-export of the same checkpoint
+bought.
 
 The trained network is ``--checkpoint``'s (the ``before`` cases then have its shape
 with fresh weights); without one every case has fresh weights. The windows are
@@ -53,8 +57,9 @@ from onnxruntime.quantization import QuantType, quantize_dynamic
 from benchmarks.report import write_result
 from edge.process import memory_mb
 from edge.profile import percentiles_ms
-from edge.runtime import session_options
-from export.model import CONFIGS, HANDOFF_NAMES, TFBRT, TFBRTConfig
+from edge.bundle import NEXT, STAGE_NAMES, load_bundle
+from edge.runtime import VelocityModel, session_options
+from export.model import CONFIGS, STATE_KEYS_NAMES, TOKEN_KEYS_NAMES, TFBRT, TFBRTConfig
 from export.onnx_export import export_bundle, export_onnx, load_checkpoint, quantise_int8, recording_windows, score_bundle
 
 log = logging.getLogger(__name__)
@@ -117,25 +122,43 @@ def graph_flops(path: Path) -> float:
 
 
 class OnnxStepper:
-    """One graph, or the two stages run one after the other, with the state fed back."""
+    """One graph, or the stages run one after the other, with the state fed back."""
 
     def __init__(self, paths: dict[str, Path], state_shape: tuple[int, ...], flush_denormals: bool = True) -> None:
         self.sessions = {name: ort.InferenceSession(str(p), session_options(1, flush_denormals), providers=["CPUExecutionProvider"])
                          for name, p in paths.items()}
         self.state = np.zeros(state_shape, dtype=np.float32)
-        self.handoff: dict[str, np.ndarray] = {}
+        if "state_keys" in self.sessions:
+            self.state_kv = dict(zip(STATE_KEYS_NAMES, self.sessions["state_keys"].run(list(STATE_KEYS_NAMES), {"state": self.state})))
+        self.token_kv: dict[str, np.ndarray] = {}
 
     def velocity(self, window: np.ndarray) -> None:
-        feed = {"imu": window[None], "state": self.state}
         if "model" in self.sessions:
-            _, self.state = self.sessions["model"].run(["velocity", "next_state"], feed)
+            _, self.state = self.sessions["model"].run(["velocity", "next_state"], {"imu": window[None], "state": self.state})
         else:
-            _, *handoff = self.sessions["velocity"].run(["velocity", *HANDOFF_NAMES], feed)
-            self.handoff = dict(zip(HANDOFF_NAMES, handoff))
+            _, *token_kv = self.sessions["velocity"].run(["velocity", *TOKEN_KEYS_NAMES], {"imu": window[None]} | self.state_kv)
+            self.token_kv = dict(zip(TOKEN_KEYS_NAMES, token_kv))
 
     def rest(self) -> None:
         if "state" in self.sessions:
-            (self.state,) = self.sessions["state"].run(["next_state"], {"state": self.state} | self.handoff)
+            self.state, *next_kv = self.sessions["state"].run(["next_state", *(NEXT + name for name in STATE_KEYS_NAMES)],
+                                                              {"state": self.state} | self.state_kv | self.token_kv)
+            self.state_kv = dict(zip(STATE_KEYS_NAMES, next_kv))
+
+
+class BundleStepper:
+    """A bundle as the daemon steps it: the runtime's sessions, its state stage on its worker."""
+
+    def __init__(self, bundle_dir: Path) -> None:
+        self.model = VelocityModel(load_bundle(bundle_dir))
+        bundle = self.model.bundle
+        self.graphs = [stage.path for stage in bundle.staged.stages] if self.model.staged else [bundle.model_path]
+
+    def velocity(self, window: np.ndarray) -> None:
+        self.model.step(window)
+
+    def rest(self) -> None:
+        self.model.wait_state()
 
 
 class EagerStepper:
@@ -185,7 +208,7 @@ def interleaved(steppers: dict, windows: np.ndarray, warmup: int, threads: dict[
 
 def export_cases(trained: TFBRT, before: TFBRT, tmp: Path) -> dict[str, dict[str, Path]]:
     paths = {"onnx_before": {"model": tmp / "before.onnx"}, "onnx_heads16": {"model": tmp / "heads16.onnx"},
-             "onnx_staged": {"velocity": tmp / "velocity.onnx", "state": tmp / "state.onnx"}}
+             "onnx_staged": {name: tmp / f"{name}.onnx" for name in STAGE_NAMES}}
     export_onnx(before, paths["onnx_before"]["model"], None)
     export_onnx(trained, paths["onnx_heads16"]["model"], None)
     for stage, path in paths["onnx_staged"].items():
@@ -227,6 +250,7 @@ def main(argv: list[str] | None = None) -> int:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path, help="a trained TF-BRT (default: fresh weights of the paper preset)")
     parser.add_argument("--data", type=Path, help="score the fp32 and int8 bundles on this dataset (needs --checkpoint)")
+    parser.add_argument("--previous", type=Path, metavar="BUNDLE", help="also step this bundle, as the runtime does")
     parser.add_argument("--windows", type=int, default=300, help="timed windows per case")
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
@@ -270,6 +294,9 @@ def run(args: argparse.Namespace) -> int:
         steppers |= {name: OnnxStepper(p, state_shape, flush_denormals=name not in threads) for name, p in paths.items()}
         flops = {name: sum(graph_flops(p) for p in case.values()) for name, case in paths.items()}
         flops |= {"eager_before": flops["onnx_before"], "eager_heads16": flops["onnx_heads16"]}
+        if args.previous:
+            steppers["previous_bundle"] = BundleStepper(args.previous)
+            flops["previous_bundle"] = sum(graph_flops(p) for p in steppers["previous_bundle"].graphs)
         cases = interleaved(steppers, windows, args.warmup, threads)
         accuracy = int8_accuracy(args.checkpoint, args.data, Path(tmp)) if args.checkpoint and args.data else None
     chain = ["eager_before", "onnx_before", "onnx_heads16", "onnx_staged", "onnx_flushed", "int8_quint8"]
@@ -280,7 +307,8 @@ def run(args: argparse.Namespace) -> int:
                  "vs_floor": round(case["model_ms"]["p50"] / floor_ms, 3),
                  "p99_over_p50": round(case["model_ms"]["p99"] / case["model_ms"]["p50"], 3),
                  "to_velocity_share": round(case["to_velocity_ms"]["p50"] / case["model_ms"]["p50"], 3)}
-    bought = {f"{b} vs {a}": round(cases[b]["model_ms"]["p50"] / cases[a]["model_ms"]["p50"], 3) for a, b in zip(chain, chain[1:])}
+    pairs = list(zip(chain, chain[1:])) + ([("previous_bundle", "onnx_flushed")] if "previous_bundle" in cases else [])
+    bought = {f"{b} vs {a}": round(cases[b]["model_ms"]["p50"] / cases[a]["model_ms"]["p50"], 3) for a, b in pairs}
     shipped = cases["onnx_flushed"]
     goals = {
         "cpu_ms_per_window <= 11": [shipped["cpu_ms_per_window"], shipped["cpu_ms_per_window"] <= GOALS["cpu_ms_per_window"]],

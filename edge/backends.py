@@ -10,6 +10,7 @@ configuration's backend, mode and precision; nothing else names a provider.
 from __future__ import annotations
 
 import logging
+from concurrent.futures import Executor
 from typing import Protocol
 
 from edge.bundle import Bundle
@@ -35,12 +36,14 @@ class Model(StepModel, Protocol):
 
 
 def open_model(bundle: Bundle, backend: str = "onnxruntime", mode: str = "cpu", threads: int = 1, precision: str = "fp32",
-               allow_cpu_fallback: bool = False, trt_cache_dir: str | None = None) -> Model:
+               allow_cpu_fallback: bool = False, trt_cache_dir: str | None = None, state_worker: Executor | None = None) -> Model:
+    """``state_worker``: the single-thread executor the caller steps the model on, where a
+    staged bundle's state stage then runs too (TensorRT queues it on its CUDA stream)."""
     if backend not in BACKENDS:
         raise ValueError(f"backend {backend!r}: expected one of {', '.join(BACKENDS)}")
     if backend == "onnxruntime":
         return VelocityModel(bundle, mode=mode, threads=threads, allow_cpu_fallback=allow_cpu_fallback,
-                             trt_cache_dir=trt_cache_dir, fp16=precision == "fp16")
+                             trt_cache_dir=trt_cache_dir, fp16=precision == "fp16", state_worker=state_worker)
     if mode != "gpu":
         raise ValueError("the tensorrt backend runs in GPU mode only")
     try:
@@ -49,4 +52,4 @@ def open_model(bundle: Bundle, backend: str = "onnxruntime", mode: str = "cpu", 
         if not allow_cpu_fallback:
             raise
         log.warning("%s; falling back to onnxruntime on the CPU, as the configuration allows", exc)
-        return VelocityModel(bundle, mode="cpu", threads=threads)
+        return VelocityModel(bundle, mode="cpu", threads=threads, state_worker=state_worker)

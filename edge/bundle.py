@@ -11,16 +11,24 @@ A bundle scored on a dataset also carries a covariance model for its poses (mani
 ``covariance``, ``edge.uncertainty``), fitted on its validation split, with its
 calibration; ``Bundle.covariance`` is None for a bundle without one.
 
-A stateful bundle may also carry the step as two stages (manifest ``stages``): the
-``velocity`` stage (the model's inputs -> the velocity and a handoff of intermediate
-tensors) and the ``state`` stage (the state inputs and the handoff -> the next state),
-each its own ONNX file with its own sha256, computing together what ``model.onnx``
-computes. A runtime publishes the velocity before it runs the second stage.
+A stateful bundle may also carry the step as three stages (manifest ``stages``), each its
+own ONNX file with its own sha256, computing together what ``model.onnx`` computes:
+
+- ``state_keys``: the state inputs -> tensors derived from the state (TF-BRT: its keys and
+  values), carried from step to step; run once when a stream starts;
+- ``velocity``: the IMU window and the carried tensors -> the velocity and a handoff;
+- ``state``: the state inputs, the carried tensors and the handoff -> the next state and the
+  next step's carried tensors, each carried ``X`` given as ``next_X``.
+
+A runtime publishes the velocity before it runs the state stage. Bundles staged in the
+earlier two-stage form (no ``state_keys``; the velocity stage took the state) run
+``model.onnx`` whole.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +38,10 @@ from edge.uncertainty import CovarianceError, CovarianceModel
 BUNDLE_FORMAT = "neurit-bundle/1"
 MODEL_FILE = "model.onnx"
 MANIFEST_FILE = "manifest.json"
-STAGE_NAMES = ("velocity", "state")
+STAGE_NAMES = ("state_keys", "velocity", "state")
+NEXT = "next_"  # a carried tensor X comes out of the state stage as next_X
+
+log = logging.getLogger(__name__)
 
 
 class BundleError(ValueError):
@@ -55,6 +66,21 @@ class Stage:
 
 
 @dataclass(frozen=True)
+class StagedStep:
+    """The step as three graphs, with the names that pass between them."""
+
+    state_keys: Stage
+    velocity: Stage
+    state: Stage
+    carried: tuple[str, ...]  # state_keys' outputs: the velocity and state stages' inputs
+    handoff: tuple[str, ...]  # the velocity stage's outputs besides the velocity
+
+    @property
+    def stages(self) -> tuple[Stage, Stage, Stage]:
+        return self.state_keys, self.velocity, self.state
+
+
+@dataclass(frozen=True)
 class Bundle:
     path: Path
     manifest: dict
@@ -62,13 +88,13 @@ class Bundle:
     inputs: dict[str, tuple[int, ...]]
     outputs: dict[str, tuple[int, ...]]
     states: tuple[StatePair, ...]
-    stages: tuple[Stage, ...] = ()
+    staged: StagedStep | None = None
     covariance: CovarianceModel | None = None
 
     @property
     def files(self) -> tuple[str, ...]:
         """Every file of the bundle, the manifest first: what a release ships."""
-        return (MANIFEST_FILE, MODEL_FILE) + tuple(stage.path.name for stage in self.stages)
+        return (MANIFEST_FILE, MODEL_FILE) + (tuple(stage.path.name for stage in self.staged.stages) if self.staged else ())
 
     @property
     def model_path(self) -> Path:
@@ -186,12 +212,12 @@ def load_bundle(path: Path | str) -> Bundle:
         states.append(StatePair(pair["input"], pair["output"], shape))
     if set(inputs) != {imu} | {s.input for s in states}:
         raise BundleError(f"{manifest_path}: inputs {sorted(inputs)} are not the IMU window plus the state inputs")
-    stages = _stages(path, manifest, inputs, outputs, states) if "stages" in manifest else ()
+    staged = _staged_step(path, manifest, inputs, outputs, states) if "stages" in manifest else None
     try:
         covariance = CovarianceModel.from_dict(manifest["covariance"]) if "covariance" in manifest else None
     except CovarianceError as exc:
         raise BundleError(f"{manifest_path}: {exc}") from None
-    return Bundle(path, manifest, features, inputs, outputs, tuple(states), stages, covariance)
+    return Bundle(path, manifest, features, inputs, outputs, tuple(states), staged, covariance)
 
 
 def _check_file_sha256(path: Path, name: object, declared: object) -> None:
@@ -207,26 +233,33 @@ def _check_file_sha256(path: Path, name: object, declared: object) -> None:
         )
 
 
-def _stages(path: Path, manifest: dict, inputs: dict, outputs: dict, states: list[StatePair]) -> tuple[Stage, ...]:
+def _staged_step(path: Path, manifest: dict, inputs: dict, outputs: dict, states: list[StatePair]) -> StagedStep | None:
     """The staged step, checked to compute what the whole graph does from the same inputs."""
     where = f"{path / MANIFEST_FILE}: stages"
     table = _table(manifest["stages"], "stages")
+    if sorted(table) == ["state", "velocity"]:
+        log.warning("%s are in the earlier two-stage form: running %s whole (re-export the bundle to stage it)", where, MODEL_FILE)
+        return None
     if sorted(table) != sorted(STAGE_NAMES) or not states:
-        raise BundleError(f"{where} must be exactly {' and '.join(STAGE_NAMES)}, of a model with a state")
+        raise BundleError(f"{where} must be exactly {', '.join(STAGE_NAMES)}, of a model with a state")
     stages = {}
     for name in STAGE_NAMES:
         spec = _table(table[name], f"stages.{name}")
         _check_file_sha256(path, spec.get("file"), spec.get("sha256"))
         stages[name] = Stage(name, path / spec["file"], _shapes(spec.get("inputs"), f"stages.{name}.inputs"),
                              _shapes(spec.get("outputs"), f"stages.{name}.outputs"))
-    velocity, state = stages["velocity"], stages["state"]
-    vel = manifest["velocity_output"]
-    handoff = {k: v for k, v in velocity.outputs.items() if k != vel}
-    state_outputs = {s.output: outputs[s.output] for s in states}
+    keys, velocity, state = (stages[name] for name in STAGE_NAMES)
+    imu, vel = manifest["imu_input"], manifest["velocity_output"]
     state_inputs = {s.input: inputs[s.input] for s in states}
-    if velocity.inputs != inputs or velocity.outputs.get(vel) != outputs[vel]:
-        raise BundleError(f"{where}: the velocity stage must take the model's inputs and give {vel!r}")
-    if state.outputs != state_outputs or state.inputs != state_inputs | handoff:
-        raise BundleError(f"{where}: the state stage must take the state and the velocity stage's handoff "
-                          f"({', '.join(sorted(handoff))}) and give the next state")
-    return velocity, state
+    carried = keys.outputs
+    handoff = {k: v for k, v in velocity.outputs.items() if k != vel}
+    if keys.inputs != state_inputs or not carried or set(carried) & set(inputs):
+        raise BundleError(f"{where}: the state_keys stage must take the state inputs and give new tensors to carry")
+    if velocity.inputs != {imu: inputs[imu]} | carried or velocity.outputs.get(vel) != outputs[vel]:
+        raise BundleError(f"{where}: the velocity stage must take {imu!r} and the carried tensors "
+                          f"({', '.join(sorted(carried))}) and give {vel!r}")
+    next_carried = {NEXT + name: shape for name, shape in carried.items()}
+    if state.inputs != state_inputs | carried | handoff or state.outputs != {s.output: outputs[s.output] for s in states} | next_carried:
+        raise BundleError(f"{where}: the state stage must take the state, the carried tensors and the velocity stage's handoff "
+                          f"({', '.join(sorted(handoff))}) and give the next state and {', '.join(sorted(next_carried))}")
+    return StagedStep(keys, velocity, state, tuple(carried), tuple(handoff))

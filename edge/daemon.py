@@ -19,6 +19,7 @@ import signal
 import threading
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
@@ -104,8 +105,13 @@ class Daemon:
         share_one_malloc_arena()
         self.bundle = load_bundle(config.model.bundle)
         m = config.model
+        # The model steps on this thread, both stages of a staged bundle: meanwhile the loop
+        # goes on reading, decoding and publishing high-rate odometry (a step is ~15 ms here,
+        # a pose due every 20 ms).
+        self.step_worker = ThreadPoolExecutor(1, thread_name_prefix="model-step")
         self.model = open_model(self.bundle, backend=m.backend, mode=m.mode, threads=m.threads, precision=m.precision,
-                                allow_cpu_fallback=m.allow_cpu_fallback, trt_cache_dir=m.trt_cache_dir or None)
+                                allow_cpu_fallback=m.allow_cpu_fallback, trt_cache_dir=m.trt_cache_dir or None,
+                                state_worker=self.step_worker)
         return_freed_memory()
         if warning := check_baud(config.serial.rate_hz, config.serial.baud):
             log.warning("%s", warning)
@@ -143,11 +149,9 @@ class Daemon:
         reader = SerialReader(link, stall_s=cfg.serial.stall_s, restart=self._restarter(configurator) if cfg.serial.restart_stalled else None,
                               hold_s=batch_s, bytes_per_s=IMUSOL_FRAME_LEN * self.bundle.rate_hz)
         decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
-        # The model steps on a worker thread: meanwhile this loop goes on reading, decoding and
-        # publishing high-rate odometry (a step is ~20 ms here, a pose due every 20 ms).
         # The loop sleeps in the reader's queue; a finished step or a pose query wakes it there.
         tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s, mount_quat_bs=cfg.imu_mount.quat_bs,
-                          step_in_background=True, on_step_done=reader.wake)
+                          worker=self.step_worker, on_step_done=reader.wake)
         feed = TrackerFeed(tracker)
         try:
             publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect,
@@ -240,6 +244,7 @@ class Daemon:
             notifier.stopping()
             for result in feed.push_held() + tracker.close():
                 self._emit_window(result, publisher, records, power, ros, mcap)
+            self.step_worker.shutdown()
             dropped = tracker.drop_partial()
             log.info("stopped: %d windows published; partial window of %d samples dropped", self.windows, dropped)
             records.note({"event": "stop", "utc": time.time(), "windows": self.windows, "partial_window_dropped_samples": dropped,

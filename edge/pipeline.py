@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future
 from functools import partial
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -155,13 +155,14 @@ class Tracker:
     """Turns sample blocks into per-window poses; holds every piece of streaming state."""
 
     def __init__(self, model: StepModel, fill_max_s: float = 0.05, check: bool = True,
-                 mount_quat_bs: np.ndarray = IDENTITY_QUAT, step_in_background: bool = False,
+                 mount_quat_bs: np.ndarray = IDENTITY_QUAT, worker: Executor | None = None,
                  on_step_done: Callable[[], None] | None = None) -> None:
         """``mount_quat_bs``: the IMU's mounting, sensor -> body (``ImuMountConfig.quat_bs``).
-        ``step_in_background``: the model steps on a worker thread while the caller goes on
-        (the daemon keeps decoding and publishing high-rate odometry meanwhile); a window then
-        comes out of a later ``push`` or ``poll``, in order, one step in flight at a time;
-        ``on_step_done`` is called on the worker when a step finishes, to wake the caller."""
+        ``worker``: a single-thread executor (its owner shuts it down) on which the model steps
+        while the caller goes on (the daemon keeps decoding and publishing high-rate odometry
+        meanwhile); a window then comes out of a later ``push`` or ``poll``, in order, one
+        step in flight at a time; ``on_step_done`` is called on the worker when a step
+        finishes, to wake the caller. Without one the model steps in ``push``."""
         self.model = model
         self.mount_quat_bs = np.asarray(mount_quat_bs, dtype=np.float64)
         self.spec = model.features
@@ -178,7 +179,7 @@ class Tracker:
         self._flags: set[str] = set()
         self._preprocess_s = 0.0
         self._seq = 0
-        self._worker = ThreadPoolExecutor(1, thread_name_prefix="model-step") if step_in_background else None
+        self._worker = worker
         self.on_step_done = on_step_done
         self._in_flight: _Step | None = None
         self._finished: list[WindowResult] = []
@@ -233,8 +234,6 @@ class Tracker:
     def close(self) -> list[WindowResult]:
         """At shutdown: wait for the step in flight; the windows not yet returned."""
         self._complete_in_flight()
-        if self._worker is not None:
-            self._worker.shutdown()
         return self.poll()
 
     def _segments(self, samples: np.ndarray):

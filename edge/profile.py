@@ -6,7 +6,8 @@ Over consecutive windows of a recording (or, without ``--recording``, windows of
 at rest, which the report says):
 
 - the model: time to velocity (the velocity stage; the whole graph for a bundle without
-  stages) and the whole step (the state stage too, run straight after), p50/p95/p99/max,
+  stages) and the whole step (the state stage too, run straight after on the same thread,
+  as in the daemon), p50/p95/p99/max,
   and the CPU time the process spends per window (every thread);
 - the pipeline around the model as the daemon runs it: the recording encoded as CH110
   0x91 frames, decoded, checked for gaps, windowed, turned into features, integrated,
@@ -38,6 +39,7 @@ import os
 import platform
 import tempfile
 import time
+from concurrent.futures import Executor, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -121,17 +123,18 @@ class FreeModel:
         pass
 
 
-def time_model(model: Model, windows: np.ndarray, warmup: int, power) -> dict:
-    """Each window stepped with the state fed back: time to velocity, then the rest of the step."""
+def time_model(model: Model, windows: np.ndarray, warmup: int, power, step_worker: Executor) -> dict:
+    """Each window stepped with the state fed back, on ``step_worker`` as the daemon steps it:
+    time to velocity, then the rest of the step."""
     for window in windows[:warmup]:
-        model.step(window)
+        step_worker.submit(model.step, window).result()
     model.wait_state()
     to_velocity, whole, readings = [], [], []
     power.read()  # a counter (RAPL) starts its interval here
     cpu_started = time.process_time()
     for window in windows[warmup:]:
         started = time.perf_counter()
-        model.step(window)
+        step_worker.submit(model.step, window).result()
         out = time.perf_counter()
         model.wait_state()
         done = time.perf_counter()
@@ -217,13 +220,16 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
         feature_windows = np.stack([features[i : i + L] for i in window_starts(len(features), L)[: windows + warmup]])
 
         started = time.perf_counter()
-        model = open_model(bundle, backend=backend, mode=mode, threads=threads, precision=precision, allow_cpu_fallback=allow_cpu_fallback)
+        step_worker = ThreadPoolExecutor(1, thread_name_prefix="model-step")
+        model = open_model(bundle, backend=backend, mode=mode, threads=threads, precision=precision,
+                           allow_cpu_fallback=allow_cpu_fallback, state_worker=step_worker)
         return_freed_memory()
-        model.step(feature_windows[0])
+        step_worker.submit(model.step, feature_windows[0]).result()
         # The daemon's start: the interpreter and imports, the bundle, the session, one step.
         first_pose_s = None if started_age_s is None else started_age_s + loaded_s + time.perf_counter() - started
         model.reset()
-        timed = time_model(model, feature_windows, warmup, power)
+        timed = time_model(model, feature_windows, warmup, power, step_worker)
+        step_worker.shutdown()
         pipeline = {"daemon_batches": time_pipeline(bundle.features, data, batched=True),
                     "frame_per_read": time_pipeline(bundle.features, data, batched=False)}
     finally:
@@ -236,7 +242,7 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
         "machine": {"cpu": cpu_name(), "cores": os.cpu_count(), "arch": platform.machine(), "python": platform.python_version()},
         "bundle": {"path": str(bundle.path), "sha256": bundle.manifest["model"]["sha256"],
                    "precision": bundle.manifest["model"].get("precision"), "parameters": bundle.manifest.get("parameters"),
-                   "staged": bool(bundle.stages)},
+                   "staged": bundle.staged is not None},
         "backend": backend, "precision": precision,
         "mode": model.mode, "providers": model.providers, "threads": threads,
         "windows": windows, "window_ms": 1000.0 * L / bundle.rate_hz, "data": source,
@@ -268,7 +274,7 @@ def markdown_report(result: dict) -> str:
         "",
         f"{result['machine']['cpu']} ({result['machine']['cores']} cores, {result['machine']['arch']}), {result['utc']}; "
         f"bundle `{result['bundle']['path']}` (sha256 {result['bundle']['sha256'][:12]}, {result['bundle']['precision']}, "
-        f"{'two stages' if result['bundle']['staged'] else 'one graph'}); providers {', '.join(result['providers'])}; "
+        f"{'staged' if result['bundle']['staged'] else 'one graph'}); providers {', '.join(result['providers'])}; "
         f"{result['threads']} thread(s); {result['windows']} windows of {result['data']}.",
         "",
         f"| Indicator | Standby | {mode} mode | paper, Jetson Orin Nano, {mode} mode |",

@@ -6,22 +6,24 @@ CUDA; where neither really runs, it fails with a clear message unless the caller
 falling back to the CPU. onnxruntime's provider list is a compile-time list, so the
 session's own providers, after a real run, are what count.
 
-A bundle with stages runs them as two sessions: ``step`` returns the velocity as soon as
-the velocity stage has run, and the state stage runs on a worker thread (onnxruntime
-releases the GIL) while the caller integrates and publishes; the next ``step`` or
-``reset`` waits for it. The whole step costs the same CPU, but the pose goes out sooner.
+A bundle with stages runs them as three sessions: ``reset`` runs the state keys stage
+on the zero state; ``step`` returns the velocity as soon as the velocity stage has run, and
+the state stage, which also derives the next state's keys and values, runs on a worker
+thread (onnxruntime releases the GIL) while the caller integrates and publishes; the next
+``step`` or ``reset`` waits for it. The whole step costs the same CPU, but the pose goes
+out sooner.
 """
 from __future__ import annotations
 
 import logging
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
-from edge.bundle import Bundle, BundleError
+from edge.bundle import NEXT, Bundle, BundleError, Stage
 from edge.features import FeatureSpec
 
 log = logging.getLogger(__name__)
@@ -79,9 +81,14 @@ class VelocityModel:
         options: ort.SessionOptions | None = None,
         staged: bool = True,
         fp16: bool = False,
+        state_worker: Executor | None = None,
     ) -> None:
         """``options`` replaces the daemon's low-latency session options (``session_options``);
-        ``staged`` False runs the whole graph even where the bundle has stages."""
+        ``staged`` False runs the whole graph even where the bundle has stages.
+        ``state_worker``: the single-thread executor that calls ``step``, for the state stage
+        to run there after it, as the daemon does: on a thread of its own the stage cost the
+        paper model 0.85 ms more CPU per window on this project's 2-core VM (its inputs cold
+        in the other core's cache). Without one it gets a thread of its own."""
         self.bundle = bundle
         self.mode = mode
         providers = providers_for(mode, trt_cache_dir, fp16)
@@ -96,20 +103,19 @@ class VelocityModel:
             if allow_cpu_fallback:
                 providers.append("CPUExecutionProvider")
         options = options or session_options(threads)
-        self.stages = bundle.stages if staged else ()
-        if self.stages:
-            velocity_stage, state_stage = self.stages
-            self.session = self._open(velocity_stage.path, options, providers, allow_cpu_fallback)
-            self._check_graph(self.session, velocity_stage.inputs, velocity_stage.outputs, velocity_stage.path)
-            self.state_session = self._open(state_stage.path, options, providers, allow_cpu_fallback)
-            self._check_graph(self.state_session, state_stage.inputs, state_stage.outputs, state_stage.path)
-            self._handoff = [name for name in velocity_stage.outputs if name != bundle.velocity_output]
-            self._state_outputs = [s.output for s in bundle.states]
-            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="state-stage")
+        self.staged = bundle.staged if staged else None
+        if self.staged:
+            keys_stage, velocity_stage, state_stage = self.staged.stages
+            self.keys_session = self._open_checked(keys_stage, options, providers, allow_cpu_fallback)
+            self.session = self._open_checked(velocity_stage, options, providers, allow_cpu_fallback)
+            self.state_session = self._open_checked(state_stage, options, providers, allow_cpu_fallback)
+            self._state_outputs = [s.output for s in bundle.states] + [NEXT + name for name in self.staged.carried]
+            self._worker = state_worker or ThreadPoolExecutor(max_workers=1, thread_name_prefix="state-stage")
+            self._outputs = [bundle.velocity_output, *self.staged.handoff]
         else:
             self.session = self._open(bundle.model_path, options, providers, allow_cpu_fallback)
             self._check_graph(self.session, bundle.inputs, bundle.outputs, bundle.model_path)
-        self._outputs = [bundle.velocity_output] + ([*self._handoff] if self.stages else [s.output for s in bundle.states])
+            self._outputs = [bundle.velocity_output] + [s.output for s in bundle.states]
         self._pending: Future | None = None
         # CPU of the session runs, each stage's on its own thread: what the model costs
         # the process, apart from the pipeline around it.
@@ -126,6 +132,11 @@ class VelocityModel:
                 raise GpuUnavailable("GPU mode: onnxruntime placed the model on the CPU; no GPU provider runs here")
             log.warning("GPU mode: falling back to the CPU provider, as the configuration allows")
         self.mode = "gpu" if set(self.providers) & set(GPU_PROVIDERS) else "cpu"
+
+    def _open_checked(self, stage: Stage, options: ort.SessionOptions, providers: list, allow_cpu_fallback: bool) -> ort.InferenceSession:
+        session = self._open(stage.path, options, providers, allow_cpu_fallback)
+        self._check_graph(session, stage.inputs, stage.outputs, stage.path)
+        return session
 
     def _open(self, path: Path, options: ort.SessionOptions, providers: list, allow_cpu_fallback: bool) -> ort.InferenceSession:
         try:
@@ -163,6 +174,8 @@ class VelocityModel:
         """Back to the initial (zero) state, as at the start of a stream."""
         self.wait_state()
         self.state = {s.input: np.zeros(s.shape, dtype=np.float32) for s in self.bundle.states}
+        if self.staged:
+            self.carried = dict(zip(self.staged.carried, self.keys_session.run(list(self.staged.carried), self.state)))
 
     def wait_state(self) -> None:
         """Block until the state stage of the last step has run (a no-op without stages)."""
@@ -175,18 +188,20 @@ class VelocityModel:
         self.wait_state()
         started = time.thread_time()
         feed = {self.bundle.imu_input: np.ascontiguousarray(window, dtype=np.float32).reshape(self.bundle.inputs[self.bundle.imu_input])}
-        feed.update(self.state)
+        feed.update(self.carried if self.staged else self.state)
         velocity, *rest = self.session.run(self._outputs, feed)
         self._velocity_cpu_s += time.thread_time() - started
-        if self.stages:
-            self._pending = self._worker.submit(self._advance, dict(zip(self._handoff, rest)))
+        if self.staged:
+            self._pending = self._worker.submit(self._advance, dict(zip(self.staged.handoff, rest)))
         else:
             self._store_state(rest)
         return velocity[0]
 
     def _advance(self, handoff: dict[str, np.ndarray]) -> None:
         started = time.thread_time()
-        self._store_state(self.state_session.run(self._state_outputs, self.state | handoff))
+        outputs = self.state_session.run(self._state_outputs, self.state | self.carried | handoff)
+        self._store_state(outputs[: len(self.bundle.states)])
+        self.carried = dict(zip(self.staged.carried, outputs[len(self.bundle.states):]))
         self._state_cpu_s += time.thread_time() - started
 
     def _store_state(self, next_state: list[np.ndarray]) -> None:

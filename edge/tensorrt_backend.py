@@ -2,11 +2,12 @@
 
 onnxruntime's CUDA provider is reported 7-8 x slower than TensorRT on an Orin Nano
 (onnxruntime issue 24085), so GPU mode can run the bundle on TensorRT directly. One
-engine per graph (the two stages where the bundle has them, else ``model.onnx``), built
+engine per graph (the three stages where the bundle has them, else ``model.onnx``), built
 once and cached under ``cache_dir`` by the graph's sha256, the TensorRT version, the
 GPU's compute capability and the precision. The state stays on the GPU between windows;
 ``step`` returns once the velocity is copied back, and the state engine runs on the same
-CUDA stream while the caller publishes (the next ``step`` is queued behind it).
+CUDA stream while the caller publishes (the next ``step`` is queued behind it); the state
+keys engine runs at each reset, for the zero state.
 
 fp16 engines keep every normalisation layer in fp32 (LayerNorm's variance overflows
 half precision on large activations) and the graphs carry no ``-finfo.max`` constants:
@@ -26,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.bundle import Bundle, sha256_file
+from edge.bundle import NEXT, Bundle, sha256_file
 from edge.features import FeatureSpec
 from edge.runtime import GpuUnavailable
 
@@ -157,7 +158,7 @@ class TensorRTModel:
         cache = Path(cache_dir or Path.home() / ".cache" / "neurit" / "tensorrt")
         cache.mkdir(parents=True, exist_ok=True)
         capability = self.cuda.compute_capability()
-        graphs = [s.path for s in bundle.stages] or [bundle.model_path]
+        graphs = [s.path for s in bundle.staged.stages] if bundle.staged else [bundle.model_path]
         self.engines = []
         for path in graphs:
             cached = cache / engine_key(path, trt.__version__, capability, precision)
@@ -191,6 +192,8 @@ class TensorRTModel:
         self.cuda.synchronize()
         for pair in self.bundle.states:
             self.cuda.zero(self.buffers[pair.input], self._nbytes(pair.input))
+        if self.bundle.staged:
+            self.engines[0].enqueue(self.buffers, self.cuda)
         self.cuda.synchronize()
 
     def wait_state(self) -> None:
@@ -201,15 +204,17 @@ class TensorRTModel:
         started = time.thread_time()
         b = self.bundle
         self.cuda.upload(self.buffers[b.imu_input], np.ascontiguousarray(window, dtype=np.float32))
-        first, *rest = self.engines
-        first.enqueue(self.buffers, self.cuda)
+        velocity_engine, *rest = self.engines[1:] if b.staged else self.engines
+        velocity_engine.enqueue(self.buffers, self.cuda)
         self.cuda.download(self.velocity, self.buffers[b.velocity_output])
         self.cuda.synchronize()
         for engine in rest:
             engine.enqueue(self.buffers, self.cuda)
-        # The next state becomes the state: swap the buffers, queued behind the engines.
-        for pair in b.states:
-            self.buffers[pair.input], self.buffers[pair.output] = self.buffers[pair.output], self.buffers[pair.input]
+        # The next state (and what is carried with it) becomes the state: swap the buffers,
+        # queued behind the engines.
+        pairs = [(pair.input, pair.output) for pair in b.states] + [(name, NEXT + name) for name in (b.staged.carried if b.staged else ())]
+        for now, following in pairs:
+            self.buffers[now], self.buffers[following] = self.buffers[following], self.buffers[now]
         self.cpu_s += time.thread_time() - started
         return self.velocity[0].copy()
 

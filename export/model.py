@@ -22,13 +22,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-# What the state direction takes over from the token direction: the state's norm, keys and
-# values, and the tokens' keys and values.
-Handoff = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+# Keys and values (B, H, n, hd) of the state or of the tokens: what both directions share.
+KeysValues = tuple[torch.Tensor, torch.Tensor]
 # The causal mask's value: its exp underflows to exactly 0 in fp32, as -inf does, and it
 # is finite in half precision (an fp16 engine's constants must be; fp32's -finfo.max is not).
 MASKED = -1e4
-HANDOFF_NAMES = ("state_norm", "state_keys", "state_values", "token_keys", "token_values")
+# The staged step's tensors between its graphs: the state's keys and values go from one
+# step's state stage (as next_state_keys, next_state_values) to the next step's velocity
+# and state stages; the tokens' from the velocity stage to the state stage.
+STATE_KEYS_NAMES = ("state_keys", "state_values")
+TOKEN_KEYS_NAMES = ("token_keys", "token_values")
 
 
 class NetworkConfig:
@@ -116,7 +119,8 @@ class TimeFrequencyProjection(nn.Module):
 class Rotary(nn.Module):
     """Rotary position encoding for sequences of a fixed length: each pair of dimensions
     (x0, x1) at position p turned by p * theta_i, RoPE(x) = x cos + (x T) sin, with T the
-    fixed quarter turn of every pair, (x0, x1) T = (-x1, x0)."""
+    fixed quarter turn of every pair, (x0, x1) T = (-x1, x0). Pairs are adjacent
+    dimensions (2i, 2i + 1), as the weights were trained."""
 
     def __init__(self, length: int, head_dim: int) -> None:
         super().__init__()
@@ -128,17 +132,24 @@ class Rotary(nn.Module):
         turn[1::2, 0::2] = -torch.eye(head_dim // 2)
         turn[0::2, 1::2] = torch.eye(head_dim // 2)
         self.register_buffer("turn", turn, persistent=False)
+        # The same rotation with pair i as dimensions (i, i + hd/2): then x T is the two
+        # halves swapped, the sign in the sine, and no product is needed.
+        self.register_buffer("cos_halves", angles.cos().repeat(1, 2).float(), persistent=False)
+        self.register_buffer("sin_halves", torch.cat((-angles.sin(), angles.sin()), dim=-1).float(), persistent=False)
+        self.register_buffer("to_halves", torch.cat((torch.arange(0, head_dim, 2), torch.arange(1, head_dim, 2))), persistent=False)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, H, n, hd)
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, H, n, hd), adjacent pairs
         return x * self.cos + torch.matmul(x, self.turn) * self.sin
 
-    def of_projection(self, x: torch.Tensor, w: torch.Tensor, xw: torch.Tensor) -> torch.Tensor:
-        """RoPE(x w) for x (B, 1, n, d), head-major w (H, d, hd) and xw = x w (B, H, n, hd),
-        the turn folded into the weights, (x w) cos + (x (w T)) sin: an exported graph then
-        holds w T as a constant and one more product, where turning x w would take a
-        reshape, a split, a negation and a concat (0.8 against 1.2 ms per projection
-        and heads in onnxruntime, one core)."""
-        return xw * self.cos + torch.matmul(x, torch.matmul(w, self.turn)) * self.sin
+    def halves(self, w: torch.Tensor) -> torch.Tensor:
+        """Head-major weights (H, d, hd) with their output dimensions reordered so that pair
+        i is (i, i + hd/2). Queries and keys reordered alike keep every q k^T, rotated or
+        not; ``rotate`` then turns the product without a second one."""
+        return w[..., self.to_halves]
+
+    def rotate(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, H, n, hd), pairs as ``halves``
+        first, second = x.chunk(2, dim=-1)
+        return x * self.cos_halves + torch.cat((second, first), dim=-1) * self.sin_halves
 
 
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, bias: torch.Tensor | None = None) -> torch.Tensor:
@@ -198,6 +209,15 @@ class BlockRecurrentLayer(nn.Module):
         """A bias-free Linear (d -> 2 H hd) as its two halves' weights, head-major (H, d, hd)."""
         return tuple(w.unflatten(0, (self.heads, -1)).transpose(1, 2) for w in linear.weight.chunk(2, dim=0))
 
+    def _queries(self, linear: nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both query weights, head-major, in the rotation's pair order (``Rotary.halves``)."""
+        return tuple(self.rope_tokens.halves(w) for w in self._heads(linear))
+
+    def _keys_values(self, linear: nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
+        """Key weights in the queries' pair order and value weights as they are, head-major."""
+        w_k, w_v = self._heads(linear)
+        return self.rope_tokens.halves(w_k), w_v
+
     @staticmethod
     def _project_out(linear: nn.Linear, first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
         """linear(Cat(heads of first, heads of second)), (B, H, n, hd) each -> (B, n, d),
@@ -206,32 +226,35 @@ class BlockRecurrentLayer(nn.Module):
         merged = (t.transpose(1, 2).flatten(-2) for t in (first, second))  # (B, n, H*hd)
         return F.linear(next(merged), w_first, linear.bias) + F.linear(next(merged), w_second)
 
-    def tokens(self, e: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, Handoff]:
-        """The token direction, all the velocity needs: e (B, L, d), s (B, Ls, d) -> E', and
-        what the state direction reuses (the state's norm, keys and values, the tokens')."""
-        s_norm = self.norm_state(s)
-        e1, s1 = e.unsqueeze(1), s_norm.unsqueeze(1)  # (B, 1, n, d)
-        w_k_e, w_v_e = self._heads(self.kv_tokens)
-        w_q_ee, w_q_es = self._heads(self.q_tokens)
-        w_k_s, w_v_s = self._heads(self.kv_state)
-        k_e, v_e = torch.matmul(e1, w_k_e), torch.matmul(e1, w_v_e)  # (B, H, L, hd)
-        k_s, v_s = torch.matmul(s1, w_k_s), torch.matmul(s1, w_v_s)  # (B, H, Ls, hd)
-        q_ee = self.rope_tokens.of_projection(e1, w_q_ee, torch.matmul(e1, w_q_ee))
+    def state_keys(self, s: torch.Tensor) -> KeysValues:
+        """The state's keys and values, s (B, Ls, d) -> (B, H, Ls, hd) each: computed when the
+        state is made, so that the next window's velocity does not wait for them."""
+        s1 = self.norm_state(s).unsqueeze(1)  # (B, 1, Ls, d)
+        w_k_s, w_v_s = self._keys_values(self.kv_state)
+        return torch.matmul(s1, w_k_s), torch.matmul(s1, w_v_s)
 
-        token_self = attend(q_ee, self.rope_tokens.of_projection(e1, w_k_e, k_e), v_e, self.scale, self.causal)
+    def tokens(self, e: torch.Tensor, state_kv: KeysValues) -> tuple[torch.Tensor, KeysValues]:
+        """The token direction, all the velocity needs: e (B, L, d) and the state's keys and
+        values -> E', and the tokens' keys and values, which the state direction reuses."""
+        k_s, v_s = state_kv
+        e1 = e.unsqueeze(1)  # (B, 1, L, d)
+        w_k_e, w_v_e = self._keys_values(self.kv_tokens)
+        w_q_ee, w_q_es = self._queries(self.q_tokens)
+        k_e, v_e = torch.matmul(e1, w_k_e), torch.matmul(e1, w_v_e)  # (B, H, L, hd)
+        rope = self.rope_tokens.rotate
+        token_self = attend(rope(torch.matmul(e1, w_q_ee)), rope(k_e), v_e, self.scale, self.causal)
         token_cross = attend(torch.matmul(e1, w_q_es), k_s, v_s, self.scale)
         e = e + self.dropout(self._project_out(self.proj_tokens, token_self, token_cross))
         e = e + self.dropout(self.mlp(e))
-        return e, (s_norm, k_s, v_s, k_e, v_e)
+        return e, (k_e, v_e)
 
-    def state(self, s: torch.Tensor, handoff: Handoff) -> torch.Tensor:
-        """The state direction: s (B, Ls, d) and the token direction's handoff -> S'."""
-        s_norm, k_s, v_s, k_e, v_e = handoff
-        s1 = s_norm.unsqueeze(1)  # (B, 1, Ls, d)
-        w_q_ss, w_q_se = self._heads(self.q_state)
-        w_k_s, _ = self._heads(self.kv_state)
-        q_ss = self.rope_state.of_projection(s1, w_q_ss, torch.matmul(s1, w_q_ss))
-        state_self = attend(q_ss, self.rope_state.of_projection(s1, w_k_s, k_s), v_s, self.scale)
+    def state(self, s: torch.Tensor, state_kv: KeysValues, token_kv: KeysValues) -> torch.Tensor:
+        """The state direction: s (B, Ls, d), its keys and values and the tokens' -> S'."""
+        (k_s, v_s), (k_e, v_e) = state_kv, token_kv
+        s1 = self.norm_state(s).unsqueeze(1)  # (B, 1, Ls, d)
+        w_q_ss, w_q_se = self._queries(self.q_state)
+        rope = self.rope_state.rotate
+        state_self = attend(rope(torch.matmul(s1, w_q_ss)), rope(k_s), v_s, self.scale)
         state_cross = attend(torch.matmul(s1, w_q_se), k_e, v_e, self.scale)
         h = self._project_out(self.proj_state, state_self, state_cross)
         s = self._gate(self.gate_attention, s, h)
@@ -239,8 +262,9 @@ class BlockRecurrentLayer(nn.Module):
 
     def forward(self, e: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # e: (B, L, d) tokens; s: (B, Ls, d) state
-        e, handoff = self.tokens(e, s)
-        return e, self.state(s, handoff)
+        state_kv = self.state_keys(s)
+        e, token_kv = self.tokens(e, state_kv)
+        return e, self.state(s, state_kv, token_kv)
 
 
 class SelfAttentionLayer(nn.Module):
@@ -345,15 +369,22 @@ class TFBRT(nn.Module):
         """One window: x (B, L, D), state (B, Ls, d) -> velocity (B, L, 2), next state."""
         if not self.cfg.recurrent:
             return self._head(self.recurrent(self.norm_in(self.input(x)))), None
-        velocity, handoff = self.velocity_stage(x, state)
-        return velocity, self.recurrent.state(state, handoff)
+        state_kv = self.recurrent.state_keys(state)
+        velocity, token_kv = self.velocity_stage(x, state_kv)
+        return velocity, self.recurrent.state(state, state_kv, token_kv)
 
-    def velocity_stage(self, x: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, Handoff]:
-        """The velocity without the next state: x (B, L, D), state (B, Ls, d) -> velocity
-        (B, L, 2) and the handoff ``self.recurrent.state`` turns into the next state, so a
-        runtime can publish the pose before it spends the rest of the step."""
-        e, handoff = self.recurrent.tokens(self.norm_in(self.input(x)), state)
-        return self._head(e), handoff
+    def velocity_stage(self, x: torch.Tensor, state_kv: KeysValues) -> tuple[torch.Tensor, KeysValues]:
+        """The velocity without the next state: x (B, L, D) and the state's keys and values
+        -> velocity (B, L, 2) and the tokens' keys and values, which ``state_stage`` takes,
+        so a runtime can publish the pose before it spends the rest of the step."""
+        e, token_kv = self.recurrent.tokens(self.norm_in(self.input(x)), state_kv)
+        return self._head(e), token_kv
+
+    def state_stage(self, state: torch.Tensor, state_kv: KeysValues, token_kv: KeysValues) -> tuple[torch.Tensor, KeysValues]:
+        """The rest of the step: the next state and already its keys and values, for the
+        next window's velocity stage."""
+        next_state = self.recurrent.state(state, state_kv, token_kv)
+        return next_state, self.recurrent.state_keys(next_state)
 
     def _head(self, e: torch.Tensor) -> torch.Tensor:  # (B, L, d) -> velocity (B, L, 2)
         e = e + self.conv(e)
@@ -390,27 +421,42 @@ class StepModule(nn.Module):
         return (velocity, next_state) if state else velocity
 
 
-class VelocityStage(nn.Module):
-    """The first exported stage: imu and state in, velocity and the handoff out."""
+class StateKeysStage(nn.Module):
+    """The exported graph that starts a stream: a state in, its keys and values out."""
 
     def __init__(self, model: TFBRT) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, imu: torch.Tensor, state: torch.Tensor):
-        velocity, handoff = self.model.velocity_stage(imu, state)
-        return (velocity, *handoff)
+    def forward(self, state: torch.Tensor):
+        return self.model.recurrent.state_keys(state)
+
+
+class VelocityStage(nn.Module):
+    """The exported stage a pose waits for: imu and the state's keys and values in, velocity
+    and the tokens' keys and values out."""
+
+    def __init__(self, model: TFBRT) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, imu: torch.Tensor, state_keys: torch.Tensor, state_values: torch.Tensor):
+        velocity, token_kv = self.model.velocity_stage(imu, (state_keys, state_values))
+        return (velocity, *token_kv)
 
 
 class StateStage(nn.Module):
-    """The second exported stage: state and the handoff in, the next state out."""
+    """The exported stage after the pose: the state, its keys and values and the tokens' in;
+    the next state and its keys and values out."""
 
     def __init__(self, model: TFBRT) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, state: torch.Tensor, *handoff: torch.Tensor):
-        return self.model.recurrent.state(state, handoff)
+    def forward(self, state: torch.Tensor, state_keys: torch.Tensor, state_values: torch.Tensor,
+                token_keys: torch.Tensor, token_values: torch.Tensor):
+        next_state, next_kv = self.model.state_stage(state, (state_keys, state_values), (token_keys, token_values))
+        return (next_state, *next_kv)
 
 
 def parameter_count(model: nn.Module) -> int:

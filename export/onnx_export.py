@@ -6,9 +6,11 @@
 Writes ``model.onnx`` (one file, weights inside, metadata in the model) with inputs
 ``imu`` (1, L, C) and ``state`` and outputs ``velocity`` (1, L, 2) and ``next_state``
 (a network without a state has ``imu`` and ``velocity`` only), and ``manifest.json``.
-TF-BRT also gets the same step as two stages, ``velocity.onnx`` (inputs -> velocity and a
-handoff) and ``state.onnx`` (state and handoff -> next state), so the runtime publishes
-the pose before it computes the next state. Every export is verified: at least 30
+TF-BRT also gets the same step as three stages (``edge.bundle``): ``state_keys.onnx``
+(state -> its keys and values), ``velocity.onnx`` (the window and the state's keys and
+values -> velocity and the tokens' keys and values) and ``state.onnx`` (-> the next state
+and its keys and values), so the runtime publishes the pose before it computes the next
+state. Every export is verified: at least 30
 consecutive windows of a real recording stream through PyTorch and onnxruntime with the
 state fed back each time, through the whole graph and through the stages; the largest
 absolute difference goes into the manifest and fp32 must stay under 1e-4. With
@@ -37,14 +39,14 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from edge.bundle import BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, STAGE_NAMES, BundleError, load_bundle, sha256_file, write_manifest
+from edge.bundle import BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, NEXT, STAGE_NAMES, BundleError, load_bundle, sha256_file, write_manifest
 from edge.evaluation import evaluate_dataset
 from edge.features import FeatureSpec, sample_features
 from edge.runtime import VelocityModel, session_options
 from edge.windowing import window_starts
 from export.architectures import build_network, config_from_dict
 from export.covariance import covariance_report, fit_covariance
-from export.model import HANDOFF_NAMES, StateStage, StepModule, VelocityStage, parameter_count
+from export.model import STATE_KEYS_NAMES, TOKEN_KEYS_NAMES, StateKeysStage, StateStage, StepModule, VelocityStage, parameter_count
 from firmware_io.recording import SPLITS, list_sequences, read_recording, read_split, wire_samples
 
 log = logging.getLogger("neurit-export")
@@ -87,14 +89,22 @@ def export_onnx(model: nn.Module, path: Path, ir_version: int | None, exporter: 
             inputs, names = (imu,), {"input_names": ["imu"], "output_names": ["velocity"]}
         else:
             inputs, names = (imu, state), {"input_names": ["imu", "state"], "output_names": ["velocity", "next_state"]}
+    elif stage == "state_keys":
+        graph = StateKeysStage(model).eval()
+        inputs, names = (state,), {"input_names": ["state"], "output_names": list(STATE_KEYS_NAMES)}
     elif stage == "velocity":
         graph = VelocityStage(model).eval()
-        inputs, names = (imu, state), {"input_names": ["imu", "state"], "output_names": ["velocity", *HANDOFF_NAMES]}
+        with torch.no_grad():
+            state_kv = model.recurrent.state_keys(state)
+        inputs, names = (imu, *state_kv), {"input_names": ["imu", *STATE_KEYS_NAMES], "output_names": ["velocity", *TOKEN_KEYS_NAMES]}
     elif stage == "state":
         graph = StateStage(model).eval()
         with torch.no_grad():
-            _, handoff = model.velocity_stage(imu, state)
-        inputs, names = (state, *handoff), {"input_names": ["state", *HANDOFF_NAMES], "output_names": ["next_state"]}
+            state_kv = model.recurrent.state_keys(state)
+            _, token_kv = model.velocity_stage(imu, state_kv)
+        inputs = (state, *state_kv, *token_kv)
+        names = {"input_names": ["state", *STATE_KEYS_NAMES, *TOKEN_KEYS_NAMES],
+                 "output_names": ["next_state", *(NEXT + name for name in STATE_KEYS_NAMES)]}
     else:
         raise ExportError(f"stage {stage!r}: expected one of {', '.join(STAGE_NAMES)}")
     with torch.no_grad():
@@ -175,15 +185,19 @@ def stream_onnx(path: Path, windows: np.ndarray, state_shape: tuple[int, ...] | 
     return np.stack(out)
 
 
-def stream_stages(velocity_path: Path, state_path: Path, windows: np.ndarray, state_shape: tuple[int, ...]) -> np.ndarray:
-    """The two stages stepped window by window: the velocity stage, then the state stage on
-    its handoff, the next state fed back."""
-    velocity_stage, state_stage = cpu_session(velocity_path), cpu_session(state_path)
+def stream_stages(paths: dict[str, Path], windows: np.ndarray, state_shape: tuple[int, ...]) -> np.ndarray:
+    """The three stages stepped window by window, as the runtime runs them: the state's
+    keys once, then per window the velocity stage and the state stage on its outputs, the
+    next state and its keys fed back."""
+    keys_stage, velocity_stage, state_stage = (cpu_session(paths[name]) for name in STAGE_NAMES)
     state = np.zeros(state_shape, dtype=np.float32)
+    state_kv = dict(zip(STATE_KEYS_NAMES, keys_stage.run(list(STATE_KEYS_NAMES), {"state": state})))
     out = []
     for w in windows:
-        v, *handoff = velocity_stage.run(["velocity", *HANDOFF_NAMES], {"imu": w[None].astype(np.float32), "state": state})
-        (state,) = state_stage.run(["next_state"], {"state": state} | dict(zip(HANDOFF_NAMES, handoff)))
+        v, *token_kv = velocity_stage.run(["velocity", *TOKEN_KEYS_NAMES], {"imu": w[None].astype(np.float32)} | state_kv)
+        state, *next_kv = state_stage.run(["next_state", *(NEXT + name for name in STATE_KEYS_NAMES)],
+                                          {"state": state} | state_kv | dict(zip(TOKEN_KEYS_NAMES, token_kv)))
+        state_kv = dict(zip(STATE_KEYS_NAMES, next_kv))
         out.append(v[0])
     return np.stack(out)
 
@@ -279,7 +293,7 @@ def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: i
             stages = {name: Path(tmp) / f"{name}.fp32.onnx" for name in STAGE_NAMES}
             for name, path in stages.items():
                 export_onnx(model, path, ir_version, exporter, stage=name)
-            staged_diff = float(np.max(np.abs(stream_stages(stages["velocity"], stages["state"], windows, state_shape) - reference)))
+            staged_diff = float(np.max(np.abs(stream_stages(stages, windows, state_shape) - reference)))
             verification["stages_fp32_max_abs_diff"] = staged_diff
             if not staged_diff < FP32_TOLERANCE:
                 raise ExportError(f"the ONNX stages and PyTorch differ by {staged_diff:.2e} over {len(windows)} streamed windows")
@@ -290,7 +304,7 @@ def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: i
             verification["int8_max_abs_diff_vs_fp32"] = float(np.max(np.abs(int8_out - fp32_out)))
             verification["int8_rms_diff_vs_fp32_mps"] = float(np.sqrt(np.mean((int8_out - fp32_out) ** 2)))
             if stages:
-                staged = stream_stages(finals["velocity.onnx"], finals["state.onnx"], windows, state_shape)
+                staged = stream_stages({name: finals[f"{name}.onnx"] for name in STAGE_NAMES}, windows, state_shape)
                 verification["stages_int8_max_abs_diff_vs_fp32"] = float(np.max(np.abs(staged - fp32_out)))
             manifest["model"]["precision"] = "int8-dynamic"
         manifest["verification"] = verification

@@ -5,6 +5,8 @@ import importlib.util
 import subprocess
 import sys
 import textwrap
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -34,6 +36,22 @@ def test_the_model_counts_the_cpu_of_both_stages(tiny_bundle):
     model.wait_state()
     assert model._velocity_cpu_s > velocity_before_s and model._state_cpu_s > 0  # each stage on its own thread
     assert model.cpu_s > before_s
+
+
+def test_the_state_stage_runs_on_the_worker_that_steps_when_given_one(tiny_bundle):
+    """The daemon steps on one worker and gives it to the model: both stages run there, and
+    the state carried between windows is the same as with the model's own state thread."""
+    worker = ThreadPoolExecutor(1, thread_name_prefix="steps-here")
+    shared, own = open_model(load_bundle(tiny_bundle), state_worker=worker), open_model(load_bundle(tiny_bundle))
+    ran_on = set()
+    advance = shared._advance
+    shared._advance = lambda handoff: (ran_on.add(threading.current_thread().name), advance(handoff))
+    windows = np.random.default_rng(1).normal(size=(4, 200, 9)).astype(np.float32)
+    for window in windows:
+        np.testing.assert_allclose(worker.submit(shared.step, window).result(), own.step(window), atol=1e-6)
+    shared.wait_state()
+    worker.shutdown()
+    assert len(ran_on) == 1 and ran_on.pop().startswith("steps-here")
 
 
 # exp(-100) = 3.7e-44 is denormal in fp32: honoured it comes out > 0, flushed it is 0.

@@ -207,7 +207,7 @@ def test_a_release_carries_only_the_bundles_own_files_and_no_local_paths(tiny_bu
     (bundle / "notes").symlink_to(secret)
     info = stage(tmp_path / "release", bundle, board_config)
     shipped = sorted(p.name for p in (tmp_path / "release" / "bundle").iterdir())
-    assert shipped == ["manifest.json", "model.onnx", "state.onnx", "velocity.onnx"]
+    assert shipped == ["manifest.json", "model.onnx", "state.onnx", "state_keys.onnx", "velocity.onnx"]
     release_json = (tmp_path / "release" / "release.json").read_text()
     assert str(tmp_path) not in release_json and info["bundle"] == "bundle"
 

@@ -19,12 +19,16 @@ from firmware_io.recording import list_sequences, read_recording, wire_samples
 
 def test_bundle_is_self_contained_and_described(tiny_bundle):
     files = sorted(p.name for p in tiny_bundle.iterdir())
-    assert files == ["manifest.json", "model.onnx", "state.onnx", "velocity.onnx"]
+    assert files == ["manifest.json", "model.onnx", "state.onnx", "state_keys.onnx", "velocity.onnx"]
     assert sorted(load_bundle(tiny_bundle).files) == files
     manifest = json.loads((tiny_bundle / "manifest.json").read_text())
     assert manifest["verification"]["stages_fp32_max_abs_diff"] < 1e-4
-    assert manifest["stages"]["state"]["outputs"] == {"next_state": {"shape": [1, 16, 32], "dtype": "float32"}}
-    assert set(manifest["stages"]["velocity"]["outputs"]) == {"velocity", "state_norm", "state_keys", "state_values", "token_keys", "token_values"}
+    keys = {"shape": [1, 2, 16, 16], "dtype": "float32"}  # tiny: 2 heads of 16 over a 16-row state
+    assert manifest["stages"]["state_keys"]["outputs"] == {"state_keys": keys, "state_values": keys}
+    assert set(manifest["stages"]["velocity"]["inputs"]) == {"imu", "state_keys", "state_values"}
+    assert set(manifest["stages"]["velocity"]["outputs"]) == {"velocity", "token_keys", "token_values"}
+    assert manifest["stages"]["state"]["outputs"] == {"next_state": {"shape": [1, 16, 32], "dtype": "float32"},
+                                                      "next_state_keys": keys, "next_state_values": keys}
     assert manifest["inputs"]["imu"]["shape"] == [1, 200, 9]
     assert manifest["outputs"]["velocity"]["shape"] == [1, 200, 2]
     assert manifest["state"] == [{"input": "state", "output": "next_state", "shape": [1, 16, 32], "initial": "zeros"}]
@@ -44,10 +48,10 @@ def test_bundle_is_self_contained_and_described(tiny_bundle):
 @pytest.mark.parametrize("staged", [True, False])
 def test_streaming_parity_of_the_export(tiny_bundle, tiny_run, tiny_dataset, staged):
     """The runtime, state fed back, against PyTorch over 40 consecutive windows: through the
-    two stages (the state stage on the runtime's worker thread) and through the whole graph."""
+    stages (the state stage on the runtime's worker thread) and through the whole graph."""
     model, spec, _ = load_checkpoint(tiny_run / "best.pt")
     runtime = VelocityModel(load_bundle(tiny_bundle), staged=staged)
-    assert bool(runtime.stages) == staged
+    assert (runtime.staged is not None) == staged
     seq = list_sequences(tiny_dataset, "train")[0]
     features, _ = sample_features(wire_samples(read_recording(seq)), spec)
     starts = window_starts(len(features), 200)[:40]
@@ -145,7 +149,7 @@ def test_manifest_shapes_that_disagree_are_refused(tiny_bundle, tmp_path):
         manifest["inputs"]["state"]["shape"] = manifest["outputs"]["next_state"]["shape"] = [1, 8, 32]
         manifest["state"][0]["shape"] = [1, 8, 32]
 
-    with pytest.raises(BundleError, match="velocity stage must take the model's inputs"):  # the stages still say 16
+    with pytest.raises(BundleError, match="state_keys stage must take the state inputs"):  # the stages still say 16
         load_bundle(tampered(tiny_bundle, tmp_path / "b", state))
 
     def state_without_stages(copy, manifest):
@@ -167,6 +171,12 @@ def test_stages_that_do_not_fit_together_are_refused(tiny_bundle, tmp_path):
     with pytest.raises(BundleError, match="handoff"):
         load_bundle(tampered(tiny_bundle, tmp_path / "b", lose_handoff))
 
+    def lose_carried(copy, manifest):
+        del manifest["stages"]["state"]["outputs"]["next_state_values"]
+
+    with pytest.raises(BundleError, match="give the next state and next_state_keys, next_state_values"):
+        load_bundle(tampered(tiny_bundle, tmp_path / "e", lose_carried))
+
     def escape(copy, manifest):
         manifest["stages"]["state"]["file"] = "../state.onnx"
 
@@ -180,6 +190,22 @@ def test_stages_that_do_not_fit_together_are_refused(tiny_bundle, tmp_path):
 
     with pytest.raises(BundleError, match="differ from the manifest"):
         VelocityModel(load_bundle(tampered(tiny_bundle, tmp_path / "d", swap)))
+
+
+def test_a_bundle_staged_in_the_earlier_two_stage_form_runs_whole(tiny_bundle, tmp_path, caplog):
+    """Bundles exported before the state keys stage existed still run: model.onnx, whole."""
+    def two_stages(copy, manifest):
+        del manifest["stages"]["state_keys"]
+        (copy / "state_keys.onnx").unlink()
+
+    bundle = load_bundle(tampered(tiny_bundle, tmp_path / "a", two_stages))
+    assert bundle.staged is None and "earlier two-stage form" in caplog.text
+    assert bundle.files == ("manifest.json", "model.onnx")
+    runtime = VelocityModel(bundle)
+    staged = VelocityModel(load_bundle(tiny_bundle))
+    window = np.random.default_rng(0).normal(size=(200, 9)).astype(np.float32)
+    for _ in range(3):
+        np.testing.assert_allclose(runtime.step(window), staged.step(window), atol=1e-5)
 
 
 def test_a_bundle_without_a_model_or_with_another_format_is_refused(tiny_bundle, tmp_path):

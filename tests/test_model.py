@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from export.losses import CoVWeighting, orientation_loss, position_loss, velocity_loss, window_positions
-from export.model import CONFIGS, TFBRT, dct_matrix, parameter_count
+from export.model import CONFIGS, TFBRT, Rotary, dct_matrix, parameter_count
 
 
 def test_dct_matrix_is_orthonormal_dct_ii():
@@ -69,6 +69,39 @@ def test_forward_carries_the_state_like_repeated_steps():
             v, state = model.step(x[:, k], state)
             torch.testing.assert_close(vel[:, k], v)
     torch.testing.assert_close(final, state)
+
+
+def test_rotary_in_halves_order_gives_the_scores_of_adjacent_pairs():
+    """Queries and keys from weights reordered by ``halves`` and turned by ``rotate`` score
+    exactly as the trained layout (adjacent pairs turned through the quarter-turn matrix)."""
+    torch.manual_seed(2)
+    rope = Rotary(length=50, head_dim=16)
+    x = torch.randn(1, 1, 50, 24)
+    w_q, w_k = torch.randn(3, 24, 16), torch.randn(3, 24, 16)  # (H, d, hd)
+    trained = rope(x @ w_q) @ rope(x @ w_k).transpose(-1, -2)
+    halves = rope.rotate(x @ rope.halves(w_q)) @ rope.rotate(x @ rope.halves(w_k)).transpose(-1, -2)
+    torch.testing.assert_close(halves, trained, rtol=1e-5, atol=1e-4)
+    unturned = (x @ rope.halves(w_q)) @ (x @ rope.halves(w_k)).transpose(-1, -2)
+    torch.testing.assert_close(unturned, (x @ w_q) @ (x @ w_k).transpose(-1, -2), rtol=1e-5, atol=1e-4)
+    assert (rope.rotate(x @ w_q) @ rope.rotate(x @ w_k).transpose(-1, -2) - trained).abs().max() > 1e-2  # order matters
+
+
+def test_the_stages_compute_the_step():
+    """State keys, then the velocity stage and the state stage, give the step's velocity and
+    next state, and the keys of that next state."""
+    torch.manual_seed(3)
+    model = TFBRT(CONFIGS["tiny"]).eval()
+    x, state = torch.randn(1, 200, 9), torch.randn(1, 16, 32)
+    with torch.no_grad():
+        velocity, next_state = model.step(x, state)
+        state_kv = model.recurrent.state_keys(state)
+        staged_velocity, token_kv = model.velocity_stage(x, state_kv)
+        staged_state, next_kv = model.state_stage(state, state_kv, token_kv)
+        expected_kv = model.recurrent.state_keys(next_state)
+    torch.testing.assert_close(staged_velocity, velocity)
+    torch.testing.assert_close(staged_state, next_state)
+    for got, expected in zip(next_kv, expected_kv):
+        torch.testing.assert_close(got, expected)
 
 
 def test_losses():

@@ -6,6 +6,7 @@ import os
 import stat
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -268,12 +269,14 @@ def test_stepping_in_the_background_gives_the_same_windows_in_order(model, sampl
     model.reset()
     expected = Tracker(model).push(gappy)
     model.reset()
-    background = Tracker(model, step_in_background=True)
+    worker = ThreadPoolExecutor(1)
+    background = Tracker(model, worker=worker)
     got = []
     for start in range(0, len(gappy), 37):
         got += background.push(gappy[start : start + 37])
         got += background.poll()
     got += background.close()
+    worker.shutdown()
     assert [w.seq for w in got] == [w.seq for w in expected] and any("state_reset" in w.flags for w in got)
     for a, b in zip(got, expected):
         assert a.flags == b.flags
