@@ -21,10 +21,13 @@ change against the one before:
    case records which it had;
 6. ``int8_quint8`` and ``int8_qint8``: the staged graphs with dynamic int8 matrix products,
    unsigned and signed weights (``--int8`` exports the first), denormals flushed;
-plus ``eager_heads16``, PyTorch eager of the network being shipped, and with
-``--previous BUNDLE`` that bundle as the runtime steps it (``previous_bundle``; a bundle of
-the earlier two-stage form runs whole), to show what a re-export of the same checkpoint
-bought.
+plus ``eager_heads16``, PyTorch eager of the network being shipped. With ``--previous
+BUNDLE`` two more cases are stepped as the daemon steps a model, on a model-step thread
+(time to velocity: until that thread hands the velocity back): ``runtime``, ``--bundle``
+(default ``models/default``) in this runtime, and ``previous_bundle``, an earlier export
+as the runtime of its day ran it (a bundle of the earlier two-stage form: the velocity
+stage took the state, and the state stage ran on a thread of its own), to show what a
+re-export and the runtime around it bought.
 
 The trained network is ``--checkpoint``'s (the ``before`` cases then have its shape
 with fresh weights); without one every case has fresh weights. The windows are
@@ -40,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import tempfile
 import time
@@ -57,7 +61,7 @@ from onnxruntime.quantization import QuantType, quantize_dynamic
 from benchmarks.report import write_result
 from edge.process import memory_mb
 from edge.profile import percentiles_ms
-from edge.bundle import NEXT, STAGE_NAMES, load_bundle
+from edge.bundle import MANIFEST_FILE, NEXT, STAGE_NAMES, load_bundle
 from edge.runtime import VelocityModel, session_options
 from export.model import CONFIGS, STATE_KEYS_NAMES, TOKEN_KEYS_NAMES, TFBRT, TFBRTConfig
 from export.onnx_export import export_bundle, export_onnx, load_checkpoint, quantise_int8, recording_windows, score_bundle
@@ -146,19 +150,64 @@ class OnnxStepper:
             self.state_kv = dict(zip(STATE_KEYS_NAMES, next_kv))
 
 
-class BundleStepper:
-    """A bundle as the daemon steps it: the runtime's sessions, its state stage on its worker."""
+class DaemonStepper:
+    """A model stepped as the daemon steps it: on a model-step thread of its own."""
 
-    def __init__(self, bundle_dir: Path) -> None:
-        self.model = VelocityModel(load_bundle(bundle_dir))
-        bundle = self.model.bundle
-        self.graphs = [stage.path for stage in bundle.staged.stages] if self.model.staged else [bundle.model_path]
+    def __init__(self, make_model: Callable[[ThreadPoolExecutor], object], per_window_graphs: list[Path]) -> None:
+        self.worker = ThreadPoolExecutor(1, thread_name_prefix="model-step")
+        self.model = make_model(self.worker)
+        self.per_window_graphs = per_window_graphs
+
+    @classmethod
+    def of_bundle(cls, bundle_dir: Path) -> "DaemonStepper":
+        """This runtime on a bundle, its state stage on the model-step thread (``edge.daemon``)."""
+        bundle = load_bundle(bundle_dir)
+        graphs = [bundle.staged.velocity.path, bundle.staged.state.path] if bundle.staged else [bundle.model_path]
+        return cls(lambda worker: VelocityModel(bundle, state_worker=worker), graphs)
+
+    @classmethod
+    def of_previous(cls, bundle_dir: Path) -> "DaemonStepper":
+        """A bundle of the earlier two-stage form as that runtime ran it; a bundle of today's
+        form as this runtime does."""
+        stages = json.loads((bundle_dir / MANIFEST_FILE).read_text()).get("stages", {})
+        if sorted(stages) != ["state", "velocity"]:
+            return cls.of_bundle(bundle_dir)
+        paths = [bundle_dir / stages[name]["file"] for name in ("velocity", "state")]
+        return cls(lambda worker: TwoStageModel(*paths), paths)
 
     def velocity(self, window: np.ndarray) -> None:
-        self.model.step(window)
+        self.worker.submit(self.model.step, window).result()
 
     def rest(self) -> None:
         self.model.wait_state()
+
+
+class TwoStageModel:
+    """The earlier two-stage step (5dc0d93 and before): the velocity stage takes the window
+    and the state and hands over the state's norm, keys and values and the tokens'; the
+    state stage runs on a thread of its own."""
+
+    def __init__(self, velocity_path: Path, state_path: Path) -> None:
+        self.velocity_stage, self.state_stage = (ort.InferenceSession(str(p), session_options(1), providers=["CPUExecutionProvider"])
+                                                 for p in (velocity_path, state_path))
+        self.handoff = [o.name for o in self.velocity_stage.get_outputs()][1:]
+        self.state = np.zeros(next(i.shape for i in self.velocity_stage.get_inputs() if i.name == "state"), dtype=np.float32)
+        self.worker = ThreadPoolExecutor(1, thread_name_prefix="state-stage")
+        self.pending = None
+
+    def step(self, window: np.ndarray) -> np.ndarray:
+        self.wait_state()
+        velocity, *handoff = self.velocity_stage.run(None, {"imu": window[None], "state": self.state})
+        self.pending = self.worker.submit(self._advance, dict(zip(self.handoff, handoff)))
+        return velocity[0]
+
+    def _advance(self, handoff: dict[str, np.ndarray]) -> None:
+        (self.state,) = self.state_stage.run(["next_state"], {"state": self.state} | handoff)
+
+    def wait_state(self) -> None:
+        if self.pending is not None:
+            self.pending.result()
+            self.pending = None
 
 
 class EagerStepper:
@@ -250,7 +299,9 @@ def main(argv: list[str] | None = None) -> int:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path, help="a trained TF-BRT (default: fresh weights of the paper preset)")
     parser.add_argument("--data", type=Path, help="score the fp32 and int8 bundles on this dataset (needs --checkpoint)")
-    parser.add_argument("--previous", type=Path, metavar="BUNDLE", help="also step this bundle, as the runtime does")
+    parser.add_argument("--previous", type=Path, metavar="BUNDLE",
+                        help="also step this earlier bundle and --bundle as the daemon steps them")
+    parser.add_argument("--bundle", type=Path, default=Path("models/default"), help="the bundle the runtime case steps (with --previous)")
     parser.add_argument("--windows", type=int, default=300, help="timed windows per case")
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
@@ -292,11 +343,12 @@ def run(args: argparse.Namespace) -> int:
                    "onnx_before": onnx_thread, "onnx_heads16": onnx_thread, "onnx_staged": onnx_thread}
         steppers = {"eager_before": EagerStepper(before), "eager_heads16": EagerStepper(trained)}
         steppers |= {name: OnnxStepper(p, state_shape, flush_denormals=name not in threads) for name, p in paths.items()}
-        flops = {name: sum(graph_flops(p) for p in case.values()) for name, case in paths.items()}
+        # Per window: the state keys stage runs once per stream, not per window.
+        flops = {name: sum(graph_flops(p) for stage, p in case.items() if stage != "state_keys") for name, case in paths.items()}
         flops |= {"eager_before": flops["onnx_before"], "eager_heads16": flops["onnx_heads16"]}
         if args.previous:
-            steppers["previous_bundle"] = BundleStepper(args.previous)
-            flops["previous_bundle"] = sum(graph_flops(p) for p in steppers["previous_bundle"].graphs)
+            steppers |= {"runtime": DaemonStepper.of_bundle(args.bundle), "previous_bundle": DaemonStepper.of_previous(args.previous)}
+            flops |= {name: sum(graph_flops(p) for p in steppers[name].per_window_graphs) for name in ("runtime", "previous_bundle")}
         cases = interleaved(steppers, windows, args.warmup, threads)
         accuracy = int8_accuracy(args.checkpoint, args.data, Path(tmp)) if args.checkpoint and args.data else None
     chain = ["eager_before", "onnx_before", "onnx_heads16", "onnx_staged", "onnx_flushed", "int8_quint8"]
@@ -307,7 +359,7 @@ def run(args: argparse.Namespace) -> int:
                  "vs_floor": round(case["model_ms"]["p50"] / floor_ms, 3),
                  "p99_over_p50": round(case["model_ms"]["p99"] / case["model_ms"]["p50"], 3),
                  "to_velocity_share": round(case["to_velocity_ms"]["p50"] / case["model_ms"]["p50"], 3)}
-    pairs = list(zip(chain, chain[1:])) + ([("previous_bundle", "onnx_flushed")] if "previous_bundle" in cases else [])
+    pairs = list(zip(chain, chain[1:])) + ([("previous_bundle", "runtime")] if "previous_bundle" in cases else [])
     bought = {f"{b} vs {a}": round(cases[b]["model_ms"]["p50"] / cases[a]["model_ms"]["p50"], 3) for a, b in pairs}
     shipped = cases["onnx_flushed"]
     goals = {

@@ -3,10 +3,12 @@ and reuses what it trained when nothing changed."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,3 +93,35 @@ def test_graph_flops_count_every_matrix_product_and_convolution(tmp_path):
     path = tmp_path / "net.onnx"
     torch.onnx.export(Net().eval(), (torch.zeros(1, 200, 9),), str(path), opset_version=17, dynamo=False)
     assert graph_flops(path) == 2 * 200 * 9 * 32 + 2 * 200 * 32 * 5 + 2 * 200 * 200 * 32
+
+
+def test_the_latency_benchmark_steps_an_earlier_two_stage_bundle_as_its_runtime_did(tiny_bundle, tmp_path):
+    """An earlier bundle's two stages (the velocity stage takes the state; the state stage
+    only the state and the handoff), here composed from today's stages, stepped as the
+    daemon of that time stepped them: the same velocities as this runtime on the bundle."""
+    import onnx
+    from onnx import compose
+
+    from benchmarks.step_latency import DaemonStepper, TwoStageModel
+
+    keys, velocity = onnx.load(str(tiny_bundle / "state_keys.onnx")), onnx.load(str(tiny_bundle / "velocity.onnx"))
+    keys = compose.add_prefix(keys, "keys_", rename_inputs=False, rename_outputs=False)
+    merged = compose.merge_models(keys, velocity, io_map=[("state_keys", "state_keys"), ("state_values", "state_values")])
+    merged.graph.output.extend(onnx.helper.make_empty_tensor_value_info(name) for name in ("state_keys", "state_values"))
+    old = tmp_path / "old"
+    old.mkdir()
+    onnx.save(merged, str(old / "velocity.onnx"))
+    shutil.copy(tiny_bundle / "state.onnx", old / "state.onnx")
+    manifest = json.loads((tiny_bundle / "manifest.json").read_text())
+    manifest["stages"] = {"velocity": {"file": "velocity.onnx"}, "state": {"file": "state.onnx"}}
+    (old / "manifest.json").write_text(json.dumps(manifest))
+
+    previous, now = DaemonStepper.of_previous(old), DaemonStepper.of_bundle(tiny_bundle)
+    assert isinstance(previous.model, TwoStageModel) and previous.per_window_graphs == [old / "velocity.onnx", old / "state.onnx"]
+    windows = np.random.default_rng(2).normal(size=(4, 200, 9)).astype(np.float32)
+    for window in windows:
+        expected = now.worker.submit(now.model.step, window).result()
+        np.testing.assert_allclose(previous.worker.submit(previous.model.step, window).result(), expected, atol=1e-5)
+        previous.rest()
+        now.rest()
+    assert DaemonStepper.of_previous(tiny_bundle).model.staged is not None  # today's form: this runtime
