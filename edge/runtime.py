@@ -117,7 +117,7 @@ class VelocityModel:
             self._check_graph(self.session, bundle.inputs, bundle.outputs, bundle.model_path)
             self._outputs = [bundle.velocity_output] + [s.output for s in bundle.states]
         self._pending: Future | None = None
-        # CPU of the session runs, each stage's on its own thread: what the model costs
+        # CPU of the session runs, each stage's on the thread it ran on: what the model costs
         # the process, apart from the pipeline around it.
         self._velocity_cpu_s = self._state_cpu_s = 0.0
         self.state = {}
