@@ -9,8 +9,8 @@ session's own providers, after a real run, are what count.
 A bundle with stages runs them as three sessions: ``reset`` runs the state keys stage
 on the zero state; ``step`` returns the velocity as soon as the velocity stage has run, and
 the state stage, which also derives the next state's keys and values, runs on a worker
-thread (onnxruntime releases the GIL) while the caller integrates and publishes; the next
-``step`` or ``reset`` waits for it. The whole step costs the same CPU, but the pose goes
+thread (onnxruntime releases the GIL; the daemon's own model-step thread, which it gives)
+while the caller integrates and publishes; the next ``step`` or ``reset`` waits for it. The whole step costs the same CPU, but the pose goes
 out sooner.
 """
 from __future__ import annotations
@@ -87,8 +87,8 @@ class VelocityModel:
         ``staged`` False runs the whole graph even where the bundle has stages.
         ``state_worker``: the single-thread executor that calls ``step``, for the state stage
         to run there after it, as the daemon does: on a thread of its own the stage cost the
-        paper model 0.85 ms more CPU per window on this project's 2-core VM (its inputs cold
-        in the other core's cache). Without one it gets a thread of its own."""
+        paper model 0.5-0.85 ms more CPU per window on this project's 2-core VM (its inputs
+        cold in the other core's cache). Without one it gets a thread of its own."""
         self.bundle = bundle
         self.mode = mode
         providers = providers_for(mode, trt_cache_dir, fp16)
