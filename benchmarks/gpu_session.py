@@ -31,7 +31,11 @@ onnxruntime-gpu where the GPU providers are wanted. The command there:
 
     python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl && \\
     PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 python3 -m benchmarks.gpu_session \\
-        --out $OUT --generate bench --train-min 6
+        --out $OUT --generate bench --train-min 5
+
+(the image had numpy, scipy, tqdm, matplotlib, onnx and a CPU onnxruntime in 2026-11). Five
+minutes of training leave room in one 10-minute call for the rest: the dataset (21
+sequences of 300 s on 16 cores), ten validations, the export and its scoring.
 
 Here, without a GPU, the GPU cases record why they cannot run and everything else runs
 on the CPU: ``--config tiny --train-min 0.2`` on a small dataset is the rehearsal.
@@ -225,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", type=Path, help="a checkpoint for the PyTorch CUDA step (default: the one trained here)")
     parser.add_argument("--windows", type=int, default=200, help="windows per profile")
     parser.add_argument("--config", default="paper")
-    parser.add_argument("--train-min", type=float, default=6.0, help="wall-clock minutes of training on the GPU (0: none)")
+    parser.add_argument("--train-min", type=float, default=5.0, help="wall-clock minutes of training on the GPU (0: none)")
     parser.add_argument("--batch", type=int, default=72)
     parser.add_argument("--windows-per-step", type=int, default=2)
     parser.add_argument("--lr", type=float, default=5e-4)
