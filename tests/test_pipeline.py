@@ -1,10 +1,7 @@
 """The tracking pipeline's streaming behaviour: features, gaps, resets, stream checks, records, power."""
 from __future__ import annotations
 
-import json
-import os
 import stat
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
