@@ -16,9 +16,12 @@ out sooner.
 from __future__ import annotations
 
 import logging
+import threading
 import time
-from concurrent.futures import Executor, Future, ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import onnxruntime as ort
@@ -66,6 +69,23 @@ def providers_for(mode: str, trt_cache_dir: str | None = None, fp16: bool = Fals
     if trt_cache_dir:
         trt |= {"trt_engine_cache_enable": True, "trt_engine_cache_path": trt_cache_dir}
     return [("TensorrtExecutionProvider", trt), "CUDAExecutionProvider"]
+
+
+class PendingStage:
+    """A state stage that runs once, on whichever thread asks first: its worker, or a
+    ``wait_state`` that gets there before it. A caller stepping twice on the very worker
+    that was given for the state stage (``state_worker``) would otherwise wait for a task
+    queued behind its own. An error is raised to whoever runs it, and again to the next."""
+
+    def __init__(self, stage: Callable[[], None]) -> None:
+        self._stage: Callable[[], None] | None = stage
+        self._lock = threading.Lock()
+
+    def run(self) -> None:
+        with self._lock:
+            if self._stage is not None:
+                self._stage()
+                self._stage = None
 
 
 class VelocityModel:
@@ -116,7 +136,7 @@ class VelocityModel:
             self.session = self._open(bundle.model_path, options, providers, allow_cpu_fallback)
             self._check_graph(self.session, bundle.inputs, bundle.outputs, bundle.model_path)
             self._outputs = [bundle.velocity_output] + [s.output for s in bundle.states]
-        self._pending: Future | None = None
+        self._pending: PendingStage | None = None
         # CPU of the session runs, each stage's on the thread it ran on: what the model costs
         # the process, apart from the pipeline around it.
         self._velocity_cpu_s = self._state_cpu_s = 0.0
@@ -178,10 +198,11 @@ class VelocityModel:
             self.carried = dict(zip(self.staged.carried, self.keys_session.run(list(self.staged.carried), self.state)))
 
     def wait_state(self) -> None:
-        """Block until the state stage of the last step has run (a no-op without stages)."""
+        """Block until the state stage of the last step has run (a no-op without stages);
+        if its worker has not started it yet, it runs here."""
         if self._pending is not None:
             pending, self._pending = self._pending, None
-            pending.result()
+            pending.run()
 
     def step(self, window: np.ndarray) -> np.ndarray:
         """Velocity (L, 2) in m/s for one normalised feature window (L, C); advances the state."""
@@ -192,7 +213,8 @@ class VelocityModel:
         velocity, *rest = self.session.run(self._outputs, feed)
         self._velocity_cpu_s += time.thread_time() - started
         if self.staged:
-            self._pending = self._worker.submit(self._advance, dict(zip(self.staged.handoff, rest)))
+            self._pending = PendingStage(partial(self._advance, dict(zip(self.staged.handoff, rest))))
+            self._worker.submit(self._pending.run)
         else:
             self._store_state(rest)
         return velocity[0]

@@ -50,8 +50,16 @@ def test_the_state_stage_runs_on_the_worker_that_steps_when_given_one(tiny_bundl
     for window in windows:
         np.testing.assert_allclose(worker.submit(shared.step, window).result(), own.step(window), atol=1e-6)
     shared.wait_state()
-    worker.shutdown()
     assert len(ran_on) == 1 and ran_on.pop().startswith("steps-here")
+
+    def twice(first, second):  # the second step waits for a state stage queued behind this task
+        return shared.step(first), shared.step(second)
+
+    shared.reset()
+    own.reset()
+    got = worker.submit(twice, windows[0], windows[1]).result(timeout=30)
+    np.testing.assert_allclose(got[1], (own.step(windows[0]), own.step(windows[1]))[1], atol=1e-6)
+    worker.shutdown()
 
 
 # exp(-100) = 3.7e-44 is denormal in fp32: honoured it comes out > 0, flushed it is 0.
