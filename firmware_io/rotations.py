@@ -95,8 +95,7 @@ def quat_to_euler(q: np.ndarray) -> np.ndarray:
     # closed form rather than Rotation.as_euler, which warns at +-90 deg of pitch
     roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], axis=-1)
+    return np.stack([roll, pitch, quat_yaw(q)], axis=-1)
 
 
 def quat_about_z(angle_rad) -> np.ndarray:
@@ -105,7 +104,7 @@ def quat_about_z(angle_rad) -> np.ndarray:
 
 
 def quat_yaw(q: np.ndarray) -> np.ndarray:
-    """Yaw (rad, ZYX) of (..., 4) unit quaternions: ``quat_to_euler``'s third angle alone."""
+    """Yaw (rad, ZYX) of (..., 4) unit quaternions, ``quat_to_euler``'s third angle."""
     q = np.asarray(q, dtype=np.float64)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
