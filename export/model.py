@@ -118,38 +118,34 @@ class TimeFrequencyProjection(nn.Module):
 
 class Rotary(nn.Module):
     """Rotary position encoding for sequences of a fixed length: each pair of dimensions
-    (x0, x1) at position p turned by p * theta_i, RoPE(x) = x cos + (x T) sin, with T the
-    fixed quarter turn of every pair, (x0, x1) T = (-x1, x0). Pairs are adjacent
-    dimensions (2i, 2i + 1), as the weights were trained."""
+    (x0, x1) at position p turned by p * theta_i to (x0 cos - x1 sin, x1 cos + x0 sin).
+
+    The weights were trained with pairs as adjacent dimensions (2i, 2i + 1). ``halves``
+    reorders a projection's output dimensions so that pair i is (i, i + hd/2): queries and
+    keys reordered alike keep every q k^T, and ``rotate`` then turns a projection by
+    swapping its halves, the sign in the sine, with no second product."""
 
     def __init__(self, length: int, head_dim: int) -> None:
         super().__init__()
         inv_freq = 1.0 / (10000 ** (torch.arange(0, head_dim, 2, dtype=torch.float64) / head_dim))
         angles = torch.arange(length, dtype=torch.float64)[:, None] * inv_freq[None, :]  # (n, hd/2)
-        self.register_buffer("cos", angles.cos().repeat_interleave(2, dim=-1).float(), persistent=False)
-        self.register_buffer("sin", angles.sin().repeat_interleave(2, dim=-1).float(), persistent=False)
-        turn = torch.zeros(head_dim, head_dim)
-        turn[1::2, 0::2] = -torch.eye(head_dim // 2)
-        turn[0::2, 1::2] = torch.eye(head_dim // 2)
-        self.register_buffer("turn", turn, persistent=False)
-        # The same rotation with pair i as dimensions (i, i + hd/2): then x T is the two
-        # halves swapped, the sign in the sine, and no product is needed.
-        self.register_buffer("cos_halves", angles.cos().repeat(1, 2).float(), persistent=False)
-        self.register_buffer("sin_halves", torch.cat((-angles.sin(), angles.sin()), dim=-1).float(), persistent=False)
+        self.register_buffer("cos", angles.cos().repeat(1, 2).float(), persistent=False)
+        self.register_buffer("sin", torch.cat((-angles.sin(), angles.sin()), dim=-1).float(), persistent=False)
         self.register_buffer("to_halves", torch.cat((torch.arange(0, head_dim, 2), torch.arange(1, head_dim, 2))), persistent=False)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, H, n, hd), adjacent pairs
-        return x * self.cos + torch.matmul(x, self.turn) * self.sin
-
     def halves(self, w: torch.Tensor) -> torch.Tensor:
-        """Head-major weights (H, d, hd) with their output dimensions reordered so that pair
-        i is (i, i + hd/2). Queries and keys reordered alike keep every q k^T, rotated or
-        not; ``rotate`` then turns the product without a second one."""
+        """Head-major weights (H, d, hd) with their output dimensions in ``rotate``'s pair order."""
         return w[..., self.to_halves]
 
     def rotate(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, H, n, hd), pairs as ``halves``
         first, second = x.chunk(2, dim=-1)
-        return x * self.cos_halves + torch.cat((second, first), dim=-1) * self.sin_halves
+        return x * self.cos + torch.cat((second, first), dim=-1) * self.sin
+
+
+def head_major(weight: torch.Tensor, heads: int) -> torch.Tensor:
+    """A bias-free projection's weight (H hd, d) as (H, d, hd): x (B, 1, n, d) times it gives
+    the heads (B, H, n, hd) with no activation split, reshaped or transposed."""
+    return weight.unflatten(0, (heads, -1)).transpose(1, 2)
 
 
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, bias: torch.Tensor | None = None) -> torch.Tensor:
@@ -207,7 +203,7 @@ class BlockRecurrentLayer(nn.Module):
 
     def _heads(self, linear: nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
         """A bias-free Linear (d -> 2 H hd) as its two halves' weights, head-major (H, d, hd)."""
-        return tuple(w.unflatten(0, (self.heads, -1)).transpose(1, 2) for w in linear.weight.chunk(2, dim=0))
+        return tuple(head_major(w, self.heads) for w in linear.weight.chunk(2, dim=0))
 
     def _queries(self, linear: nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
         """Both query weights, head-major, in the rotation's pair order (``Rotary.halves``)."""
@@ -284,8 +280,10 @@ class SelfAttentionLayer(nn.Module):
         self.register_buffer("causal", torch.full((cfg.window, cfg.window), MASKED).triu(1), persistent=False)
 
     def forward(self, e: torch.Tensor) -> torch.Tensor:  # (B, L, d)
-        q, k, v = (t.unflatten(-1, (self.heads, -1)).transpose(1, 2) for t in self.qkv(e).chunk(3, dim=-1))
-        h = attend(self.rope(q), self.rope(k), v, self.scale, self.causal).transpose(1, 2).flatten(-2)
+        w_q, w_k, w_v = (head_major(w, self.heads) for w in self.qkv.weight.chunk(3, dim=0))
+        e1, rope = e.unsqueeze(1), self.rope  # (B, 1, L, d)
+        q, k = (rope.rotate(torch.matmul(e1, rope.halves(w))) for w in (w_q, w_k))  # (B, H, L, hd)
+        h = attend(q, k, torch.matmul(e1, w_v), self.scale, self.causal).transpose(1, 2).flatten(-2)
         e = e + self.dropout(self.proj(h))
         return e + self.dropout(self.mlp(e))
 

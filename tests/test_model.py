@@ -73,17 +73,24 @@ def test_forward_carries_the_state_like_repeated_steps():
 
 def test_rotary_in_halves_order_gives_the_scores_of_adjacent_pairs():
     """Queries and keys from weights reordered by ``halves`` and turned by ``rotate`` score
-    exactly as the trained layout (adjacent pairs turned through the quarter-turn matrix)."""
+    exactly as RoPE over the trained layout: adjacent pairs (2i, 2i + 1) as complex numbers
+    turned by p * theta_i."""
     torch.manual_seed(2)
-    rope = Rotary(length=50, head_dim=16)
-    x = torch.randn(1, 1, 50, 24)
-    w_q, w_k = torch.randn(3, 24, 16), torch.randn(3, 24, 16)  # (H, d, hd)
-    trained = rope(x @ w_q) @ rope(x @ w_k).transpose(-1, -2)
-    halves = rope.rotate(x @ rope.halves(w_q)) @ rope.rotate(x @ rope.halves(w_k)).transpose(-1, -2)
-    torch.testing.assert_close(halves, trained, rtol=1e-5, atol=1e-4)
-    unturned = (x @ rope.halves(w_q)) @ (x @ rope.halves(w_k)).transpose(-1, -2)
-    torch.testing.assert_close(unturned, (x @ w_q) @ (x @ w_k).transpose(-1, -2), rtol=1e-5, atol=1e-4)
-    assert (rope.rotate(x @ w_q) @ rope.rotate(x @ w_k).transpose(-1, -2) - trained).abs().max() > 1e-2  # order matters
+    n, hd = 50, 16
+    rope = Rotary(length=n, head_dim=hd)
+    x = torch.randn(1, 1, n, 24, dtype=torch.float64)
+    w_q, w_k = torch.randn(3, 24, hd, dtype=torch.float64), torch.randn(3, 24, hd, dtype=torch.float64)  # (H, d, hd)
+    theta = 1.0 / 10000 ** (torch.arange(0, hd, 2, dtype=torch.float64) / hd)
+    turn = torch.polar(torch.ones(n, hd // 2, dtype=torch.float64), torch.arange(n, dtype=torch.float64)[:, None] * theta)
+
+    def reference(y: torch.Tensor) -> torch.Tensor:  # (..., n, hd) adjacent pairs -> turned, as real pairs
+        return torch.view_as_real(torch.view_as_complex(y.unflatten(-1, (-1, 2)).contiguous()) * turn).flatten(-2)
+
+    expected = reference(x @ w_q) @ reference(x @ w_k).transpose(-1, -2)
+    rotated = rope.rotate(x @ rope.halves(w_q)) @ rope.rotate(x @ rope.halves(w_k)).transpose(-1, -2)
+    torch.testing.assert_close(rotated, expected, rtol=1e-5, atol=1e-4)
+    unordered = rope.rotate(x @ w_q) @ rope.rotate(x @ w_k).transpose(-1, -2)
+    assert (unordered - expected).abs().max() > 1e-2  # the order matters
 
 
 def test_the_stages_compute_the_step():
