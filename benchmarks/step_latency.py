@@ -61,10 +61,10 @@ from onnxruntime.quantization import QuantType, quantize_dynamic
 from benchmarks.report import write_result
 from edge.process import memory_mb
 from edge.profile import percentiles_ms
-from edge.bundle import MANIFEST_FILE, NEXT, STAGE_NAMES, load_bundle
+from edge.bundle import MANIFEST_FILE, STAGE_NAMES, load_bundle
 from edge.runtime import VelocityModel, session_options
-from export.model import CONFIGS, STATE_KEYS_NAMES, TOKEN_KEYS_NAMES, TFBRT, TFBRTConfig
-from export.onnx_export import export_bundle, export_onnx, load_checkpoint, quantise_int8, recording_windows, score_bundle
+from export.model import CONFIGS, TFBRT, TFBRTConfig
+from export.onnx_export import StagedGraphs, export_bundle, export_onnx, load_checkpoint, quantise_int8, recording_windows, score_bundle
 
 log = logging.getLogger(__name__)
 
@@ -129,25 +129,23 @@ class OnnxStepper:
     """One graph, or the stages run one after the other, with the state fed back."""
 
     def __init__(self, paths: dict[str, Path], state_shape: tuple[int, ...], flush_denormals: bool = True) -> None:
-        self.sessions = {name: ort.InferenceSession(str(p), session_options(1, flush_denormals), providers=["CPUExecutionProvider"])
-                         for name, p in paths.items()}
-        self.state = np.zeros(state_shape, dtype=np.float32)
-        if "state_keys" in self.sessions:
-            self.state_kv = dict(zip(STATE_KEYS_NAMES, self.sessions["state_keys"].run(list(STATE_KEYS_NAMES), {"state": self.state})))
-        self.token_kv: dict[str, np.ndarray] = {}
+        options = session_options(1, flush_denormals)
+        if "model" in paths:
+            self.session = ort.InferenceSession(str(paths["model"]), options, providers=["CPUExecutionProvider"])
+            self.state = np.zeros(state_shape, dtype=np.float32)
+            self.staged = None
+        else:
+            self.staged = StagedGraphs(paths, state_shape, options)
 
     def velocity(self, window: np.ndarray) -> None:
-        if "model" in self.sessions:
-            _, self.state = self.sessions["model"].run(["velocity", "next_state"], {"imu": window[None], "state": self.state})
+        if self.staged is None:
+            _, self.state = self.session.run(["velocity", "next_state"], {"imu": window[None], "state": self.state})
         else:
-            _, *token_kv = self.sessions["velocity"].run(["velocity", *TOKEN_KEYS_NAMES], {"imu": window[None]} | self.state_kv)
-            self.token_kv = dict(zip(TOKEN_KEYS_NAMES, token_kv))
+            self.staged.velocity(window)
 
     def rest(self) -> None:
-        if "state" in self.sessions:
-            self.state, *next_kv = self.sessions["state"].run(["next_state", *(NEXT + name for name in STATE_KEYS_NAMES)],
-                                                              {"state": self.state} | self.state_kv | self.token_kv)
-            self.state_kv = dict(zip(STATE_KEYS_NAMES, next_kv))
+        if self.staged is not None:
+            self.staged.advance()
 
 
 class DaemonStepper:

@@ -185,20 +185,38 @@ def stream_onnx(path: Path, windows: np.ndarray, state_shape: tuple[int, ...] | 
     return np.stack(out)
 
 
+class StagedGraphs:
+    """A TF-BRT export's three stage graphs stepped on the caller's thread, as the runtime
+    steps them: the state's keys once, then per window ``velocity`` and ``advance``, the next
+    state and its keys fed back. Verification streams through it; the latency benchmark
+    times its two halves."""
+
+    def __init__(self, paths: dict[str, Path], state_shape: tuple[int, ...], options: ort.SessionOptions | None = None) -> None:
+        keys, self.velocity_stage, self.state_stage = (
+            ort.InferenceSession(str(paths[name]), options or session_options(1), providers=["CPUExecutionProvider"]) for name in STAGE_NAMES)
+        self.state = np.zeros(state_shape, dtype=np.float32)
+        self.state_kv = dict(zip(STATE_KEYS_NAMES, keys.run(list(STATE_KEYS_NAMES), {"state": self.state})))
+        self.token_kv: dict[str, np.ndarray] = {}
+
+    def velocity(self, window: np.ndarray) -> np.ndarray:
+        """Velocity (L, 2) of one window (L, C); ``advance`` must follow before the next."""
+        v, *token_kv = self.velocity_stage.run(["velocity", *TOKEN_KEYS_NAMES], {"imu": window[None].astype(np.float32)} | self.state_kv)
+        self.token_kv = dict(zip(TOKEN_KEYS_NAMES, token_kv))
+        return v[0]
+
+    def advance(self) -> None:
+        self.state, *next_kv = self.state_stage.run(["next_state", *(NEXT + name for name in STATE_KEYS_NAMES)],
+                                                    {"state": self.state} | self.state_kv | self.token_kv)
+        self.state_kv = dict(zip(STATE_KEYS_NAMES, next_kv))
+
+
 def stream_stages(paths: dict[str, Path], windows: np.ndarray, state_shape: tuple[int, ...]) -> np.ndarray:
-    """The three stages stepped window by window, as the runtime runs them: the state's
-    keys once, then per window the velocity stage and the state stage on its outputs, the
-    next state and its keys fed back."""
-    keys_stage, velocity_stage, state_stage = (cpu_session(paths[name]) for name in STAGE_NAMES)
-    state = np.zeros(state_shape, dtype=np.float32)
-    state_kv = dict(zip(STATE_KEYS_NAMES, keys_stage.run(list(STATE_KEYS_NAMES), {"state": state})))
+    """The three stages stepped window by window, as the runtime runs them."""
+    graphs = StagedGraphs(paths, state_shape)
     out = []
     for w in windows:
-        v, *token_kv = velocity_stage.run(["velocity", *TOKEN_KEYS_NAMES], {"imu": w[None].astype(np.float32)} | state_kv)
-        state, *next_kv = state_stage.run(["next_state", *(NEXT + name for name in STATE_KEYS_NAMES)],
-                                          {"state": state} | state_kv | dict(zip(TOKEN_KEYS_NAMES, token_kv)))
-        state_kv = dict(zip(STATE_KEYS_NAMES, next_kv))
-        out.append(v[0])
+        out.append(graphs.velocity(w))
+        graphs.advance()
     return np.stack(out)
 
 
