@@ -150,8 +150,8 @@ def train_and_score(data: Path, out: Path, config: str, minutes: float, shipped:
     trained_s = time.monotonic() - started
     checkpoint = run / "best.pt"
     slim = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    for key in [k for k in slim if "optim" in k or "sched" in k]:
-        del slim[key]
+    for key in ("optimizer", "scheduler", "rng"):  # for resuming only; the export needs none of them
+        slim.pop(key, None)
     torch.save(slim, out / "best-slim.pt")
     manifest = export_bundle(checkpoint, out / "bundle", data=data)
     shipped_metrics = load_bundle(shipped).manifest.get("metrics", {})
