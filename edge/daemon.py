@@ -18,7 +18,7 @@ import logging
 import signal
 import threading
 import time
-from collections import deque
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
@@ -48,7 +48,10 @@ EXIT_OK, EXIT_CONFIG, EXIT_STREAM = 0, 2, 3
 # The longest bytes wait to be decoded: each batch costs ~0.5 ms of numpy and wake-ups here,
 # and the reader's stall detection counts from the last decoded frames, so at most half of it.
 BATCH_S = 0.5
-IDLE_WAKE_S = 0.25  # the loop's longest sleep without bytes (status, watchdog, a silent device)
+# The loop's longest sleep without bytes or a wake (a silent device: watchdog, window timeout).
+# After a sleep this VM runs the first ~0.5 ms of Python and numpy about 3 x slower, so the
+# loop wakes only for work: bytes, a finished step, a query, a signal, a status.
+IDLE_WAKE_S = 1.0
 
 
 class CpuPerWindow:
@@ -74,22 +77,30 @@ class CpuPerWindow:
 
 
 class LatencyWindow:
-    """Rolling percentiles of the last ``size`` values."""
+    """Rolling percentiles of the last ``size`` values, interpolated as numpy's
+    ``percentile`` does. The values live in a numpy ring: the status read them once a
+    second, and a deque of ten minutes of 50 Hz poses cost ~1.4 ms to turn into an array."""
+
+    QUANTILES = np.array([0.5, 0.99])
 
     def __init__(self, size: int = 600) -> None:
-        self.values: deque[float] = deque(maxlen=size)
+        self._ring = np.empty(size)
         self.count = 0
 
     def add(self, value: float) -> None:
-        self.values.append(value)
+        self._ring[self.count % len(self._ring)] = value
         self.count += 1
 
     def percentiles(self) -> dict[str, float | None]:
-        if not self.values:
+        n = min(self.count, len(self._ring))
+        if not n:
             return {"p50": None, "p99": None, "max": None}
-        values = np.asarray(self.values)
-        p50, p99 = np.percentile(values, [50, 99])
-        return {"p50": round(float(p50), 3), "p99": round(float(p99), 3), "max": round(float(values.max()), 3)}
+        position = self.QUANTILES * (n - 1)
+        below = position.astype(np.int64)
+        above = np.minimum(below + 1, n - 1)
+        ordered = np.partition(self._ring[:n], np.unique(np.concatenate([below, above, [n - 1]])))
+        p50, p99 = ordered[below] + (ordered[above] - ordered[below]) * (position - below)
+        return {"p50": round(float(p50), 3), "p99": round(float(p99), 3), "max": round(float(ordered[n - 1]), 3)}
 
 
 def retention_policy(config: EdgeConfig) -> RetentionPolicy:
@@ -131,6 +142,7 @@ class Daemon:
         self.odometry = self._highrate()
         self.windows = 0
         self.cpu = CpuPerWindow(self.model)
+        self._wake: Callable[[], None] | None = None  # wakes the loop's wait (the reader's queue)
 
     def install_signal_handlers(self) -> None:
         for signum in (signal.SIGTERM, signal.SIGINT):
@@ -139,6 +151,8 @@ class Daemon:
     def _on_signal(self, signum, _frame) -> None:
         log.info("%s: stopping", signal.Signals(signum).name)
         self.stop.set()
+        if self._wake is not None:
+            self._wake()
 
     def run(self) -> int:
         cfg = self.config
@@ -148,6 +162,7 @@ class Daemon:
         batch_s = min(BATCH_S, cfg.serial.stall_s / 2)
         reader = SerialReader(link, stall_s=cfg.serial.stall_s, restart=self._restarter(configurator) if cfg.serial.restart_stalled else None,
                               hold_s=batch_s, bytes_per_s=IMUSOL_FRAME_LEN * self.bundle.rate_hz)
+        self._wake = reader.wake
         decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
         # The loop sleeps in the reader's queue; a finished step or a pose query wakes it there.
         tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s, mount_quat_bs=cfg.imu_mount.quat_bs,
@@ -175,13 +190,17 @@ class Daemon:
             log.info("tracking on %s with %s (%s, providers %s), publishing under neurit/%s/",
                      cfg.serial.port, self.bundle.path, self.model.mode, ",".join(self.model.providers), cfg.zenoh.robot_id)
             next_status = last_window = batch_started = time.monotonic()
+            # A status goes out with a window published within this of its time (one wake
+            # for both), else at the end of it: on average still one per interval.
+            status_slack_s = cfg.zenoh.status_interval_s / 2
+            idle_wake_s = min(IDLE_WAKE_S, notifier.watchdog_interval_s / 2) if notifier.watchdog_interval_s else IDLE_WAKE_S
             watchdog_stopped = False
             pending, arrived_s = bytearray(), 0.0
             while not self.stop.is_set():
-                wait_s = next_status - time.monotonic()
+                wait_s = next_status + status_slack_s - time.monotonic()
                 if pending:
                     wait_s = min(wait_s, batch_started + batch_s - time.monotonic())
-                chunk, chunk_arrived_s = reader.get(timeout_s=min(max(wait_s, 0.001), IDLE_WAKE_S))
+                chunk, chunk_arrived_s = reader.get(timeout_s=min(max(wait_s, 0.001), idle_wake_s))
                 if chunk:
                     records.raw(chunk)
                     pending += chunk
@@ -212,10 +231,12 @@ class Daemon:
                         if mcap is not None:
                             mcap.imu(usable, stamps)
                     finished = feed.add(samples)
-                status_due = time.monotonic() >= next_status
+                finished += tracker.poll()
+                now = time.monotonic()
+                status_due = now >= next_status + status_slack_s or bool(finished) and now >= next_status - status_slack_s
                 if status_due:  # the status counts every sample decoded
                     finished += feed.push_held()
-                for result in finished + tracker.poll():
+                for result in finished:
                     self._emit_window(result, publisher, records, power, ros, mcap)
                     last_window = time.monotonic()
                 reader.wanted_bytes = max(1, self._samples_due(feed) * IMUSOL_FRAME_LEN - len(pending))
@@ -234,7 +255,9 @@ class Daemon:
                         mcap.status(status, time.time_ns())
                     # A power cut loses at most one status interval of records.
                     records.flush()
-                    next_status = time.monotonic() + cfg.zenoh.status_interval_s
+                    next_status += cfg.zenoh.status_interval_s
+                    if next_status < now:  # the loop was held up: start the cadence afresh
+                        next_status = now + cfg.zenoh.status_interval_s
         except StreamMismatch as exc:
             log.error("stream does not match the bundle: %s", exc)
             exit_code = EXIT_STREAM

@@ -8,6 +8,8 @@ import platform
 import resource
 from pathlib import Path
 
+_PAGE_BYTES = os.sysconf("SC_PAGE_SIZE")
+
 
 def cpu_name() -> str:
     try:
@@ -20,17 +22,16 @@ def cpu_name() -> str:
 
 
 def memory_mb() -> dict[str, float]:
-    """Resident memory now and the peak, MB."""
-    status = {}
+    """Resident memory now and the peak, MB. The daemon asks once a second: ``statm`` and
+    ``getrusage`` cost 8 us here, parsing ``/proc/self/status`` 29 us (and 300 in the
+    running daemon)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key in ("VmRSS", "VmHWM"):
-                status[key] = float(value.split()[0]) / 1024.0
-    except OSError:
-        pass
-    peak = status.get("VmHWM", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
-    return {"rss_mb": round(status.get("VmRSS", peak), 1), "peak_rss_mb": round(peak, 1)}
+        with open("/proc/self/statm", "rb") as statm:
+            rss = int(statm.read().split()[1]) * _PAGE_BYTES / 2**20
+    except (OSError, ValueError, IndexError):
+        rss = peak
+    return {"rss_mb": round(rss, 1), "peak_rss_mb": round(max(peak, rss), 1)}
 
 
 def process_age_s() -> float | None:

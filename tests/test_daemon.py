@@ -369,3 +369,39 @@ def test_without_windows_the_watchdog_pings_stop(tmp_path, tiny_bundle, tiny_dat
         assert daemon.poll() is None  # it is systemd's call, not the daemon's
     finally:
         stop_all(daemon, emulator)
+
+
+@pytest.mark.parametrize("added", [1, 2, 7, 10, 23])
+def test_latency_percentiles_are_numpy_s_over_the_last_values(added):
+    from edge.daemon import LatencyWindow
+
+    values = np.random.default_rng(added).exponential(10.0, added)
+    window = LatencyWindow(size=10)
+    for value in values:
+        window.add(float(value))
+    last = values[-10:]
+    p50, p99 = np.percentile(last, [50, 99])
+    assert window.percentiles() == {"p50": round(float(p50), 3), "p99": round(float(p99), 3), "max": round(float(last.max()), 3)}
+    assert window.count == added
+
+
+def test_latency_percentiles_of_nothing_are_none():
+    from edge.daemon import LatencyWindow
+
+    assert LatencyWindow().percentiles() == {"p50": None, "p99": None, "max": None}
+
+
+def test_statuses_keep_their_interval_when_they_ride_with_windows(tmp_path, tiny_bundle, tiny_dataset):
+    """A status goes out with a window near its time, else on its own: one per
+    ``status_interval_s`` (0.25 s here) on average, none more than an interval late."""
+    recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
+    emulator, daemon, endpoint = daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, "", speed="1")
+    try:
+        wait_for(lambda: statuses_over(endpoint, 0.6), 30, "a first status")
+        statuses = statuses_over(endpoint, 6.0)
+    finally:
+        stop_all(daemon, emulator)
+    uptime_s = np.array([s["uptime_s"] for s in statuses])
+    gaps_s = np.diff(uptime_s)
+    assert statuses[-1]["windows"] > statuses[0]["windows"]
+    assert 0.2 <= gaps_s.mean() <= 0.3 and gaps_s.max() <= 0.5 + 0.1
