@@ -22,6 +22,7 @@ import numpy as np
 from firmware_io.protocol import (
     HEADER_LEN,
     IMUSOL_DTYPE,
+    IMUSOL_FRAME_LEN,
     MAX_PAYLOAD_LEN,
     SYNC,
     TAG_IMUSOL,
@@ -34,6 +35,7 @@ from firmware_io.protocol import (
 from firmware_io.schema import SAMPLE_DTYPE, empty_samples
 
 _WRAP_MS = 1 << 32
+_SYNC_LE = int.from_bytes(SYNC, "little")
 
 
 @dataclass
@@ -125,8 +127,12 @@ class StreamDecoder:
 
     def _drain(self, host_t_s: float, final: bool) -> np.ndarray:
         buf = self._buffer
+        run = imusol_run(buf)
+        if len(run) and self._skipped_since_frame:
+            self.stats.resyncs += 1
+            self._skipped_since_frame = False
         payloads: list[bytes] = []
-        pos = 0
+        pos = len(run) * IMUSOL_FRAME_LEN
         while True:
             start = buf.find(SYNC, pos)
             if start < 0:
@@ -167,25 +173,50 @@ class StreamDecoder:
                 self._skipped_since_frame = False
             pos = end
         del buf[:pos]
-        return self._samples(payloads, host_t_s)
+        return self._samples(run, payloads, host_t_s)
 
     def _skip(self, n: int) -> None:
         if n > 0:
             self.stats.bytes_skipped += n
             self._skipped_since_frame = True
 
-    def _samples(self, payloads: list[bytes], host_t_s: float) -> np.ndarray:
-        if not payloads:
+    def _samples(self, run: np.ndarray, payloads: list[bytes], host_t_s: float) -> np.ndarray:
+        """The samples of a run of 0x91 frames (``imusol_run``) and of the payloads after it."""
+        self.stats.frames += len(run) + len(payloads)
+        if len(run):
+            samples = empty_samples(len(run))
+            time_ms = decode_imusol_rows(run[:, HEADER_LEN:], samples, slice(None))
+        if payloads:
+            later, later_ms, usable = decode_payloads(payloads, self._counts)
+            self.stats.unknown_tags = self._counts.unknown_tags
+            self.stats.truncated_packets = self._counts.truncated_packets
+            self.stats.frames_rejected = self._counts.frames_rejected
+            if not usable.all():
+                later, later_ms = later[usable], later_ms[usable]
+            samples, time_ms = (np.concatenate([samples, later]), np.concatenate([time_ms, later_ms])) if len(run) else (later, later_ms)
+        elif not len(run):
             return np.zeros(0, dtype=SAMPLE_DTYPE)
-        samples, time_ms, usable = decode_payloads(payloads, self._counts)
-        self.stats.frames += len(payloads)
-        self.stats.unknown_tags = self._counts.unknown_tags
-        self.stats.truncated_packets = self._counts.truncated_packets
-        self.stats.frames_rejected = self._counts.frames_rejected
-        if not usable.all():
-            samples, time_ms = samples[usable], time_ms[usable]
         self.clock.assign(samples, time_ms, host_t_s, self.stats)
         return samples
+
+
+def imusol_run(buf: bytes | bytearray) -> np.ndarray:
+    """The frames at the start of ``buf`` that are back to back, CRC-valid and exactly one
+    0x91 packet each, as (k, IMUSOL_FRAME_LEN) uint8 rows: what the live stream's bytes
+    almost always are. The scan takes these same frames one by one (about 1 us each in
+    Python); checked together they cost half that."""
+    n = len(buf) // IMUSOL_FRAME_LEN
+    if not n or not buf.startswith(SYNC):
+        return np.zeros((0, IMUSOL_FRAME_LEN), dtype=np.uint8)
+    data = bytes(buf[: n * IMUSOL_FRAME_LEN])
+    rows = np.frombuffer(data, dtype=np.uint8).reshape(n, IMUSOL_FRAME_LEN)
+    header = rows[:, :HEADER_LEN].view("<u2")  # sync, payload length, CRC
+    good = (header[:, 0] == _SYNC_LE) & (header[:, 1] == IMUSOL_DTYPE.itemsize) & (rows[:, HEADER_LEN] == TAG_IMUSOL)
+    frame = memoryview(data)
+    crc = np.fromiter((frame_crc(frame[i : i + 4], frame[i + HEADER_LEN : i + IMUSOL_FRAME_LEN])
+                       for i in range(0, len(data), IMUSOL_FRAME_LEN)), dtype=np.uint16, count=n)
+    good &= crc == header[:, 2]
+    return rows if good.all() else rows[: int(np.argmin(good))]
 
 
 def decode_capture(data: bytes, rate_hz: float | None = None) -> tuple[np.ndarray, DecoderStats]:

@@ -2,8 +2,8 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from firmware_io.decoder import StreamDecoder, decode_capture
-from firmware_io.protocol import encode_frame, encode_imusol_frames
+from firmware_io.decoder import StreamDecoder, decode_capture, imusol_run
+from firmware_io.protocol import encode_frame, encode_imusol_frames, frame_crc
 from firmware_io.schema import empty_samples
 
 FIELDS = ("t_s", "acc_mps2", "gyro_radps", "mag_uT", "quat_wxyz")
@@ -132,3 +132,44 @@ def test_multi_packet_frame_with_0x91_and_user_id():
     assert stats.frames == 1
     assert samples[0]["user_id"] == 42
     assert samples[0]["t_s"] == 1.234
+
+
+def test_the_run_of_0x91_frames_ends_at_the_first_frame_the_scan_would_treat_otherwise():
+    clean = frames(10, seed=5)
+    assert len(imusol_run(clean)) == 10 and len(imusol_run(clean + clean[:50])) == 10
+    assert imusol_run(clean[1:]).shape == (0, 82)  # not at a frame's start: the scan's business
+    damaged = bytearray(clean)
+    damaged[4 * 82 + 30] ^= 0x40
+    assert len(imusol_run(bytes(damaged))) == 4
+    other_tag = bytearray(clean)
+    other_tag[6 * 82 + 6] = 0x92  # a frame of the same length holding another packet
+    other_tag[6 * 82 + 4 : 6 * 82 + 6] = frame_crc(bytes(other_tag[6 * 82 : 6 * 82 + 4]),
+                                                   bytes(other_tag[6 * 82 + 6 : 7 * 82])).to_bytes(2, "little")
+    assert len(imusol_run(bytes(other_tag))) == 6
+    np.testing.assert_array_equal(imusol_run(clean)[3], np.frombuffer(clean[3 * 82 : 4 * 82], dtype=np.uint8))
+
+
+@settings(max_examples=150)
+@given(st.lists(st.sampled_from(["good", "other", "crc", "garbage"]), min_size=1, max_size=30),
+       st.lists(st.integers(0, 3000), max_size=12))
+def test_streams_of_mostly_0x91_frames_decode_as_the_bulk_decoder_does(kinds, cuts):
+    """Runs of good frames broken by a same-length frame of another packet, a bad CRC or
+    stray bytes, cut anywhere: the live decoder's run and scan agree with the bulk one."""
+    clean = frames(len(kinds), seed=len(kinds))
+    parts = []
+    for i, kind in enumerate(kinds):
+        frame = bytearray(clean[82 * i : 82 * (i + 1)])
+        if kind == "other":
+            frame[6] = 0x92
+            frame[4:6] = frame_crc(bytes(frame[:4]), bytes(frame[6:])).to_bytes(2, "little")
+        elif kind == "crc":
+            frame[40] ^= 0x11
+        elif kind == "garbage":
+            frame = b"\x01\x02\x03" + frame
+        parts.append(bytes(frame))
+    data = b"".join(parts)
+    bulk, bulk_stats = decode_capture(data)
+    streamed, stream_stats = stream_decode(data, cuts)
+    assert_same_samples(bulk, streamed)
+    assert_same_stats(bulk_stats, stream_stats)
+    assert stream_stats.frames == sum(k != "crc" for k in kinds)
