@@ -26,11 +26,21 @@ earlier two-stage form (no ``state_keys``; the velocity stage took the state) ru
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+
+# hashlib loads OpenSSL's libcrypto: 3.5 MB of the daemon's resident memory (the goal is
+# 100 MB) for the checksums read once at start. CPython's own SHA-256 is enough here; its
+# module is private, so hashlib stays the fallback (the stdlib's random does the same).
+try:
+    from _sha2 import sha256  # Python 3.12 and later
+except ImportError:
+    try:
+        from _sha256 import sha256  # Python 3.10 and 3.11
+    except ImportError:
+        from hashlib import sha256
 
 from edge.features import FeatureSpec
 from edge.uncertainty import CovarianceError, CovarianceModel
@@ -117,8 +127,12 @@ class Bundle:
         return self.manifest["velocity_output"]
 
 
+def sha256_hex(data: bytes) -> str:
+    return sha256(data).hexdigest()
+
+
 def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
+    digest = sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
@@ -129,7 +143,7 @@ def manifest_checksum(manifest: dict) -> str:
     """sha256 of the manifest's canonical JSON without its own checksum: an edited or
     damaged manifest no longer matches."""
     body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
-    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    return sha256_hex(json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
 
 
 def write_manifest(bundle_dir: Path, manifest: dict) -> None:

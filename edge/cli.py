@@ -16,7 +16,6 @@ import os
 import signal
 import sys
 import threading
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -29,10 +28,22 @@ log = logging.getLogger("neurit-edge")
 
 
 def version() -> str:
+    from importlib import metadata  # 1.5 MB of modules resident: looked up only when asked
+
     try:
         return metadata.version("neurit-edge")
     except metadata.PackageNotFoundError:
         return "unknown"
+
+
+class VersionAction(argparse.Action):
+    """``--version``: argparse's own action would look the version up on every start."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help="show the version and exit"):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.exit(message=f"neurit-edge {version()}\n")
 
 
 def daemon_config(args: argparse.Namespace, port_may_be_missing: bool = False) -> EdgeConfig:
@@ -185,7 +196,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="neurit-edge", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--version", action="version", version=f"neurit-edge {version()}")
+    parser.add_argument("--version", action=VersionAction)
     parser.add_argument("-v", "--verbose", action="store_true")
     sub = parser.add_subparsers(dest="command", required=True)
 

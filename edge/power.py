@@ -9,7 +9,6 @@ from __future__ import annotations
 import logging
 import re
 import shutil
-import subprocess
 import threading
 import time
 from pathlib import Path
@@ -84,6 +83,8 @@ class Tegrastats:
     """Runs ``tegrastats`` and keeps its latest line (a reader thread; the daemon never waits on it)."""
 
     def __init__(self, command: str = "tegrastats", interval_ms: int = 1000) -> None:
+        import subprocess  # 0.6 MB of modules resident that only this reader needs
+
         if shutil.which(command) is None:
             raise FileNotFoundError(f"{command} not found")
         self._process = subprocess.Popen([command, "--interval", str(interval_ms)], stdout=subprocess.PIPE, text=True)
@@ -101,6 +102,8 @@ class Tegrastats:
         return self._latest
 
     def close(self) -> None:
+        import subprocess
+
         self._process.terminate()
         try:
             self._process.wait(timeout=2)

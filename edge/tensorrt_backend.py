@@ -20,14 +20,13 @@ gpu --backend tensorrt`` on a board is its check.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import logging
 import time
 from pathlib import Path
 
 import numpy as np
 
-from edge.bundle import NEXT, Bundle, sha256_file
+from edge.bundle import NEXT, Bundle, sha256_file, sha256_hex
 from edge.features import FeatureSpec
 from edge.runtime import GpuUnavailable
 
@@ -90,7 +89,7 @@ class CudaRuntime:
 def engine_key(onnx_path: Path, trt_version: str, compute_capability: str, precision: str) -> str:
     """What a cached engine must match: the graph, TensorRT, the GPU and the precision."""
     tag = f"{sha256_file(onnx_path)}-trt{trt_version}-{compute_capability}-{precision}"
-    return f"{onnx_path.stem}-{hashlib.sha256(tag.encode()).hexdigest()[:24]}.engine"
+    return f"{onnx_path.stem}-{sha256_hex(tag.encode())[:24]}.engine"
 
 
 def build_engine(trt, onnx_path: Path, precision: str, logger) -> bytes:

@@ -82,3 +82,19 @@ def test_the_daemon_and_its_tools_run_without_loading_scipy(tiny_bundle, recordi
     assert done.returncode == 0, done.stderr
     windows, scipy_modules = json.loads(done.stdout)
     assert windows >= 3 and scipy_modules == []
+
+
+def test_the_daemon_leaves_openssl_and_subprocess_unloaded():
+    """hashlib's OpenSSL (3.5 MB resident), subprocess and importlib.metadata stay out of
+    the daemon unless a part that needs them is switched on (ROS 2, tegrastats, --version)."""
+    script = (
+        "import json, sys\n"
+        "import edge.daemon, edge.cli\n"
+        "from edge.bundle import load_bundle\n"
+        "edge.cli.build_parser().parse_args(['run', '--config', 'edge.toml'])\n"
+        "load_bundle('models/default')\n"
+        "print(json.dumps(sorted(m for m in ('_hashlib', 'hashlib', 'subprocess', 'importlib.metadata') if m in sys.modules)))\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout.strip().splitlines()[-1]) == []
