@@ -7,18 +7,31 @@ Each configuration runs the daemon on an emulated CH110 for ``--seconds`` of a t
 recording in real time; they run one after the other, so compare them within one result.
 Goal (issue 12): the pipeline at most 2 ms of CPU per window.
 
+Beside them, what this machine charges for the daemon's way of working (``wake_costs``):
+the CPU of a thread's timed wake and of a wake by another thread, and a 100-frame decode
+warm against the same decode right after a 20 ms sleep. On this project's VM the pipeline's
+CPU is mostly these: each wake costs tens of microseconds, and the first half millisecond
+of work after one runs about three times slower.
+
     python -m benchmarks.daemon_cpu --bundle models/default --data data/bench --seconds 60
 """
 from __future__ import annotations
 
 import argparse
 import logging
+import queue
 import sys
+import threading
+import time
 from pathlib import Path
+
+import numpy as np
 
 from benchmarks.live_daemon import live_statuses
 from benchmarks.report import write_result
-from firmware_io.recording import list_sequences
+from firmware_io.decoder import StreamDecoder
+from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
+from firmware_io.recording import list_sequences, read_recording, wire_samples
 
 log = logging.getLogger(__name__)
 
@@ -28,6 +41,44 @@ CONFIGS = {
     "odometry_50hz": "[odometry]\nrate_hz = 50\n",
     "window_poses_only": "[odometry]\nrate_hz = 0\n",
 }
+
+
+def wake_costs(sequence: Path, repeats: int = 200) -> dict[str, float]:
+    """Thread CPU (us) of a timed wake, of a wake by another thread, and of decoding 100
+    frames of ``sequence`` warm and after a 20 ms sleep (median of ``repeats``)."""
+    def cpu_of(work, before=lambda: None) -> float:
+        spent = []
+        for _ in range(repeats):
+            before()
+            started = time.thread_time()
+            work()
+            spent.append(time.thread_time() - started)
+        return round(float(np.median(spent)) * 1e6, 1)
+
+    chunks = queue.SimpleQueue()
+
+    def producer() -> None:
+        for _ in range(repeats):
+            time.sleep(0.005)
+            chunks.put(b"")
+
+    feeder = threading.Thread(target=producer)
+    feeder.start()
+    woken = cpu_of(chunks.get)
+    feeder.join()
+    samples = wire_samples(read_recording(sequence))[: 100 * repeats]
+    samples = samples[: len(samples) // 100 * 100]  # whole 100-frame blocks, repeated if short
+    capture = encode_imusol_frames(samples, 5 * np.arange(len(samples)))
+    decoder, offset = StreamDecoder(rate_hz=200.0), [0]
+
+    def decode() -> None:
+        decoder.feed(capture[offset[0] : offset[0] + 100 * IMUSOL_FRAME_LEN], 0.0)
+        offset[0] = (offset[0] + 100 * IMUSOL_FRAME_LEN) % len(capture)
+
+    warm = cpu_of(decode)
+    offset[0] = 0
+    return {"timed_wake_us": cpu_of(lambda: time.sleep(0.005)), "woken_by_thread_us": woken,
+            "decode_100_frames_us": warm, "decode_100_frames_after_sleep_us": cpu_of(decode, lambda: time.sleep(0.02))}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -51,7 +102,11 @@ def main(argv: list[str] | None = None) -> int:
         log.info("%-20s CPU per window %6.1f ms: model %5.1f, pipeline %5.1f (goal %.0f: %s); %d windows, RSS %.0f MB",
                  name, cpu["process"], cpu["model"], cpu["pipeline"], PIPELINE_GOAL_MS,
                  "met" if cases[name]["pipeline_goal_met"] else "NOT met", last["windows"], last["memory"]["rss_mb"])
-    result = {"bundle": str(args.bundle), "sequence": str(sequence), "seconds": args.seconds, "cases": cases}
+    costs = wake_costs(sequence)
+    log.info("this machine: a timed wake %.0f us of CPU, a wake by another thread %.0f us; 100 frames decoded in %.0f us warm, "
+             "%.0f us after a 20 ms sleep", costs["timed_wake_us"], costs["woken_by_thread_us"], costs["decode_100_frames_us"],
+             costs["decode_100_frames_after_sleep_us"])
+    result = {"bundle": str(args.bundle), "sequence": str(sequence), "seconds": args.seconds, "wake_costs": costs, "cases": cases}
     if not args.no_write:
         log.info("wrote %s", write_result("daemon_cpu", result))
     return 0

@@ -36,6 +36,7 @@ from firmware_io.schema import SAMPLE_DTYPE, empty_samples
 
 _WRAP_MS = 1 << 32
 _SYNC_LE = int.from_bytes(SYNC, "little")
+MIN_RUN_FRAMES = 16
 
 
 @dataclass
@@ -204,9 +205,10 @@ def imusol_run(buf: bytes | bytearray) -> np.ndarray:
     """The frames at the start of ``buf`` that are back to back, CRC-valid and exactly one
     0x91 packet each, as (k, IMUSOL_FRAME_LEN) uint8 rows: what the live stream's bytes
     almost always are. The scan takes these same frames one by one (about 1 us each in
-    Python); checked together they cost half that."""
+    Python); checked together they cost half that, after ~10 us of numpy calls, so fewer
+    than ``MIN_RUN_FRAMES`` (the 50 Hz odometry's four) are left to the scan."""
     n = len(buf) // IMUSOL_FRAME_LEN
-    if not n or not buf.startswith(SYNC):
+    if n < MIN_RUN_FRAMES or not buf.startswith(SYNC):
         return np.zeros((0, IMUSOL_FRAME_LEN), dtype=np.uint8)
     data = bytes(buf[: n * IMUSOL_FRAME_LEN])
     rows = np.frombuffer(data, dtype=np.uint8).reshape(n, IMUSOL_FRAME_LEN)

@@ -147,3 +147,12 @@ def test_the_gpu_session_rehearses_on_the_cpu_and_says_why_each_gpu_case_cannot_
     assert set(training["ate_m"]) == {"val", "test-seen", "test-unseen"}
     assert sorted(p.name for p in out.iterdir()) == ["best-slim.pt", "bundle", SESSION_FILE]  # nothing over 16 MiB left behind
     assert session["torch_cuda"] == {"unavailable": "no CUDA device for PyTorch"}
+
+
+def test_the_daemon_benchmark_reports_what_wakes_and_a_cold_decode_cost(tiny_dataset):
+    from benchmarks.daemon_cpu import wake_costs
+    from firmware_io.recording import list_sequences
+
+    costs = wake_costs(list_sequences(tiny_dataset, "test-unseen")[0], repeats=20)
+    assert set(costs) == {"timed_wake_us", "woken_by_thread_us", "decode_100_frames_us", "decode_100_frames_after_sleep_us"}
+    assert all(value > 0 for value in costs.values())

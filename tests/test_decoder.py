@@ -135,22 +135,23 @@ def test_multi_packet_frame_with_0x91_and_user_id():
 
 
 def test_the_run_of_0x91_frames_ends_at_the_first_frame_the_scan_would_treat_otherwise():
-    clean = frames(10, seed=5)
-    assert len(imusol_run(clean)) == 10 and len(imusol_run(clean + clean[:50])) == 10
+    clean = frames(20, seed=5)
+    assert len(imusol_run(clean)) == 20 and len(imusol_run(clean + clean[:50])) == 20
+    assert len(imusol_run(clean[: 15 * 82])) == 0  # too few to be worth the numpy calls
     assert imusol_run(clean[1:]).shape == (0, 82)  # not at a frame's start: the scan's business
     damaged = bytearray(clean)
-    damaged[4 * 82 + 30] ^= 0x40
-    assert len(imusol_run(bytes(damaged))) == 4
+    damaged[17 * 82 + 30] ^= 0x40
+    assert len(imusol_run(bytes(damaged))) == 17
     other_tag = bytearray(clean)
-    other_tag[6 * 82 + 6] = 0x92  # a frame of the same length holding another packet
-    other_tag[6 * 82 + 4 : 6 * 82 + 6] = frame_crc(bytes(other_tag[6 * 82 : 6 * 82 + 4]),
-                                                   bytes(other_tag[6 * 82 + 6 : 7 * 82])).to_bytes(2, "little")
-    assert len(imusol_run(bytes(other_tag))) == 6
+    other_tag[16 * 82 + 6] = 0x92  # a frame of the same length holding another packet
+    other_tag[16 * 82 + 4 : 16 * 82 + 6] = frame_crc(bytes(other_tag[16 * 82 : 16 * 82 + 4]),
+                                                     bytes(other_tag[16 * 82 + 6 : 17 * 82])).to_bytes(2, "little")
+    assert len(imusol_run(bytes(other_tag))) == 16
     np.testing.assert_array_equal(imusol_run(clean)[3], np.frombuffer(clean[3 * 82 : 4 * 82], dtype=np.uint8))
 
 
 @settings(max_examples=150)
-@given(st.lists(st.sampled_from(["good", "other", "crc", "garbage"]), min_size=1, max_size=30),
+@given(st.lists(st.sampled_from(["good"] * 6 + ["other", "crc", "garbage"]), min_size=1, max_size=60),
        st.lists(st.integers(0, 3000), max_size=12))
 def test_streams_of_mostly_0x91_frames_decode_as_the_bulk_decoder_does(kinds, cuts):
     """Runs of good frames broken by a same-length frame of another packet, a bad CRC or
