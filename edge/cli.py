@@ -43,7 +43,8 @@ class VersionAction(argparse.Action):
         super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
 
     def __call__(self, parser, namespace, values, option_string=None):
-        parser.exit(message=f"neurit-edge {version()}\n")
+        sys.stdout.write(f"neurit-edge {version()}\n")
+        parser.exit()
 
 
 def daemon_config(args: argparse.Namespace, port_may_be_missing: bool = False) -> EdgeConfig:

@@ -78,7 +78,7 @@ class CpuPerWindow:
 
 class LatencyWindow:
     """Rolling percentiles of the last ``size`` values, interpolated as numpy's
-    ``percentile`` does. The values live in a numpy ring: the status read them once a
+    ``percentile`` does. The values live in a numpy ring: the status reads them once a
     second, and a deque of ten minutes of 50 Hz poses cost ~1.4 ms to turn into an array."""
 
     QUANTILES = np.array([0.5, 0.99])
@@ -253,7 +253,8 @@ class Daemon:
                     publisher.publish_status(status)
                     if mcap is not None:
                         mcap.status(status, time.time_ns())
-                    # A power cut loses at most one status interval of records.
+                    # A power cut loses the records since the last status: one interval on
+                    # average, at most two (an early status, then none until the next one's slack ends).
                     records.flush()
                     next_status += cfg.zenoh.status_interval_s
                     if next_status < now:  # the loop was held up: start the cadence afresh

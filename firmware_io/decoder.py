@@ -184,19 +184,19 @@ class StreamDecoder:
     def _samples(self, run: np.ndarray, payloads: list[bytes], host_t_s: float) -> np.ndarray:
         """The samples of a run of 0x91 frames (``imusol_run``) and of the payloads after it."""
         self.stats.frames += len(run) + len(payloads)
+        blocks = []  # (samples, device time in ms), in stream order
         if len(run):
             samples = empty_samples(len(run))
-            time_ms = decode_imusol_rows(run[:, HEADER_LEN:], samples, slice(None))
+            blocks.append((samples, decode_imusol_rows(run[:, HEADER_LEN:], samples, slice(None))))
         if payloads:
-            later, later_ms, usable = decode_payloads(payloads, self._counts)
+            samples, time_ms, usable = decode_payloads(payloads, self._counts)
             self.stats.unknown_tags = self._counts.unknown_tags
             self.stats.truncated_packets = self._counts.truncated_packets
             self.stats.frames_rejected = self._counts.frames_rejected
-            if not usable.all():
-                later, later_ms = later[usable], later_ms[usable]
-            samples, time_ms = (np.concatenate([samples, later]), np.concatenate([time_ms, later_ms])) if len(run) else (later, later_ms)
-        elif not len(run):
+            blocks.append((samples, time_ms) if usable.all() else (samples[usable], time_ms[usable]))
+        if not blocks:
             return np.zeros(0, dtype=SAMPLE_DTYPE)
+        samples, time_ms = blocks[0] if len(blocks) == 1 else (np.concatenate([b[0] for b in blocks]), np.concatenate([b[1] for b in blocks]))
         self.clock.assign(samples, time_ms, host_t_s, self.stats)
         return samples
 
