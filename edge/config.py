@@ -43,6 +43,7 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
     listen = []               # e.g. ["tcp/0.0.0.0:7447"]
     connect = []              # e.g. ["tcp/192.168.1.10:7447"] (a router, in client mode)
     multicast_scouting = true
+    shared_memory = false     # Zenoh's shared-memory transport to peers on this host: ~27 MB more resident memory
     status_interval_s = 1.0
     config_file = ""          # a Zenoh JSON5 config (TLS, mTLS, user/password, access control); the keys above go on top
 
@@ -155,6 +156,7 @@ class ZenohConfig:
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=list)
     multicast_scouting: bool = True
+    shared_memory: bool = False
     status_interval_s: float = 1.0
     config_file: str = ""
 
@@ -358,7 +360,7 @@ def check_zenoh(z: ZenohConfig) -> None:
     if z.config_file and not Path(z.config_file).is_file():
         raise ConfigError(f"zenoh.config_file: {z.config_file} does not exist")
     try:
-        zenoh_config(z.mode, z.listen, z.connect, z.multicast_scouting, z.config_file)
+        zenoh_config(z.mode, z.listen, z.connect, z.multicast_scouting, z.config_file, z.shared_memory)
     except zenoh.ZError as exc:
         raise ConfigError(f"zenoh.config_file: {z.config_file}: {str(exc).splitlines()[0][:200]}") from None
 

@@ -170,7 +170,8 @@ class Daemon:
         feed = TrackerFeed(tracker)
         try:
             publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect,
-                                                                   cfg.zenoh.multicast_scouting, cfg.zenoh.config_file),
+                                                                   cfg.zenoh.multicast_scouting, cfg.zenoh.config_file,
+                                                                   cfg.zenoh.shared_memory),
                                   on_query=reader.wake)
         except (zenoh.ZError, RobotIdTaken) as exc:
             log.error("zenoh: %s", str(exc).splitlines()[0][:300])

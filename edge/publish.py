@@ -57,10 +57,16 @@ class RobotIdTaken(RuntimeError):
     """Another live daemon already publishes under this robot id."""
 
 
-def zenoh_config(mode: str, listen: list[str], connect: list[str], multicast_scouting: bool, config_file: str = "") -> zenoh.Config:
+def zenoh_config(mode: str, listen: list[str], connect: list[str], multicast_scouting: bool, config_file: str = "",
+                 shared_memory: bool = False) -> zenoh.Config:
     """A Zenoh config: ``config_file`` (any Zenoh JSON5 config: TLS, mTLS, user/password,
-    access control) when given, with our keys on top: mode and multicast scouting always,
-    listen and connect endpoints where any are set (else the file's stand)."""
+    access control) when given, with our keys on top: mode, multicast scouting and shared
+    memory always, listen and connect endpoints where any are set (else the file's stand).
+
+    Shared memory is off unless asked for: with it, a session and a peer on the same host
+    move every message over 3 kB (the track) through a 16 MB pool each maps, which cost
+    the daemon 27 MB of resident memory once a local subscriber took its tracks, for
+    messages it sends once a second."""
     config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     if listen:
@@ -68,6 +74,7 @@ def zenoh_config(mode: str, listen: list[str], connect: list[str], multicast_sco
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(connect))
     config.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
+    config.insert_json5("transport/shared_memory/enabled", json.dumps(shared_memory))
     return config
 
 

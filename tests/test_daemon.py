@@ -286,6 +286,33 @@ def test_publishing_does_not_wait_for_a_slow_subscriber(tiny_bundle, tiny_datase
     assert len(windows) * 5 >= 150 and published_all < 20
 
 
+def zenoh_shared_memory_maps() -> int:
+    return sum(line.endswith(".zenoh") for line in Path("/proc/self/maps").read_text().splitlines())
+
+
+@pytest.mark.parametrize("shared_memory", [False, True])
+def test_zenoh_maps_shared_memory_only_when_asked_for(shared_memory):
+    """Zenoh's shared-memory transport puts messages over 3 kB (a track is 9 kB) through
+    pools each session maps (27 MB resident in the daemon); ``zenoh.shared_memory`` is off
+    by default and tracks still arrive."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    before = zenoh_shared_memory_maps()
+    received: list[int] = []
+    with zenoh.open(zenoh_config("peer", [endpoint], [], False, "", shared_memory)) as daemon_side, \
+            zenoh.open(zenoh_config("peer", [], [endpoint], False, "", shared_memory)) as listener:
+        sub = listener.declare_subscriber("neurit/shm/track", lambda sample: received.append(len(sample.payload.to_bytes())))
+        publisher = daemon_side.declare_publisher("neurit/shm/track")
+        time.sleep(0.5)
+        for _ in range(20):
+            publisher.put(b"x" * 9000)
+            time.sleep(0.01)
+        wait_for(lambda: len(received) >= 20, 10, "the tracks")
+        mapped = zenoh_shared_memory_maps() - before
+        sub.undeclare()
+    assert received == [9000] * 20
+    assert (mapped > 0) == shared_memory
+
+
 def test_check_says_whether_run_would_start(tmp_path, tiny_bundle, serial_pty):
     ok = subprocess.run(python("edge.cli", "check", "--bundle", str(tiny_bundle), "--port", serial_pty),
                         capture_output=True, text=True, timeout=60, cwd=tmp_path)
