@@ -420,7 +420,7 @@ def test_latency_percentiles_of_nothing_are_none():
 
 def test_statuses_keep_their_interval_when_they_ride_with_windows(tmp_path, tiny_bundle, tiny_dataset):
     """A status goes out with a window near its time, else on its own: one per
-    ``status_interval_s`` (0.25 s here) on average, none more than an interval late."""
+    ``status_interval_s`` (0.25 s here) on average, no two more than two intervals apart."""
     recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
     emulator, daemon, endpoint = daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, "", speed="1")
     try:
