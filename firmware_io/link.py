@@ -9,6 +9,7 @@ same path, which may be a symlink re-pointed at a new device.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import queue
 import select
@@ -25,10 +26,12 @@ log = logging.getLogger(__name__)
 
 DEFAULT_BAUD = 921600
 BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit
-# What Linux's tty layer (N_TTY) holds unread; beyond it a device's bytes are lost, so the
-# reader never naps for more than half of it (0.12 s at 200 Hz of IMUSOL frames).
+# What Linux's tty layer (N_TTY) holds unread and the most one read returns. The driver's own
+# buffer behind it holds more (a pty 18 KB in all here), but how much differs by driver, so
+# the reader never naps for more than half of N_TTY's (0.12 s at 200 Hz of IMUSOL frames).
 TTY_BUFFER_BYTES = 4096
-RATE_SPAN_S = 0.02  # the shortest time between reads from which the reader estimates the stream's rate
+RATE_SPAN_S = 0.02  # the shortest span over which the reader measures the stream's rate
+RATE_MEMORY_S = 10.0  # how long a faster rate seen keeps shortening the naps
 
 
 def max_frame_rate_hz(baud: int, frame_bytes: int = IMUSOL_FRAME_LEN) -> float:
@@ -154,6 +157,41 @@ class SerialLink:
             return False
 
 
+class StreamRate:
+    """The rate at which a stream's bytes arrive, as the naps between reads should assume it.
+
+    Bytes are counted over spans of at least ``RATE_SPAN_S`` (one read's bytes measure a
+    frame's burst, not the stream), and a read is at most N_TTY's 4 KB whatever waits behind
+    it, so the bytes of the reads that drain a backlog count in the same span. The fastest
+    rate seen decays over ``RATE_MEMORY_S``: a stream that pauses (a stall, an emulator at
+    20x losing its core for a moment) must not make the naps nominal again just as it
+    resumes. Rates under 1.5 x ``nominal_bps`` count as nominal (frames make a short span
+    look a little fast now and then). ``nap_bps`` is None until a span has been measured.
+    """
+
+    def __init__(self, nominal_bps: float, now_s: float) -> None:
+        self.nominal_bps = nominal_bps
+        self.peak_bps: float | None = None
+        self._bytes = 0
+        self._since_s = now_s
+
+    def add(self, nbytes: int, now_s: float) -> None:
+        self._bytes += nbytes
+        span_s = now_s - self._since_s
+        if span_s < RATE_SPAN_S:
+            return
+        seen_bps = self._bytes / span_s
+        decayed_bps = 0.0 if self.peak_bps is None else self.peak_bps * math.exp(-span_s / RATE_MEMORY_S)
+        self.peak_bps = max(seen_bps, decayed_bps)
+        self._bytes, self._since_s = 0, now_s
+
+    @property
+    def nap_bps(self) -> float | None:
+        if self.peak_bps is None:
+            return None
+        return self.peak_bps if self.peak_bps > 1.5 * self.nominal_bps else self.nominal_bps
+
+
 @dataclass
 class ReaderStats:
     overrun_bytes: int = 0  # read but dropped: the consumer fell this far behind
@@ -175,7 +213,9 @@ class SerialReader:
     the stream's ``bytes_per_s``, the reader also naps until shortly (``early_s``) before
     the wanted bytes are due instead of waking for every frame on the way (a read and a
     wake-up cost ~0.1 ms of CPU each here), but never so long that the tty's buffer fills,
-    also when the stream comes faster than ``bytes_per_s`` (an emulator at 4x).
+    also when the stream comes faster than ``bytes_per_s`` (an emulator at 4x or 20x; see
+    ``StreamRate``). A read that comes back full means more waits: the next read follows at
+    once.
 
     The consumer calls ``frames_seen()`` whenever frames decode. Connected but without
     frames for ``stall_s``, the stream counts as stalled: the reader warns and calls
@@ -241,23 +281,20 @@ class SerialReader:
 
     def _run(self) -> None:
         held, held_since_s = bytearray(), 0.0
-        read_s, observed_bps = time.monotonic(), 0.0
+        rate = StreamRate(self.bytes_per_s, time.monotonic()) if self.bytes_per_s else None
+        backlog = False
         while not self.link.stop.is_set():
-            if self.bytes_per_s and self.link.connected and not self.stats.stalled:
-                # Naps trust the stream's nominal rate unless it was seen clearly faster (an
-                # emulator at 4x): then the buffer would fill. (Frames make the rate seen over
-                # a nap a little above the nominal one now and then; that is not "faster".)
-                bytes_per_s = observed_bps if observed_bps > 1.5 * self.bytes_per_s else self.bytes_per_s
-                nap_s = (self.wanted_bytes - len(held)) / bytes_per_s - self.early_s
+            if rate and rate.nap_bps and not backlog and self.link.connected and not self.stats.stalled:
+                nap_s = (self.wanted_bytes - len(held)) / rate.nap_bps - self.early_s
                 if held:
                     nap_s = min(nap_s, held_since_s + self.hold_s - time.monotonic())
                 if nap_s > 0:
-                    self.link.stop.wait(min(nap_s, TTY_BUFFER_BYTES / 2 / bytes_per_s))
-            chunk = self.link.read()
+                    self.link.stop.wait(min(nap_s, TTY_BUFFER_BYTES / 2 / rate.nap_bps))
+            chunk = self.link.read(TTY_BUFFER_BYTES)
             now = time.monotonic()
-            if now - read_s >= RATE_SPAN_S:  # shorter spans measure one frame's burst, not the stream
-                observed_bps = len(chunk) / (now - read_s)
-            read_s = now
+            backlog = len(chunk) >= TTY_BUFFER_BYTES - 1  # N_TTY keeps a byte of its 4 KB free
+            if rate:
+                rate.add(len(chunk), now)
             if chunk:
                 if not held:
                     held_since_s = now

@@ -19,7 +19,7 @@ from firmware_io.decoder import StreamDecoder, decode_capture
 from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
 from firmware_io.emulator import Ch110Emulator, FaultSpec, FaultSpecError
-from firmware_io.link import SerialLink, SerialReader, check_baud
+from firmware_io.link import SerialLink, SerialReader, StreamRate, check_baud
 from firmware_io.recording import to_samples, write_recording
 
 
@@ -288,6 +288,103 @@ def test_a_reader_waiting_for_a_whole_window_loses_nothing(tmp_path, speed):
     samples, stats = decode_capture(bytes(data), rate_hz=200)
     assert stats.dropped_samples == 0 and len(samples) >= len(recording.t_s) - 2
     assert handed <= 3 * 2 + 2  # every half second, not per read
+
+
+def test_the_stream_rate_counts_spans_not_reads_and_remembers_a_fast_stream_through_a_pause():
+    nominal = 16400.0
+    rate = StreamRate(nominal, now_s=0.0)
+    assert rate.nap_bps is None  # no naps before the rate is known
+    rate.add(82, 0.005)  # one frame's burst: too short a span to measure
+    assert rate.nap_bps is None
+    rate.add(246, 0.02)
+    assert rate.nap_bps == nominal  # 16.4 kB/s seen: nominal
+    rate.add(4095, 0.021)  # 20 ms at 20x: a full read, the rest 1 ms later (one read takes 4 KB at most)
+    rate.add(2465, 0.022)
+    rate.add(0, 0.04)
+    assert rate.nap_bps == pytest.approx(6560 / 0.02)
+    fast = rate.nap_bps
+    rate.add(0, 0.14)  # the stream pauses for 100 ms
+    assert rate.nap_bps == pytest.approx(fast * np.exp(-0.1 / 10.0))
+    rate.add(0, 30.0)  # and stays slow long enough to be forgotten
+    assert rate.nap_bps == nominal
+
+
+def test_a_reader_keeps_up_with_a_stream_twenty_times_its_nominal_rate_that_pauses(tmp_path):
+    """Real time through a pty, at 20x the nominal rate (the faults benchmark's soak speed):
+    a pty here holds 18 KB, 55 ms of this stream, so naps sized by the nominal rate lose bytes.
+    The reader must learn the rate before it naps, drain a backlog of full 4 KB reads without
+    napping between them, and keep the fast rate through the stream's pauses (two stalls of
+    100 ms here), when a read sees no bytes at all."""
+    recording = synthetic_recording(seconds=30)
+    link_path = str(tmp_path / "ch110")
+    data = bytearray()
+    with Running(Ch110Emulator(recording, link_path, speed=20.0, faults=FaultSpec.parse("stall=10:2,stall=20:2"))) as emulator:
+        with SerialLink(link_path) as link:
+            reader = SerialReader(link, hold_s=0.1, bytes_per_s=IMUSOL_FRAME_LEN * 200.0)
+            reader.wanted_bytes = 200 * IMUSOL_FRAME_LEN
+            reader.start()
+            quiet_since = None
+            while quiet_since is None or time.monotonic() - quiet_since < 0.5:
+                chunk, _ = reader.get(timeout_s=0.2)
+                if chunk:
+                    data += chunk
+                    reader.frames_seen()
+                elif emulator.finished.is_set() and quiet_since is None:
+                    quiet_since = time.monotonic()
+            link.stop.set()
+            reader.join()
+    samples, _ = decode_capture(bytes(data), rate_hz=200)
+    assert emulator.stats.overrun_bytes == 0
+    # Every frame from the first after the port opened, the stalls' left out.
+    stalled = ((recording.t_s >= 10) & (recording.t_s < 12)) | ((recording.t_s >= 20) & (recording.t_s < 22))
+    sent_t_s = recording.t_s[~stalled][: emulator.stats.frames_sent]
+    assert len(samples) > 0.9 * len(sent_t_s)
+    np.testing.assert_allclose(samples["t_s"], sent_t_s[-len(samples):], atol=1e-9)
+
+
+def test_a_reader_held_up_catches_up_at_once(tmp_path):
+    """At 20x, the reader's reads are held up for 45 ms in every 60, 15 times (as a busy interpreter
+    can keep its thread from running): 15 KB wait each time, and a read takes 4 KB at most.
+    Napping between those reads, as between any others, the reader would drain about 2 KB
+    per nap and the pty's 18 KB would overflow; reading again at once after a full read, it
+    loses nothing."""
+    recording = synthetic_recording(seconds=30)
+    link_path = str(tmp_path / "ch110")
+    data = bytearray()
+    free = threading.Event()
+    free.set()
+    with Running(Ch110Emulator(recording, link_path, speed=20.0)) as emulator:
+        with SerialLink(link_path) as link:
+            read = link.read
+            link.read = lambda max_bytes: free.wait() and read(max_bytes)
+            reader = SerialReader(link, hold_s=0.1, bytes_per_s=IMUSOL_FRAME_LEN * 200.0)
+            reader.wanted_bytes = 200 * IMUSOL_FRAME_LEN
+            reader.start()
+
+            def hold_up() -> None:  # from when the rate is known to before the stream's end
+                time.sleep(0.3)
+                for _ in range(15):
+                    free.clear()
+                    time.sleep(0.045)
+                    free.set()
+                    time.sleep(0.015)
+
+            threading.Thread(target=hold_up, daemon=True).start()
+            quiet_since = None
+            while quiet_since is None or time.monotonic() - quiet_since < 0.5:
+                chunk, _ = reader.get(timeout_s=0.2)
+                if chunk:
+                    data += chunk
+                    reader.frames_seen()
+                elif emulator.finished.is_set() and quiet_since is None:
+                    quiet_since = time.monotonic()
+            link.stop.set()
+            reader.join()
+    samples, _ = decode_capture(bytes(data), rate_hz=200)
+    assert emulator.stats.overrun_bytes == 0
+    sent_t_s = recording.t_s[: emulator.stats.frames_sent]
+    assert len(samples) > 0.9 * len(sent_t_s)  # from the first frame after the port opened
+    np.testing.assert_allclose(samples["t_s"], sent_t_s[-len(samples):], atol=1e-9)
 
 
 def test_a_woken_reader_hands_the_consumer_nothing_at_once():
