@@ -183,8 +183,10 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
     }
     result |= recovery(case, poses, work / "daemon.log", float(streamed.t_s[0]))
     # What the device could not hand over because the reader was behind (a UART loses these).
-    done = re.search(r"(\d+) overrun bytes", (work / "emulator.log").read_text())
+    done = re.search(r"(\d+) overrun bytes \(their frames due up to ([0-9.]+) ms before\)", (work / "emulator.log").read_text())
     result["device_overrun_bytes"] = int(done.group(1)) if done else None
+    # Over a few ms, the emulator was starved and caught up in a burst: the host's overrun, not the reader's.
+    result["device_overrun_frames_late_ms"] = float(done.group(2)) if done else None
     if disk:
         result["full_disk"] = disk.how
         disk.close()

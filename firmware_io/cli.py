@@ -50,9 +50,10 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     stats = emulator.run(stop)
     log.info(
-        "emulator done: %d frames sent, %d dropped, %d corrupted, %d stalled, %d garbage bytes, %d overrun bytes",
+        "emulator done: %d frames sent, %d dropped, %d corrupted, %d stalled, %d garbage bytes, %d overrun bytes "
+        "(their frames due up to %.1f ms before)",
         stats.frames_sent, stats.frames_dropped, stats.frames_corrupted, stats.frames_stalled,
-        stats.garbage_bytes, stats.overrun_bytes,
+        stats.garbage_bytes, stats.overrun_bytes, stats.overrun_late_s_max * 1000,
     )
     return 0
 

@@ -112,6 +112,10 @@ class EmulatorStats:
     mutes: int = 0
     garbage_bytes: int = 0
     overrun_bytes: int = 0
+    # How late (wall s) the emulator itself was with the frames the pty could not take: a
+    # starved emulator catches up in a burst that no UART could deliver, so an overrun
+    # that follows is the host's, not the reader's.
+    overrun_late_s_max: float = 0.0
     disconnects: int = 0
     commands: list[str] = field(default_factory=list)
 
@@ -170,6 +174,8 @@ class Ch110Emulator:
         # By default the device clock reads the recording's own times.
         self.time_offset_ms = int(round(recording.t_s[0] * 1000)) if time_offset_ms is None else int(time_offset_ms)
         self.stats = EmulatorStats()
+        self._late_s = 0.0  # how late the frames being written are, in wall s
+        self._overrunning = False
         # A device whose output was saved disabled starts sending, from the recording's
         # beginning, when a host enables it.
         self.streaming = not start_disabled
@@ -233,6 +239,7 @@ class Ch110Emulator:
                 due_t_s = device_origin + (time.monotonic() - wall_origin) * self.speed
             if not outgoing and self.streaming and device_t_s <= due_t_s:
                 count = max(1, min(BLOCK_FRAMES, int((due_t_s - device_t_s) * self.rate_hz) + 1))
+                self._late_s = (due_t_s - device_t_s) / self.speed if self.speed else 0.0
                 outgoing, device_t_s = self._frames(device_t_s, count)
             elif not self.streaming and device_t_s <= due_t_s:
                 device_t_s = due_t_s  # time runs on while the stream is off
@@ -327,8 +334,13 @@ class Ch110Emulator:
             written = 0
         rest = data[written:]
         if rest and self.speed is not None:
+            if not self._overrunning:  # once per episode: nobody reads, or the reader fell behind
+                log.warning("emulator: the pty is full, bytes are lost; the first were due %.1f ms before", self._late_s * 1000)
+            self._overrunning = True
             self.stats.overrun_bytes += len(rest)
+            self.stats.overrun_late_s_max = max(self.stats.overrun_late_s_max, self._late_s)
             return b""
+        self._overrunning = False
         return rest
 
     def _disconnect(self, duration_s: float, stop: threading.Event) -> None:

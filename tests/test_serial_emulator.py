@@ -5,6 +5,8 @@ import array
 import fcntl
 import json
 import os
+import re
+import signal
 import subprocess
 import sys
 import termios
@@ -192,6 +194,35 @@ def test_cli_emulate_record_and_decode(tmp_path):
     again = run_cli("record", "--port", link_path, "--out", str(capture), "--duration", "0.1")
     assert again.returncode == 2 and "refusing to overwrite" in again.stderr
     assert capture.stat().st_size > 0
+
+
+def test_the_emulator_says_whether_bytes_it_lost_were_late_already(tmp_path):
+    """Into a pty nobody reads, an emulator on time loses frames as they fall due; stopped
+    for 0.2 s (SIGSTOP: the host starved it), it then loses frames due 0.2 s before, and says
+    so, so that the faults benchmark can tell the host's overrun from the reader's."""
+    recording = synthetic_recording(seconds=20)
+    with Running(Ch110Emulator(recording, str(tmp_path / "unread"), speed=20.0)) as emulator:
+        assert emulator.finished.wait(10)
+    assert emulator.stats.overrun_bytes > 0 and emulator.stats.overrun_late_s_max < 0.05
+
+    seq = write_recording(tmp_path / "seq", recording)
+    link_path = str(tmp_path / "ch110")
+    process = subprocess.Popen([sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(seq),
+                                "--link", link_path, "--speed", "20"], stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 20
+        while not os.path.lexists(link_path) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.3)
+        process.send_signal(signal.SIGSTOP)
+        time.sleep(0.2)
+        process.send_signal(signal.SIGCONT)
+        summary = process.communicate(timeout=20)[1]
+    finally:
+        process.kill()
+        process.wait()
+    late_ms = float(re.search(r"overrun bytes \(their frames due up to ([0-9.]+) ms before\)", summary).group(1))
+    assert 150 < late_ms < 400, summary
 
 
 def test_cli_emulate_rejects_bad_input(tmp_path):
