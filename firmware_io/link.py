@@ -26,9 +26,11 @@ log = logging.getLogger(__name__)
 
 DEFAULT_BAUD = 921600
 BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit
-# What Linux's tty layer (N_TTY) holds unread and the most one read returns. The driver's own
-# buffer behind it holds more (a pty 18 KB in all here), but how much differs by driver, so
-# the reader never naps for more than half of N_TTY's (0.12 s at 200 Hz of IMUSOL frames).
+# What Linux's tty layer (N_TTY) holds unread, and the most one read returns. The driver's
+# flip buffer behind it holds more (a pty 12-20 KB in all here, depending on the writes; the
+# kernel lets a USB serial adapter's or a UART's hold up to 64 KB), but the reader never naps
+# for more than half of N_TTY's (0.12 s at 200 Hz of IMUSOL frames): the rest is its margin
+# for being held up.
 TTY_BUFFER_BYTES = 4096
 RATE_SPAN_S = 0.02  # the shortest span over which the reader measures the stream's rate
 RATE_MEMORY_S = 10.0  # how long a faster rate seen keeps shortening the naps
@@ -175,10 +177,12 @@ class StreamRate:
         self._bytes = 0
         self._since_s = now_s
 
-    def add(self, nbytes: int, now_s: float) -> None:
+    def add(self, nbytes: int, now_s: float, more_waiting: bool = False) -> None:
+        """A read's bytes; ``more_waiting`` when it came back full, so that the span goes on
+        until the backlog is drained."""
         self._bytes += nbytes
         span_s = now_s - self._since_s
-        if span_s < RATE_SPAN_S:
+        if span_s < RATE_SPAN_S or more_waiting:
             return
         seen_bps = self._bytes / span_s
         decayed_bps = 0.0 if self.peak_bps is None else self.peak_bps * math.exp(-span_s / RATE_MEMORY_S)
@@ -294,7 +298,7 @@ class SerialReader:
             now = time.monotonic()
             backlog = len(chunk) >= TTY_BUFFER_BYTES - 1  # N_TTY keeps a byte of its 4 KB free
             if rate:
-                rate.add(len(chunk), now)
+                rate.add(len(chunk), now, more_waiting=backlog)
             if chunk:
                 if not held:
                     held_since_s = now

@@ -338,11 +338,14 @@ def test_the_stream_rate_counts_spans_not_reads_and_remembers_a_fast_stream_thro
     assert rate.nap_bps == pytest.approx(fast * np.exp(-0.1 / 10.0))
     rate.add(0, 30.0)  # and stays slow long enough to be forgotten
     assert rate.nap_bps == nominal
+    rate.add(4095, 30.36, more_waiting=True)  # a nap of 0.36 s at the nominal rate: a full read,
+    rate.add(1809, 30.361)  # and the rest; both in one span, else 11.4 and then 30 kB/s
+    assert rate.peak_bps == pytest.approx(5904 / 0.361)
 
 
 def test_a_reader_keeps_up_with_a_stream_twenty_times_its_nominal_rate_that_pauses(tmp_path):
     """Real time through a pty, at 20x the nominal rate (the faults benchmark's soak speed):
-    a pty here holds 18 KB, 55 ms of this stream, so naps sized by the nominal rate lose bytes.
+    a pty here holds 14-20 KB, 45-60 ms of this stream, so naps sized by the nominal rate lose bytes.
     The reader must learn the rate before it naps, drain a backlog of full 4 KB reads without
     napping between them, and keep the fast rate through the stream's pauses (two stalls of
     100 ms here), when a read sees no bytes at all."""
@@ -377,7 +380,7 @@ def test_a_reader_held_up_catches_up_at_once(tmp_path):
     """At 20x, the reader's reads are held up for 45 ms in every 60, 15 times (as a busy interpreter
     can keep its thread from running): 15 KB wait each time, and a read takes 4 KB at most.
     Napping between those reads, as between any others, the reader would drain about 2 KB
-    per nap and the pty's 18 KB would overflow; reading again at once after a full read, it
+    per nap and the pty (14-20 KB here) would overflow; reading again at once after a full read, it
     loses nothing."""
     recording = synthetic_recording(seconds=30)
     link_path = str(tmp_path / "ch110")
