@@ -193,8 +193,11 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
     # After the first minute (model load, allocator pools, onnxruntime arenas).
     settled = [kb for t, kb in rss if t > 60]
     if len(settled) > 1:
+        # Its course, to tell a leak (a steady rise) from the heap settling (a rise that levels off).
+        tenths = [settled[round(k * (len(settled) - 1) / 10)] for k in range(11)]
         result["rss_mb"] = {"first": round(settled[0] / 1024, 1), "last": round(settled[-1] / 1024, 1),
-                            "max": round(max(settled) / 1024, 1), "samples": len(settled)}
+                            "max": round(max(settled) / 1024, 1), "samples": len(settled),
+                            "by_tenth_of_run": [round(kb / 1024, 2) for kb in tenths]}
         result["rss_growth_after_warmup_mb"] = round((settled[-1] - settled[0]) / 1024, 2)
     if statuses:
         result["model_latency_ms"] = last.get("latency_ms", {}).get("model")
