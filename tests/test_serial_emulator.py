@@ -260,33 +260,46 @@ def test_a_muted_device_stays_silent_until_enabled(tmp_path):
     assert len(after) > 100 and after["t_s"][0] > 1.9  # the clock ran on while the output was off
 
 
+def take_until_quiet(reader: SerialReader, emulator: Ch110Emulator, quiet_s: float) -> list[bytes]:
+    """Every hand-over of a started ``reader`` until ``quiet_s`` after the emulator finished
+    (the last bytes wait the reader's hold); then the reader is stopped."""
+    chunks, quiet_since = [], None
+    while quiet_since is None or time.monotonic() - quiet_since < quiet_s:
+        chunk, _ = reader.get(timeout_s=0.2)
+        if chunk:
+            chunks.append(chunk)
+            reader.frames_seen()
+        elif emulator.finished.is_set() and quiet_since is None:
+            quiet_since = time.monotonic()
+    reader.link.stop.set()
+    reader.join()
+    return chunks
+
+
+def assert_every_frame_since_the_port_opened(samples: np.ndarray, sent_t_s: np.ndarray) -> None:
+    """The samples are the sent frames' from the first after the port opened to the last."""
+    assert len(samples) > 0.9 * len(sent_t_s)
+    np.testing.assert_allclose(samples["t_s"], sent_t_s[-len(samples):], atol=1e-9)
+
+
 def test_the_reader_hands_bytes_over_when_the_consumer_wants_them(tmp_path):
     """Real time through a pty: with four frames wanted, the reader hands over once per four
     frames, not once per frame, and loses nothing."""
     recording = synthetic_recording(seconds=2)
     link_path = str(tmp_path / "ch110")
     wanted = 4 * IMUSOL_FRAME_LEN
-    handed, data = [], bytearray()
     with Running(Ch110Emulator(recording, link_path, speed=1.0)) as emulator:
         with SerialLink(link_path) as link:
             reader = SerialReader(link, hold_s=0.1, bytes_per_s=IMUSOL_FRAME_LEN * 200.0)
             reader.wanted_bytes = wanted
             reader.start()
-            quiet_since = None
-            while quiet_since is None or time.monotonic() - quiet_since < 0.5:  # the last bytes wait hold_s
-                chunk, _ = reader.get(timeout_s=0.2)
-                if chunk:
-                    handed.append(len(chunk))
-                    data += chunk
-                elif emulator.finished.is_set() and quiet_since is None:
-                    quiet_since = time.monotonic()
-            link.stop.set()
-            reader.join()
-    samples, _ = decode_capture(bytes(data))
+            chunks = take_until_quiet(reader, emulator, 0.5)
+    samples, _ = decode_capture(b"".join(chunks))
     # From the first frame after the port opened (the emulator streams from its start) to the last.
     assert len(samples) >= len(recording.t_s) - 2
     np.testing.assert_allclose(samples["t_s"], recording.t_s[-len(samples):], atol=1e-9)
     frames = len(samples)
+    handed = [len(chunk) for chunk in chunks]
     assert len(handed) <= frames / 3  # a hand-over per frame would be `frames`
     assert sum(size >= wanted for size in handed) >= len(handed) - 2  # the first bytes and the last may be fewer
 
@@ -299,26 +312,15 @@ def test_a_reader_waiting_for_a_whole_window_loses_nothing(tmp_path, speed):
     stream runs faster than its nominal rate (an emulator at 4x)."""
     recording = synthetic_recording(seconds=3)
     link_path = str(tmp_path / "ch110")
-    handed, data = 0, bytearray()
     with Running(Ch110Emulator(recording, link_path, speed=speed)) as emulator:
         with SerialLink(link_path) as link:
             reader = SerialReader(link, hold_s=0.5, bytes_per_s=IMUSOL_FRAME_LEN * 200.0)
             reader.wanted_bytes = 200 * IMUSOL_FRAME_LEN
             reader.start()
-            quiet_since = None
-            while quiet_since is None or time.monotonic() - quiet_since < 1.0:
-                chunk, _ = reader.get(timeout_s=0.2)
-                if chunk:
-                    handed += 1
-                    data += chunk
-                    reader.frames_seen()
-                elif emulator.finished.is_set() and quiet_since is None:
-                    quiet_since = time.monotonic()
-            link.stop.set()
-            reader.join()
-    samples, stats = decode_capture(bytes(data), rate_hz=200)
+            chunks = take_until_quiet(reader, emulator, 1.0)
+    samples, stats = decode_capture(b"".join(chunks), rate_hz=200)
     assert stats.dropped_samples == 0 and len(samples) >= len(recording.t_s) - 2
-    assert handed <= 3 * 2 + 2  # every half second, not per read
+    assert len(chunks) <= 3 * 2 + 2  # every half second, not per read
 
 
 def test_the_stream_rate_counts_spans_not_reads_and_remembers_a_fast_stream_through_a_pause():
@@ -351,29 +353,16 @@ def test_a_reader_keeps_up_with_a_stream_twenty_times_its_nominal_rate_that_paus
     100 ms here), when a read sees no bytes at all."""
     recording = synthetic_recording(seconds=30)
     link_path = str(tmp_path / "ch110")
-    data = bytearray()
     with Running(Ch110Emulator(recording, link_path, speed=20.0, faults=FaultSpec.parse("stall=10:2,stall=20:2"))) as emulator:
         with SerialLink(link_path) as link:
             reader = SerialReader(link, hold_s=0.1, bytes_per_s=IMUSOL_FRAME_LEN * 200.0)
             reader.wanted_bytes = 200 * IMUSOL_FRAME_LEN
             reader.start()
-            quiet_since = None
-            while quiet_since is None or time.monotonic() - quiet_since < 0.5:
-                chunk, _ = reader.get(timeout_s=0.2)
-                if chunk:
-                    data += chunk
-                    reader.frames_seen()
-                elif emulator.finished.is_set() and quiet_since is None:
-                    quiet_since = time.monotonic()
-            link.stop.set()
-            reader.join()
-    samples, _ = decode_capture(bytes(data), rate_hz=200)
+            chunks = take_until_quiet(reader, emulator, 0.5)
+    samples, _ = decode_capture(b"".join(chunks), rate_hz=200)
     assert emulator.stats.overrun_bytes == 0
-    # Every frame from the first after the port opened, the stalls' left out.
     stalled = ((recording.t_s >= 10) & (recording.t_s < 12)) | ((recording.t_s >= 20) & (recording.t_s < 22))
-    sent_t_s = recording.t_s[~stalled][: emulator.stats.frames_sent]
-    assert len(samples) > 0.9 * len(sent_t_s)
-    np.testing.assert_allclose(samples["t_s"], sent_t_s[-len(samples):], atol=1e-9)
+    assert_every_frame_since_the_port_opened(samples, recording.t_s[~stalled][: emulator.stats.frames_sent])
 
 
 def test_a_reader_held_up_catches_up_at_once(tmp_path):
@@ -384,7 +373,6 @@ def test_a_reader_held_up_catches_up_at_once(tmp_path):
     loses nothing."""
     recording = synthetic_recording(seconds=30)
     link_path = str(tmp_path / "ch110")
-    data = bytearray()
     free = threading.Event()
     free.set()
     with Running(Ch110Emulator(recording, link_path, speed=20.0)) as emulator:
@@ -404,21 +392,10 @@ def test_a_reader_held_up_catches_up_at_once(tmp_path):
                     time.sleep(0.015)
 
             threading.Thread(target=hold_up, daemon=True).start()
-            quiet_since = None
-            while quiet_since is None or time.monotonic() - quiet_since < 0.5:
-                chunk, _ = reader.get(timeout_s=0.2)
-                if chunk:
-                    data += chunk
-                    reader.frames_seen()
-                elif emulator.finished.is_set() and quiet_since is None:
-                    quiet_since = time.monotonic()
-            link.stop.set()
-            reader.join()
-    samples, _ = decode_capture(bytes(data), rate_hz=200)
+            chunks = take_until_quiet(reader, emulator, 0.5)
+    samples, _ = decode_capture(b"".join(chunks), rate_hz=200)
     assert emulator.stats.overrun_bytes == 0
-    sent_t_s = recording.t_s[: emulator.stats.frames_sent]
-    assert len(samples) > 0.9 * len(sent_t_s)  # from the first frame after the port opened
-    np.testing.assert_allclose(samples["t_s"], sent_t_s[-len(samples):], atol=1e-9)
+    assert_every_frame_since_the_port_opened(samples, recording.t_s[: emulator.stats.frames_sent])
 
 
 def test_a_woken_reader_hands_the_consumer_nothing_at_once():
