@@ -26,8 +26,8 @@ import numpy as np
 
 from edge.pipeline import IDENTITY_QUAT, WindowResult
 from edge.trajectory import body_yaw_rad
-from edge.uncertainty import Extent, extent_along
-from firmware_io.rotations import quat_rotate, rotate_planar
+from edge.uncertainty import Extent, extent_of_one
+from firmware_io.rotations import quat_rotate, rotate_planar, rotate_planar_one
 
 VELOCITY_AVERAGE_S = 0.1
 
@@ -42,14 +42,14 @@ class OdometryState:
     yaw_rad: float
     vel_body_mps: tuple[float, float]  # forward, lateral
     gyro_body_radps: tuple[float, float, float]
-    extent: np.ndarray  # (3,) elapsed_s, distance_m, turned_rad
+    extent: tuple[float, float, float]  # elapsed_s, distance_m, turned_rad
 
     @classmethod
     def from_window(cls, result: WindowResult, index: int = -1) -> "OdometryState":
         yaw = float(result.heading_rad[index])
         forward, lateral = rotate_planar(result.vel_mps[index], -yaw)
         return cls(float(result.pos_m[index, 0]), float(result.pos_m[index, 1]), yaw, (float(forward), float(lateral)),
-                   tuple(float(g) for g in result.gyro_body_radps[index]), np.asarray(result.extent[index]))
+                   tuple(float(g) for g in result.gyro_body_radps[index]), tuple(float(v) for v in result.extent[index]))
 
 
 @dataclass(frozen=True)
@@ -68,19 +68,19 @@ class HighRateOdometry:
         self.mount_quat_bs = np.asarray(mount_quat_bs, dtype=np.float64)
         self._mounted = not np.array_equal(self.mount_quat_bs, IDENTITY_QUAT)
         self.largest_step_m = 0.0
-        self._vel_body = np.zeros(2)
+        self._vel_body = (0.0, 0.0)  # forward, lateral
         self._base_t: float | None = None  # the last window's end: where propagation starts
-        self._base_pos = np.zeros(2)
+        self._base_pos = (0.0, 0.0)
         self._base_extent: Extent | None = None
         # Samples since the last window's end: (t_s, yaw_rad), so that a new window re-propagates them.
         self._since_t: list[float] = []
         self._since_yaw: list[float] = []
-        self._pos = np.zeros(2)  # propagated from the base through them
+        self._pos = (0.0, 0.0)  # propagated from the base through them
         self._count = 0
-        self._correction = np.zeros(2)
+        self._correction = (0.0, 0.0)
         self._correction_t = 0.0
-        self._last_emitted: np.ndarray | None = None
-        self._last_correction = np.zeros(2)
+        self._emitted = False
+        self._last_correction = (0.0, 0.0)
 
     def samples_to_pose(self) -> int:
         """How many more samples until the next pose is due."""
@@ -102,72 +102,78 @@ class HighRateOdometry:
                 last = t_i
         if not accepted:
             return []
-        # One numpy pass per batch, the path kept as it grows: re-summing every sample since
-        # the window at each pose was most of the daemon's odometry CPU at 50 Hz. The batch
-        # is a few samples, so numpy's cost is per call: slices where every sample counts.
+        # The batch is a few samples, 50 times a second: numpy's cost is per call, and on
+        # a core that slept in between each call runs ~20 x slower than warm. So a few
+        # numpy calls for the batch's columns and the propagation in Python floats
+        # (the path kept as it grows: re-summing every sample since the window at each
+        # pose was most of the daemon's odometry CPU at 50 Hz).
         rows = slice(None) if len(accepted) == len(t) else accepted
-        yaw = body_yaw_rad(samples["quat_wxyz"][rows], self.mount_quat_bs)
+        yaw = body_yaw_rad(samples["quat_wxyz"][rows], self.mount_quat_bs).tolist()
         gyro = samples["gyro_radps"][rows]
         if self._mounted:
             gyro = quat_rotate(self.mount_quat_bs, gyro)
-        path = self._pos + np.cumsum(rotate_planar(self._vel_body, yaw) * np.asarray(dt)[:, None], axis=0)
-        self._pos = path[-1]
+        gyro = gyro.tolist()
         arrival = samples["host_t_s"][rows].tolist()
-        yaw_list = yaw.tolist()
+        forward, lateral = self._vel_body
+        x, y = self._pos
         poses = []
         for k, i in enumerate(accepted):
+            x_step, y_step = rotate_planar_one(forward, lateral, yaw[k])
+            x += x_step * dt[k]
+            y += y_step * dt[k]
             self._since_t.append(t[i])
-            self._since_yaw.append(yaw_list[k])
+            self._since_yaw.append(yaw[k])
             self._count += 1
             if self._count % self.every == 0:
-                poses.append(self._emit(arrival[k], gyro[k], path[k]))
+                poses.append(self._emit(arrival[k], gyro[k], x, y))
+        self._pos = (x, y)
         return poses
 
     def on_window(self, result: WindowResult) -> None:
         """Re-base on the window's pose at its last sample; the correction fades from here."""
         t_end = float(result.t_s[-1])
-        shown = self._pos + self._left_correction() if self._since_t else None
+        shown = self._shown() if self._since_t else None
         keep = [i for i, t in enumerate(self._since_t) if t > t_end]
         self._since_t = [self._since_t[i] for i in keep]
         self._since_yaw = [self._since_yaw[i] for i in keep]
         recent = result.t_s >= t_end - VELOCITY_AVERAGE_S
-        self._vel_body = rotate_planar(result.vel_mps[recent], -result.heading_rad[recent]).mean(axis=0)
-        self._base_t, self._base_pos = t_end, result.pos_m[-1].astype(np.float64)
-        self._base_extent = Extent(t_end, (float(self._base_pos[0]), float(self._base_pos[1])), float(result.heading_rad[-1]),
-                                   *(float(v) for v in result.extent[-1]))
-        self._pos = self._propagated() if self._since_t else self._base_pos.copy()
+        forward, lateral = rotate_planar(result.vel_mps[recent], -result.heading_rad[recent]).mean(axis=0).tolist()
+        self._vel_body = (forward, lateral)
+        self._base_t, self._base_pos = t_end, (float(result.pos_m[-1, 0]), float(result.pos_m[-1, 1]))
+        self._base_extent = Extent(t_end, self._base_pos, float(result.heading_rad[-1]), *(float(v) for v in result.extent[-1]))
+        self._pos = self._propagated() if self._since_t else self._base_pos
         if shown is not None:
-            self._correction = shown - self._pos
+            self._correction = (shown[0] - self._pos[0], shown[1] - self._pos[1])
             self._correction_t = self._since_t[-1] if self._since_t else t_end
             # on the new base the pose last shown sits at the whole correction: steps count from there
             self._last_correction = self._correction
 
-    def _propagated(self) -> np.ndarray:
+    def _propagated(self) -> tuple[float, float]:
         """The position after the samples since the base, propagated afresh from it."""
         dt = np.diff(np.asarray([self._base_t] + self._since_t))
-        return self._base_pos + np.sum(rotate_planar(self._vel_body, np.asarray(self._since_yaw)) * dt[:, None], axis=0)
+        steps = np.sum(rotate_planar(self._vel_body, np.asarray(self._since_yaw)) * dt[:, None], axis=0)
+        return self._base_pos[0] + float(steps[0]), self._base_pos[1] + float(steps[1])
 
-    def _left_correction(self) -> np.ndarray:
+    def _left_correction(self) -> tuple[float, float]:
         t = self._since_t[-1] if self._since_t else self._base_t
         fade = max(0.0, 1.0 - (t - self._correction_t) / self.blend_s) if self.blend_s > 0 else 0.0
-        return self._correction * fade
+        return self._correction[0] * fade, self._correction[1] * fade
 
-    def _emit(self, arrival_s: float, gyro_body: np.ndarray, propagated: np.ndarray) -> HighRatePose:
-        correction = self._left_correction()
-        pos = propagated + correction
-        if self._last_emitted is not None:
-            step = correction - self._last_correction
-            self.largest_step_m = max(self.largest_step_m, math.hypot(step[0], step[1]))
-        self._last_emitted, self._last_correction = pos, correction
-        yaw = self._since_yaw[-1]
-        extent = self._extent_now(pos, yaw)
-        forward, lateral = self._vel_body.tolist()
-        state = OdometryState(float(pos[0]), float(pos[1]), yaw, (forward, lateral), tuple(gyro_body.tolist()), extent)
-        return HighRatePose(self._since_t[-1], arrival_s, state, math.hypot(correction[0], correction[1]))
+    def _shown(self) -> tuple[float, float]:
+        """The pose a consumer would see now: the propagation plus what is left of the correction."""
+        dx, dy = self._left_correction()
+        return self._pos[0] + dx, self._pos[1] + dy
 
-    def _extent_now(self, pos: np.ndarray, yaw: float) -> np.ndarray:
-        extent, _ = extent_along(np.array([self._since_t[-1]]), pos[None], np.array([yaw]), self._base_extent)
-        return extent[0]
+    def _emit(self, arrival_s: float, gyro_body: list[float], x_m: float, y_m: float) -> HighRatePose:
+        dx, dy = self._left_correction()
+        x_m, y_m = x_m + dx, y_m + dy
+        if self._emitted:
+            self.largest_step_m = max(self.largest_step_m, math.hypot(dx - self._last_correction[0], dy - self._last_correction[1]))
+        self._emitted, self._last_correction = True, (dx, dy)
+        t, yaw = self._since_t[-1], self._since_yaw[-1]
+        extent = (0.0, 0.0, 0.0) if self._base_extent is None else extent_of_one(t, x_m, y_m, yaw, self._base_extent)[0]
+        state = OdometryState(x_m, y_m, yaw, self._vel_body, tuple(gyro_body), extent)
+        return HighRatePose(t, arrival_s, state, math.hypot(dx, dy))
 
 
 def highrate_track(odometry: HighRateOdometry, samples: np.ndarray, windows: list[WindowResult],

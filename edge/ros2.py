@@ -111,7 +111,7 @@ def serialize(message, ros_type: str) -> bytes:
 def prepare_serialisers(covariance: CovarianceModel) -> None:
     """Serialise one message of each type: rosbags generates a type's serialiser at its first
     use (~40 ms), which would otherwise delay the first poses the daemon publishes."""
-    state = OdometryState(0.0, 0.0, 0.0, (0.0, 0.0), (0.0, 0.0, 0.0), np.zeros(3))
+    state = OdometryState(0.0, 0.0, 0.0, (0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     sample = np.zeros((), dtype=[("quat_wxyz", "<f4", (4,)), ("gyro_radps", "<f4", (3,)), ("acc_mps2", "<f4", (3,))])
     serialize(odometry_message(state, 0, "odom", "base_link", covariance), ODOMETRY)
     serialize(tf_message(state, 0, "odom", "base_link"), TF_MESSAGE)
@@ -167,8 +167,9 @@ def diagnostics_message(status: dict, time_ns: int, node: str):
 
 
 def odometry_message(state: OdometryState, time_ns: int, odom_frame: str, base_frame: str, covariance: CovarianceModel):
-    pos_var = float(covariance.position_variance_m2(state.extent))
-    yaw_var = float(covariance.heading_variance_rad2(state.extent))
+    extent = np.asarray(state.extent)
+    pos_var = float(covariance.position_variance_m2(extent))
+    yaw_var = float(covariance.heading_variance_rad2(extent))
     pose = _T["geometry_msgs/msg/Pose"](position=_T["geometry_msgs/msg/Point"](x=state.x_m, y=state.y_m, z=0.0),
                                         orientation=_yaw_quaternion(state.yaw_rad))
     twist = _T["geometry_msgs/msg/Twist"](linear=_vector((*state.vel_body_mps, 0.0)), angular=_vector(state.gyro_body_radps))

@@ -63,7 +63,8 @@ def extent_along(t_s: np.ndarray, pos_m: np.ndarray, heading_rad: np.ndarray,
     """Per sample ``(elapsed_s, distance_m, turned_rad)`` (N, 3), carried on from ``previous``
     (None: these samples start the track), and the extent to carry on from."""
     if previous is not None and len(t_s) == 1:  # the 50 Hz odometry's one pose: no arrays to build
-        return _extent_of_one(float(t_s[0]), float(pos_m[0][0]), float(pos_m[0][1]), float(heading_rad[0]), previous)
+        extent, last = extent_of_one(float(t_s[0]), float(pos_m[0][0]), float(pos_m[0][1]), float(heading_rad[0]), previous)
+        return np.array([extent]), last
     t_s = np.asarray(t_s, dtype=np.float64)
     pos_m = np.asarray(pos_m, dtype=np.float64)
     heading_rad = np.asarray(heading_rad, dtype=np.float64)
@@ -81,12 +82,15 @@ def extent_along(t_s: np.ndarray, pos_m: np.ndarray, heading_rad: np.ndarray,
     return extent, last
 
 
-def _extent_of_one(t_s: float, x_m: float, y_m: float, heading_rad: float, previous: Extent) -> tuple[np.ndarray, Extent]:
-    turn_rad = abs(float(wrap_angle(heading_rad - previous.heading_rad)))
+def extent_of_one(t_s: float, x_m: float, y_m: float, heading_rad: float,
+                  previous: Extent) -> tuple[tuple[float, float, float], Extent]:
+    """``extent_along`` of one sample in Python floats (the 50 Hz odometry's pose): the
+    sample's ``(elapsed_s, distance_m, turned_rad)`` and the extent to carry on from."""
+    turn_rad = abs(wrap_angle(heading_rad - previous.heading_rad))
     extent = (previous.elapsed_s + (t_s - previous.t_s),
               previous.distance_m + math.hypot(x_m - previous.pos_m[0], y_m - previous.pos_m[1]),
               previous.turned_rad + turn_rad)
-    return np.array([extent]), Extent(t_s, (x_m, y_m), heading_rad, *extent)
+    return extent, Extent(t_s, (x_m, y_m), heading_rad, *extent)
 
 
 @dataclass(frozen=True)

@@ -134,8 +134,17 @@ def rotate_planar(v: np.ndarray, angle_rad) -> np.ndarray:
     return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
 
 
+def rotate_planar_one(x: float, y: float, angle_rad: float) -> tuple[float, float]:
+    """``rotate_planar`` of one vector in Python floats: the 50 Hz odometry turns a few a
+    batch, where numpy's per-call cost would be most of the work."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return c * x - s * y, s * x + c * y
+
+
 def wrap_angle(angle_rad) -> np.ndarray:
-    """Wrap to [-pi, pi)."""
+    """Wrap to [-pi, pi); a Python float stays one (Python's % takes the divisor's sign, as numpy's)."""
+    if isinstance(angle_rad, float):
+        return (angle_rad + math.pi) % (2 * math.pi) - math.pi
     return (np.asarray(angle_rad) + np.pi) % (2 * np.pi) - np.pi
 
 

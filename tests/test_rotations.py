@@ -49,8 +49,14 @@ def test_tilt_error_ignores_yaw_and_measures_a_tilt(rng):
 
 
 def test_angles_wrap_and_interpolate_the_short_way(rng):
-    a = wrap_angle(rng.uniform(-20, 20, 1000))
+    raw = rng.uniform(-20, 20, 1000)
+    a = wrap_angle(raw)
     assert a.min() >= -np.pi and a.max() < np.pi
+    # one Python float (the 50 Hz odometry's) wraps as the array does, and stays a float
+    for angle in [*raw[:50].tolist(), np.pi, -np.pi, 3 * np.pi, 0.0]:
+        assert type(wrap_angle(angle)) is float
+        assert wrap_angle(angle) == pytest.approx(float(wrap_angle(np.array([angle]))[0]), abs=1e-12)
+    assert wrap_angle(np.pi) == pytest.approx(-np.pi)
     mid = interpolate_angle(np.array([0.0, 1.0]), np.array([np.pi - 0.1, -np.pi + 0.1]), np.array([0.5]))
     assert abs(abs(mid[0]) - np.pi) < 1e-9
 
@@ -69,7 +75,7 @@ def test_gyro_integration_of_a_constant_rate_matches_the_closed_form():
 
 
 def test_planar_rotation_turns_counter_clockwise_and_back():
-    from firmware_io.rotations import rotate_planar
+    from firmware_io.rotations import rotate_planar, rotate_planar_one
 
     np.testing.assert_allclose(rotate_planar([1.0, 0.0], np.pi / 2), [0.0, 1.0], atol=1e-12)
     v = np.random.default_rng(0).standard_normal((50, 2))
@@ -78,3 +84,6 @@ def test_planar_rotation_turns_counter_clockwise_and_back():
     assert turned.shape == (50, 2)
     np.testing.assert_allclose(rotate_planar(turned, -yaw), v, atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(turned, axis=1), np.linalg.norm(v, axis=1))
+    # one vector in Python floats, as the 50 Hz odometry turns it
+    one = [rotate_planar_one(x, y, a) for (x, y), a in zip(v.tolist(), yaw.tolist())]
+    np.testing.assert_allclose(one, turned, atol=1e-12)

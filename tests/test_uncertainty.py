@@ -25,7 +25,7 @@ def test_the_extent_streams_window_by_window_as_over_the_whole_track():
     heading = np.cumsum(rng.normal(0, 0.02, 2000))
     whole, _ = extent_along(t, pos, heading)
     parts, previous = [], None
-    for piece in np.split(np.arange(2000), [200, 400, 1400]):
+    for piece in np.split(np.arange(2000), [200, 201, 202, 400, 1400, 1401]):  # and single samples, as the 50 Hz odometry's
         part, previous = extent_along(t[piece], pos[piece], heading[piece], previous)
         parts.append(part)
     np.testing.assert_allclose(np.concatenate(parts), whole, atol=1e-9)
