@@ -199,6 +199,15 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
                             "max": round(max(settled) / 1024, 1), "samples": len(settled),
                             "by_tenth_of_run": [round(kb / 1024, 2) for kb in tenths]}
         result["rss_growth_after_warmup_mb"] = round((settled[-1] - settled[0]) / 1024, 2)
+    # malloc's account over the same course: memory in use rising is a leak; the heap growing with it in use flat,
+    # fragmentation. A status may come while a step's intermediates are held (+-1.5 MB), so each tenth gives its least
+    # in use (and Python's blocks) and its largest heap.
+    heap = [s["memory"] for s in statuses if s.get("uptime_s", 0) > 60 and s.get("memory", {}).get("heap_in_use_mb") is not None]
+    if len(heap) >= 10:
+        tenths = np.array_split(np.array([[m["heap_in_use_mb"], m["heap_in_use_mb"] + m["heap_free_mb"], m["python_blocks"]] for m in heap]), 10)
+        result["heap_by_tenth_of_run"] = {"least_in_use_mb": [round(float(t[:, 0].min()), 2) for t in tenths],
+                                          "largest_heap_mb": [round(float(t[:, 1].max()), 2) for t in tenths],
+                                          "least_python_blocks": [int(t[:, 2].min()) for t in tenths]}
     if statuses:
         result["model_latency_ms"] = last.get("latency_ms", {}).get("model")
         settled = [s for s in statuses if s.get("windows", 0) >= 600]  # the rolling percentiles span 600 windows

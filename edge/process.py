@@ -6,6 +6,7 @@ import ctypes
 import os
 import platform
 import resource
+import sys
 from pathlib import Path
 
 _PAGE_BYTES = os.sysconf("SC_PAGE_SIZE")
@@ -21,17 +22,40 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def memory_mb() -> dict[str, float]:
-    """Resident memory now and the peak, MB. The daemon asks once a second: ``statm`` and
-    ``getrusage`` cost 8 us here, parsing ``/proc/self/status`` 29 us (and 300 in the
-    running daemon)."""
+def memory_mb() -> dict[str, float | None]:
+    """Resident memory now and the peak, MB, malloc's heap (``heap_mb``) and the blocks
+    Python's own allocator has handed out. The daemon
+    asks once a second: ``statm`` and ``getrusage`` cost 8 us here, parsing
+    ``/proc/self/status`` 29 us (and 300 in the running daemon)."""
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     try:
         with open("/proc/self/statm", "rb") as statm:
             rss = int(statm.read().split()[1]) * _PAGE_BYTES / 2**20
     except (OSError, ValueError, IndexError):
         rss = peak
-    return {"rss_mb": round(rss, 1), "peak_rss_mb": round(max(peak, rss), 1)}
+    # Python's small objects live in its own arenas, outside malloc's heap: their count is Python's.
+    return {"rss_mb": round(rss, 1), "peak_rss_mb": round(max(peak, rss), 1), **heap_mb(), "python_blocks": sys.getallocatedblocks()}
+
+
+class _MallInfo2(ctypes.Structure):
+    """glibc's ``struct mallinfo2`` (malloc.h), every field a size_t."""
+
+    _fields_ = [(name, ctypes.c_size_t) for name in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+
+def heap_mb() -> dict[str, float | None]:
+    """malloc's own account, MB: ``heap_in_use_mb``, what the program holds (its mmapped
+    blocks included), and ``heap_free_mb``, what malloc keeps free inside its heap. Resident
+    memory alone cannot tell a leak (in use rising) from a heap that fragments (free rising
+    with it). None where the C library is not glibc 2.33 or later (``mallinfo2``)."""
+    libc = _glibc_malloc()
+    mallinfo2 = getattr(libc, "mallinfo2", None) if libc else None
+    if mallinfo2 is None:
+        return {"heap_in_use_mb": None, "heap_free_mb": None}
+    mallinfo2.restype = _MallInfo2
+    info = mallinfo2()
+    return {"heap_in_use_mb": round((info.uordblks + info.hblkhd) / 2**20, 2), "heap_free_mb": round(info.fordblks / 2**20, 2)}
 
 
 def process_age_s() -> float | None:

@@ -1,6 +1,7 @@
 """How the daemon's process holds memory: one malloc arena for its threads, freed memory returned."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import textwrap
@@ -61,3 +62,28 @@ def test_freed_memory_goes_back_to_the_system():
     assert done.returncode == 0, done.stderr
     before_mb, after_mb = (float(v) for v in done.stdout.split())
     assert before_mb - after_mb > 30
+
+
+# The same 50 MB held, then all but every 50th block freed: malloc's account of its heap.
+HEAP_ACCOUNT = textwrap.dedent("""
+    import json
+    from edge.process import memory_mb
+    start = memory_mb()
+    blocks = [bytearray(10_000) for _ in range(5000)]
+    held = memory_mb()
+    kept = blocks[::50]
+    del blocks
+    print(json.dumps([start, held, memory_mb()]))
+""")
+
+
+@pytest.mark.skipif(_glibc_malloc() is None or not hasattr(_glibc_malloc(), "mallinfo2"), reason="mallinfo2 is glibc 2.33's")
+def test_the_heap_account_tells_memory_in_use_from_memory_kept_free():
+    done = subprocess.run([sys.executable, "-c", HEAP_ACCOUNT], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    start, held, freed = json.loads(done.stdout)
+    assert held["heap_in_use_mb"] - start["heap_in_use_mb"] > 45  # 5000 x 10 kB, held
+    assert freed["heap_in_use_mb"] - start["heap_in_use_mb"] < 3  # 100 of them kept
+    assert freed["heap_free_mb"] - start["heap_free_mb"] > 40  # the rest free between them, still resident
+    assert freed["rss_mb"] > start["rss_mb"] + 40
+    assert held["python_blocks"] > start["python_blocks"]  # 5000 bytearray objects, a list
