@@ -9,9 +9,10 @@ Goal (issue 12): the pipeline at most 2 ms of CPU per window.
 
 Beside them, what this machine charges for the daemon's way of working (``wake_costs``):
 the CPU of a thread's timed wake and of a wake by another thread, and a 100-frame decode
-warm against the same decode right after a 20 ms sleep. On this project's VM the pipeline's
-CPU is mostly these: each wake costs tens of microseconds, and the first half millisecond
-of work after one runs about three times slower.
+and the 50 Hz odometry's four-frame batch, each warm against the same work right after a
+20 ms sleep. On this project's VM the pipeline's CPU is mostly these: each wake costs tens
+of microseconds, and the first half millisecond of work after one runs several times slower
+(each distinct numpy call ~20 x: its code and data are no longer in the caches).
 
     python -m benchmarks.daemon_cpu --bundle models/default --data data/bench --seconds 60
 """
@@ -29,6 +30,8 @@ import numpy as np
 
 from benchmarks.live_daemon import live_statuses
 from benchmarks.report import write_result
+from edge.highrate import HighRateOdometry
+from edge.pipeline import valid_samples
 from firmware_io.decoder import StreamDecoder
 from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
 from firmware_io.recording import list_sequences, read_recording, wire_samples
@@ -44,8 +47,9 @@ CONFIGS = {
 
 
 def wake_costs(sequence: Path, repeats: int = 200) -> dict[str, float]:
-    """Thread CPU (us) of a timed wake, of a wake by another thread, and of decoding 100
-    frames of ``sequence`` warm and after a 20 ms sleep (median of ``repeats``)."""
+    """Thread CPU (us) of a timed wake, of a wake by another thread, of decoding 100 frames
+    of ``sequence``, and of the 50 Hz odometry's batch of four frames (decoded, checked,
+    propagated into a pose), each warm and after a 20 ms sleep (median of ``repeats``)."""
     def cpu_of(work, before=lambda: None) -> float:
         spent = []
         for _ in range(repeats):
@@ -77,8 +81,19 @@ def wake_costs(sequence: Path, repeats: int = 200) -> dict[str, float]:
 
     warm = cpu_of(decode)
     offset[0] = 0
+    cold = cpu_of(decode, lambda: time.sleep(0.02))
+    # The 50 Hz odometry's batch as the daemon's loop takes it: four frames decoded, checked, propagated into a pose.
+    pose_decoder, odometry, pose_offset = StreamDecoder(rate_hz=200.0), HighRateOdometry(50.0, 200.0), [0]
+    pose_bytes = odometry.every * IMUSOL_FRAME_LEN
+
+    def pose_batch() -> None:
+        samples = pose_decoder.feed(capture[pose_offset[0] : pose_offset[0] + pose_bytes], time.monotonic())
+        odometry.push(samples[valid_samples(samples, magnetometer=True)])
+        pose_offset[0] = (pose_offset[0] + pose_bytes) % len(capture)
+
     return {"timed_wake_us": cpu_of(lambda: time.sleep(0.005)), "woken_by_thread_us": woken,
-            "decode_100_frames_us": warm, "decode_100_frames_after_sleep_us": cpu_of(decode, lambda: time.sleep(0.02))}
+            "decode_100_frames_us": warm, "decode_100_frames_after_sleep_us": cold,
+            "pose_batch_us": cpu_of(pose_batch), "pose_batch_after_sleep_us": cpu_of(pose_batch, lambda: time.sleep(0.02))}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -104,8 +119,9 @@ def main(argv: list[str] | None = None) -> int:
                  "met" if cases[name]["pipeline_goal_met"] else "NOT met", last["windows"], last["memory"]["rss_mb"])
     costs = wake_costs(sequence)
     log.info("this machine: a timed wake %.0f us of CPU, a wake by another thread %.0f us; 100 frames decoded in %.0f us warm, "
-             "%.0f us after a 20 ms sleep", costs["timed_wake_us"], costs["woken_by_thread_us"], costs["decode_100_frames_us"],
-             costs["decode_100_frames_after_sleep_us"])
+             "%.0f us after a 20 ms sleep; a 50 Hz pose's batch %.0f us warm, %.0f us after a 20 ms sleep", costs["timed_wake_us"],
+             costs["woken_by_thread_us"], costs["decode_100_frames_us"], costs["decode_100_frames_after_sleep_us"],
+             costs["pose_batch_us"], costs["pose_batch_after_sleep_us"])
     result = {"bundle": str(args.bundle), "sequence": str(sequence), "seconds": args.seconds, "wake_costs": costs, "cases": cases}
     if not args.no_write:
         log.info("wrote %s", write_result("daemon_cpu", result))

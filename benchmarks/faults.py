@@ -204,10 +204,12 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
     # in use (and Python's blocks) and its largest heap.
     heap = [s["memory"] for s in statuses if s.get("uptime_s", 0) > 60 and s.get("memory", {}).get("heap_in_use_mb") is not None]
     if len(heap) >= 10:
-        tenths = np.array_split(np.array([[m["heap_in_use_mb"], m["heap_in_use_mb"] + m["heap_free_mb"], m["python_blocks"]] for m in heap]), 10)
+        tenths = np.array_split(np.array([[m["heap_in_use_mb"], m["heap_in_use_mb"] + m["heap_free_mb"], m["python_blocks"],
+                                           m.get("rss_file_mb") or 0.0] for m in heap]), 10)
         result["heap_by_tenth_of_run"] = {"least_in_use_mb": [round(float(t[:, 0].min()), 2) for t in tenths],
                                           "largest_heap_mb": [round(float(t[:, 1].max()), 2) for t in tenths],
-                                          "least_python_blocks": [int(t[:, 2].min()) for t in tenths]}
+                                          "least_python_blocks": [int(t[:, 2].min()) for t in tenths],
+                                          "largest_rss_file_mb": [round(float(t[:, 3].max()), 1) for t in tenths]}
     if statuses:
         result["model_latency_ms"] = last.get("latency_ms", {}).get("model")
         settled = [s for s in statuses if s.get("windows", 0) >= 600]  # the rolling percentiles span 600 windows

@@ -3,6 +3,7 @@ how its allocator holds memory."""
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import platform
 import resource
@@ -23,18 +24,22 @@ def cpu_name() -> str:
 
 
 def memory_mb() -> dict[str, float | None]:
-    """Resident memory now and the peak, MB, malloc's heap (``heap_mb``) and the blocks
-    Python's own allocator has handed out. The daemon
+    """Resident memory now and the peak, MB, the part of it that files back (``rss_file_mb``:
+    the libraries' pages, which grow as code paths are first run), malloc's heap
+    (``heap_mb``) and the blocks Python's own allocator has handed out. The daemon
     asks once a second: ``statm`` and ``getrusage`` cost 8 us here, parsing
     ``/proc/self/status`` 29 us (and 300 in the running daemon)."""
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     try:
         with open("/proc/self/statm", "rb") as statm:
-            rss = int(statm.read().split()[1]) * _PAGE_BYTES / 2**20
+            pages = statm.read().split()
+        rss, file_backed = (int(pages[i]) * _PAGE_BYTES / 2**20 for i in (1, 2))
     except (OSError, ValueError, IndexError):
-        rss = peak
+        rss, file_backed = peak, None
     # Python's small objects live in its own arenas, outside malloc's heap: their count is Python's.
-    return {"rss_mb": round(rss, 1), "peak_rss_mb": round(max(peak, rss), 1), **heap_mb(), "python_blocks": sys.getallocatedblocks()}
+    return {"rss_mb": round(rss, 1), "peak_rss_mb": round(max(peak, rss), 1),
+            "rss_file_mb": None if file_backed is None else round(file_backed, 1),
+            **heap_mb(), "python_blocks": sys.getallocatedblocks()}
 
 
 class _MallInfo2(ctypes.Structure):
@@ -72,8 +77,11 @@ def process_age_s() -> float | None:
 M_ARENA_MAX = -8
 
 
+@functools.cache
 def _glibc_malloc() -> ctypes.CDLL | None:
-    """The process's C library when it is glibc (mallopt and malloc_trim), else None."""
+    """The process's C library when it is glibc (mallopt and malloc_trim), else None. One
+    handle for the process: the status asks once a second, and each ``CDLL`` is a cycle
+    of objects only the garbage collector frees."""
     try:
         libc = ctypes.CDLL(None)
     except OSError:

@@ -154,5 +154,6 @@ def test_the_daemon_benchmark_reports_what_wakes_and_a_cold_decode_cost(tiny_dat
     from firmware_io.recording import list_sequences
 
     costs = wake_costs(list_sequences(tiny_dataset, "test-unseen")[0], repeats=20)
-    assert set(costs) == {"timed_wake_us", "woken_by_thread_us", "decode_100_frames_us", "decode_100_frames_after_sleep_us"}
+    assert set(costs) == {"timed_wake_us", "woken_by_thread_us", "decode_100_frames_us", "decode_100_frames_after_sleep_us",
+                          "pose_batch_us", "pose_batch_after_sleep_us"}
     assert all(value > 0 for value in costs.values())

@@ -146,6 +146,7 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
     if memory["heap_in_use_mb"] is not None:  # glibc 2.33 or later: malloc's own account
         assert 0 < memory["heap_in_use_mb"] < memory["rss_mb"] and memory["heap_free_mb"] >= 0
     assert memory["python_blocks"] > 10_000
+    assert 0 < memory["rss_file_mb"] < memory["rss_mb"]  # the interpreter's and the libraries' pages
     cpu = statuses[-1]["cpu_ms_per_window"]  # the model's steps and the rest of the process
     assert cpu["model"] > 0 and cpu["pipeline"] > 0
 
