@@ -24,7 +24,7 @@ def cpu_name() -> str:
 
 
 def memory_mb() -> dict[str, float | None]:
-    """Resident memory now and the peak, MB, the part of it that files back (``rss_file_mb``:
+    """Resident memory now and the peak, MB, the part of it backed by files (``rss_file_mb``:
     the libraries' pages, which grow as code paths are first run), malloc's heap
     (``heap_mb``) and the blocks Python's own allocator has handed out. The daemon
     asks once a second: ``statm`` and ``getrusage`` cost 8 us here, parsing
