@@ -202,10 +202,11 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
     # malloc's account over the same course: memory in use rising is a leak; the heap growing with it in use flat,
     # fragmentation. A status may come while a step's intermediates are held (+-1.5 MB), so each tenth gives its least
     # in use (and Python's blocks) and its largest heap.
-    heap = [s["memory"] for s in statuses if s.get("uptime_s", 0) > 60 and s.get("memory", {}).get("heap_in_use_mb") is not None]
+    heap = [s["memory"] for s in statuses if s.get("uptime_s", 0) > 60
+            and None not in (s.get("memory", {}).get("heap_in_use_mb"), s.get("memory", {}).get("rss_file_mb"))]
     if len(heap) >= 10:
         tenths = np.array_split(np.array([[m["heap_in_use_mb"], m["heap_in_use_mb"] + m["heap_free_mb"], m["python_blocks"],
-                                           m.get("rss_file_mb") or 0.0] for m in heap]), 10)
+                                           m["rss_file_mb"]] for m in heap]), 10)
         result["heap_by_tenth_of_run"] = {"least_in_use_mb": [round(float(t[:, 0].min()), 2) for t in tenths],
                                           "largest_heap_mb": [round(float(t[:, 1].max()), 2) for t in tenths],
                                           "least_python_blocks": [int(t[:, 2].min()) for t in tenths],

@@ -54,13 +54,21 @@ def heap_mb() -> dict[str, float | None]:
     blocks included), and ``heap_free_mb``, what malloc keeps free inside its heap. Resident
     memory alone cannot tell a leak (in use rising) from a heap that fragments (free rising
     with it). None where the C library is not glibc 2.33 or later (``mallinfo2``)."""
-    libc = _glibc_malloc()
-    mallinfo2 = getattr(libc, "mallinfo2", None) if libc else None
+    mallinfo2 = _mallinfo2()
     if mallinfo2 is None:
         return {"heap_in_use_mb": None, "heap_free_mb": None}
-    mallinfo2.restype = _MallInfo2
     info = mallinfo2()
     return {"heap_in_use_mb": round((info.uordblks + info.hblkhd) / 2**20, 2), "heap_free_mb": round(info.fordblks / 2**20, 2)}
+
+
+@functools.cache
+def _mallinfo2():
+    """glibc's ``mallinfo2``, typed once, or None."""
+    libc = _glibc_malloc()
+    mallinfo2 = getattr(libc, "mallinfo2", None) if libc else None
+    if mallinfo2 is not None:
+        mallinfo2.restype = _MallInfo2
+    return mallinfo2
 
 
 def process_age_s() -> float | None:
