@@ -21,6 +21,9 @@ change against the one before:
    case records which it had;
 6. ``int8_quint8`` and ``int8_qint8``: the staged graphs with dynamic int8 matrix products,
    unsigned and signed weights (``--int8`` exports the first), denormals flushed;
+7. ``int8_static``: the staged graphs with static int8 (quantise and dequantise pairs,
+   per-channel signed weights, unsigned activations, their ranges calibrated on windows
+   other than the timed ones: the validation split's first recording, else noise);
 plus ``eager_heads16``, PyTorch eager of the network being shipped. With ``--previous
 BUNDLE`` two more cases are stepped as the daemon steps a model, on a model-step thread
 (time to velocity: until that thread hands the velocity back): ``runtime``, ``--bundle``
@@ -31,8 +34,11 @@ re-export and the runtime around it bought.
 
 The trained network is ``--checkpoint``'s (the ``before`` cases then have its shape
 with fresh weights); without one every case has fresh weights. The windows are
-``--data``'s first unseen test recording, else Gaussian noise: how many scores the
-causal mask pushes into denormals depends on the weights and the data. Each case reports its FLOPs per window (MatMul, Gemm and Conv in the
+``--data``'s first unseen test recording (normalised as ``--checkpoint``'s features, else
+as ``--bundle``'s), else Gaussian noise: how many scores the causal mask pushes into
+denormals depends on the weights and the data. Every int8 case also reports how far its
+velocities move from the fp32 stages' over the timed windows, and so do the same three int8
+forms of ``--bundle``'s own (trained) stages over its windows. Each case reports its FLOPs per window (MatMul, Gemm and Conv in the
 graph), the floor those FLOPs set at this core's fp32 GEMM throughput (measured here on
 a 1024-cube MatMul in onnxruntime), and the share of that throughput it reaches. With
 ``--data`` and ``--checkpoint`` the fp32 and int8 bundles are also scored on the
@@ -56,15 +62,17 @@ import onnx
 import onnxruntime as ort
 import torch
 from onnx import helper, numpy_helper
-from onnxruntime.quantization import QuantType, quantize_dynamic
+from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_dynamic, quantize_static
+from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from benchmarks.report import write_result
 from edge.process import memory_mb
 from edge.profile import percentiles_ms
 from edge.bundle import MANIFEST_FILE, STAGE_NAMES, load_bundle
+from edge.features import FeatureSpec
 from edge.runtime import VelocityModel, session_options
 from export.model import CONFIGS, TFBRT, TFBRTConfig
-from export.onnx_export import StagedGraphs, export_bundle, export_onnx, load_checkpoint, quantise_int8, recording_windows, score_bundle
+from export.onnx_export import StagedGraphs, export_bundle, export_onnx, load_checkpoint, quantise_int8, recording_windows, score_bundle, stream_stages
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +83,7 @@ GOALS = {
     "to_velocity_share": 0.6,
     "p99_over_p50": 1.3,
 }
+CALIBRATION_WINDOWS = 60  # the static int8 case's ranges
 
 
 def gemm_gflops(size: int = 1024, repeats: int = 20) -> float:
@@ -253,7 +262,38 @@ def interleaved(steppers: dict, windows: np.ndarray, warmup: int, threads: dict[
             for name, (v, w, c) in times.items()}
 
 
-def export_cases(trained: TFBRT, before: TFBRT, tmp: Path) -> dict[str, dict[str, Path]]:
+class FeedsReader(CalibrationDataReader):
+    def __init__(self, feeds: list[dict[str, np.ndarray]]) -> None:
+        self.feeds = iter(feeds)
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self.feeds, None)
+
+
+def stage_feeds(paths: dict[str, Path], windows: np.ndarray, state_shape: tuple[int, ...]) -> dict[str, list[dict]]:
+    """Each stage's inputs as the fp32 stages meet them, streamed over ``windows``."""
+    graphs = StagedGraphs(paths, state_shape)
+    feeds: dict[str, list[dict]] = {name: [] for name in STAGE_NAMES}
+    for window in windows:
+        feeds["state_keys"].append({"state": graphs.state})
+        feeds["velocity"].append({"imu": window[None].astype(np.float32)} | graphs.state_kv)
+        graphs.velocity(window)
+        feeds["state"].append({"state": graphs.state} | graphs.state_kv | graphs.token_kv)
+        graphs.advance()
+    return feeds
+
+
+def quantise_static(src: Path, dst: Path, feeds: list[dict[str, np.ndarray]]) -> None:
+    """Static int8 of the matrix products and convolutions, calibrated on ``feeds`` (min-max)."""
+    prepared = dst.with_suffix(".prepared.onnx")
+    # The exports reshape through computed shapes that symbolic inference cannot follow.
+    quant_pre_process(str(src), str(prepared), skip_symbolic_shape=True)
+    quantize_static(str(prepared), str(dst), FeedsReader(feeds), quant_format=QuantFormat.QDQ, per_channel=True,
+                    weight_type=QuantType.QInt8, activation_type=QuantType.QUInt8, op_types_to_quantize=["MatMul", "Gemm", "Conv"],
+                    extra_options={"MatMulConstBOnly": True})
+
+
+def export_cases(trained: TFBRT, before: TFBRT, tmp: Path, calibration: np.ndarray) -> dict[str, dict[str, Path]]:
     paths = {"onnx_before": {"model": tmp / "before.onnx"}, "onnx_heads16": {"model": tmp / "heads16.onnx"},
              "onnx_staged": {name: tmp / f"{name}.onnx" for name in STAGE_NAMES}}
     export_onnx(before, paths["onnx_before"]["model"], None)
@@ -261,18 +301,35 @@ def export_cases(trained: TFBRT, before: TFBRT, tmp: Path) -> dict[str, dict[str
     for stage, path in paths["onnx_staged"].items():
         export_onnx(trained, path, None, stage=stage)
     paths["onnx_flushed"] = dict(paths["onnx_staged"])
+    state_shape = (1, trained.cfg.state_len, trained.cfg.d_model)
+    return paths | int8_forms(paths["onnx_staged"], tmp, calibration, state_shape)
+
+
+def int8_forms(staged: dict[str, Path], out: Path, calibration: np.ndarray, state_shape: tuple[int, ...]) -> dict[str, dict[str, Path]]:
+    """The fp32 stages quantised each way the benchmark compares, written under ``out``."""
+    forms: dict[str, dict[str, Path]] = {name: {} for name in ("int8_quint8", "int8_qint8", "int8_static")}
+    feeds = stage_feeds(staged, calibration, state_shape)
     logging.disable(logging.INFO)  # the quantiser logs a line per tensor it leaves alone
-    for name, quant in (("int8_quint8", None), ("int8_qint8", QuantType.QInt8)):
-        paths[name] = {}
-        for stage, path in paths["onnx_staged"].items():
-            target = tmp / f"{stage}.{name}.onnx"
-            if quant is None:
-                quantise_int8(path, target)  # what --int8 ships
-            else:
-                quantize_dynamic(str(path), str(target), weight_type=quant)
-            paths[name][stage] = target
+    for stage, path in staged.items():
+        forms["int8_quint8"][stage] = out / f"{stage}.int8_quint8.onnx"
+        quantise_int8(path, forms["int8_quint8"][stage])  # what --int8 ships
+        forms["int8_qint8"][stage] = out / f"{stage}.int8_qint8.onnx"
+        quantize_dynamic(str(path), str(forms["int8_qint8"][stage]), weight_type=QuantType.QInt8)
+        forms["int8_static"][stage] = out / f"{stage}.int8_static.onnx"
+        quantise_static(path, forms["int8_static"][stage], feeds[stage])
     logging.disable(logging.NOTSET)
-    return paths
+    return forms
+
+
+def velocity_change_mps(reference: dict[str, Path], forms: dict[str, dict[str, Path]], windows: np.ndarray,
+                        state_shape: tuple[int, ...]) -> dict[str, dict]:
+    """How far each form's velocities move from the ``reference`` stages', streamed over ``windows``."""
+    expected = stream_stages(reference, windows, state_shape)
+    changes = {}
+    for name, paths in forms.items():
+        change = np.abs(stream_stages(paths, windows, state_shape) - expected)
+        changes[name] = {"max": round(float(change.max()), 4), "p99": round(float(np.percentile(change, 99)), 4)}
+    return changes
 
 
 def int8_accuracy(checkpoint: Path, data: Path, tmp: Path) -> dict:
@@ -296,24 +353,39 @@ def main(argv: list[str] | None = None) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path, help="a trained TF-BRT (default: fresh weights of the paper preset)")
-    parser.add_argument("--data", type=Path, help="score the fp32 and int8 bundles on this dataset (needs --checkpoint)")
+    parser.add_argument("--data", type=Path, help="windows from this dataset; with --checkpoint the fp32 and int8 bundles are also scored on it")
     parser.add_argument("--previous", type=Path, metavar="BUNDLE",
                         help="also step this earlier bundle and --bundle as the daemon steps them")
-    parser.add_argument("--bundle", type=Path, default=Path("models/default"), help="the bundle the runtime case steps (with --previous)")
+    parser.add_argument("--bundle", type=Path, default=Path("models/default"), help="the bundle the runtime case steps (with --previous); without --checkpoint its features normalise --data's windows")
     parser.add_argument("--windows", type=int, default=300, help="timed windows per case")
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-write", action="store_true", help="print only; leave benchmarks/results alone")
 
 
-def benchmark_windows(args: argparse.Namespace, trained: TFBRT, spec) -> tuple[np.ndarray, str]:
-    count = args.warmup + args.windows
-    if args.data and spec is not None:
-        recording = sorted((args.data / "test-unseen").iterdir())[0]
+def benchmark_windows(args: argparse.Namespace, spec: FeatureSpec, split: str = "test-unseen", count: int | None = None,
+                      seed: int = 0) -> tuple[np.ndarray, str]:
+    """``count`` windows (the timed ones and their warm-up by default) of ``split``'s first recording, else noise."""
+    count = count or args.warmup + args.windows
+    if args.data:
+        recording = sorted((args.data / split).iterdir())[0]
         recorded = recording_windows(recording, spec)[:count]  # repeated when shorter
         return np.resize(recorded, (count, *recorded.shape[1:])).astype(np.float32), str(recording)
-    cfg = trained.cfg
-    return np.random.default_rng(args.seed).normal(0, 1, (count, cfg.window, cfg.channels)).astype(np.float32), "Gaussian noise"
+    return np.random.default_rng(args.seed + seed).normal(0, 1, (count, spec.window, spec.num_channels)).astype(np.float32), "Gaussian noise"
+
+
+def bundle_int8_changes(args: argparse.Namespace, out: Path) -> dict[str, dict] | None:
+    """The int8 forms' velocity change on ``--bundle``'s own trained stages and windows (None
+    for a bundle without stages)."""
+    bundle = load_bundle(args.bundle)
+    if bundle.staged is None:
+        return None
+    out.mkdir()
+    staged = {stage.name: stage.path for stage in bundle.staged.stages}
+    state_shape = tuple(bundle.states[0].shape)
+    windows, _ = benchmark_windows(args, bundle.features)
+    calibration, _ = benchmark_windows(args, bundle.features, split="val", count=CALIBRATION_WINDOWS, seed=1)
+    return velocity_change_mps(staged, int8_forms(staged, out, calibration, state_shape), windows[args.warmup:], state_shape)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -324,18 +396,18 @@ def run(args: argparse.Namespace) -> int:
     eager_thread, onnx_thread = (ThreadPoolExecutor(1, thread_name_prefix="denormals-honoured") for _ in range(2))
     for thread in (eager_thread, onnx_thread):
         thread.submit(lambda: None).result()
-    spec = None
     if args.checkpoint:
         trained, spec, _ = load_checkpoint(args.checkpoint)
     else:
-        trained = TFBRT(CONFIGS["paper"]).eval()
+        trained, spec = TFBRT(CONFIGS["paper"]).eval(), load_bundle(args.bundle).features
     cfg: TFBRTConfig = trained.cfg
     before = TFBRT(dataclasses.replace(cfg, attention_head_dim=None)).eval()
-    windows, windows_from = benchmark_windows(args, trained, spec)
+    windows, windows_from = benchmark_windows(args, spec)
+    calibration, calibrated_on = benchmark_windows(args, spec, split="val", count=CALIBRATION_WINDOWS, seed=1)
     peak = gemm_gflops()
     log.info("fp32 GEMM in onnxruntime, one thread: %.1f GFLOP/s", peak)
     with tempfile.TemporaryDirectory(prefix="neurit-latency-") as tmp:
-        paths = export_cases(trained, before, Path(tmp))
+        paths = export_cases(trained, before, Path(tmp), calibration)
         state_shape = (1, cfg.state_len, cfg.d_model)
         threads = {"eager_before": eager_thread, "eager_heads16": eager_thread,
                    "onnx_before": onnx_thread, "onnx_heads16": onnx_thread, "onnx_staged": onnx_thread}
@@ -348,6 +420,9 @@ def run(args: argparse.Namespace) -> int:
             steppers |= {"runtime": DaemonStepper.of_bundle(args.bundle), "previous_bundle": DaemonStepper.of_previous(args.previous)}
             flops |= {name: sum(graph_flops(p) for p in steppers[name].per_window_graphs) for name in ("runtime", "previous_bundle")}
         cases = interleaved(steppers, windows, args.warmup, threads)
+        int8_change = velocity_change_mps(paths["onnx_staged"], {n: p for n, p in paths.items() if n.startswith("int8_")},
+                                          windows[args.warmup:], state_shape)
+        bundle_int8_change = bundle_int8_changes(args, Path(tmp) / "bundle")
         accuracy = int8_accuracy(args.checkpoint, args.data, Path(tmp)) if args.checkpoint and args.data else None
     chain = ["eager_before", "onnx_before", "onnx_heads16", "onnx_staged", "onnx_flushed", "int8_quint8"]
     for name, case in cases.items():
@@ -376,6 +451,8 @@ def run(args: argparse.Namespace) -> int:
         "threads": 1, "timed_windows": args.windows, "windows_from": windows_from,
         "gemm_gflops_per_s": round(peak, 2),
         "cases": cases, "each_change_p50_ratio": bought, "goals": goals,
+        "int8_velocity_change_mps": int8_change, "int8_static_calibrated_on": f"{CALIBRATION_WINDOWS} windows of {calibrated_on}",
+        "bundle_int8_velocity_change_mps": bundle_int8_change,
         "int8_accuracy": accuracy,
         **memory_mb(),
     }
@@ -385,6 +462,9 @@ def run(args: argparse.Namespace) -> int:
                  case["gflop_per_window"], 100 * case["share_of_gemm_peak"], case["denormals"])
     for goal, (value, met) in goals.items():
         log.info("goal %-36s %8.3f  %s", goal, value, "met" if met else "NOT met")
+    for what, changes in (("", int8_change), (f"{args.bundle} ", bundle_int8_change or {})):
+        for name, change in changes.items():
+            log.info("%s%-14s velocity change against fp32: max %.4f m/s, p99 %.4f", what, name, change["max"], change["p99"])
     if accuracy:
         log.info("int8 ATE change: %s", accuracy["ate_change_m"])
     if not args.no_write:
