@@ -5,7 +5,7 @@
     neurit-edge watch [--robot ID] [--connect EP] [--json] [--foxglove [--port 8765]]
     neurit-edge check [--config edge.toml] [--bundle B] [--mode cpu|gpu]
     neurit-edge tum [--log-dir neurit-logs] OUT.tum
-    neurit-edge profile --bundle B [--mode cpu|gpu] [--backend onnxruntime|tensorrt] [--precision fp32|fp16] [--threads N] [--windows N] [--recording SEQ] [--json] [--out DIR]
+    neurit-edge profile --bundle B [--mode cpu|gpu] [--backend onnxruntime|tensorrt] [--precision fp32|fp16] [--threads N] [--windows N] [--paced-windows N] [--recording SEQ] [--json] [--out DIR]
 """
 from __future__ import annotations
 
@@ -147,7 +147,7 @@ def cmd_profile(args: argparse.Namespace) -> int:
     try:
         result = profile(Path(args.bundle), args.mode, args.threads, args.windows, args.warmup,
                          Path(args.recording) if args.recording else None, args.power, args.allow_cpu_fallback,
-                         args.backend, args.precision)
+                         args.backend, args.precision, args.paced_windows)
     except (BundleError, GpuUnavailable, RecordingError, ProfileError, ValueError) as exc:
         log.error("%s", exc)
         return 2
@@ -243,6 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
     prof.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (the daemon's model.threads)")
     prof.add_argument("--windows", type=int, default=200, help="timed windows")
     prof.add_argument("--warmup", type=int, default=10)
+    prof.add_argument("--paced-windows", type=int, default=20,
+                      help="then step this many windows at the device's rate, a window's time apart, as the daemon does (0: none)")
     prof.add_argument("--recording", help="a recording's sequence directory (default: synthetic windows of a robot at rest)")
     prof.add_argument("--power", choices=("auto", "ina3221", "tegrastats", "rapl"), default="auto")
     prof.add_argument("--allow-cpu-fallback", action="store_true", help="in GPU mode, run on the CPU where no GPU provider runs")

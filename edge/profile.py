@@ -1,6 +1,6 @@
 """``neurit-edge profile``: what a window costs on this board, the model and the pipeline around it.
 
-    neurit-edge profile --bundle B [--mode cpu|gpu] [--threads N] [--windows N] [--recording SEQ] [--json] [--out DIR]
+    neurit-edge profile --bundle B [--mode cpu|gpu] [--threads N] [--windows N] [--paced-windows N] [--recording SEQ] [--json] [--out DIR]
 
 Over consecutive windows of a recording (or, without ``--recording``, windows of a robot
 at rest, which the report says):
@@ -8,7 +8,10 @@ at rest, which the report says):
 - the model: time to velocity (the velocity stage; the whole graph for a bundle without
   stages) and the whole step (the state stage too, run straight after on the same thread,
   as in the daemon), p50/p95/p99/max,
-  and the CPU time the process spends per window (every thread);
+  and the CPU time the process spends per window (every thread); the windows are stepped
+  back to back, then ``--paced-windows`` more of them a window's time apart, as the daemon meets
+  them (``paced``: the same figures, with the caches cold that a step right after another
+  finds warm);
 - the pipeline around the model as the daemon runs it: the recording encoded as CH110
   0x91 frames, decoded, checked for gaps, windowed, turned into features, integrated,
   published on a Zenoh session without peers and written to records in a temporary
@@ -50,7 +53,7 @@ from edge.config import EdgeConfig
 from edge.daemon import retention_policy
 from edge.features import FeatureSpec, sample_features
 from edge.pipeline import Tracker
-from edge.power import open_power
+from edge.power import Unavailable, open_power
 from edge.process import cpu_name, memory_mb, process_age_s, return_freed_memory, share_one_malloc_arena
 from edge.publish import Publisher, zenoh_config
 from edge.records import Records
@@ -101,7 +104,8 @@ def source_samples(bundle: Bundle, recording: Path | None, windows: int) -> tupl
         raise ProfileError(f"{recording} is recorded at {rec.rate_hz:g} Hz, the bundle runs at {bundle.rate_hz:g} Hz")
     samples = to_samples(rec)
     if len(samples) < needed:
-        raise ProfileError(f"{recording} holds {len(samples) // bundle.window} windows; --windows {windows} needs {windows + 2}")
+        raise ProfileError(f"{recording} holds {len(samples) // bundle.window} windows; the profile needs {windows + 2} "
+                           "(--windows, --warmup and --paced-windows, and the stream check's)")
     return samples[:needed], str(recording)
 
 
@@ -123,16 +127,19 @@ class FreeModel:
         pass
 
 
-def time_model(model: Model, windows: np.ndarray, warmup: int, power, step_worker: Executor) -> dict:
+def time_model(model: Model, windows: np.ndarray, warmup: int, power, step_worker: Executor, period_s: float = 0.0) -> dict:
     """Each window stepped with the state fed back, on ``step_worker`` as the daemon steps it:
-    time to velocity, then the rest of the step."""
+    time to velocity, then the rest of the step. With ``period_s`` a step starts that long
+    after the one before, as a device's windows arrive; else straight after it."""
     for window in windows[:warmup]:
         step_worker.submit(model.step, window).result()
     model.wait_state()
     to_velocity, whole, readings = [], [], []
     power.read()  # a counter (RAPL) starts its interval here
-    cpu_started = time.process_time()
-    for window in windows[warmup:]:
+    cpu_started, wall_started = time.process_time(), time.perf_counter()
+    for i, window in enumerate(windows[warmup:]):
+        if period_s:
+            time.sleep(max(0.0, wall_started + i * period_s - time.perf_counter()))
         started = time.perf_counter()
         step_worker.submit(model.step, window).result()
         out = time.perf_counter()
@@ -143,7 +150,7 @@ def time_model(model: Model, windows: np.ndarray, warmup: int, power, step_worke
         readings.append(power.read())
     cpu_ms = (time.process_time() - cpu_started) * 1000.0 / len(whole)
     return {"to_velocity_s": to_velocity, "whole_s": whole, "cpu_ms_per_window": round(cpu_ms, 3),
-            "power": [r for r in readings if r and "total_mw" in r]}
+            "wall_s": time.perf_counter() - wall_started, "power": [r for r in readings if r and "total_mw" in r]}
 
 
 def time_pipeline(spec: FeatureSpec, data: bytes, batched: bool) -> dict:
@@ -194,10 +201,13 @@ def summarise_power(standby: list[dict], running: list[dict], whole_mean_s: floa
 
 def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int = 200, warmup: int = 10,
             recording: Path | None = None, power_source: str = "auto", allow_cpu_fallback: bool = False,
-            backend: str = "onnxruntime", precision: str = "fp32") -> dict:
-    """Every figure of the profile as one JSON-ready object."""
+            backend: str = "onnxruntime", precision: str = "fp32", paced_windows: int = 0) -> dict:
+    """Every figure of the profile as one JSON-ready object; ``paced_windows`` more windows
+    are stepped at the device's window rate after the timed ones (``paced``)."""
     if windows < 10:
         raise ProfileError("--windows must be at least 10 for the percentiles to mean something")
+    if paced_windows < 0:
+        raise ProfileError("--paced-windows must not be negative")
     share_one_malloc_arena()  # as the daemon does, so the memory figure is the daemon's
     power = open_power(power_source)
     try:
@@ -212,12 +222,12 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
         started_age_s, started = process_age_s(), time.perf_counter()
         bundle = load_bundle(bundle_path)
         loaded_s = time.perf_counter() - started
-        samples, source = source_samples(bundle, recording, windows + warmup)
+        samples, source = source_samples(bundle, recording, windows + warmup + paced_windows)
         data = wire_bytes(samples)
         decoded, _ = decode_capture(data)
         features, _ = sample_features(decoded, bundle.features)
         L = bundle.window
-        feature_windows = np.stack([features[i : i + L] for i in window_starts(len(features), L)[: windows + warmup]])
+        feature_windows = np.stack([features[i : i + L] for i in window_starts(len(features), L)[: windows + warmup + paced_windows]])
 
         started = time.perf_counter()
         step_worker = ThreadPoolExecutor(1, thread_name_prefix="model-step")
@@ -228,7 +238,12 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
         # The daemon's start: the interpreter and imports, the bundle, the session, one step.
         first_pose_s = None if started_age_s is None else started_age_s + loaded_s + time.perf_counter() - started
         model.reset()
-        timed = time_model(model, feature_windows, warmup, power, step_worker)
+        timed = time_model(model, feature_windows[: windows + warmup], warmup, power, step_worker)
+        # Stepped back to back, a step finds the one before it in the caches; in the daemon a
+        # window's step comes a window's time after the last, by when this project's VM had
+        # lost them (1.3-1.7 x the CPU, whether the core slept or spun in between).
+        window_s = L / bundle.rate_hz
+        paced = time_model(model, feature_windows[windows + warmup :], 0, Unavailable(), step_worker, window_s) if paced_windows else None
         step_worker.shutdown()
         pipeline = {"daemon_batches": time_pipeline(bundle.features, data, batched=True),
                     "frame_per_read": time_pipeline(bundle.features, data, batched=False)}
@@ -250,6 +265,10 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
         "to_velocity_share": round(to_velocity["p50"] / whole["p50"], 3),
         "p99_over_p50": round(whole["p99"] / whole["p50"], 3),
         "cpu_ms_per_window": timed["cpu_ms_per_window"],
+        "paced": None if paced is None else {
+            "windows": paced_windows, "period_ms": 1000.0 * window_s, "wall_s": round(paced["wall_s"], 3),
+            "model_ms": percentiles_ms(paced["whole_s"]), "to_velocity_ms": percentiles_ms(paced["to_velocity_s"]),
+            "cpu_ms_per_window": paced["cpu_ms_per_window"]},
         "pipeline": pipeline,
         "start_to_first_pose_s": round(first_pose_s, 3) if first_pose_s is not None else None,
         **memory_mb(),
@@ -291,6 +310,10 @@ def markdown_report(result: dict) -> str:
                           ("features, daemon batches", batches["preprocess_ms"]), ("features, a frame per read", per_frame["preprocess_ms"]))),
         "",
         f"- CPU per window, model: {result['cpu_ms_per_window']:.2f} ms (every thread of the process)",
+        *([] if not result.get("paced") else [
+            f"- the model at the device's rate (a window every {result['paced']['period_ms']:.0f} ms, {result['paced']['windows']} windows, "
+            f"as the daemon steps it): whole step p50 {result['paced']['model_ms']['p50']:.2f} ms, p99 {result['paced']['model_ms']['p99']:.2f}, "
+            f"CPU {result['paced']['cpu_ms_per_window']:.2f} ms per window (the figures above: back to back)"]),
         f"- CPU per window, the pipeline around the model (decode, gaps, windows, features, integration, publish, records): "
         f"{batches['cpu_ms_per_window']:.2f} ms in the daemon's batches, {per_frame['cpu_ms_per_window']:.2f} ms a frame per read "
         "(offline, without the 50 Hz odometry: the running daemon's own figure is its status's cpu_ms_per_window)",

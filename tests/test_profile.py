@@ -19,8 +19,8 @@ def profile(*args: str) -> subprocess.CompletedProcess:
 def profiled(tiny_bundle, tiny_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("profile")
     recording = list_sequences(tiny_dataset, "val")[0]
-    done = profile("--bundle", str(tiny_bundle), "--windows", "12", "--warmup", "2", "--recording", str(recording), "--json",
-                   "--out", str(out))
+    done = profile("--bundle", str(tiny_bundle), "--windows", "12", "--warmup", "2", "--paced-windows", "3", "--recording", str(recording),
+                   "--json", "--out", str(out))
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout), out, recording
 
@@ -41,6 +41,10 @@ def test_json_holds_every_figure(profiled, tiny_bundle):
     # both ways of feeding the pipeline make the same windows of the same data
     assert batches["windows"] == per_frame["windows"] >= 12
     assert batches["cpu_ms_per_window"] > 0 and per_frame["cpu_ms_per_window"] > 0
+    # then stepped as a device delivers windows: each a window's time after the one before
+    paced = result["paced"]
+    assert paced["windows"] == 3 and paced["period_ms"] == result["window_ms"] == 1000.0
+    assert 2.0 <= paced["wall_s"] < 3.0 and 0 < paced["model_ms"]["p50"] <= paced["model_ms"]["max"] and paced["cpu_ms_per_window"] > 0
 
 
 def test_out_writes_the_papers_table_and_a_histogram(profiled):
@@ -48,6 +52,7 @@ def test_out_writes_the_papers_table_and_a_histogram(profiled):
     report = (out / "profile.md").read_text()
     assert "| Indicator | Standby | CPU mode |" in report and "| Avg. time per window (ms) |" in report
     assert f"{result['model_ms']['mean']:.2f}" in report and "783.4" in report  # ours beside the paper's
+    assert f"whole step p50 {result['paced']['model_ms']['p50']:.2f} ms" in report
     assert (out / "latency.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     saved = json.loads((out / "profile.json").read_text())
     assert len(saved["times_ms"]["whole"]) == 12
@@ -58,6 +63,7 @@ def test_bad_requests_are_one_clear_error(tiny_bundle, tmp_path):
     for args, message in (
         (("--recording", str(slow)), "recorded at 100 Hz, the bundle runs at 200 Hz"),
         (("--windows", "5"), "--windows must be at least 10"),
+        (("--paced-windows", "-1"), "--paced-windows must not be negative"),
         (("--recording", str(tmp_path / "missing")), "missing"),
         (("--mode", "gpu"), "GPU mode"),
         (("--backend", "tensorrt"), "GPU mode only"),
