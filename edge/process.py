@@ -25,10 +25,11 @@ def cpu_name() -> str:
 
 def memory_mb() -> dict[str, float | None]:
     """Resident memory now and the peak, MB, the part of it backed by files (``rss_file_mb``:
-    the libraries' pages, which grow as code paths are first run), malloc's heap
-    (``heap_mb``) and the blocks Python's own allocator has handed out. The daemon
-    asks once a second: ``statm`` and ``getrusage`` cost 8 us here, parsing
-    ``/proc/self/status`` 29 us (and 300 in the running daemon)."""
+    the libraries' pages, which grow as code paths are first run), malloc's account
+    (``heap_in_use_mb``, ``heap_free_mb``: ``heap_mb``) and the blocks Python's own
+    allocator has handed out (``python_blocks``). The daemon asks once a second: all of it
+    costs 18 us warm on this project's VM (``mallinfo2`` 2 us of it), where parsing
+    ``/proc/self/status`` alone took 29 us (and 300 in the running daemon)."""
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     try:
         with open("/proc/self/statm", "rb") as statm:

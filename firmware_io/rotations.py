@@ -141,7 +141,7 @@ def rotate_planar_one(x: float, y: float, angle_rad: float) -> tuple[float, floa
     return c * x - s * y, s * x + c * y
 
 
-def wrap_angle(angle_rad) -> np.ndarray:
+def wrap_angle(angle_rad) -> np.ndarray | float:
     """Wrap to [-pi, pi); a Python float stays one (Python's % takes the divisor's sign, as numpy's)."""
     if isinstance(angle_rad, float):
         return (angle_rad + math.pi) % (2 * math.pi) - math.pi
