@@ -366,11 +366,12 @@ def test_a_reader_keeps_up_with_a_stream_twenty_times_its_nominal_rate_that_paus
 
 
 def test_a_reader_held_up_catches_up_at_once(tmp_path):
-    """At 20x, the reader's reads are held up for 45 ms in every 60, 15 times (as a busy interpreter
-    can keep its thread from running): 15 KB wait each time, and a read takes 4 KB at most.
-    Napping between those reads, as between any others, the reader would drain about 2 KB
-    per nap and the pty (14-20 KB here) would overflow; reading again at once after a full read, it
-    loses nothing."""
+    """At 20x, the reader's reads are held up for 35 ms in every 50, 20 times (as a busy interpreter
+    can keep its thread from running): 11.5 KB wait each time, under the 12-20 KB a pty holds
+    here (45 ms, 15 KB, overflowed the pty itself one run in five), and a read takes 4 KB at
+    most. Napping between those reads, as between any others, the reader falls behind and
+    loses 15-21 KB (checked with the full read not counted as a backlog); reading again at
+    once after a full read, it loses nothing."""
     recording = synthetic_recording(seconds=30)
     link_path = str(tmp_path / "ch110")
     free = threading.Event()
@@ -385,9 +386,9 @@ def test_a_reader_held_up_catches_up_at_once(tmp_path):
 
             def hold_up() -> None:  # from when the rate is known to before the stream's end
                 time.sleep(0.3)
-                for _ in range(15):
+                for _ in range(20):
                     free.clear()
-                    time.sleep(0.045)
+                    time.sleep(0.035)
                     free.set()
                     time.sleep(0.015)
 
