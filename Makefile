@@ -25,6 +25,7 @@ CHECKPOINT ?=
 # make profile: neurit-edge profile on the board's current release, the report copied back
 MODE ?= cpu
 WINDOWS ?= 300
+PACED_WINDOWS ?= 20
 PROFILE_OUT ?=
 
 # make bench-accuracy: every system trained for BENCH_BUDGET CPU-minutes (about 2.5 hours on 2 cores)
@@ -84,6 +85,7 @@ deploy: export NEURIT_BUNDLE = $(BUNDLE)
 deploy: export NEURIT_CONFIG = $(CONFIG)
 profile: export NEURIT_MODE = $(MODE)
 profile: export NEURIT_WINDOWS = $(WINDOWS)
+profile: export NEURIT_PACED_WINDOWS = $(PACED_WINDOWS)
 profile: export NEURIT_OUT = $(PROFILE_OUT)
 
 deploy: setup

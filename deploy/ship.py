@@ -3,7 +3,7 @@
     python -m deploy.ship deploy --board user@host [--ssh-port 22] [--prefix /opt/neurit]
                                  [--bundle models/default] [--config deploy/edge.toml] [--ssh-opts "..."]
     python -m deploy.ship rollback --board user@host [--ssh-port 22] [--prefix /opt/neurit]
-    python -m deploy.ship profile --board user@host [--mode cpu|gpu] [--windows N] [--out DIR] [...]
+    python -m deploy.ship profile --board user@host [--mode cpu|gpu] [--windows N] [--paced-windows N] [--out DIR] [...]
 
 (``make deploy`` and ``make rollback`` call these with ``--from-env``: the Makefile's
 variables arrive as ``NEURIT_BOARD``, ``NEURIT_SSH_PORT``, ``NEURIT_SSH_OPTS``,
@@ -44,7 +44,7 @@ UNIT = "neurit-edge.service"
 _PREFIX = re.compile(r"/[A-Za-z0-9._/-]*")
 ENV_ARGS = {"board": "NEURIT_BOARD", "ssh_port": "NEURIT_SSH_PORT", "ssh_opts": "NEURIT_SSH_OPTS", "prefix": "NEURIT_PREFIX",
             "bundle": "NEURIT_BUNDLE", "config": "NEURIT_CONFIG", "mode": "NEURIT_MODE", "windows": "NEURIT_WINDOWS",
-            "out": "NEURIT_OUT"}
+            "paced_windows": "NEURIT_PACED_WINDOWS", "out": "NEURIT_OUT"}
 MODES = ("cpu", "gpu")
 MIN_PROFILE_WINDOWS = 10
 
@@ -182,18 +182,21 @@ def rollback(board: Board) -> None:
     board.shell(board.release_tool("rollback", f"{shlex.quote(board.prefix)}/bin/neurit-release"), f"rolling back {board.host}")
 
 
-def profile(board: Board, mode: str, windows: int, out: Path | None) -> Path:
-    """Profile the board's current release; the report lands in ``out``."""
+def profile(board: Board, mode: str, windows: int, out: Path | None, paced_windows: int = 20) -> Path:
+    """Profile the board's current release (``windows`` back to back, then ``paced_windows``
+    a window's time apart); the report lands in ``out``."""
     if mode not in MODES:
         raise DeployInputError(f"MODE {mode!r}: expected cpu or gpu")
     if windows < MIN_PROFILE_WINDOWS:
         raise DeployInputError(f"WINDOWS {windows}: at least {MIN_PROFILE_WINDOWS}")
+    if paced_windows < 0:
+        raise DeployInputError(f"PACED_WINDOWS {paced_windows}: must not be negative")
     out = out or REPO / "out" / "profile" / f"{re.sub(r'[^A-Za-z0-9._-]', '_', board.host)}-{mode}"
     current = shlex.quote(f"{board.prefix}/current")
     remote = f"/tmp/neurit-profile-{int(time.time())}-{os.getpid()}"
     try:
         board.shell(f"{current}/venv/bin/neurit-edge profile --bundle {current}/bundle --mode {mode} --windows {windows} "
-                    f"--out {remote}", f"profiling {board.host} in {mode} mode")
+                    f"--paced-windows {paced_windows} --out {remote}", f"profiling {board.host} in {mode} mode")
         out.mkdir(parents=True, exist_ok=True)
         run(["rsync", "-a", "-e", shlex.join(board.ssh), f"{board.host}:{remote}/", f"{out}/"], f"copying the report from {board.host}")
     finally:
@@ -218,6 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "profile":
             cmd.add_argument("--mode", default="cpu", help="cpu or gpu")
             cmd.add_argument("--windows", type=int, default=300)
+            cmd.add_argument("--paced-windows", type=int, default=20, help="windows stepped a window's time apart after those")
             cmd.add_argument("--out", type=Path, help="where the report goes (default out/profile/HOST-MODE)")
     return parser
 
@@ -229,7 +233,7 @@ def from_environment(args: argparse.Namespace) -> None:
         value = os.environ.get(variable, "")
         if not value or not hasattr(args, name):
             continue
-        if name in ("ssh_port", "windows"):
+        if name in ("ssh_port", "windows", "paced_windows"):
             if not value.isdigit():
                 what = "a port" if name == "ssh_port" else "a number"
                 raise DeployInputError(f"{variable.removeprefix('NEURIT_')} {value!r} is not {what}")
@@ -249,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "deploy":
             deploy(board, args.bundle, args.config)
         elif args.command == "profile":
-            profile(board, args.mode, args.windows, args.out)
+            profile(board, args.mode, args.windows, args.out, args.paced_windows)
         else:
             rollback(board)
     except DeployInputError as exc:

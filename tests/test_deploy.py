@@ -17,6 +17,8 @@ import pytest
 
 from conftest import free_port
 
+pytestmark = pytest.mark.e2e
+
 REPO = Path(__file__).resolve().parent.parent
 SSHD = "/usr/sbin/sshd"
 
@@ -110,11 +112,11 @@ def test_deploy_second_deploy_and_rollback(board, tiny_bundle, board_config, tmp
 
     # make profile runs the board's own neurit-edge profile on its current bundle and brings the report back.
     report = tmp_path / "report"
-    profiled = make("profile", board_args(board, prefix) + ["WINDOWS=12", f"PROFILE_OUT={report}"])
+    profiled = make("profile", board_args(board, prefix) + ["WINDOWS=12", "PACED_WINDOWS=2", f"PROFILE_OUT={report}"])
     assert profiled.returncode == 0, profiled.stderr
     result = json.loads((report / "profile.json").read_text())
     assert result["bundle"]["path"] == f"{prefix}/current/bundle" and result["bundle"]["sha256"] == info["bundle_sha256"]
-    assert result["windows"] == 12 and result["providers"] == ["CPUExecutionProvider"]
+    assert result["windows"] == 12 and result["paced"]["windows"] == 2 and result["providers"] == ["CPUExecutionProvider"]
     assert "| Indicator | Standby | CPU mode |" in (report / "profile.md").read_text()
     assert not on_board(board, "ls -d /tmp/neurit-profile-* 2>/dev/null").stdout
 
