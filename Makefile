@@ -31,7 +31,7 @@ PROFILE_OUT ?=
 # make bench-accuracy: every system trained for BENCH_BUDGET CPU-minutes (about 2.5 hours on 2 cores)
 BENCH_BUDGET ?= 20
 
-.PHONY: setup system-deps test demo bench bench-accuracy bench-faults deploy rollback profile clean
+.PHONY: setup system-deps test test-fast demo bench bench-accuracy bench-faults deploy rollback profile clean
 
 setup: $(STAMP)
 
@@ -51,8 +51,14 @@ system-deps:
 		{ $$S apt-get update -qq && $$S apt-get install -y -qq openssh-server rsync openssl >/dev/null; }; \
 	fi
 
+# The suite on TEST_JOBS workers, a test file to each at a time (its module fixtures built once).
+TEST_JOBS ?= 2
 test: setup system-deps
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile
+
+# While working: everything but the slow and end-to-end tests, in about a minute.
+test-fast: setup
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile -m "not slow and not e2e"
 
 demo: setup
 	$(PY) -m sim.cli sequence --building $(DEMO_BUILDING) --duration $(DEMO_DURATION) --seed 7 --out $(DEMO_DIR)/sequence --overwrite

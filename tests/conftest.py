@@ -1,18 +1,27 @@
 """Shared fixtures: small synthetic recordings in the reference layout, free ports, a
-capture recorded from the emulator."""
+capture recorded from the emulator, and waits for events with deadlines (a busy machine
+makes things later, never a test wrong)."""
 from __future__ import annotations
 
 import os
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import IO, TypeVar
 
-import numpy as np
-import pytest
+# make test runs two workers on the machine's cores: torch's and OpenBLAS's thread pools,
+# each sized to every core and spinning while they wait, would oversubscribe them. Set
+# before numpy and torch start their pools; the processes the tests start inherit it.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from firmware_io.recording import GroundTruth, Recording, write_recording
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from firmware_io.recording import GroundTruth, Recording, write_recording  # noqa: E402
 
 
 def synthetic_recording(seconds: float = 4.0, rate_hz: float = 200.0, seed: int = 0, magnetometer: bool = True) -> Recording:
@@ -46,6 +55,63 @@ def serial_pty():
     yield os.ttyname(device)
     os.close(device)
     os.close(controller)
+
+
+T = TypeVar("T")
+
+
+def wait_for(predicate: Callable[[], T], timeout_s: float, what: str) -> T:
+    """``predicate()``'s first truthy value, polled until ``timeout_s``; else the test fails naming ``what``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+
+
+def wait_for_route(sender, receiver, key: str, timeout_s: float = 60.0) -> None:
+    """Until a put on ``key`` from the Zenoh session ``sender`` reaches ``receiver``: puts
+    before the peers have exchanged their declarations are lost. A subscriber that
+    ``receiver`` declared before this call is routed once this returns."""
+    arrived = threading.Event()
+    probe = receiver.declare_subscriber(key, lambda sample: arrived.set())
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not arrived.is_set():
+            assert time.monotonic() < deadline, f"no route for {key} within {timeout_s:g} s"
+            sender.put(key, b"probe")
+            arrived.wait(0.05)
+    finally:
+        probe.undeclare()
+
+
+def wait_matched(publisher, timeout_s: float = 60.0) -> None:
+    """Until a subscriber somewhere matches a Zenoh ``publisher`` (a watcher in another process has subscribed)."""
+    wait_for(lambda: publisher.matching_status.matching, timeout_s, f"a subscriber to {publisher.key_expr}")
+
+
+class OutputLines:
+    """The lines a child process writes to a pipe, collected on a thread as they come."""
+
+    def __init__(self, pipe: IO[str]) -> None:
+        self.lines: list[str] = []
+        self._thread = threading.Thread(target=self._collect, args=(pipe,), daemon=True)
+        self._thread.start()
+
+    def _collect(self, pipe: IO[str]) -> None:
+        for line in pipe:
+            self.lines.append(line)
+
+    def wait_for(self, predicate: Callable[[list[str]], bool], timeout_s: float, what: str) -> list[str]:
+        wait_for(lambda: predicate(list(self.lines)), timeout_s, what)
+        return list(self.lines)
+
+    def join(self, timeout_s: float = 30.0) -> list[str]:
+        """Every line, once the pipe closed (the process exited)."""
+        self._thread.join(timeout_s)
+        return list(self.lines)
 
 
 def free_port() -> int:

@@ -29,6 +29,7 @@ def consumer_run():
     return recording, sensor, measured_vertical(sensor, robot, recording.info["gravity_mps2"])
 
 
+@pytest.mark.slow
 def test_the_consumer_profile_is_a_hard_case(consumer_run):
     recording, sensor, _ = consumer_run
     assert 0.5 < np.rad2deg(np.linalg.norm(sensor.gyro_bias_radps[0])) < 5.0
@@ -42,6 +43,7 @@ def test_the_consumer_profile_is_a_hard_case(consumer_run):
     assert np.percentile(tilt_error_deg(mahony(recording.t_s, recording.gyro_radps, recording.acc_mps2), consumer_run[2]), 99) > 5.0
 
 
+@pytest.mark.slow
 def test_tilt_holds_under_vibration_and_a_degree_per_second_of_bias(consumer_run):
     recording, sensor, vertical = consumer_run
     quat, bias = estimate_orientation(recording.t_s, recording.gyro_radps, recording.acc_mps2)
@@ -50,6 +52,7 @@ def test_tilt_holds_under_vibration_and_a_degree_per_second_of_bias(consumer_run
     assert recording.quat_wxyz is not None and np.allclose(recording.quat_wxyz, quat)
 
 
+@pytest.mark.slow
 def test_yaw_drifts_less_than_the_gyro_corrected_once_at_the_start(consumer_run):
     recording, sensor, _ = consumer_run
     quat, bias = estimate_orientation(recording.t_s, recording.gyro_radps, recording.acc_mps2)
@@ -89,6 +92,7 @@ def test_a_wrong_tilt_is_always_pulled_back():
     assert tilt_error_deg(quat[-1:], UP[None])[0] < 0.5
 
 
+@pytest.mark.e2e
 def test_neurit_sim_writes_a_consumer_dataset_without_orientation_or_magnetometer(tmp_path, caplog):
     out = tmp_path / "consumer"
     assert sim_main(["generate", "--preset", "tiny", "--out", str(out), "--seed", "3", "--jobs", "1",

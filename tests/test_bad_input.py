@@ -15,6 +15,8 @@ from conftest import synthetic_recording
 from edge.bundle import write_manifest
 from firmware_io.recording import write_recording
 
+pytestmark = pytest.mark.e2e
+
 
 def refused(args: list[str], cwd: Path, message: str) -> None:
     result = subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, timeout=120, cwd=cwd)

@@ -100,6 +100,7 @@ def test_ekf_holds_still_and_keeps_a_wheeled_robot_from_sliding_sideways():
     assert 0.4 < at_6s[0] < 1.05 and abs(at_6s[1]) < 0.05
 
 
+@pytest.mark.slow
 def test_a_budgeted_run_validates_ten_times_and_exports_a_stateless_bundle(tiny_dataset, tmp_path):
     from export.train import main as train_main
 

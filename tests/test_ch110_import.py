@@ -32,6 +32,7 @@ def captured(tmp_path_factory):
     return recording, capture, tum, root
 
 
+@pytest.mark.e2e
 def test_a_capture_imports_to_the_samples_the_device_sent(captured):
     recording, capture, tum, _ = captured
     out = import_recording("ch110", capture, groundtruth=tum)
@@ -45,6 +46,7 @@ def test_a_capture_imports_to_the_samples_the_device_sent(captured):
     assert out.info["groundtruth_heading"]["method"] == "orientation"
 
 
+@pytest.mark.e2e
 def test_its_decoded_csv_imports_to_the_same_recording(captured):
     _, capture, tum, root = captured
     decoded = ch110("decode", str(capture), "--format", "csv")
@@ -65,6 +67,7 @@ def test_a_file_that_is_no_capture_is_refused(tmp_path):
         import_recording("ch110", junk)
 
 
+@pytest.mark.e2e
 def test_ground_truth_on_another_clock_is_aligned_to_within_a_sample(captured):
     recording, capture, tum, root = captured
     gt = recording.groundtruth

@@ -194,6 +194,7 @@ def test_ridi_import(tmp_path):
     np.testing.assert_allclose(out.groundtruth.pos_m, rec.groundtruth.pos_m - rec.groundtruth.pos_m[0], atol=1e-9)
 
 
+@pytest.mark.e2e
 def test_neurit_import_cli(tmp_path):
     rec = synthetic_recording(seconds=1)
     write_generic(tmp_path / "src", rec)

@@ -33,6 +33,7 @@ def read_mcap(path: Path) -> dict[str, list]:
     return out
 
 
+@pytest.mark.e2e
 def test_replay_writes_an_mcap_that_ros2_tools_read(tiny_bundle, replay_mcap, tmp_path):
     sequence, mcap = replay_mcap
     recorded = read_mcap(mcap)

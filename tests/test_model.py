@@ -164,6 +164,7 @@ def test_training_data_errors_are_clear(tmp_path):
     assert train_main(["--data", str(tmp_path), "--config", "tiny", "--out", str(tmp_path / "run")]) == 2
 
 
+@pytest.mark.slow
 def test_distributed_training_under_torchrun(tiny_dataset, tmp_path):
     out = tmp_path / "ddp"
     env = dict(os.environ, OMP_NUM_THREADS="1")

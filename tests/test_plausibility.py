@@ -66,6 +66,7 @@ def test_a_time_column_in_the_wrong_unit_or_rate_is_refused(tmp_path, simulated)
         import_recording("generic", good, source_rate_hz=100.0)
 
 
+@pytest.mark.e2e
 def test_the_cli_names_the_check_and_exits_2(tmp_path, simulated):
     src = write_imu(tmp_path / "dps", simulated.t_s, np.rad2deg(simulated.gyro_radps), simulated.acc_mps2)
     cmd = [sys.executable, "-m", "sim.importers", "--format", "generic", str(src), "--out", str(tmp_path / "out")]

@@ -25,6 +25,7 @@ def profiled(tiny_bundle, tiny_dataset, tmp_path_factory):
     return json.loads(done.stdout), out, recording
 
 
+@pytest.mark.slow
 def test_json_holds_every_figure(profiled, tiny_bundle):
     result, _, recording = profiled
     for name in ("model_ms", "to_velocity_ms"):
@@ -47,6 +48,7 @@ def test_json_holds_every_figure(profiled, tiny_bundle):
     assert 2.0 <= paced["wall_s"] < 3.0 and 0 < paced["model_ms"]["p50"] <= paced["model_ms"]["max"] and paced["cpu_ms_per_window"] > 0
 
 
+@pytest.mark.slow
 def test_out_writes_the_papers_table_and_a_histogram(profiled):
     result, out, _ = profiled
     report = (out / "profile.md").read_text()
@@ -58,6 +60,7 @@ def test_out_writes_the_papers_table_and_a_histogram(profiled):
     assert len(saved["times_ms"]["whole"]) == 12
 
 
+@pytest.mark.e2e
 def test_bad_requests_are_one_clear_error(tiny_bundle, tmp_path):
     slow = write_recording(tmp_path / "slow", synthetic_recording(seconds=20, rate_hz=100))
     for args, message in (

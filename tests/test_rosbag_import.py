@@ -71,6 +71,7 @@ def recording(tiny_dataset):
 
 
 @pytest.mark.parametrize("storage", [StoragePlugin.SQLITE3, StoragePlugin.MCAP])
+@pytest.mark.slow
 def test_a_bag_imports_as_the_recording_it_holds(recording, tmp_path, storage):
     bag = tmp_path / "bag"
     write_bag(bag, recording, storage)
@@ -90,6 +91,7 @@ def test_a_bag_imports_as_the_recording_it_holds(recording, tmp_path, storage):
     np.testing.assert_allclose(moved, np.linalg.norm(original - original[0], axis=1), atol=0.02)
 
 
+@pytest.mark.slow
 def test_topics_are_guessed_only_when_one_fits_and_named_otherwise(recording, tmp_path):
     bag = tmp_path / "two-imus"
     write_bag(bag, recording, StoragePlugin.MCAP, imu_topics=("/imu/data", "/imu/raw"), with_orientation=False)
@@ -110,6 +112,7 @@ def test_topics_are_guessed_only_when_one_fits_and_named_otherwise(recording, tm
     assert bad.returncode == 2 and "not a readable rosbag2 bag or MCAP file" in bad.stderr
 
 
+@pytest.mark.e2e
 def test_the_daemons_own_mcap_imports_back(replay_mcap, tmp_path):
     sequence, mcap = replay_mcap
     back = neurit_import(mcap, tmp_path / "seq", "--gt-topic", "none")

@@ -83,6 +83,7 @@ def test_integrating_the_noise_free_gyro_reproduces_the_true_yaw():
     assert error.max() < 0.5
 
 
+@pytest.mark.slow
 def test_onboard_yaw_drift_grows_with_time():
     early, late = [], []
     for seed in range(4):
@@ -127,6 +128,7 @@ def test_buildings_b_and_c_differ_from_a():
         assert not np.allclose(a.field.grid_uT.std(axis=(0, 1)), other.field.grid_uT.std(axis=(0, 1)), rtol=0.05)
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_and_another_seed_differs(tmp_path, tiny):
     again = tmp_path / "again"
     generate_dataset("tiny", again, seed=3, jobs=1)

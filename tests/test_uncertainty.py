@@ -54,6 +54,7 @@ def synthetic_results(model: CovarianceModel, sequences: int, seed: int) -> list
     return results
 
 
+@pytest.mark.slow
 def test_the_fit_recovers_a_known_model_and_is_calibrated_on_fresh_data():
     fitted = fit_covariance(synthetic_results(TRUE, 1000, seed=1))
     extent = np.array([[30.0, 30.0, 0.5], [60.0, 80.0, 1.0]])
@@ -88,6 +89,7 @@ def test_a_bundle_carries_its_covariance_and_refuses_a_broken_one(tiny_bundle, t
         load_bundle(broken)
 
 
+@pytest.mark.slow
 def test_the_covariance_may_be_fitted_on_other_recordings(tiny_bundle, tiny_dataset, tmp_path):
     from export.onnx_export import ExportError, score_bundle
 
