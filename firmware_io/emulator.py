@@ -18,6 +18,7 @@ import termios
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -156,7 +157,10 @@ class Ch110Emulator:
         time_offset_ms: int | None = None,
         start_disabled: bool = False,
         repeat: int = 1,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        """``clock`` (monotonic seconds) paces the stream: a test's own clock can show what a
+        starved emulator does without starving one."""
         if firmware not in ("log", "at"):
             raise ValueError(f"firmware {firmware!r}: expected log or at")
         if speed is not None and speed <= 0:
@@ -166,6 +170,7 @@ class Ch110Emulator:
         if os.path.lexists(link_path) and not os.path.islink(link_path):
             raise FileExistsError(f"{link_path} exists and is not a symlink; refusing to replace it")
         self.link_path = link_path
+        self.clock = clock
         self.rate_hz = float(rate_hz or recording.rate_hz)
         self._pending_rate_hz: float | None = None
         self.speed = speed
@@ -212,21 +217,21 @@ class Ch110Emulator:
 
     def _stream(self, stop: threading.Event) -> None:
         device_t_s = 0.0  # emulated time of the next frame
-        wall_origin = time.monotonic()
+        wall_origin = self.clock()
         device_origin = 0.0
         outgoing = b""
         disconnects = list(self.faults.disconnects)
         mutes = list(self.faults.mutes)
         while not stop.is_set() and not self.streaming and self.stats.frames_sent == 0:
             self._serve_commands(0.02)
-            wall_origin = time.monotonic()
+            wall_origin = self.clock()
         self._wait_for_reader(stop)
         while not stop.is_set() and (device_t_s <= self.duration_s or outgoing):
             if disconnects and device_t_s >= disconnects[0][0]:
                 at, duration = disconnects.pop(0)
                 self._disconnect(duration, stop)
                 device_t_s = at + duration
-                wall_origin, device_origin, outgoing = time.monotonic(), device_t_s, b""
+                wall_origin, device_origin, outgoing = self.clock(), device_t_s, b""
                 continue
             if mutes and device_t_s >= mutes[0]:
                 mutes.pop(0)
@@ -236,7 +241,7 @@ class Ch110Emulator:
             if self.speed is None:
                 due_t_s = device_t_s + BLOCK_FRAMES / self.rate_hz if not outgoing else device_t_s
             else:
-                due_t_s = device_origin + (time.monotonic() - wall_origin) * self.speed
+                due_t_s = device_origin + (self.clock() - wall_origin) * self.speed
             if not outgoing and self.streaming and device_t_s <= due_t_s:
                 count = max(1, min(BLOCK_FRAMES, int((due_t_s - device_t_s) * self.rate_hz) + 1))
                 self._late_s = (due_t_s - device_t_s) / self.speed if self.speed else 0.0

@@ -225,12 +225,17 @@ class SerialReader:
     frames for ``stall_s``, the stream counts as stalled: the reader warns and calls
     ``restart(link)`` (every ``stall_s`` until frames come), which re-enables the device
     and returns the bytes that came with its reply. Only this thread touches the link.
+
+    Time is ``clock()`` (monotonic seconds) and naps are ``link.stop.wait``: a link that
+    models a port in simulated time drives every decision above without real time passing.
     """
 
     def __init__(self, link: SerialLink, max_queued_bytes: int = 8 << 20, stall_s: float = 1.0,
                  restart: Callable[[SerialLink], bytes] | None = None, hold_s: float = 0.1,
-                 bytes_per_s: float | None = None, early_s: float = 0.001) -> None:
+                 bytes_per_s: float | None = None, early_s: float = 0.001,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.link = link
+        self.clock = clock
         self.max_queued_bytes = max_queued_bytes
         self.hold_s = hold_s
         self.bytes_per_s = bytes_per_s
@@ -241,12 +246,13 @@ class SerialReader:
         self.stats = ReaderStats()
         self._chunks: queue.SimpleQueue[tuple[bytes, float]] = queue.SimpleQueue()
         self._lock = threading.Lock()
-        self._frames_at = time.monotonic()
+        self._frames_at = clock()
         self._connected_at: float | None = None
         self._restart_at = 0.0
-        self._thread = threading.Thread(target=self._run, name="serial-reader", daemon=True)
+        self._thread = threading.Thread(target=self.run, name="serial-reader", daemon=True)
 
     def start(self, first: bytes = b"") -> None:
+        """Read on the reader's own thread, ``first`` handed over ahead of what it reads."""
         if first:
             self._put(first)
         self._thread.start()
@@ -259,7 +265,7 @@ class SerialReader:
         try:
             chunk, arrived_s = self._chunks.get(timeout=timeout_s)
         except queue.Empty:
-            return b"", time.monotonic()
+            return b"", self.clock()
         with self._lock:
             self.stats.queued_bytes -= len(chunk)
         return chunk, arrived_s
@@ -267,10 +273,10 @@ class SerialReader:
     def wake(self) -> None:
         """Make the consumer's waiting ``get`` return now, with no bytes: something other than
         the port has work for it (a model step finished, a query came)."""
-        self._chunks.put((b"", time.monotonic()))
+        self._chunks.put((b"", self.clock()))
 
     def frames_seen(self) -> None:
-        self._frames_at = time.monotonic()
+        self._frames_at = self.clock()
         if self.stats.stalled:
             self.stats.stalled = False
             log.warning("serial %s: frames again", self.link.path)
@@ -281,21 +287,22 @@ class SerialReader:
                 self.stats.overrun_bytes += len(chunk)
                 return
             self.stats.queued_bytes += len(chunk)
-        self._chunks.put((chunk, time.monotonic() if arrived_s is None else arrived_s))
+        self._chunks.put((chunk, self.clock() if arrived_s is None else arrived_s))
 
-    def _run(self) -> None:
+    def run(self) -> None:
+        """Read until the link's ``stop`` is set, on the calling thread (``start`` gives it one)."""
         held, held_since_s = bytearray(), 0.0
-        rate = StreamRate(self.bytes_per_s, time.monotonic()) if self.bytes_per_s else None
+        rate = StreamRate(self.bytes_per_s, self.clock()) if self.bytes_per_s else None
         backlog = False
         while not self.link.stop.is_set():
             if rate and rate.nap_bps and not backlog and self.link.connected and not self.stats.stalled:
                 nap_s = (self.wanted_bytes - len(held)) / rate.nap_bps - self.early_s
                 if held:
-                    nap_s = min(nap_s, held_since_s + self.hold_s - time.monotonic())
+                    nap_s = min(nap_s, held_since_s + self.hold_s - self.clock())
                 if nap_s > 0:
                     self.link.stop.wait(min(nap_s, TTY_BUFFER_BYTES / 2 / rate.nap_bps))
             chunk = self.link.read(TTY_BUFFER_BYTES)
-            now = time.monotonic()
+            now = self.clock()
             backlog = len(chunk) >= TTY_BUFFER_BYTES - 1  # N_TTY keeps a byte of its 4 KB free
             if rate:
                 rate.add(len(chunk), now, more_waiting=backlog)
@@ -317,7 +324,7 @@ class SerialReader:
             if stalling:
                 self._on_stall(quiet_s)
         if held:  # stopping: nothing read is left behind
-            self._put(bytes(held), time.monotonic())
+            self._put(bytes(held), self.clock())
 
     def _on_stall(self, quiet_s: float) -> None:
         if not self.stats.stalled:
@@ -325,7 +332,7 @@ class SerialReader:
             self.stats.stalls += 1
             log.warning("serial %s: connected but no frames for %.1f s%s", self.link.path, quiet_s,
                         "; re-enabling the device's output" if self.restart else "")
-        self._restart_at = time.monotonic()
+        self._restart_at = self.clock()
         if self.restart is None:
             return
         self.stats.restarts += 1
@@ -337,7 +344,7 @@ class SerialReader:
             return
         if first:
             self._put(first)
-        self._restart_at = time.monotonic()
+        self._restart_at = self.clock()
 
 
 def wait_for_path(path: str, timeout_s: float) -> bool:

@@ -21,7 +21,7 @@ from firmware_io.decoder import StreamDecoder, decode_capture
 from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
 from firmware_io.emulator import Ch110Emulator, FaultSpec, FaultSpecError
-from firmware_io.link import SerialLink, SerialReader, StreamRate, check_baud
+from firmware_io.link import SerialLink, SerialReader, check_baud
 from firmware_io.recording import to_samples, write_recording
 
 
@@ -83,9 +83,11 @@ def test_faults_are_detected_and_nothing_good_is_lost(tmp_path):
     stats = emulator.stats
     assert stats.disconnects == 1 and reconnects >= 1
     assert decoder.stats.crc_errors >= 1 and decoder.stats.bytes_skipped >= stats.garbage_bytes
-    # Every sample is either decoded or counted as dropped against the rate.
-    first = int(round(samples["t_s"][0] * 200))
-    assert len(samples) + decoder.stats.dropped_samples == len(recording) - first
+    # Every sample is either decoded or counted as dropped against the rate, up to the last
+    # decoded (the faults hit the last frames too: those, no later sample can count).
+    first, last = (int(round(t * 200)) for t in samples["t_s"][[0, -1]])
+    assert len(samples) + decoder.stats.dropped_samples == last - first + 1
+    assert last >= len(recording) - 10
     # Whatever arrived is correct, and the stall is a gap in device time.
     index = np.rint(samples["t_s"] * 200).astype(int)
     np.testing.assert_allclose(samples["acc_mps2"], recording.acc_mps2[index], rtol=1e-6)
@@ -93,6 +95,7 @@ def test_faults_are_detected_and_nothing_good_is_lost(tmp_path):
     assert not ((samples["t_s"] >= 1.5) & (samples["t_s"] < 2.0)).any()
 
 
+@pytest.mark.slow
 def test_configuration_commands_on_both_firmware_generations(tmp_path):
     for firmware in ("log", "at"):
         recording = synthetic_recording(seconds=30)
@@ -178,14 +181,16 @@ def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "firmware_io.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.e2e
 def test_cli_emulate_record_and_decode(tmp_path):
-    seq = write_recording(tmp_path / "seq", synthetic_recording(seconds=8))
+    # 15 s of stream at 4x: it outlasts however long the recorder takes to start.
+    seq = write_recording(tmp_path / "seq", synthetic_recording(seconds=60))
     link_path = str(tmp_path / "ch110")
     capture = tmp_path / "capture.bin"
     record_from_emulator(seq, tmp_path / "ch110", capture, 1.0, "--speed", "4", "--faults", "crc=0.05,seed=2")
     summary = run_cli("decode", str(capture), "--format", "summary", "--rate", "200")
     result = json.loads(summary.stdout)
-    assert result["frames"] > 400 and result["crc_errors"] >= 1
+    assert result["frames"] > 200 and result["crc_errors"] >= 1  # 800 sent in the second recorded
     assert {"frames", "crc_errors", "bytes_skipped"} <= result.keys()
     csv_out = run_cli("decode", str(capture), "--format", "csv").stdout.splitlines()
     assert csv_out[0].startswith("t_s,host_t_s,acc_x_mps2") and len(csv_out) == result["frames"] + 1
@@ -196,35 +201,65 @@ def test_cli_emulate_record_and_decode(tmp_path):
     assert capture.stat().st_size > 0
 
 
-def test_the_emulator_says_whether_bytes_it_lost_were_late_already(tmp_path):
-    """Into a pty nobody reads, an emulator on time loses frames as they fall due; stopped
-    for 0.2 s (SIGSTOP: the host starved it), it then loses frames due 0.2 s before, and says
-    so, so that the faults benchmark can tell the host's overrun from the reader's."""
-    recording = synthetic_recording(seconds=20)
-    with Running(Ch110Emulator(recording, str(tmp_path / "unread"), speed=20.0)) as emulator:
-        assert emulator.finished.wait(10)
-    assert emulator.stats.overrun_bytes > 0 and emulator.stats.overrun_late_s_max < 0.05
+class StarvedClock:
+    """Time that moves only when read, ``tick_s`` a reading, as for an emulator that always
+    runs at once; it jumps ``starved_s`` once at ``at_s``, as when the host starves it."""
 
-    seq = write_recording(tmp_path / "seq", recording)
+    def __init__(self, tick_s: float = 0.001, starved_s: float = 0.0, at_s: float = 0.5) -> None:
+        self.now_s, self.tick_s, self.starved_s, self.at_s = 0.0, tick_s, starved_s, at_s
+
+    def __call__(self) -> float:
+        self.now_s += self.tick_s
+        if self.starved_s and self.now_s >= self.at_s:
+            self.now_s, self.starved_s = self.now_s + self.starved_s, 0.0
+        return self.now_s
+
+
+@pytest.mark.parametrize("starved_s", [0.0, 0.2])
+def test_the_emulator_says_whether_bytes_it_lost_were_late_already(tmp_path, starved_s):
+    """Into a pty nobody reads, an emulator on time loses frames as they fall due; starved
+    for 0.2 s, it then loses frames due 0.2 s before, and says so, so that the faults
+    benchmark can tell the host's overrun from the reader's."""
+    clock = StarvedClock(starved_s=starved_s, at_s=0.25)
+    recording = synthetic_recording(seconds=10)
+    with Running(Ch110Emulator(recording, str(tmp_path / "unread"), speed=20.0, clock=clock)) as emulator:
+        deadline = time.monotonic() + 60
+        while emulator.stats.frames_sent < len(recording) and time.monotonic() < deadline:
+            time.sleep(0.01)  # then stopped: nobody would drain the pty
+    assert emulator.stats.frames_sent == len(recording) and emulator.stats.overrun_bytes > 0
+    # On time, a frame is at most a clock reading late (20 ms of device time at 20x).
+    assert starved_s <= emulator.stats.overrun_late_s_max <= starved_s + 2 * clock.tick_s
+
+
+@pytest.mark.e2e
+def test_the_emulate_cli_reports_how_late_the_bytes_it_lost_were(tmp_path):
+    """A real emulator process stopped (SIGSTOP) for at least 0.3 s says it lost frames due
+    at least that long before."""
+    seq = write_recording(tmp_path / "seq", synthetic_recording(seconds=60))  # 3 s of stream at 20x
     link_path = str(tmp_path / "ch110")
     process = subprocess.Popen([sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(seq),
                                 "--link", link_path, "--speed", "20"], stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 60
         while not os.path.lexists(link_path) and time.monotonic() < deadline:
             time.sleep(0.01)
-        time.sleep(0.3)
+        # Stopped once it streams: the pty, opened without reading it, holds its first bytes.
+        port = os.open(link_path, os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
+        while not _bytes_waiting(port) and time.monotonic() < deadline:
+            time.sleep(0.01)
         process.send_signal(signal.SIGSTOP)
-        time.sleep(0.2)
+        time.sleep(0.3)
         process.send_signal(signal.SIGCONT)
-        summary = process.communicate(timeout=20)[1]
+        summary = process.communicate(timeout=60)[1]
+        os.close(port)
     finally:
         process.kill()
         process.wait()
     late_ms = float(re.search(r"overrun bytes \(their frames due up to ([0-9.]+) ms before\)", summary).group(1))
-    assert 150 < late_ms < 400, summary
+    assert late_ms >= 250, summary
 
 
+@pytest.mark.e2e
 def test_cli_emulate_rejects_bad_input(tmp_path):
     result = run_cli("emulate", "--recording", str(tmp_path / "missing"), "--link", str(tmp_path / "x"))
     assert result.returncode == 2 and "rawdata.npy is missing" in result.stderr
@@ -242,6 +277,7 @@ def test_a_repeated_recording_streams_back_to_back_with_the_clock_running_on(tmp
     np.testing.assert_array_equal(samples["gyro_radps"][n : 2 * n], samples["gyro_radps"][:n])
 
 
+@pytest.mark.slow
 def test_a_muted_device_stays_silent_until_enabled(tmp_path):
     recording = synthetic_recording(seconds=3)
     link_path = str(tmp_path / "ch110")
@@ -276,12 +312,7 @@ def take_until_quiet(reader: SerialReader, emulator: Ch110Emulator, quiet_s: flo
     return chunks
 
 
-def assert_every_frame_since_the_port_opened(samples: np.ndarray, sent_t_s: np.ndarray) -> None:
-    """The samples are the sent frames' from the first after the port opened to the last."""
-    assert len(samples) > 0.9 * len(sent_t_s)
-    np.testing.assert_allclose(samples["t_s"], sent_t_s[-len(samples):], atol=1e-9)
-
-
+@pytest.mark.slow
 def test_the_reader_hands_bytes_over_when_the_consumer_wants_them(tmp_path):
     """Real time through a pty: with four frames wanted, the reader hands over once per four
     frames, not once per frame, and loses nothing."""
@@ -304,15 +335,15 @@ def test_the_reader_hands_bytes_over_when_the_consumer_wants_them(tmp_path):
     assert sum(size >= wanted for size in handed) >= len(handed) - 2  # the first bytes and the last may be fewer
 
 
-@pytest.mark.parametrize("speed", [1.0, 4.0])
-def test_a_reader_waiting_for_a_whole_window_loses_nothing(tmp_path, speed):
+@pytest.mark.slow
+def test_a_reader_waiting_for_a_whole_window_loses_nothing(tmp_path):
     """Real time through a pty: with a window's frames wanted and half a second of hold, the
     reader hands over a few times a second, and still reads often enough that the tty's 4 KB
-    buffer never overflows (its naps are capped by it, not by the hold), also when the
-    stream runs faster than its nominal rate (an emulator at 4x)."""
+    buffer never overflows (its naps are capped by it, not by the hold). Faster streams,
+    where a pty holds only tens of milliseconds, are test_serial_reader's, in simulated time."""
     recording = synthetic_recording(seconds=3)
     link_path = str(tmp_path / "ch110")
-    with Running(Ch110Emulator(recording, link_path, speed=speed)) as emulator:
+    with Running(Ch110Emulator(recording, link_path, speed=1.0)) as emulator:
         with SerialLink(link_path) as link:
             reader = SerialReader(link, hold_s=0.5, bytes_per_s=IMUSOL_FRAME_LEN * 200.0)
             reader.wanted_bytes = 200 * IMUSOL_FRAME_LEN
@@ -321,82 +352,6 @@ def test_a_reader_waiting_for_a_whole_window_loses_nothing(tmp_path, speed):
     samples, stats = decode_capture(b"".join(chunks), rate_hz=200)
     assert stats.dropped_samples == 0 and len(samples) >= len(recording.t_s) - 2
     assert len(chunks) <= 3 * 2 + 2  # every half second, not per read
-
-
-def test_the_stream_rate_counts_spans_not_reads_and_remembers_a_fast_stream_through_a_pause():
-    nominal = 16400.0
-    rate = StreamRate(nominal, now_s=0.0)
-    assert rate.nap_bps is None  # no naps before the rate is known
-    rate.add(82, 0.005)  # one frame's burst: too short a span to measure
-    assert rate.nap_bps is None
-    rate.add(246, 0.02)
-    assert rate.nap_bps == nominal  # 16.4 kB/s seen: nominal
-    rate.add(4095, 0.021)  # 20 ms at 20x: a full read, the rest 1 ms later (one read takes 4 KB at most)
-    rate.add(2465, 0.022)
-    rate.add(0, 0.04)
-    assert rate.nap_bps == pytest.approx(6560 / 0.02)
-    fast = rate.nap_bps
-    rate.add(0, 0.14)  # the stream pauses for 100 ms
-    assert rate.nap_bps == pytest.approx(fast * np.exp(-0.1 / 10.0))
-    rate.add(0, 30.0)  # and stays slow long enough to be forgotten
-    assert rate.nap_bps == nominal
-    rate.add(4095, 30.36, more_waiting=True)  # a nap of 0.36 s at the nominal rate: a full read,
-    rate.add(1809, 30.361)  # and the rest; both in one span, else 11.4 and then 30 kB/s
-    assert rate.peak_bps == pytest.approx(5904 / 0.361)
-
-
-def test_a_reader_keeps_up_with_a_stream_twenty_times_its_nominal_rate_that_pauses(tmp_path):
-    """Real time through a pty, at 20x the nominal rate (the faults benchmark's soak speed):
-    a pty here holds 14-20 KB, 45-60 ms of this stream, so naps sized by the nominal rate lose bytes.
-    The reader must learn the rate before it naps, drain a backlog of full 4 KB reads without
-    napping between them, and keep the fast rate through the stream's pauses (two stalls of
-    100 ms here), when a read sees no bytes at all."""
-    recording = synthetic_recording(seconds=30)
-    link_path = str(tmp_path / "ch110")
-    with Running(Ch110Emulator(recording, link_path, speed=20.0, faults=FaultSpec.parse("stall=10:2,stall=20:2"))) as emulator:
-        with SerialLink(link_path) as link:
-            reader = SerialReader(link, hold_s=0.1, bytes_per_s=IMUSOL_FRAME_LEN * 200.0)
-            reader.wanted_bytes = 200 * IMUSOL_FRAME_LEN
-            reader.start()
-            chunks = take_until_quiet(reader, emulator, 0.5)
-    samples, _ = decode_capture(b"".join(chunks), rate_hz=200)
-    assert emulator.stats.overrun_bytes == 0
-    stalled = ((recording.t_s >= 10) & (recording.t_s < 12)) | ((recording.t_s >= 20) & (recording.t_s < 22))
-    assert_every_frame_since_the_port_opened(samples, recording.t_s[~stalled][: emulator.stats.frames_sent])
-
-
-def test_a_reader_held_up_catches_up_at_once(tmp_path):
-    """At 20x, the reader's reads are held up for 35 ms in every 50, 20 times (as a busy interpreter
-    can keep its thread from running): 11.5 KB wait each time, under the 12-20 KB a pty holds
-    here (45 ms, 15 KB, overflowed the pty itself one run in five), and a read takes 4 KB at
-    most. Napping between those reads, as between any others, the reader falls behind and
-    loses 15-21 KB (checked with the full read not counted as a backlog); reading again at
-    once after a full read, it loses nothing."""
-    recording = synthetic_recording(seconds=30)
-    link_path = str(tmp_path / "ch110")
-    free = threading.Event()
-    free.set()
-    with Running(Ch110Emulator(recording, link_path, speed=20.0)) as emulator:
-        with SerialLink(link_path) as link:
-            read = link.read
-            link.read = lambda max_bytes: free.wait() and read(max_bytes)
-            reader = SerialReader(link, hold_s=0.1, bytes_per_s=IMUSOL_FRAME_LEN * 200.0)
-            reader.wanted_bytes = 200 * IMUSOL_FRAME_LEN
-            reader.start()
-
-            def hold_up() -> None:  # from when the rate is known to before the stream's end
-                time.sleep(0.3)
-                for _ in range(20):
-                    free.clear()
-                    time.sleep(0.035)
-                    free.set()
-                    time.sleep(0.015)
-
-            threading.Thread(target=hold_up, daemon=True).start()
-            chunks = take_until_quiet(reader, emulator, 0.5)
-    samples, _ = decode_capture(b"".join(chunks), rate_hz=200)
-    assert emulator.stats.overrun_bytes == 0
-    assert_every_frame_since_the_port_opened(samples, recording.t_s[: emulator.stats.frames_sent])
 
 
 def test_a_woken_reader_hands_the_consumer_nothing_at_once():
