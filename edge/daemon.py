@@ -28,6 +28,7 @@ import zenoh
 
 from edge.backends import open_model
 from edge.bundle import load_bundle
+from edge.cadence import DecodeBatch, StatusCadence
 from edge.config import ConfigError, EdgeConfig
 from edge.highrate import HighRateOdometry, HighRatePose
 from edge.pipeline import StreamMismatch, Tracker, TrackerFeed, WindowResult, valid_samples
@@ -190,33 +191,22 @@ class Daemon:
             notifier.ready(f"tracking on {cfg.serial.port} ({self.model.mode})")
             log.info("tracking on %s with %s (%s, providers %s), publishing under neurit/%s/",
                      cfg.serial.port, self.bundle.path, self.model.mode, ",".join(self.model.providers), cfg.zenoh.robot_id)
-            next_status = last_window = batch_started = time.monotonic()
-            # A status goes out with a window published within this of its time (one wake
-            # for both), else at the end of it: on average still one per interval.
-            status_slack_s = cfg.zenoh.status_interval_s / 2
+            last_window = time.monotonic()
+            batch = DecodeBatch(batch_s, last_window)
+            cadence = StatusCadence(cfg.zenoh.status_interval_s, last_window)
             idle_wake_s = min(IDLE_WAKE_S, notifier.watchdog_interval_s / 2) if notifier.watchdog_interval_s else IDLE_WAKE_S
             watchdog_stopped = False
-            pending, arrived_s = bytearray(), 0.0
             while not self.stop.is_set():
-                wait_s = next_status + status_slack_s - time.monotonic()
-                if pending:
-                    wait_s = min(wait_s, batch_started + batch_s - time.monotonic())
-                chunk, chunk_arrived_s = reader.get(timeout_s=min(max(wait_s, 0.001), idle_wake_s))
+                now = time.monotonic()
+                wait_s = min(cadence.wait_s(now), batch.wait_s(now), idle_wake_s)
+                chunk, arrived_s = reader.get(timeout_s=max(wait_s, 0.001))
                 if chunk:
                     records.raw(chunk)
-                    pending += chunk
-                    arrived_s = chunk_arrived_s
-                # A CH110 at 200 Hz arrives a frame per read, and each decode and push costs
-                # about 0.1 ms of numpy overhead: frame by frame that was 20 ms a window. So
-                # decode once the bytes can complete the next window, or every batch_s.
-                # With high-rate odometry, also as soon as the bytes hold the next pose's sample.
-                due = self._samples_due(feed)
+                    batch.add(chunk, arrived_s)
                 finished: list[WindowResult] = []  # windows come out here, or later from poll
-                if pending and (len(pending) >= due * IMUSOL_FRAME_LEN or time.monotonic() - batch_started >= batch_s):
+                if batch.due(time.monotonic(), self._samples_due(feed)):
                     frames = decoder.stats.frames
-                    samples = decoder.feed(bytes(pending), arrived_s)
-                    pending.clear()
-                    batch_started = time.monotonic()
+                    samples = decoder.feed(batch.take(time.monotonic()), batch.arrived_s)
                     if decoder.stats.frames > frames:
                         reader.frames_seen()
                     # what goes out at once; the Tracker drops and counts the rest
@@ -234,13 +224,13 @@ class Daemon:
                     finished = feed.add(samples)
                 finished += tracker.poll()
                 now = time.monotonic()
-                status_due = now >= next_status + status_slack_s or bool(finished) and now >= next_status - status_slack_s
+                status_due = cadence.due(now, with_window=bool(finished))
                 if status_due:  # the status counts every sample decoded
                     finished += feed.push_held()
                 for result in finished:
                     self._emit_window(result, publisher, records, power, ros, mcap)
                     last_window = time.monotonic()
-                reader.wanted_bytes = max(1, self._samples_due(feed) * IMUSOL_FRAME_LEN - len(pending))
+                reader.wanted_bytes = batch.bytes_wanted(self._samples_due(feed))
                 publisher.answer_queries()
                 if time.monotonic() - last_window < cfg.pipeline.window_timeout_s:
                     notifier.watchdog()
@@ -257,9 +247,7 @@ class Daemon:
                     # A power cut loses the records since the last status: one interval on
                     # average, at most two (an early status, then none until the next one's slack ends).
                     records.flush()
-                    next_status += cfg.zenoh.status_interval_s
-                    if next_status < now:  # the loop was held up: start the cadence afresh
-                        next_status = now + cfg.zenoh.status_interval_s
+                    cadence.sent(now)
         except StreamMismatch as exc:
             log.error("stream does not match the bundle: %s", exc)
             exit_code = EXIT_STREAM
