@@ -1,14 +1,16 @@
 """A ROS 2 subscriber's view of a Zenoh network, for tests, in its own process: every rmw_zenoh
 data sample under a domain decoded with mcap_ros2's CDR reader (not the rosbags serialiser
 the daemon uses), its attachment read with Zenoh's own deserialiser, the ``@ros2_lv``
-liveliness tokens, and the daemon's own JSON messages (poses, odometry, status) for comparison. Prints one JSON object.
+liveliness tokens, and the daemon's own JSON messages (poses, odometry, status) for comparison. Prints one JSON object
+once ODOMETRY messages have come on an odometry topic, or after TIMEOUT_S (default 120) with what came.
 
-    python ros2_listener.py ENDPOINT DOMAIN SECONDS
+    python ros2_listener.py ENDPOINT DOMAIN ODOMETRY [TIMEOUT_S]
 """
 from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
 
 import zenoh
@@ -30,12 +32,14 @@ def plain(value):
 
 
 def main() -> None:
-    endpoint, domain, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+    endpoint, domain, wanted = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    timeout_s = float(sys.argv[4]) if len(sys.argv) > 4 else 120.0
     config = zenoh.Config()
     config.insert_json5("mode", '"peer"')
     config.insert_json5("connect/endpoints", json.dumps([endpoint]))
     config.insert_json5("scouting/multicast/enabled", "false")
     decoders, received, poses = {}, [], []
+    odometry, enough = [0], threading.Event()
 
     def on_sample(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -51,11 +55,15 @@ def main() -> None:
         received.append({"key": key, "type": ros_type, "hash": type_hash, "attachment_bytes": len(attachment),
                          "seq": seq, "stamp_ns": stamp_ns, "gid": bytes(gid).hex(), "received_ns": time.time_ns(),
                          "message": plain(decoders[ros_type](sample.payload.to_bytes()))})
+        if ros_type == "nav_msgs/msg/Odometry":
+            odometry[0] += 1
+            if odometry[0] >= wanted:
+                enough.set()
 
     with zenoh.open(config) as session:
         data = session.declare_subscriber(f"{domain}/**", on_sample)
         own = session.declare_subscriber("neurit/*/*", lambda s: poses.append(json.loads(s.payload.to_bytes())))
-        time.sleep(seconds)
+        enough.wait(timeout_s)
         tokens = sorted(str(r.ok.key_expr) for r in session.liveliness().get(f"@ros2_lv/{domain}/**", timeout=3.0) if r.ok)
         data.undeclare()
         own.undeclare()

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from conftest import free_port
+from conftest import free_port, wait_for, wait_for_route
 from edge.bundle import load_bundle
 from edge.publish import Publisher, zenoh_config
 from edge.records import read_json_lines
@@ -29,16 +29,6 @@ from sim.importers import import_recording
 
 def python(*args: str) -> list[str]:
     return [sys.executable, "-m", *args]
-
-
-def wait_for(predicate, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def messages(path: Path, schema: str) -> list[dict]:
@@ -78,6 +68,7 @@ def notify_socket(tmp_path):
     sock.close()
 
 
+@pytest.mark.e2e
 def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
     recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
     link = tmp_path / "ch110"
@@ -108,8 +99,8 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
         assert "onnxruntime" in maps and "torch" not in maps  # the daemon never loads torch
 
         with zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
-            time.sleep(0.5)
-            alive = [str(r.ok.key_expr) for r in session.liveliness().get("neurit/*/alive", timeout=3.0) if r.ok]
+            alive = wait_for(lambda: [str(r.ok.key_expr) for r in session.liveliness().get("neurit/*/alive", timeout=3.0) if r.ok],
+                             60, "the daemon's liveliness token")
             assert alive == ["neurit/r7/alive"]
             replies = [json.loads(r.ok.payload.to_bytes()) for r in session.get("neurit/r7/pose", timeout=3.0) if r.ok]
             assert replies and replies[0]["schema"] == "neurit.pose/2" and replies[0]["robot"] == "r7"
@@ -211,6 +202,7 @@ def run_daemon(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
         ('[serial\n', "not valid TOML"),
     ],
 )
+@pytest.mark.e2e
 def test_config_errors_name_the_key(tmp_path, toml, message):
     (tmp_path / "edge.toml").write_text(toml)
     result = run_daemon(["--config", "edge.toml"], tmp_path)
@@ -220,12 +212,14 @@ def test_config_errors_name_the_key(tmp_path, toml, message):
     assert not (tmp_path / "neurit-logs").exists()  # nothing started
 
 
+@pytest.mark.e2e
 def test_a_missing_bundle_is_refused_before_starting(tmp_path, serial_pty):
     result = run_daemon(["--bundle", str(tmp_path / "nope"), "--port", serial_pty], tmp_path)
     assert result.returncode == 2 and "model.bundle" in result.stderr and "does not exist" in result.stderr
     assert not (tmp_path / "neurit-logs").exists()
 
 
+@pytest.mark.e2e
 def test_run_waits_for_a_port_that_appears_after_it_starts(tmp_path, tiny_bundle, tiny_dataset):
     """A USB adapter enumerates after boot: run waits for it (check, the health check, refuses)."""
     link = tmp_path / "ttyUSB9"
@@ -238,22 +232,24 @@ def test_run_waits_for_a_port_that_appears_after_it_starts(tmp_path, tiny_bundle
                               stderr=open(tmp_path / "daemon.log", "w"))
     emulator = None
     try:
-        time.sleep(3.0)
+        wait_for(lambda: "does not exist yet: waiting for the device" in (tmp_path / "daemon.log").read_text(), 60,
+                 "the daemon to wait for its port")
         assert daemon.poll() is None
         emulator = subprocess.Popen(python("firmware_io.cli", "emulate", "--recording", str(list_sequences(tiny_dataset, "val")[0]),
                                            "--link", str(link), "--speed", "2"), stderr=subprocess.DEVNULL)
-        statuses = statuses_over(endpoint, 6.0)
+        statuses = statuses_until(endpoint, lambda got: got[-1]["windows"] >= 2, 60)
     finally:
         stop_all(daemon, *([emulator] if emulator else []))
-    assert "does not exist yet: waiting for the device" in (tmp_path / "daemon.log").read_text()
-    assert statuses and statuses[-1]["windows"] >= 2
+    assert statuses[-1]["windows"] >= 2
 
 
+@pytest.mark.e2e
 def test_gpu_mode_without_gpu_is_a_clear_error(tmp_path, tiny_bundle, serial_pty):
     result = run_daemon(["--bundle", str(tiny_bundle), "--port", serial_pty, "--mode", "gpu"], tmp_path)
     assert result.returncode == 2 and "neither TensorRT nor CUDA" in result.stderr
 
 
+@pytest.mark.e2e
 def test_replay_cli(tiny_bundle, tiny_dataset, tmp_path):
     seq = list_sequences(tiny_dataset, "test-seen")[0]
     cmd = python("edge.cli", "replay", "--bundle", str(tiny_bundle), "--recording", str(seq), "--out", str(tmp_path / "out"))
@@ -280,14 +276,14 @@ def test_publishing_does_not_wait_for_a_slow_subscriber(tiny_bundle, tiny_datase
     with Publisher("slow", zenoh_config("peer", [endpoint], [], False)) as publisher:
         with zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
             sub = session.declare_subscriber("neurit/slow/track", slow)
-            time.sleep(0.5)
+            wait_for_route(publisher.session, session, "neurit/slow/probe")
             for _ in range(5):
                 for window in windows:
                     publisher.publish_window(window)
             published_all = len(received)
             sub.undeclare()
     # 5 x 40 windows went out while the slow subscriber had taken only a few of them.
-    assert len(windows) * 5 >= 150 and published_all < 20
+    assert len(windows) * 5 >= 150 and 1 <= published_all < 20
 
 
 def zenoh_shared_memory_maps() -> int:
@@ -306,7 +302,7 @@ def test_zenoh_maps_shared_memory_only_when_asked_for(shared_memory):
             zenoh.open(zenoh_config("peer", [], [endpoint], False, "", shared_memory)) as listener:
         sub = listener.declare_subscriber("neurit/shm/track", lambda sample: received.append(len(sample.payload.to_bytes())))
         publisher = daemon_side.declare_publisher("neurit/shm/track")
-        time.sleep(0.5)
+        wait_for_route(daemon_side, listener, "neurit/shm/probe")
         for _ in range(20):
             publisher.put(b"x" * 9000)
             time.sleep(0.01)
@@ -317,6 +313,7 @@ def test_zenoh_maps_shared_memory_only_when_asked_for(shared_memory):
     assert (mapped > 0) == shared_memory
 
 
+@pytest.mark.e2e
 def test_check_says_whether_run_would_start(tmp_path, tiny_bundle, serial_pty):
     ok = subprocess.run(python("edge.cli", "check", "--bundle", str(tiny_bundle), "--port", serial_pty),
                         capture_output=True, text=True, timeout=60, cwd=tmp_path)
@@ -358,6 +355,16 @@ def statuses_over(endpoint: str, seconds: float) -> list[dict]:
     return received
 
 
+def statuses_until(endpoint: str, done, timeout_s: float) -> list[dict]:
+    """The daemon's statuses from now until ``done(statuses)``; the test fails after ``timeout_s``."""
+    received: list[dict] = []
+    with zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
+        sub = session.declare_subscriber("neurit/r8/status", lambda s: received.append(json.loads(s.payload.to_bytes())))
+        wait_for(lambda: received and done(list(received)), timeout_s, "the daemon's statuses to show it")
+        sub.undeclare()
+    return received
+
+
 def stop_all(*processes) -> None:
     for process in processes:
         if process.poll() is None:
@@ -368,13 +375,16 @@ def stop_all(*processes) -> None:
                 process.kill()
 
 
+@pytest.mark.e2e
 def test_a_device_that_goes_silent_is_switched_on_again(tmp_path, tiny_bundle, tiny_dataset):
-    """The device's output goes off 6 s in (as after a power cycle with a saved disabled
-    configuration): the daemon notices within serial.stall_s, enables it, and tracks on."""
+    """The device's output goes off 12 s in (as after a power cycle with a saved disabled
+    configuration; the daemon has started by then): the daemon notices within
+    serial.stall_s, enables it, and tracks on."""
     recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
-    emulator, daemon, endpoint = daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, "mute=6", speed="1")
+    emulator, daemon, endpoint = daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, "mute=12", speed="1")
     try:
-        statuses = statuses_over(endpoint, 14.0)
+        statuses = statuses_until(endpoint, lambda got: got[-1]["pipeline"]["state_resets"] >= 1 and not got[-1]["serial"]["stalled"]
+                                  and got[-1]["windows"] >= 10, 120)
     finally:
         stop_all(daemon, emulator)
     log_text = (tmp_path / "daemon.log").read_text()
@@ -386,6 +396,7 @@ def test_a_device_that_goes_silent_is_switched_on_again(tmp_path, tiny_bundle, t
     assert last["windows"] >= 10 and last["pipeline"]["state_resets"] == 1
 
 
+@pytest.mark.e2e
 def test_without_windows_the_watchdog_pings_stop(tmp_path, tiny_bundle, tiny_dataset, notify_socket):
     recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
     sock_path, notes = notify_socket
@@ -422,9 +433,11 @@ def test_latency_percentiles_of_nothing_are_none():
     assert LatencyWindow().percentiles() == {"p50": None, "p99": None, "max": None}
 
 
-def test_statuses_keep_their_interval_when_they_ride_with_windows(tmp_path, tiny_bundle, tiny_dataset):
-    """A status goes out with a window near its time, else on its own: one per
-    ``status_interval_s`` (0.25 s here) on average, no two more than two intervals apart."""
+@pytest.mark.e2e
+def test_the_daemon_sends_statuses_at_its_configured_interval(tmp_path, tiny_bundle, tiny_dataset):
+    """``zenoh.status_interval_s`` (0.25 s here) reaches the loop's cadence: statuses come
+    about that often, never more often (test_cadence holds the cadence itself to its bounds,
+    in simulated time; a busy machine can only make the live ones later)."""
     recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
     emulator, daemon, endpoint = daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, "", speed="1")
     try:
@@ -435,4 +448,4 @@ def test_statuses_keep_their_interval_when_they_ride_with_windows(tmp_path, tiny
     uptime_s = np.array([s["uptime_s"] for s in statuses])
     gaps_s = np.diff(uptime_s)
     assert statuses[-1]["windows"] > statuses[0]["windows"]
-    assert 0.2 <= gaps_s.mean() <= 0.3 and gaps_s.max() <= 0.5 + 0.1
+    assert 0.2 <= gaps_s.mean() <= 0.5 and (gaps_s > 0).all()

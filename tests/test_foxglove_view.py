@@ -13,13 +13,15 @@ import time
 import pytest
 import zenoh
 
-from conftest import free_port
+from conftest import free_port, wait_matched
 from edge.publish import ODOM_SCHEMA, POSE_SCHEMA, STATUS_SCHEMA, TRACK_SCHEMA, encode, zenoh_config
 
 pytest.importorskip("foxglove")
 websockets_sync = pytest.importorskip("websockets.sync.client")
 descriptor_pb2 = pytest.importorskip("google.protobuf.descriptor_pb2")
 from google.protobuf import descriptor_pool, message_factory  # noqa: E402
+
+pytestmark = pytest.mark.e2e
 
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 
@@ -33,10 +35,12 @@ def decoder(channel: dict):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
 
 
-def publish_robot(session: zenoh.Session, seconds: float) -> None:
+def publish_robot(session: zenoh.Session, rounds: int) -> None:
+    """``rounds`` windows of a robot, 0.2 s apart: a track, a pose, ten odometry poses and a status each."""
     pubs = {leaf: session.declare_publisher(f"neurit/r1/{leaf}") for leaf in ("pose", "track", "odom", "status")}
-    end, seq = time.monotonic() + seconds, 0
-    while time.monotonic() < end:
+    for publisher in pubs.values():
+        wait_matched(publisher)
+    for seq in range(rounds):
         t = 10.0 + seq
         pubs["track"].put(encode({"schema": TRACK_SCHEMA, "robot": "r1", "seq": seq, "t": [t - 0.1 * i for i in range(20, 0, -1)],
                                   "x": [0.1 * seq] * 20, "y": [2.0] * 20, "heading": [0.5] * 20, "flags": []}))
@@ -46,18 +50,17 @@ def publish_robot(session: zenoh.Session, seconds: float) -> None:
             pubs["odom"].put(encode({"schema": ODOM_SCHEMA, "robot": "r1", "t": t + 0.02 * k, "x": 0.1 * seq + 0.002 * k, "y": 2.0,
                                      "heading": 0.5, "forward": 0.4, "lateral": 0.01, "yaw_rate": 0.2, "correction": 0.0}))
         pubs["status"].put(encode({"schema": STATUS_SCHEMA, "robot": "r1", "uptime_s": float(seq), "mode": "cpu", "windows": seq}))
-        seq += 1
         time.sleep(0.2)
 
 
 def test_foxglove_clients_see_the_robot(tmp_path):
     endpoint, port = f"tcp/127.0.0.1:{free_port()}", free_port()
     watcher = subprocess.Popen([sys.executable, "-m", "edge.cli", "watch", "--listen", endpoint, "--no-multicast", "--robot", "r1",
-                                "--foxglove", "--port", str(port), "--duration", "14"],
+                                "--foxglove", "--port", str(port)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     channels, received = {}, {}
     try:
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 60
         while True:
             try:
                 client = websockets_sync.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=2)
@@ -66,16 +69,18 @@ def test_foxglove_clients_see_the_robot(tmp_path):
                 assert time.monotonic() < deadline, "the Foxglove server never came up"
                 time.sleep(0.2)
         with client, zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
-            time.sleep(1.0)
-            publisher = threading.Thread(target=publish_robot, args=(session, 5.0))
+            publisher = threading.Thread(target=publish_robot, args=(session, 15))
             publisher.start()
             subscribed = {}
-            stop_at = time.monotonic() + 7
-            while time.monotonic() < stop_at:
+            quiet_since, deadline = None, time.monotonic() + 120
+            while time.monotonic() < deadline and (quiet_since is None or time.monotonic() - quiet_since < 1.0):
                 try:
-                    frame = client.recv(timeout=0.5)
+                    frame = client.recv(timeout=0.2)
                 except TimeoutError:
+                    if not publisher.is_alive() and quiet_since is None:
+                        quiet_since = time.monotonic()  # then what the last round sent, until a second without frames
                     continue
+                quiet_since = None
                 if isinstance(frame, str):
                     op = json.loads(frame)
                     if op["op"] == "advertise":

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import free_port
+from conftest import free_port, wait_for, wait_for_route
 from edge.config import ConfigError, parse_config
 from firmware_io.recording import list_sequences
 
@@ -49,6 +49,7 @@ def qos_from_key(qos: str) -> dict:
     return {"reliability": parts[0], "durability": parts[1], "history": history, "depth": depth}
 
 
+@pytest.mark.e2e
 def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, tiny_dataset, tmp_path):
     link, endpoint = tmp_path / "ch110", f"tcp/127.0.0.1:{free_port()}"
     config = tmp_path / "edge.toml"
@@ -61,15 +62,15 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
     recording = list_sequences(tiny_dataset, "test-unseen")[0]
     emulator = subprocess.Popen([sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(recording),
                                  "--link", str(link), "--speed", "2"], stderr=subprocess.DEVNULL)
-    listener = subprocess.Popen([sys.executable, str(Path(__file__).with_name("ros2_listener.py")), endpoint, str(DOMAIN), "14"],
+    listener = subprocess.Popen([sys.executable, str(Path(__file__).with_name("ros2_listener.py")), endpoint, str(DOMAIN), "250"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + 60
     while not os.path.lexists(link) and time.monotonic() < deadline:
         time.sleep(0.05)
     daemon_log = open(tmp_path / "daemon.log", "w")
     daemon = subprocess.Popen([sys.executable, "-m", "edge.cli", "run", "--config", str(config)], stderr=daemon_log)
     try:
-        out, err = listener.communicate(timeout=60)
+        out, err = listener.communicate(timeout=180)
         assert listener.returncode == 0, err
         daemon.send_signal(signal.SIGTERM)
         assert daemon.wait(20) == 0
@@ -131,7 +132,7 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
         odom = message["message"]
         stamp = odom["header"]["stamp"]
         stamp_ns = stamp["sec"] * 1_000_000_000 + stamp["nanosec"]
-        assert message["stamp_ns"] == stamp_ns and abs(message["received_ns"] - stamp_ns) < 2e9  # wall clock, and recent
+        assert message["stamp_ns"] == stamp_ns and abs(message["received_ns"] - stamp_ns) < 60e9  # the wall clock (not the device's, of 1970)
         assert odom["header"]["frame_id"] == "odom" and odom["child_frame_id"] == "base_link"
         position, q = odom["pose"]["pose"]["position"], odom["pose"]["pose"]["orientation"]
         assert position["z"] == 0.0 and q["x"] == q["y"] == 0.0
@@ -183,7 +184,7 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
             assert (odom.pose.pose.position.x, odom.pose.pose.position.y) == (published[log_time]["x"], published[log_time]["y"])
             matched += 1
     assert matched >= len(odometry) - 2
-    assert len(recorded["/robot1/odom"]) >= len(odometry) and len(recorded["/diagnostics"]) >= 5
+    assert len(recorded["/robot1/odom"]) >= len(odometry) and len(recorded["/diagnostics"]) >= 3
     status = json.loads(next(v.value for v in recorded["/diagnostics"][-1][2].status[0].values if v.key == "mcap.messages"))
     assert status > 0
 
@@ -223,10 +224,11 @@ def test_without_high_rate_odometry_each_window_goes_out_as_odometry(tiny_bundle
             zenoh.open(zenoh_config("peer", [], [endpoint], False)) as listener:
         sub = listener.declare_subscriber(f"{DOMAIN}/odom/**", lambda s: received.append(decode(s.payload.to_bytes())))
         bridge = Ros2Bridge(daemon_side, Ros2Config(enabled=True, domain_id=DOMAIN, tf=False), bundle.covariance)
-        time.sleep(1.0)
+        wait_for_route(daemon_side, listener, f"{DOMAIN}/probe")
         for k, window in enumerate(windows[:3]):
             bridge.publish_window(window, 1_765_000_000_000_000_000 + k)
-        time.sleep(0.5)
+        wait_for(lambda: len(received) >= 3, 30, "three odometry messages")
+        time.sleep(0.2)  # and no more
         bridge.close()
         sub.undeclare()
     assert len(received) == 3

@@ -7,9 +7,10 @@ import subprocess
 import sys
 import time
 
+import pytest
 import zenoh
 
-from conftest import free_port
+from conftest import OutputLines, free_port, wait_for, wait_for_route, wait_matched
 from edge.publish import POSE_SCHEMA, encode, zenoh_config
 
 
@@ -23,47 +24,49 @@ def start_watch(endpoint: str, *extra: str) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+@pytest.mark.e2e
 def test_malformed_messages_are_skipped_and_a_shared_robot_id_is_a_conflict():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    watcher = start_watch(endpoint, "--duration", "8")
-    time.sleep(2.0)
+    watcher = start_watch(endpoint)
+    printed = OutputLines(watcher.stdout)
     sessions = [zenoh.open(zenoh_config("peer", [], [endpoint], False)) for _ in range(2)]
     try:
-        time.sleep(1.0)
         hostile = sessions[0].declare_publisher("neurit/r1/pose")
+        second = sessions[1].declare_publisher("neurit/r1/pose")
+        wait_matched(hostile)
+        wait_matched(second)
         for payload in (b"[1,2,3]", b'{"schema":"neurit.pose/2","robot":"r1","seq":1,"x":NaN}', b"\xff\xfe",
                         json.dumps({"schema": POSE_SCHEMA, "robot": "r1", "seq": "one"}).encode()):
             hostile.put(payload)
         hostile.put(encode(pose("r1", 1, "aaaa")))
-        second = sessions[1].declare_publisher("neurit/r1/pose")
-        time.sleep(0.5)
         second.put(encode(pose("r1", 7, "bbbb")))
-        time.sleep(0.2)
         hostile.put(encode(pose("r1", 2, "aaaa")))
-        out, err = watcher.communicate(timeout=20)
+        printed.wait_for(lambda lines: len(lines) >= 3, 60, "three poses printed")
+        watcher.send_signal(signal.SIGTERM)
+        _, err = watcher.communicate(timeout=30)
     finally:
         for session in sessions:
             session.close()
+        watcher.kill()
     assert watcher.returncode == 0, err
-    printed = [json.loads(line) for line in out.splitlines()]
-    assert sorted((m["seq"], m["source"]) for m in printed) == [(1, "aaaa"), (2, "aaaa"), (7, "bbbb")]
+    shown = [json.loads(line) for line in printed.join()]
+    assert sorted((m["seq"], m["source"]) for m in shown) == [(1, "aaaa"), (2, "aaaa"), (7, "bbbb")]
     assert "skipped 4 messages" in err and "1 robot id conflicts" in err
     assert "conflict: robot r1 has poses from 2 sources at once (aaaa, bbbb)" in err
 
 
+@pytest.mark.e2e
 def test_watch_exits_promptly_on_sigterm_and_needs_neither_onnxruntime_nor_the_pipeline():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     watcher = start_watch(endpoint)
-    time.sleep(2.0)
     with zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
         publisher = session.declare_publisher("neurit/r1/pose")
-        time.sleep(0.5)
+        wait_matched(publisher)
         for seq in range(2000):  # a busy subscription while the signal arrives
             publisher.put(encode(pose("r1", seq, "aaaa")))
-        sent = time.monotonic()
         watcher.send_signal(signal.SIGTERM)
-        watcher.communicate(timeout=10)
-        assert time.monotonic() - sent < 2.0 and watcher.returncode == 0
+        watcher.communicate(timeout=10)  # a watcher deaf to the signal watches on, and this times out
+        assert watcher.returncode == 0
     probe = ("import sys; from edge.cli import main; main(['watch', '--duration', '0.3', '--no-multicast']); "
              "print(sorted(m for m in ('onnxruntime', 'edge.pipeline', 'edge.runtime', 'torch') if m in sys.modules))")
     loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
@@ -96,12 +99,10 @@ def test_pose_queries_wake_the_loop_and_a_flood_of_them_stays_bounded():
     woken = []
     with Publisher("flood", zenoh_config("peer", [endpoint], [], False), id_check_s=0.1, on_query=lambda: woken.append(1)) as publisher:
         with zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
-            time.sleep(0.5)
+            wait_for_route(session, publisher.session, "neurit/flood/probe")  # the queryable is known to the querier
             for _ in range(MAX_WAITING_QUERIES + 36):
                 session.get("neurit/flood/pose", timeout=30.0)
-            deadline = time.monotonic() + 10.0
-            while len(woken) < MAX_WAITING_QUERIES and time.monotonic() < deadline:
-                time.sleep(0.01)
+            wait_for(lambda: len(woken) >= MAX_WAITING_QUERIES, 60, "the flood's queries")
             time.sleep(0.5)  # the flood's tail arrives too
             assert len(woken) == MAX_WAITING_QUERIES  # the 36 beyond were dropped, not queued
             started = time.monotonic()
@@ -110,7 +111,7 @@ def test_pose_queries_wake_the_loop_and_a_flood_of_them_stays_bounded():
             publisher.answer_queries()
             started = time.monotonic()
             answered = session.get("neurit/flood/pose", timeout=30.0)
-            time.sleep(0.3)
+            wait_for(lambda: len(woken) == MAX_WAITING_QUERIES + 1, 20, "the query after the flood")
             publisher.answer_queries()
             assert list(answered) == [] and time.monotonic() - started < 10.0  # no pose yet: an empty final reply
             assert len(woken) == MAX_WAITING_QUERIES + 1

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -13,8 +14,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from conftest import free_port
+from conftest import free_port, wait_for
 from edge.publish import POSE_SCHEMA, encode, zenoh_config
+
+pytestmark = pytest.mark.e2e
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 
@@ -61,9 +64,7 @@ def start_daemon(tmp_path: Path, tiny_bundle: Path, recording_dir: Path, zenoh_l
     link = tmp_path / "ch110"
     emulator = subprocess.Popen([sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(recording_dir),
                                  "--link", str(link), "--speed", "2"], stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 20
-    while not os.path.lexists(link) and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_for(lambda: os.path.lexists(link), 60, "the emulator's pty")
     (tmp_path / "edge.toml").write_text(
         f'[serial]\nport = "{link}"\n\n[model]\nbundle = "{tiny_bundle}"\n\n[zenoh]\nrobot_id = "r1"\nmulticast_scouting = false\n'
         f'{zenoh_lines}\n[records]\nlog_dir = "{tmp_path / "logs"}"\n')
@@ -72,13 +73,22 @@ def start_daemon(tmp_path: Path, tiny_bundle: Path, recording_dir: Path, zenoh_l
     return emulator, daemon
 
 
-def poses_received(config: zenoh.Config, seconds: float, key: str = "neurit/r1/pose") -> list[dict]:
+def poses_received(config: zenoh.Config, seconds: float, key: str = "neurit/r1/pose", enough: int | None = None) -> list[dict]:
+    """What a session with ``config`` receives on ``key`` in ``seconds`` (sooner once ``enough`` came)."""
     received: list[dict] = []
     with zenoh.open(config) as session:
         sub = session.declare_subscriber(key, lambda s: received.append(json.loads(s.payload.to_bytes())))
-        time.sleep(seconds)
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline and (enough is None or len(received) < enough):
+            time.sleep(0.05)
         sub.undeclare()
     return received
+
+
+def listening(port: int) -> bool:
+    """Whether something accepts TCP connections on 127.0.0.1:``port``."""
+    with socket.socket() as probe:
+        return probe.connect_ex(("127.0.0.1", port)) == 0
 
 
 def stop(*processes) -> None:
@@ -99,9 +109,11 @@ def test_behind_mutual_tls_only_a_client_with_the_fleets_certificate_receives_po
     emulator, daemon = start_daemon(tmp_path, tiny_bundle, list_sequences(tiny_dataset, "test-unseen")[0],
                                     f'listen = ["{endpoint}"]\nconfig_file = "{server}"\n')
     try:
-        time.sleep(4.0)
+        # The fleet's client, once the daemon listens (a client's session fails without a router), until its poses come.
+        member_config = zenoh_config("client", [], [endpoint], False, str(shipped_mtls(pki, tmp_path / "c.json5", "client")))
+        wait_for(lambda: daemon.poll() is not None or listening(port), 60, "the daemon's TLS endpoint")
         assert daemon.poll() is None, (tmp_path / "daemon.log").read_text()
-        member = poses_received(zenoh_config("client", [], [endpoint], False, str(shipped_mtls(pki, tmp_path / "c.json5", "client"))), 4.0)
+        member = poses_received(member_config, 60.0, enough=2)
         stranger_config = str(shipped_mtls(pki, tmp_path / "s.json5", "stranger", "other-ca"))
         with pytest.raises(zenoh.ZError, match="Unable to connect"):  # a client is refused at the handshake
             poses_received(zenoh_config("client", [], [endpoint], False, stranger_config), 1.0)
@@ -118,24 +130,25 @@ def test_behind_mutual_tls_only_a_client_with_the_fleets_certificate_receives_po
 def test_with_the_acl_example_no_peer_puts_poses_through_the_daemon(tmp_path, tiny_bundle, tiny_dataset):
     from firmware_io.recording import list_sequences
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
     emulator, daemon = start_daemon(tmp_path, tiny_bundle, list_sequences(tiny_dataset, "test-unseen")[0],
                                     f'listen = ["{endpoint}"]\nconfig_file = "{DEPLOY / "acl.json5"}"\n')
+    received: list[dict] = []
     try:
-        time.sleep(4.0)
+        wait_for(lambda: daemon.poll() is not None or listening(port), 60, "the daemon's endpoint")
         with zenoh.open(zenoh_config("client", [], [endpoint], False)) as forger:
             fake = forger.declare_publisher("neurit/r1/pose")
-            received = []
             with zenoh.open(zenoh_config("client", [], [endpoint], False)) as watcher:
                 sub = watcher.declare_subscriber("neurit/r1/pose", lambda s: received.append(json.loads(s.payload.to_bytes())))
-                time.sleep(1.0)
+                # The daemon's poses reach the watcher: the route a forged pose would take is up.
+                wait_for(lambda: received, 60, "the daemon's first pose at the watcher")
                 for seq in range(20):
                     fake.put(encode({"schema": POSE_SCHEMA, "robot": "r1", "source": "forger", "seq": 10_000 + seq, "t": 0.0,
                                      "x": 99.0, "y": 99.0, "heading": 0.0, "speed": 0.0, "flags": []}))
-                    time.sleep(0.1)
-                time.sleep(1.0)
+                forged_at = len(received)
+                wait_for(lambda: len(received) >= forged_at + 2, 60, "the daemon's poses after the forged ones")
                 sub.undeclare()
     finally:
         stop(daemon, emulator)
-    assert received, "the daemon's own poses reach the watcher"
     assert not [m for m in received if m.get("source") == "forger"]
