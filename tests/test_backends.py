@@ -62,8 +62,10 @@ def test_the_state_stage_runs_on_the_worker_that_steps_when_given_one(tiny_bundl
     worker.shutdown()
 
 
-# exp(-100) = 3.7e-44 is denormal in fp32: honoured it comes out > 0, flushed it is 0.
-SOFTMAX_OF_A_DENORMAL = textwrap.dedent("""
+# 1e-20 x 1e-20 = 1e-40 is denormal in fp32: honoured, a Mul of those two normal inputs
+# gives numpy's product; flushed, 0. A product is one instruction on every x86 kernel,
+# unlike a Softmax's exp, whose AVX2 approximation already returns 0 there on some CPUs.
+MUL_TO_A_DENORMAL = textwrap.dedent("""
     import sys, threading
     import numpy as np, onnxruntime as ort
     from onnx import TensorProto, helper
@@ -71,17 +73,18 @@ SOFTMAX_OF_A_DENORMAL = textwrap.dedent("""
         from edge.backends import open_model
         from edge.bundle import load_bundle
         open_model(load_bundle(sys.argv[2]))
-    graph = helper.make_graph([helper.make_node("Softmax", ["x"], ["y"], axis=-1)], "softmax",
-                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2])],
+    graph = helper.make_graph([helper.make_node("Mul", ["a", "b"], ["y"])], "mul",
+                              [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 2]) for n in ("a", "b")],
                               [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2])])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
     session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
-    x = np.array([[0.0, -100.0]], dtype=np.float32)
+    a = np.array([[1e-20, 2e-20]], dtype=np.float32)
+    feeds = {"a": a, "b": a}
     out = {}
-    out["main"] = float(session.run(None, {"x": x})[0][0, 1])
-    worker = threading.Thread(target=lambda: out.__setitem__("worker", float(session.run(None, {"x": x})[0][0, 1])))
+    out["main"] = session.run(None, feeds)[0][0].tolist()
+    worker = threading.Thread(target=lambda: out.__setitem__("worker", session.run(None, feeds)[0][0].tolist()))
     worker.start(); worker.join()
-    print(out["main"], out["worker"])
+    print(*(a * a)[0].tolist(), *out["main"], *out["worker"])
 """)
 
 
@@ -89,14 +92,20 @@ def test_the_runtime_flushes_denormals_on_its_threads(tiny_bundle):
     """The causal mask's exp underflows into fp32's denormal range, which x86 computes
     several times slower: the runtime's sessions flush it to zero, in the thread that
     opened the model and in threads started after (the state stage's, the Tracker's)."""
-    def softmax_tail(how: str) -> list[float]:
-        done = subprocess.run([sys.executable, "-c", SOFTMAX_OF_A_DENORMAL, how, str(tiny_bundle)],
+    def products(how: str) -> tuple[list[float], list[float]]:
+        """numpy's denormal products, and onnxruntime's in the main thread and a thread after it."""
+        done = subprocess.run([sys.executable, "-c", MUL_TO_A_DENORMAL, how, str(tiny_bundle)],
                               capture_output=True, text=True, timeout=120)
         assert done.returncode == 0, done.stderr
-        return [float(v) for v in done.stdout.split()]
+        values = [float(v) for v in done.stdout.split()]
+        return values[:2], values[2:]
 
-    assert all(0.0 < v < 1e-38 for v in softmax_tail("plain"))  # the check can tell the two apart
-    assert softmax_tail("runtime") == [0.0, 0.0]
+    expected, plain = products("plain")
+    assert all(0.0 < v < 1.2e-38 for v in expected)  # numpy honours denormals: the products are denormal
+    if plain != expected + expected:
+        pytest.skip(f"this onnxruntime flushes denormals without being asked ({plain} against numpy's {expected}): "
+                    "the runtime's setting cannot be told apart here")
+    assert products("runtime")[1] == [0.0] * 4
 
 
 def test_a_backend_that_cannot_run_is_refused_or_falls_back_when_allowed(tiny_bundle):
