@@ -33,9 +33,10 @@ def stamp(name: str, program: str) -> dict:
     }
 
 
-def write_result(name: str, result: dict) -> Path:
+def write_result(name: str, result: dict, variant: str = "") -> Path:
+    """``results/<name>.json``, or ``results/<name>-<variant>.json`` for one of a benchmark's settings."""
     record = stamp(name, " ".join([Path(sys.executable).name, "-m", f"benchmarks.{name}"])) | result
     RESULTS_DIR.mkdir(parents=True, exist_ok=True)
-    path = RESULTS_DIR / f"{name}.json"
+    path = RESULTS_DIR / (f"{name}-{variant}.json" if variant else f"{name}.json")
     path.write_text(json.dumps(record, indent=2) + "\n")
     return path
