@@ -47,6 +47,8 @@ POSE_SCHEMA = "neurit.pose/2"
 TRACK_SCHEMA = "neurit.track/2"
 STATUS_SCHEMA = "neurit.status/1"
 ODOM_SCHEMA = "neurit.odom/1"
+# How a session retries a connect endpoint that does not answer yet (Zenoh's own: 1 s, then 4 s at most).
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 def key(robot_id: str, leaf: str) -> str:
@@ -73,6 +75,11 @@ def zenoh_config(mode: str, listen: list[str], connect: list[str], multicast_sco
         config.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         config.insert_json5("connect/endpoints", json.dumps(connect))
+        # Zenoh retries a connect endpoint that is not up yet after 1, 2, then every 4 s: a
+        # watcher started before its daemon, or a daemon whose router restarted, missed up
+        # to 4 s of poses. Every second at most instead, unless the file says otherwise.
+        if config.get_json("connect/retry") in ("null", None):
+            config.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     config.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
     config.insert_json5("transport/shared_memory/enabled", json.dumps(shared_memory))
     return config

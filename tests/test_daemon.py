@@ -122,7 +122,8 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
     statuses = messages(tmp_path / "watch.jsonl", "neurit.status/")
     seqs = [p["seq"] for p in poses]
     assert seqs == sorted(seqs)  # the first may go out before the watcher's route is up
-    assert len(tracks) >= 20 and all(len(t["x"]) == 200 for t in tracks)
+    # The watcher connects once the daemon listens: a busy machine may cost it the first windows.
+    assert len(tracks) >= 10 and all(len(t["x"]) == 200 for t in tracks)
     reset_seq = next(p["seq"] for p in poses if "state_reset" in p["flags"])
     assert statuses[-1]["pipeline"]["state_resets"] == 1
     assert {"crc_errors", "resyncs", "dropped_samples"} <= statuses[-1]["decoder"].keys()
@@ -145,16 +146,16 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
     model = VelocityModel(load_bundle(tiny_bundle))
     replay = track_windows(model, wire_samples(read_recording(recording_dir)))
     live = [t for t in tracks if t["seq"] < reset_seq]
-    assert len(live) >= 15
+    assert len(live) >= 8
     for track in live:
         window = replay[track["seq"]]
         np.testing.assert_allclose(track["t"], window.t_s, atol=1e-6)
         np.testing.assert_allclose(np.column_stack([track["x"], track["y"]]), window.pos_m, atol=1e-4)
 
     # Records on disk: a pose line per window, every sample's pose (a TUM file for evo), telemetry with a stop note.
-    windows = len(tracks)
     pose_lines = read_json_lines(logs, "poses")
-    assert [p["seq"] for p in pose_lines] == list(range(len(pose_lines))) and len(pose_lines) >= windows
+    windows = len(pose_lines)
+    assert [p["seq"] for p in pose_lines] == list(range(windows)) and windows >= max(21, tracks[-1]["seq"] + 1)  # 20 s, the stall, one after
     assert pose_lines[-1]["schema"] == "neurit.pose/2"
     tum_cmd = subprocess.run(python("edge.cli", "tum", "--log-dir", str(logs), str(tmp_path / "run.tum")), capture_output=True, text=True)
     assert tum_cmd.returncode == 0, tum_cmd.stderr

@@ -115,3 +115,17 @@ def test_pose_queries_wake_the_loop_and_a_flood_of_them_stays_bounded():
             publisher.answer_queries()
             assert list(answered) == [] and time.monotonic() - started < 10.0  # no pose yet: an empty final reply
             assert len(woken) == MAX_WAITING_QUERIES + 1
+
+
+def test_a_session_retries_its_connect_endpoints_every_second_unless_its_file_says_otherwise(tmp_path):
+    """A watcher started before its daemon connects once the daemon listens, within a
+    second, not Zenoh's own four; a config file's own retry stands."""
+    from edge.publish import CONNECT_RETRY
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    retry = json.loads(zenoh_config("peer", [], [endpoint], False).get_json("connect/retry"))
+    assert retry == CONNECT_RETRY and retry["period_max_ms"] <= 1000
+    own = tmp_path / "own.json5"
+    own.write_text('{connect: {retry: {period_init_ms: 5000, period_max_ms: 9000, period_increase_factor: 3}}}')
+    assert json.loads(zenoh_config("peer", [], [endpoint], False, str(own)).get_json("connect/retry"))["period_max_ms"] == 9000
+    assert zenoh_config("peer", [endpoint], [], False).get_json("connect/retry") in ("null", None)  # nothing to connect to
