@@ -162,9 +162,10 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
             assert math.hypot(nearest["x"] - pose["x"], nearest["y"] - pose["y"]) < 0.5
     assert variances[-1] > variances[0]  # dead reckoning grows less certain
 
-    # specific force in m/s^2, gravity included: about 9.8 on average
+    # specific force in m/s^2, gravity included: about 9.8 (not 1 as in g, nor 0 without gravity);
+    # a few seconds of driving, whichever part of the recording they were, move its mean by tenths
     acc = np.array([[m["message"]["linear_acceleration"][a] for a in "xyz"] for m in imu])
-    assert np.linalg.norm(acc, axis=1).mean() == pytest.approx(9.8, abs=0.3)
+    assert np.median(np.linalg.norm(acc, axis=1)) == pytest.approx(9.8, abs=1.0)
     for message in imu[:: max(1, len(imu) // 50)]:
         sample = message["message"]
         assert sample["header"]["frame_id"] == "imu_link"
