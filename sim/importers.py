@@ -16,6 +16,13 @@ Formats
 ``rosbag2`` a ROS 2 bag (SQLite 3 or MCAP storage) or an ``.mcap`` file: an IMU topic, an
             optional magnetometer topic and ground-truth topic (``sim.rosbag_import``;
             ``--imu-topic``, ``--mag-topic``, ``--gt-topic``, guessed when one fits).
+``morpinet`` one IMU of the MoRPINet RC car (github.com/ansfl/MoRPINet):
+            ``dataset/syncdata/imu/IMU_<trajectory>_<unit>.npy``, (N, 6) accelerometer
+            m/s^2 then gyroscope deg/s at 120 Hz in a z-down frame, with the trajectory's
+            RTK positions ``dataset/syncdata/rtk/ned_<trajectory>.npy`` (north, east, down,
+            10 Hz, one per 12 IMU samples from the first). The sensor frame is turned to
+            z up (y and z negated); no magnetometer, no orientation. Unit 5 is refused:
+            this project holds it out, unseen, for an independent check.
 
 Generic layout
 --------------
@@ -91,7 +98,7 @@ from sim.plausibility import CHECKS, ImplausibleData, check_heading_residual, ch
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("neurit", "ronin", "ridi", "generic", "ch110", "rosbag2")
+FORMATS = ("neurit", "ronin", "ridi", "generic", "ch110", "rosbag2", "morpinet")
 
 
 class ImportFormatError(ValueError):
@@ -300,6 +307,47 @@ def read_rosbag2(src: Path, imu_topic: str | None, mag_topic: str | None, gt_top
                   bag["gt_pos_m"], bag["gt_quat_wxyz"],
                   columns={"t": f"{topics['imu']}: header stamps", "gyro": f"{topics['imu']}: angular_velocity",
                            "acc": f"{topics['imu']}: linear_acceleration"})
+
+
+MORPINET_RATE_HZ = 120.0
+MORPINET_RTK_EVERY = 12  # IMU samples per RTK fix
+MORPINET_HELD_OUT_UNIT = "5"
+# The sync files' frame has z down (x forward, y right); ours has z up: a half turn about x.
+MORPINET_TO_Z_UP = np.array([1.0, -1.0, -1.0])
+
+
+def read_morpinet(path: Path) -> RawImu:
+    """One IMU of a MoRPINet trajectory, with the trajectory's RTK positions (NED)."""
+    name = path.name
+    parts = path.stem.split("_")
+    if path.suffix != ".npy" or len(parts) != 3 or parts[0] != "IMU" or not parts[2].isdigit():
+        raise ImportFormatError(f"{path}: a MoRPINet IMU file is named IMU_<trajectory>_<unit>.npy")
+    trajectory, unit = parts[1], parts[2]
+    if unit == MORPINET_HELD_OUT_UNIT:
+        raise ImportFormatError(f"{path}: MoRPINet's unit {MORPINET_HELD_OUT_UNIT} is held out for an independent check "
+                                "and is never imported here; use units 1-4")
+    rtk_path = path.parent.parent / "rtk" / f"ned_{trajectory}.npy"
+    if not rtk_path.exists():
+        raise ImportFormatError(f"{path}: its RTK positions {rtk_path} are missing (dataset/syncdata/rtk/ beside imu/)")
+    try:
+        imu, ned = load_numeric_npy(path), load_numeric_npy(rtk_path)
+    except RecordingError as exc:
+        raise ImportFormatError(str(exc)) from None
+    if imu.ndim != 2 or imu.shape[1] != 6 or len(imu) < 2:
+        raise ImportFormatError(f"{path}: shape {imu.shape}, expected (N, 6): accelerometer m/s^2, then gyroscope deg/s")
+    if ned.ndim != 2 or ned.shape[1] != 3 or len(ned) < 2:
+        raise ImportFormatError(f"{rtk_path}: shape {ned.shape}, expected (M, 3): north, east, down in m")
+    if (len(ned) - 1) * MORPINET_RTK_EVERY >= len(imu) + MORPINET_RTK_EVERY:
+        raise ImportFormatError(f"{rtk_path}: {len(ned)} fixes outlast {name}'s {len(imu)} samples: not the same trajectory")
+    for file, values in ((path, imu), (rtk_path, ned)):
+        if not np.isfinite(values).all():
+            raise ImportFormatError(f"{file}: not finite at row {int(np.argwhere(~np.isfinite(values))[0][0])} (from 0)")
+    return RawImu(t_s=np.arange(len(imu)) / MORPINET_RATE_HZ,
+                  gyro_radps=np.deg2rad(imu[:, 3:]) * MORPINET_TO_Z_UP, acc_mps2=imu[:, :3] * MORPINET_TO_Z_UP,
+                  mag_uT=None, quat_wxyz=None,
+                  gt_t_s=np.arange(len(ned)) * MORPINET_RTK_EVERY / MORPINET_RATE_HZ, gt_pos_m=ned.astype(np.float64),
+                  columns={"t": f"{name}: sample index / 120 Hz", "gyro": f"{name}: columns 4-6 (deg/s)",
+                           "acc": f"{name}: columns 1-3 (m/s^2)"})
 
 
 def _h5(path: Path):
@@ -539,6 +587,9 @@ def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = 
     elif fmt == "rosbag2":
         topics = topics or {}
         raw = read_rosbag2(src, topics.get("imu"), topics.get("mag"), topics.get("gt"))
+    elif fmt == "morpinet":
+        raw = read_morpinet(src)
+        gt_frame = "ned"  # the format's own
     else:
         raise ImportFormatError(f"unknown format {fmt!r}; known: {', '.join(FORMATS)}")
     if groundtruth is not None:

@@ -194,6 +194,44 @@ def test_ridi_import(tmp_path):
     np.testing.assert_allclose(out.groundtruth.pos_m, rec.groundtruth.pos_m - rec.groundtruth.pos_m[0], atol=1e-9)
 
 
+def write_morpinet(root, rec, trajectory: str = "h", unit: int = 1):
+    """The recording as a MoRPINet unit: 120 Hz, z down, gyro in deg/s, RTK NED every 12th sample."""
+    imu_dir, rtk_dir = root / "syncdata" / "imu", root / "syncdata" / "rtk"
+    imu_dir.mkdir(parents=True, exist_ok=True)
+    rtk_dir.mkdir(parents=True, exist_ok=True)
+    z_down = np.array([1.0, -1.0, -1.0])
+    np.save(imu_dir / f"IMU_{trajectory}_{unit}.npy", np.column_stack([rec.acc_mps2 * z_down, np.rad2deg(rec.gyro_radps) * z_down]))
+    east, north, up = rec.groundtruth.pos_m[::12].T
+    np.save(rtk_dir / f"ned_{trajectory}.npy", np.column_stack([north, east, -up]))
+    return imu_dir / f"IMU_{trajectory}_{unit}.npy"
+
+
+def test_morpinet_import_turns_the_frame_up_and_reads_its_rtk_as_ned(tmp_path):
+    rec = synthetic_recording(seconds=20, rate_hz=120.0)  # a left turn of 0.3 rad/s at 0.5 m/s
+    out = import_recording("morpinet", write_morpinet(tmp_path, rec))
+    assert out.rate_hz == 200.0 and not out.has_magnetometer and out.info["orientation"].startswith("computed: sim.attitude")
+    assert np.median(out.acc_mps2[:, 2]) == pytest.approx(9.80665, abs=1e-3)  # z up: gravity reads +g
+    assert np.median(out.gyro_radps[:, 2]) == pytest.approx(0.3, abs=1e-3)  # a left turn turns about +z
+    assert out.info["groundtruth_frame"] == "ned" and out.info["groundtruth_heading"]["residual_deg"] < 2.0
+    step = np.linalg.norm(np.diff(out.groundtruth.pos_m[:, :2], axis=0), axis=1).sum()
+    assert step == pytest.approx(0.5 * (out.t_s[-1] - out.t_s[0]), rel=0.02)  # the circle, not a mirror or a scale of it
+    turned = np.unwrap(np.arctan2(*np.gradient(out.groundtruth.pos_m[:, :2], axis=0).T[::-1]))
+    assert turned[-100] > turned[100]  # counter-clockwise from above, as the gyro says
+
+
+def test_morpinet_import_refuses_unit_5_and_files_not_its_own(tmp_path):
+    rec = synthetic_recording(seconds=2, rate_hz=120.0)
+    with pytest.raises(ImportFormatError, match="unit 5 is held out"):
+        import_recording("morpinet", write_morpinet(tmp_path, rec, unit=5))
+    renamed = write_morpinet(tmp_path, rec, trajectory="k").rename(tmp_path / "syncdata" / "imu" / "imu_k.npy")
+    with pytest.raises(ImportFormatError, match=r"named IMU_<trajectory>_<unit>\.npy"):
+        import_recording("morpinet", renamed)
+    imu = write_morpinet(tmp_path, rec, trajectory="m")
+    (tmp_path / "syncdata" / "rtk" / "ned_m.npy").unlink()
+    with pytest.raises(ImportFormatError, match="RTK positions .* are missing"):
+        import_recording("morpinet", imu)
+
+
 @pytest.mark.e2e
 def test_neurit_import_cli(tmp_path):
     rec = synthetic_recording(seconds=1)
