@@ -40,7 +40,6 @@ from ahrs.filters import Mahony
 from scipy.signal import butter, lfilter, lfilter_zi
 
 from firmware_io.rotations import quat_about_z, quat_from_euler, quat_multiply, quat_yaw
-from firmware_io.schema import STANDARD_GRAVITY_MPS2
 
 
 
@@ -50,6 +49,7 @@ class AttitudeConfig:
     k_i: float = 0.02  # 1/s^2: horizontal gyro bias from the tilt residual, over a minute or two
     gravity_cutoff_hz: float = 1.5  # below wheel, motor and floor vibration, above the suspension's sway
     magnitude_tolerance: float = 0.03  # |a_lowpassed| / g_measured - 1 at which trust halves
+    gravity_tau_s: float = 60.0  # g_measured: the mean |a_lowpassed| over about this long
     vibration_tolerance_mps2: float = 3.0  # rms of the accelerometer around its low-pass at which trust halves
     turn_tolerance_radps: float = 5.0  # turn rate at which trust halves (in-place turns reach 2 rad/s)
     still_window_s: float = 0.5
@@ -59,7 +59,7 @@ class AttitudeConfig:
     still_bias_gain: float = 0.2  # how far each still window moves the bias estimate towards its mean gyro
     still_bias_step_radps: float = np.deg2rad(1.0)  # a "still" mean further than this from the bias is a slow steady turn
     residual_tolerance_rad: float = np.deg2rad(3.0)  # moving: gravity this far from the estimate's halves the trust ...
-    residual_floor: float = 0.05  # ... and never takes it below this share, so the tilt always comes back
+    residual_floor: float = 0.3  # ... and never takes it below this share, so the tilt always comes back
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -90,17 +90,26 @@ def still_windows(gyro_radps: np.ndarray, acc_mps2: np.ndarray, rate_hz: float, 
                 & (np.linalg.norm(gyro_mean, axis=1) < cfg.still_max_rate_radps))
 
 
-def accelerometer_trust(acc_lowpassed: np.ndarray, acc_mps2: np.ndarray, gyro_radps: np.ndarray, still: np.ndarray,
+def measured_gravity(acc_lowpassed: np.ndarray, rate_hz: float, cfg: AttitudeConfig) -> np.ndarray:
+    """g as this accelerometer reads it, per sample: the causal mean of the low-passed
+    specific force's magnitude over the last ``gravity_tau_s`` (exponentially weighted),
+    started from the first window's. A robot's accelerations average out over a minute;
+    the accelerometer's scale error does not (a consumer unit's reads 10.4 m/s^2 standing)."""
+    norm = np.linalg.norm(acc_lowpassed, axis=1)
+    alpha = 1.0 / max(cfg.gravity_tau_s * rate_hz, 1.0)
+    first = float(np.mean(norm[: window_samples(rate_hz, cfg)]))
+    return lfilter([alpha], [1.0, alpha - 1.0], norm, zi=[first * (1.0 - alpha)])[0]
+
+
+def accelerometer_trust(acc_lowpassed: np.ndarray, acc_mps2: np.ndarray, gyro_radps: np.ndarray, rate_hz: float,
                         cfg: AttitudeConfig) -> np.ndarray:
     """Weight in (0, 1] of the accelerometer's gravity, per sample, from the measurements alone.
 
-    The magnitude is compared with g as this accelerometer reads it (its scale error
-    included), taken at the latest still sample, so a percent of scale error does not
-    pass for dynamic acceleration."""
+    The magnitude is compared with g as this accelerometer reads it (``measured_gravity``,
+    its scale error included), so a few percent of scale error does not pass for dynamic
+    acceleration and lock the tilt out of its correction."""
     norm = np.linalg.norm(acc_lowpassed, axis=1)
-    latest = np.maximum.accumulate(np.where(still, np.arange(len(norm)), -1))
-    reference = np.where(latest >= 0, norm[np.maximum(latest, 0)], norm[still][0] if still.any() else STANDARD_GRAVITY_MPS2)
-    magnitude = np.abs(norm / reference - 1.0) / cfg.magnitude_tolerance
+    magnitude = np.abs(norm / measured_gravity(acc_lowpassed, rate_hz, cfg) - 1.0) / cfg.magnitude_tolerance
     vibration = np.linalg.norm(acc_mps2 - acc_lowpassed, axis=1) / cfg.vibration_tolerance_mps2
     turn = np.linalg.norm(gyro_radps, axis=1) / cfg.turn_tolerance_radps
     return 1.0 / ((1.0 + magnitude**2) * (1.0 + vibration**2) * (1.0 + turn**2))
@@ -123,16 +132,18 @@ def level_quaternion(acc_mps2: np.ndarray) -> np.ndarray:
 
 
 def estimate_orientation(t_s: np.ndarray, gyro_radps: np.ndarray, acc_mps2: np.ndarray,
-                         cfg: AttitudeConfig = AttitudeConfig()) -> tuple[np.ndarray, np.ndarray]:
+                         cfg: AttitudeConfig = AttitudeConfig(),
+                         gyro_bias_radps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Orientation (N, 4) sensor -> navigation frame (z up, yaw zero at the first sample),
-    and the gyro bias (N, 3, rad/s) the filter held at each sample."""
+    and the gyro bias (N, 3, rad/s) the filter held at each sample. ``gyro_bias_radps``
+    is the unit's bias from a calibration, to start from where no still period comes first."""
     t_s, gyro, acc = (np.asarray(a, dtype=np.float64) for a in (t_s, gyro_radps, acc_mps2))
     rate_hz = 1.0 / float(np.median(np.diff(t_s)))
     dt = np.diff(t_s, prepend=t_s[0] - 1.0 / rate_hz)
     b, a = butter(2, cfg.gravity_cutoff_hz, fs=rate_hz)
     acc_lp = lfilter(b, a, acc, axis=0, zi=lfilter_zi(b, a)[:, None] * acc[:1])[0]
     still = still_windows(gyro, acc, rate_hz, cfg)
-    trust = accelerometer_trust(acc_lp, acc, gyro, still, cfg)
+    trust = accelerometer_trust(acc_lp, acc, gyro, rate_hz, cfg)
     window = window_samples(rate_hz, cfg)
     still_mean, _ = trailing_mean_std(gyro, window)
 
@@ -140,6 +151,8 @@ def estimate_orientation(t_s: np.ndarray, gyro_radps: np.ndarray, acc_mps2: np.n
     first = slice(max(0, start - window + 1), start + 1) if still.any() else slice(0, window)
     q = level_quaternion(acc[first])
     bias = still_mean[start] if still.any() else np.zeros(3)
+    if gyro_bias_radps is not None and not still[:window].any():
+        bias = np.asarray(gyro_bias_radps, dtype=np.float64)
 
     mahony = Mahony(frequency=rate_hz, k_P=cfg.k_p, k_I=cfg.k_i, q0=q, b0=bias.copy())
     quat, biases = np.empty((len(t_s), 4)), np.empty((len(t_s), 3))
