@@ -145,3 +145,57 @@ def held_rows(pos: np.ndarray) -> np.ndarray:
     a staircase (standing, then jumping), so they are dropped."""
     pos = np.asarray(pos)
     return np.concatenate([[False], np.all(pos[1:] == pos[:-1], axis=1)])
+
+
+DRIFT_MIN_SPEED_MPS = 0.4  # the course of a slower robot is the positions' noise
+
+
+@dataclass(frozen=True)
+class HeadingDrift:
+    """How fast a yaw drifts from the ground truth's course: the slope of their difference
+    over the samples the robot moves on (the mounting yaw and the start offset fall into
+    the intercept)."""
+
+    rate_radps: float
+    residual_rad: float  # RMS of the difference about the fitted line
+    span_s: float
+    samples: int
+
+    def as_dict(self) -> dict:
+        return {"drift_deg_per_min": float(np.rad2deg(self.rate_radps) * 60.0), "residual_deg": float(np.rad2deg(self.residual_rad)),
+                "span_s": self.span_s, "samples": self.samples}
+
+
+def heading_drift(t_s: np.ndarray, yaw_rad: np.ndarray, gt_t_s: np.ndarray, gt_pos_m: np.ndarray,
+                  min_speed_mps: float = DRIFT_MIN_SPEED_MPS) -> HeadingDrift:
+    """The drift of ``yaw_rad`` (at ``t_s``) against the course of the positions (ENU)."""
+    velocity = np.gradient(np.asarray(gt_pos_m)[:, :2], gt_t_s, axis=0)
+    moving = np.linalg.norm(velocity, axis=1) > min_speed_mps
+    if moving.sum() < 10:
+        raise GroundTruthFrameError(f"the ground truth moves faster than {min_speed_mps} m/s at {int(moving.sum())} fixes: "
+                                    "no course to measure a drift against")
+    course = np.arctan2(velocity[moving, 1], velocity[moving, 0])
+    yaw = np.interp(gt_t_s[moving], t_s, np.unwrap(yaw_rad))
+    # the difference unwrapped over the moving fixes only: across a stop the course may jump
+    difference = np.unwrap(wrap_angle(yaw - course))
+    slope, intercept = np.polyfit(gt_t_s[moving], difference, 1)
+    residual = difference - (slope * gt_t_s[moving] + intercept)
+    return HeadingDrift(float(slope), float(np.sqrt(np.mean(residual**2))), float(gt_t_s[moving][-1] - gt_t_s[moving][0]),
+                        int(moving.sum()))
+
+
+def vertical_gyro_bias(t_s: np.ndarray, gyro_radps: np.ndarray, acc_mps2: np.ndarray, gt_t_s: np.ndarray,
+                       gt_pos_m: np.ndarray, cutoff_hz: float = 0.5) -> HeadingDrift:
+    """A calibration of the gyro's bias about the vertical from a run with position ground
+    truth: the drift of the gyro's turn about gravity (the accelerometer low-passed at
+    ``cutoff_hz``, both ways: a calibration sees the whole run), integrated, against the
+    course. For a unit whose turn-on bias repeats, one short drive calibrates every later one."""
+    from scipy.signal import butter, filtfilt
+
+    rate_hz = 1.0 / float(np.median(np.diff(t_s)))
+    b, a = butter(2, cutoff_hz, fs=rate_hz)
+    up = filtfilt(b, a, np.asarray(acc_mps2, dtype=np.float64), axis=0)
+    up /= np.linalg.norm(up, axis=1, keepdims=True)
+    turn = np.einsum("ij,ij->i", gyro_radps, up)
+    yaw = np.concatenate([[0.0], np.cumsum(0.5 * (turn[1:] + turn[:-1]) * np.diff(t_s))])
+    return heading_drift(t_s, yaw, gt_t_s, gt_pos_m)

@@ -467,8 +467,9 @@ def _fit_clock(raw: RawImu, gt_frame: str) -> tuple[float, dict | None]:
 
 def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", source: str = "",
                  source_rate_hz: float | None = None, allow: Set[str] = frozenset(), gt_frame: str = "enu",
-                 gt_clock_offset_s: float | None = 0.0) -> Recording:
-    """Check the data is plausible, resample to ``rate_hz``, fill in a missing orientation,
+                 gt_clock_offset_s: float | None = 0.0, gyro_bias_radps: np.ndarray | None = None) -> Recording:
+    """Check the data is plausible, resample to ``rate_hz``, fill in a missing orientation
+    (from ``gyro_bias_radps``, the unit's calibration, where it does not start still),
     bring the ground truth (in ``gt_frame``) onto the IMU's clock (``gt_clock_offset_s``
     seconds later, or estimated when None) and into the navigation frame. ``allow`` names
     the plausibility checks to skip."""
@@ -496,6 +497,7 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
     gyro = resample_imu(raw.t_s, raw.gyro_radps, t)
     acc = resample_imu(raw.t_s, raw.acc_mps2, t)
     mag = resample_imu(raw.t_s, raw.mag_uT, t) if raw.mag_uT is not None else np.full((len(t), 3), np.nan)
+    gyro_bias = None
     if raw.quat_wxyz is not None:
         quat = slerp(raw.t_s, raw.quat_wxyz, t)
         orientation = "recorded"
@@ -506,12 +508,14 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
             quat = mahony(t, gyro, acc, mag)
             orientation = "computed: mahony 9axis"
         else:
-            quat, bias = estimate_orientation(t, gyro, acc)
+            quat, bias = estimate_orientation(t, gyro, acc, gyro_bias_radps=gyro_bias_radps)
             orientation = "computed: sim.attitude (ahrs Mahony, gyro bias from still periods)"
+            gyro_bias = {"start": np.rad2deg(bias[0]).round(4).tolist(), "end": np.rad2deg(bias[-1]).round(4).tolist(),
+                         "calibration": None if gyro_bias_radps is None else np.rad2deg(gyro_bias_radps).round(4).tolist()}
             still = float(np.mean(still_windows(gyro, acc, rate_hz, AttitudeConfig())))
-            if still == 0.0:
+            if still == 0.0 and gyro_bias_radps is None:
                 log.warning("the IMU is never still in this recording: its gyro bias is only estimated on the tilt axes, "
-                            "and the yaw drifts with the vertical axis's bias")
+                            "and the yaw drifts with the vertical axis's bias (--gyro-bias gives a calibration)")
             log.info("orientation: still %.0f %% of the time, gyro bias %s deg/s at the start, %s at the end", 100 * still,
                      np.round(np.rad2deg(bias[0]), 2).tolist(), np.round(np.rad2deg(bias[-1]), 2).tolist())
     groundtruth = None
@@ -547,6 +551,7 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
         "rate_hz": rate_hz,
         "source_rate_hz": float(1.0 / np.median(np.diff(raw.t_s))),
         "orientation": orientation,
+        "gyro_bias_dps": gyro_bias,
         "magnetometer": raw.mag_uT is not None,
         "groundtruth_frame": gt_frame if raw.gt_t_s is not None else None,
         "groundtruth_heading": heading,
@@ -558,10 +563,11 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
 def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = "6axis",
                      source_rate_hz: float | None = None, allow: Set[str] = frozenset(), gt_frame: str = "enu",
                      groundtruth: Path | None = None, gt_clock_offset_s: float | None = None,
-                     topics: dict[str, str | None] | None = None) -> Recording:
+                     topics: dict[str, str | None] | None = None, gyro_bias_radps: np.ndarray | None = None) -> Recording:
     """``gt_clock_offset_s`` applies to ground truth from another system (the generic and
     ch110 formats): None estimates it; the other formats share one clock by construction.
-    ``topics`` (rosbag2): ``imu``, ``mag``, ``gt`` topic names, None to guess."""
+    ``topics`` (rosbag2): ``imu``, ``mag``, ``gt`` topic names, None to guess.
+    ``gyro_bias_radps``: the unit's gyro bias from a calibration, for an estimated orientation."""
     src = Path(src)
     if not src.exists():
         raise ImportFormatError(f"{src}: no such file or directory")
@@ -599,11 +605,21 @@ def import_recording(fmt: str, src: Path, rate_hz: float = 200.0, fusion: str = 
             raise ImportFormatError(f"{groundtruth}: no such ground-truth file")
         read_groundtruth(raw, Path(groundtruth), gt_frame)
     return to_recording(raw, rate_hz, fusion, source=f"{fmt}:{src}", source_rate_hz=source_rate_hz, allow=allow, gt_frame=gt_frame,
-                        gt_clock_offset_s=gt_clock_offset_s if fmt in ("generic", "ch110") else 0.0)
+                        gt_clock_offset_s=gt_clock_offset_s if fmt in ("generic", "ch110") else 0.0, gyro_bias_radps=gyro_bias_radps)
 
 
 def _clock_offset(text: str) -> float | None:
     return None if text == "auto" else float(text)
+
+
+def _gyro_bias(text: str) -> np.ndarray:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 3 or not all(math.isfinite(v) and abs(v) < 30.0 for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: three finite rates X,Y,Z in deg/s, each under 30")
+    return np.deg2rad(values)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -624,13 +640,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--imu-topic", help="rosbag2: the sensor_msgs/msg/Imu topic (guessed when the bag has one)")
     parser.add_argument("--mag-topic", help="rosbag2: the sensor_msgs/msg/MagneticField topic, or none")
     parser.add_argument("--gt-topic", help="rosbag2: the ground truth (Odometry, PoseStamped or PoseWithCovarianceStamped), or none")
+    parser.add_argument("--gyro-bias", type=_gyro_bias, metavar="X,Y,Z",
+                        help="the unit's gyro bias in deg/s from a calibration (sensor axes), where no still period starts the run")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
     try:
         recording = import_recording(args.format, args.src, args.rate, args.fusion, args.source_rate, frozenset(args.allow),
                                      args.gt_frame, args.groundtruth, args.gt_clock_offset,
-                                     {"imu": args.imu_topic, "mag": args.mag_topic, "gt": args.gt_topic})
+                                     {"imu": args.imu_topic, "mag": args.mag_topic, "gt": args.gt_topic}, args.gyro_bias)
         if args.format == "neurit" and args.src.is_dir():
             if args.out.resolve() != args.src.resolve():
                 write_recording(args.out, recording, overwrite=args.overwrite)

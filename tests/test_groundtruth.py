@@ -88,3 +88,37 @@ def test_a_slow_receiver_logged_at_a_higher_rate_imports_as_its_fixes(tmp_path, 
     n = min(len(out), len(expected))
     np.testing.assert_allclose(out.groundtruth.pos_m[:n], expected.groundtruth.pos_m[:n], atol=1e-9)
     assert out.info["groundtruth_heading"]["residual_deg"] < 5.0
+
+
+def test_a_vertical_gyro_bias_is_read_off_the_drift_against_the_course():
+    """A robot on a circle, its gyro off by 0.3 deg/s about a tilted vertical: the
+    calibration finds the 0.3, and a yaw drifting at 2 deg/min drifts at 2 by the course."""
+    from conftest import synthetic_recording
+    from sim.groundtruth import heading_drift, vertical_gyro_bias
+
+    rec = synthetic_recording(seconds=120.0, rate_hz=100.0)  # 0.3 rad/s at 0.5 m/s, yaw from the start's course
+    up = np.array([np.sin(np.deg2rad(8.0)), 0.0, np.cos(np.deg2rad(8.0))])  # the mount leans 8 degrees
+    bias = np.deg2rad(0.3) * up
+    acc = np.tile(up * 9.81, (len(rec.t_s), 1))
+    gyro = np.outer(rec.gyro_radps[:, 2], up) + bias
+    found = vertical_gyro_bias(rec.t_s, gyro, acc, rec.t_s, rec.groundtruth.pos_m)
+    assert np.rad2deg(found.rate_radps) == pytest.approx(0.3, abs=0.01) and found.residual_rad < np.deg2rad(1.0)
+    course = 0.3 * rec.t_s  # the direction of travel on the circle
+    drifting = course + np.deg2rad(2.0 / 60.0) * rec.t_s + 1.0
+    assert heading_drift(rec.t_s, drifting, rec.t_s, rec.groundtruth.pos_m).as_dict()["drift_deg_per_min"] == pytest.approx(2.0, abs=0.05)
+
+
+def test_an_import_starts_from_a_given_gyro_bias_and_records_it(tmp_path):
+    from conftest import synthetic_recording
+    from test_formats import write_morpinet
+
+    rec = synthetic_recording(seconds=10, rate_hz=120.0)
+    imu = write_morpinet(tmp_path, rec)
+    plain = import_recording("morpinet", imu)
+    given = import_recording("morpinet", imu, gyro_bias_radps=np.deg2rad([0.0, 0.0, 0.5]))
+    assert plain.info["gyro_bias_dps"]["calibration"] is None
+    assert given.info["gyro_bias_dps"]["calibration"] == [0.0, 0.0, 0.5] and given.info["gyro_bias_dps"]["start"][2] == pytest.approx(0.5)
+    turned = np.unwrap(np.arctan2(2 * given.quat_wxyz[:, 0] * given.quat_wxyz[:, 3], 1 - 2 * given.quat_wxyz[:, 3] ** 2))
+    turned_plain = np.unwrap(np.arctan2(2 * plain.quat_wxyz[:, 0] * plain.quat_wxyz[:, 3], 1 - 2 * plain.quat_wxyz[:, 3] ** 2))
+    # 0.5 deg/s taken off the turn: about 5 degrees less over the 10 s
+    assert np.rad2deg((turned_plain[-1] - turned_plain[0]) - (turned[-1] - turned[0])) == pytest.approx(5.0, abs=0.5)
