@@ -188,3 +188,25 @@ def test_the_daemon_benchmark_reports_what_wakes_and_a_cold_decode_cost(tiny_dat
     assert set(costs) == {"timed_wake_us", "woken_by_thread_us", "decode_100_frames_us", "decode_100_frames_after_sleep_us",
                           "pose_batch_us", "pose_batch_after_sleep_us"}
     assert all(value > 0 for value in costs.values())
+
+
+def test_the_real_orientation_benchmark_calibrates_a_unit_and_scores_it_both_ways(tmp_path):
+    """A MoRPINet layout made of a circle drive, the gyro 0.4 deg/s off about the vertical:
+    the calibration runs find the 0.4, and the calibrated import drifts far less than the other."""
+    from benchmarks.real_orientation import CALIBRATION_RUNS, calibrate, main, score
+    from conftest import synthetic_recording
+    from test_formats import write_morpinet
+
+    rec = synthetic_recording(seconds=60.0, rate_hz=120.0)
+    rec.gyro_radps[:, 2] += np.deg2rad(0.4)
+    for run in CALIBRATION_RUNS + "h":
+        write_morpinet(tmp_path / "dataset", rec, trajectory=run, unit=1)
+    data = tmp_path / "dataset" / "syncdata"
+    assert main(["--morpinet", str(tmp_path), "--trajectories", "h", "--units", "1", "--jobs", "1", "--no-write"]) == 0
+    calibration = calibrate(data, "1")
+    assert calibration["vertical_dps"] == pytest.approx(0.4, abs=0.01)
+    plain, calibrated = score(data, "h", "1", None), score(data, "h", "1", calibration["bias_radps"])
+    assert abs(plain["heading"]["drift_deg_per_min"]) == pytest.approx(24.0, abs=2.0)  # 0.4 deg/s
+    assert abs(calibrated["heading"]["drift_deg_per_min"]) < 1.0 and calibrated["tilt_deg"]["p99"] < 1.0
+    with pytest.raises(SystemExit):
+        main(["--morpinet", str(tmp_path), "--units", "5"])
