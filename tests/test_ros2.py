@@ -115,8 +115,12 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
     imu_key = f"{DOMAIN}/robot1/imu/data/sensor_msgs::msg::dds_::Imu_/{HASHES['sensor_msgs::msg::dds_::Imu_']}"
     assert set(by_key) == {odom_key, tf_key, imu_key}
     odometry, tf, imu = by_key[odom_key], by_key[tf_key], by_key[imu_key]
+    # Each pose goes out as odometry, then tf: the listener's first and last may catch only one of the two.
+    both = {m["stamp_ns"] for m in odometry} & {m["stamp_ns"] for m in tf}
+    assert len(both) >= max(len(odometry), len(tf)) - 2
+    odometry, tf = ([m for m in stream if m["stamp_ns"] in both] for stream in (odometry, tf))
     # high-rate odometry: a pose every 4th sample of 200 Hz
-    assert len(odometry) >= 200 and len(tf) == len(odometry) and len(imu) / len(odometry) == pytest.approx(4.0, rel=0.1)
+    assert len(odometry) >= 200 and len(imu) / len(odometry) == pytest.approx(4.0, rel=0.1)
 
     # Attachments: 8 + 8 + 1 + 16 bytes, sequence numbers counting up by one per publisher, the
     # source time equal to the header's stamp, one GID per publisher.
