@@ -63,6 +63,13 @@ class LoadSampler:
         self._thread.join()
 
 
+def commit() -> str:
+    """The commit the suite ran at, "+changes" when the tree differed from it."""
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, capture_output=True, text=True).stdout
+    return head + ("+changes" if dirty.strip() else "")
+
+
 def parse_counts(text: str) -> dict[str, int]:
     """pytest's closing counts, {"passed": 301, "skipped": 3, ...}; {} when it printed none."""
     for line in reversed(text.splitlines()):
@@ -119,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
                  result["counts"], result["load_1min_mean"], result["load_1min_max"],
                  "".join(f"\n    {name}" for name in result["failed"]))
         runs.append(result)
-    summary = {"suite": " ".join(command), "hogs": args.hogs, "runs": runs,
+    summary = {"suite": " ".join(command), "commit": commit(), "hogs": args.hogs, "runs": runs,
                "all_passed": all(r["passed"] for r in runs), "wall_s_max": max(r["wall_s"] for r in runs)}
     if not args.no_write:
         variant = f"{'fast' if args.fast else 'full'}-{args.hogs}hogs"
