@@ -55,11 +55,13 @@ class HeadingFit:
     start_s: float  # the stretch of motion it was fitted over
     span_s: float
     samples: int
+    mirrored_residual_rad: float  # the same fit to the ground truth's mirror image (x negated)
 
     def as_dict(self) -> dict:
         return {"method": "course", "offset_deg": float(np.rad2deg(self.offset_rad)),
-                "residual_deg": float(np.rad2deg(self.residual_rad))} | {
-                    k: v for k, v in asdict(self).items() if k not in ("offset_rad", "residual_rad")}
+                "residual_deg": float(np.rad2deg(self.residual_rad)),
+                "mirrored_residual_deg": float(np.rad2deg(self.mirrored_residual_rad))} | {
+                    k: v for k, v in asdict(self).items() if k not in ("offset_rad", "residual_rad", "mirrored_residual_rad")}
 
 
 def fit_heading(t_s: np.ndarray, pos_m: np.ndarray, imu_t_s: np.ndarray, imu_yaw_rad: np.ndarray,
@@ -73,11 +75,17 @@ def fit_heading(t_s: np.ndarray, pos_m: np.ndarray, imu_t_s: np.ndarray, imu_yaw
                                     "no course to align its heading with")
     start = t_s[np.argmax(moving)]
     used = moving & (t_s <= start + fit_s)
+    yaw = interpolate_angle(imu_t_s, imu_yaw_rad, t_s[used])
+
+    def fit(course: np.ndarray) -> tuple[float, float]:
+        difference = wrap_angle(course - yaw)
+        offset = float(np.arctan2(np.mean(np.sin(difference)), np.mean(np.cos(difference))))
+        return offset, float(np.sqrt(np.mean(wrap_angle(difference - offset) ** 2)))
+
     course = np.arctan2(velocity[used, 1], velocity[used, 0])
-    difference = wrap_angle(course - interpolate_angle(imu_t_s, imu_yaw_rad, t_s[used]))
-    offset = float(np.arctan2(np.mean(np.sin(difference)), np.mean(np.cos(difference))))
-    residual = float(np.sqrt(np.mean(wrap_angle(difference - offset) ** 2)))
-    return HeadingFit(offset, residual, float(start - t_s[0]), float(t_s[used][-1] - start), int(used.sum()))
+    offset, residual = fit(course)
+    _, mirrored = fit(np.pi - course)
+    return HeadingFit(offset, residual, float(start - t_s[0]), float(t_s[used][-1] - start), int(used.sum()), mirrored)
 
 
 CLOCK_GRID_HZ = 50.0

@@ -535,7 +535,7 @@ def to_recording(raw: RawImu, rate_hz: float = 200.0, fusion: str = "6axis", sou
                 heading = {"method": "orientation", "offset_deg": float(np.rad2deg(offset))}
             else:
                 fit = fit_heading(t, pos, t, quat_yaw(quat))
-                check_heading_residual(fit.residual_rad, gt_frame, allow)
+                check_heading_residual(fit.residual_rad, gt_frame, allow, fit.mirrored_residual_rad)
                 offset, heading = fit.offset_rad, fit.as_dict()
                 gt_quat = np.tile([1.0, 0, 0, 0], (len(t), 1))
                 log.info("ground-truth heading: %.1f deg off the IMU's yaw, residual %.1f deg over %.0f s of motion",

@@ -30,6 +30,10 @@ HANDEDNESS_BAND_HZ = 2.0
 HANDEDNESS_THRESHOLD = 0.15  # correlation; about 1.5 sigma of chance over the shortest run judged
 HANDEDNESS_MIN_SAMPLES_AT_BAND = 120  # independent samples of the band: below this the sign is a coin toss
 MAX_HEADING_RESIDUAL_RAD = np.deg2rad(20.0)  # a wheeled robot's course follows its yaw to within its sideslip
+# Beyond that, the fit must leave at most this share of its mirror image's residual, and
+# under MAX_SWINGING: a slithering RC car left 19-20 deg, its mirror 47 (MoRPINet j).
+MIRROR_MARGIN = 0.6
+MAX_SWINGING_RESIDUAL_RAD = np.deg2rad(40.0)
 
 
 class ImplausibleData(ValueError):
@@ -38,6 +42,10 @@ class ImplausibleData(ValueError):
     def __init__(self, check: str, message: str) -> None:
         super().__init__(f"{message} (pass --allow {check} to import anyway)")
         self.check = check
+        self.message = message
+
+    def __reduce__(self):  # raised in a worker process, it reaches the parent whole
+        return type(self), (self.check, self.message)
 
 
 def sample_rate_hz(t_s: np.ndarray) -> float:
@@ -101,9 +109,15 @@ def check_handedness(t_s: np.ndarray, gyro_radps: np.ndarray, acc_mps2: np.ndarr
     log.info("handedness: gravity and the gyro agree (correlation %+.2f)", correlation)
 
 
-def check_heading_residual(residual_rad: float, gt_frame: str, allow: Set[str] = frozenset()) -> None:
-    """The ground truth's course, turned by the fitted offset, must follow the IMU's yaw."""
-    if "groundtruth-heading" not in allow and residual_rad > MAX_HEADING_RESIDUAL_RAD:
+def check_heading_residual(residual_rad: float, gt_frame: str, allow: Set[str] = frozenset(),
+                           mirrored_residual_rad: float | None = None) -> None:
+    """The ground truth's course, turned by the fitted offset, must follow the IMU's yaw:
+    within MAX_HEADING_RESIDUAL_RAD, or, for a robot whose course swings about its heading
+    (a car slithering), clearly better than the course of the mirror image does (a frame
+    read as its mirror fits the other way round; one off the IMU's clock fits neither)."""
+    clear = (mirrored_residual_rad is not None and residual_rad < MIRROR_MARGIN * mirrored_residual_rad
+             and residual_rad < MAX_SWINGING_RESIDUAL_RAD)
+    if "groundtruth-heading" not in allow and residual_rad > MAX_HEADING_RESIDUAL_RAD and not clear:
         raise ImplausibleData("groundtruth-heading", f"ground truth ({gt_frame}): its course does not follow the IMU's yaw "
                               f"(residual {np.rad2deg(residual_rad):.0f} deg after the best heading offset): is it in another "
                               "frame (--gt-frame ned is a mirror image of enu), or off the IMU's clock?")

@@ -74,3 +74,19 @@ def test_the_cli_names_the_check_and_exits_2(tmp_path, simulated):
     assert refused.returncode == 2 and "--allow gyro-units" in refused.stderr and not (tmp_path / "out").exists()
     allowed = subprocess.run(cmd + ["--allow", "gyro-units"], capture_output=True, text=True, timeout=120)
     assert allowed.returncode == 0, allowed.stderr
+
+
+def test_a_course_that_swings_about_the_heading_passes_when_its_mirror_fits_far_worse():
+    """A slithering car's course swings about its heading (MoRPINet j: 20 deg left, 47 for the
+    mirror image); a frame read as its mirror, or off the IMU's clock, fits neither way well."""
+    from sim.plausibility import check_heading_residual
+
+    deg = np.deg2rad
+    check_heading_residual(deg(12.0), "ned")
+    check_heading_residual(deg(22.0), "ned", mirrored_residual_rad=deg(47.0))
+    with pytest.raises(ImplausibleData, match="course does not follow"):
+        check_heading_residual(deg(22.0), "ned", mirrored_residual_rad=deg(30.0))  # the mirror fits nearly as well
+    with pytest.raises(ImplausibleData, match="course does not follow"):
+        check_heading_residual(deg(45.0), "ned", mirrored_residual_rad=deg(120.0))  # too far either way
+    with pytest.raises(ImplausibleData, match="course does not follow"):
+        check_heading_residual(deg(22.0), "ned")  # no mirror fit to compare with
