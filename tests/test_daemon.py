@@ -295,7 +295,8 @@ def zenoh_shared_memory_maps() -> int:
 def test_zenoh_maps_shared_memory_only_when_asked_for(shared_memory):
     """Zenoh's shared-memory transport puts messages over 3 kB (a track is 9 kB) through
     pools each session maps (27 MB resident in the daemon); ``zenoh.shared_memory`` is off
-    by default and tracks still arrive."""
+    by default and tracks still arrive whole. A put may be dropped under congestion (once in
+    a busy suite run, 2026-12-20), so the sender keeps putting until 20 have arrived."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     before = zenoh_shared_memory_maps()
     received: list[int] = []
@@ -304,13 +305,14 @@ def test_zenoh_maps_shared_memory_only_when_asked_for(shared_memory):
         sub = listener.declare_subscriber("neurit/shm/track", lambda sample: received.append(len(sample.payload.to_bytes())))
         publisher = daemon_side.declare_publisher("neurit/shm/track")
         wait_for_route(daemon_side, listener, "neurit/shm/probe")
-        for _ in range(20):
+        deadline = time.monotonic() + 10
+        while len(received) < 20:
+            assert time.monotonic() < deadline, f"{len(received)} of 20 tracks arrived within 10 s"
             publisher.put(b"x" * 9000)
             time.sleep(0.01)
-        wait_for(lambda: len(received) >= 20, 10, "the tracks")
         mapped = zenoh_shared_memory_maps() - before
         sub.undeclare()
-    assert received == [9000] * 20
+    assert set(received) == {9000}
     assert (mapped > 0) == shared_memory
 
 
