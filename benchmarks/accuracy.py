@@ -16,7 +16,10 @@ Every system is then scored on ``test-seen`` and ``test-unseen`` through the dae
 pipeline and ``edge.evaluation`` (ATE, RTE over 60 s, PDE, AYE; ground truth anchored at
 the start, no alignment), and its cost per window measured on this CPU: the step of its
 onnxruntime session with the daemon's options on one thread (or of its numpy filter),
-over real windows, after everything else has finished. ``RESULTS_DIR`` gets
+over real windows, after everything else has finished. Two reference rows split the error
+of dead reckoning in two: the ground truth's speed along the recording's heading (what the
+orientation alone costs) and NeurIT's speed along the true course (what its speed costs).
+``RESULTS_DIR`` gets
 ``accuracy.json`` (everything, per sequence), ``accuracy.md`` (the tables) and the
 figures (``benchmarks.plots``).
 """
@@ -41,10 +44,11 @@ from benchmarks import plots
 from benchmarks.report import stamp
 from benchmarks.systems import SYSTEMS, System, select
 from edge.bundle import load_bundle
-from edge.evaluation import DatasetResult, evaluate_dataset
+from edge.evaluation import DatasetResult, evaluate_dataset, evaluate_trajectory, mean_metrics
 from edge.features import sample_features
 from edge.pipeline import StepModel
 from edge.runtime import VelocityModel
+from edge.trajectory import Trajectory, integrate_velocity
 from edge.windowing import window_starts
 from firmware_io.recording import read_split, wire_samples
 
@@ -224,6 +228,42 @@ def real_windows(model: StepModel, recording, count: int) -> np.ndarray:
     return np.stack([features[s : s + model.features.window] for s in starts])
 
 
+# -- references that split the error into heading and speed ----------------------------------
+# Neither is a system a robot could run: each takes one half of its motion from the ground
+# truth. "True speed along the imported heading" is what a perfect speed gives with the
+# recording's orientation (the error the heading alone causes); "<model> speed along the true
+# course" is what the model's speed gives with a perfect heading (the speed's share).
+
+
+def along(estimate: Trajectory, speed_mps: np.ndarray, course_rad: np.ndarray) -> Trajectory:
+    """A trajectory that moves at ``speed_mps`` along ``course_rad`` from where ``estimate`` starts."""
+    vel = speed_mps[:, None] * np.column_stack([np.cos(course_rad), np.sin(course_rad)])
+    return Trajectory(estimate.t_s, integrate_velocity(estimate.t_s, vel, estimate.pos_m[0]), vel, estimate.heading_rad)
+
+
+def reference_evaluations(evaluations: dict[str, dict[str, DatasetResult]], tests: dict, speed_of: str | None,
+                          rows: dict) -> dict[str, dict[str, DatasetResult]]:
+    """The two references per split, scored like the systems; ``speed_of``: the system whose speed is used."""
+    carrier = next(iter(evaluations.values()))  # every system's heading is the recording's: the tracker takes it from there
+    references = {"true-speed-imported-heading": {
+        split: {r.name: along(r.estimate, np.linalg.norm(r.groundtruth.vel_mps, axis=1), r.estimate.heading_rad) for r in result.sequences}
+        for split, result in carrier.items()}}
+    rows["true-speed-imported-heading"] = {"label": "true speed along the imported heading", "group": "reference", "parameters": 0}
+    if speed_of is not None:
+        name = f"{speed_of}-speed-true-course"
+        references[name] = {split: {r.name: along(r.estimate, np.linalg.norm(r.estimate.vel_mps, axis=1), r.groundtruth.course_rad)
+                                    for r in result.sequences} for split, result in evaluations[speed_of].items()}
+        rows[name] = {"label": f"{rows[speed_of]['label']} speed along the true course", "group": "reference", "parameters": 0}
+    scored = {}
+    for name, splits in references.items():
+        scored[name] = {}
+        for split, estimates in splits.items():
+            results = [evaluate_trajectory(estimates[seq], tests[split][seq], seq) for seq in tests[split]]
+            scored[name][split] = DatasetResult("anchor", mean_metrics(results), results)
+        rows[name]["splits"] = {split: result.to_dict() for split, result in scored[name].items()}
+    return scored
+
+
 def improvement(rows: dict, split: str, metric: str, system: str) -> dict | None:
     """``system`` against the best baseline on one metric: (best - system) / best."""
     baselines = {name: row["splits"][split]["mean"][metric] for name, row in rows.items()
@@ -253,7 +293,7 @@ def markdown(result: dict) -> str:
             continue
         epochs = row.get("training", {}).get("epochs")
         cells = [row["label"], f"{row['parameters']:,}" if row.get("parameters") else "-",
-                 f"{epochs:.1f}" if epochs is not None else "-", f"{row['step_ms']['p50']:.2f}"]
+                 f"{epochs:.1f}" if epochs is not None else "-", f"{row['step_ms']['p50']:.2f}" if "step_ms" in row else "-"]
         for split in splits:
             mean = row["splits"][split]["mean"]
             cells += [f"{mean['ate_m']:.2f}", f"{mean['rte_m']:.2f}", f"{mean['pde']:.3f}", f"{mean['aye']:.3f}"]
@@ -323,6 +363,8 @@ def run(args: argparse.Namespace) -> dict:
         rows[name]["splits"] = {split: result.to_dict() for split, result in evaluations[name].items()}
         log.info("%-28s %s", rows[name]["label"], "  ".join(
             f"{split} ATE {r.mean['ate_m']:.2f} m RTE {r.mean['rte_m']:.2f} m" for split, r in evaluations[name].items()))
+    speed_of = next((n for n in ("neurit", "neurit-no-mag") if n in evaluations), None)
+    evaluations |= reference_evaluations(evaluations, tests, speed_of, rows)
     cost_recording = next(iter(next(iter(tests.values())).values()))
     for name, model in models.items():  # alone on the machine now: every training has finished
         rows[name]["step_ms"] = step_cost(model, real_windows(model, cost_recording, COST_WINDOWS + COST_WARMUP))

@@ -45,7 +45,7 @@ def pareto_front(cost: np.ndarray, error: np.ndarray) -> np.ndarray:
 
 def plot_pareto(path: Path, rows: dict, splits: list[str]) -> Path:
     fig, axes = plt.subplots(1, len(splits), figsize=(6.5 * len(splits), 5.5), squeeze=False)
-    names = [n for n, r in rows.items() if "splits" in r]
+    names = [n for n, r in rows.items() if "splits" in r and "step_ms" in r]  # the references run nowhere: no cost
     colour = colours(list(rows))
     for ax, split in zip(axes[0], splits):
         cost = np.array([max(rows[n]["step_ms"]["p50"], 1e-3) for n in names])

@@ -35,11 +35,13 @@ def test_the_benchmark_writes_the_table_the_figures_and_everything_behind_them(f
     root, _, _ = first_run
     out = root / "results"
     result = json.loads((out / "accuracy.json").read_text())
-    assert list(result["systems"]) == ["ndi", "rfnet", "neurit", "bundle:bundle"]
+    references = ["true-speed-imported-heading", "neurit-speed-true-course"]
+    assert list(result["systems"]) == ["ndi", "rfnet", "neurit", "bundle:bundle", *references]
     assert result["command"].startswith("neurit-bench accuracy") and result["machine"]["cores"] and result["date"]
     for name, row in result["systems"].items():
         assert set(row["splits"]) == {"test-seen", "test-unseen"}, name
-        assert row["splits"]["test-unseen"]["sequences"] == 2 and row["step_ms"]["p50"] > 0
+        assert row["splits"]["test-unseen"]["sequences"] == 2
+        assert (row["step_ms"]["p50"] > 0) if name not in references else ("step_ms" not in row and row["group"] == "reference")
     neurit = result["systems"]["neurit"]
     assert neurit["parameters"] == 1_443_530 and neurit["training"]["train_minutes"] >= 0.02
     assert result["systems"]["rfnet"]["training"]["rounds"] >= 1
@@ -64,6 +66,42 @@ def test_a_second_run_reuses_the_trained_systems(first_run):
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stderr.count("reusing") == 2 and "training 0 systems" not in again.stderr
     assert [p.stat().st_mtime_ns for p in trained] == stamps
+
+
+def test_the_references_take_the_speed_and_the_course_from_where_they_say(tiny_dataset):
+    """A made-up system that drives at half the true speed along the true course turned by
+    0.5 rad: the true speed along its heading is the truth turned, its speed along the true
+    course is its own trajectory turned back."""
+    from benchmarks.accuracy import reference_evaluations
+    from edge.evaluation import DatasetResult, evaluate_trajectory, groundtruth_trajectory, mean_metrics
+    from edge.trajectory import Trajectory, integrate_velocity
+    from firmware_io.recording import read_split
+    from firmware_io.resample import interpolate
+
+    tests = {"test-unseen": read_split(tiny_dataset, "test-unseen")}
+    turned, halved, results = {}, {}, []
+    c, s = np.cos(0.5), np.sin(0.5)
+    for name, recording in tests["test-unseen"].items():
+        truth = groundtruth_trajectory(recording)
+        t = recording.t_s[(recording.t_s >= truth.t_s[0]) & (recording.t_s <= truth.t_s[-1])]
+        vel = interpolate(truth.t_s, truth.vel_mps, t) @ np.array([[c, -s], [s, c]]).T
+        course = np.arctan2(vel[:, 1], vel[:, 0])
+        estimate = Trajectory(t, integrate_velocity(t, 0.5 * vel, np.zeros(2)), 0.5 * vel, course)
+        results.append(evaluate_trajectory(estimate, recording, name))
+        true_vel = interpolate(truth.t_s, truth.vel_mps, t)
+        turned[name] = evaluate_trajectory(Trajectory(t, integrate_velocity(t, vel, np.zeros(2)), vel, course), recording, name)
+        halved[name] = evaluate_trajectory(Trajectory(t, integrate_velocity(t, 0.5 * true_vel, np.zeros(2)), 0.5 * true_vel, course),
+                                           recording, name)
+    evaluations = {"made-up": {"test-unseen": DatasetResult("anchor", mean_metrics(results), results)}}
+    rows = {"made-up": {"label": "made up", "group": "baseline"}}
+    scored = reference_evaluations(evaluations, tests, "made-up", rows)
+    assert set(scored) == {"true-speed-imported-heading", "made-up-speed-true-course"}
+    assert rows["made-up-speed-true-course"]["label"] == "made up speed along the true course"
+    for reference, expected in (("true-speed-imported-heading", turned), ("made-up-speed-true-course", halved)):
+        for result in scored[reference]["test-unseen"].sequences:
+            assert result.metrics["ate_m"] == pytest.approx(expected[result.name].metrics["ate_m"], rel=1e-3, abs=0.05), reference
+    assert scored["made-up-speed-true-course"]["test-unseen"].mean["aye"] < 0.05  # the true course
+    assert scored["true-speed-imported-heading"]["test-unseen"].mean["aye"] == pytest.approx(2 * np.sin(0.25), abs=0.05)
 
 
 def test_a_dataset_without_test_splits_is_refused(tiny_dataset, tmp_path):
