@@ -314,7 +314,8 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def run(args: argparse.Namespace) -> dict:
+def run(args: argparse.Namespace, program: str = "neurit-bench") -> dict:
+    """``program``: how the command that runs it is written in the result."""
     data, out = args.data.resolve(), args.out.resolve()
     for split in ("train", "val"):
         if not read_split(data, split):
@@ -371,7 +372,7 @@ def run(args: argparse.Namespace) -> dict:
 
     out.mkdir(parents=True, exist_ok=True)
     figures = plots.write_all(out, rows, evaluations, tests)
-    result = stamp("accuracy", "neurit-bench") | {
+    result = stamp("accuracy", program) | {
         "data": {"root": str(args.data), **_dataset_meta(data), "test_sequences": {s: list(r) for s, r in tests.items()}},
         "budget": {"minutes": args.budget_min, "clock": "process CPU time, one thread per training", "seed": args.seed,
                    "jobs": args.jobs},
@@ -395,7 +396,7 @@ def _dataset_meta(data: Path) -> dict:
     if not meta.exists():
         return {}
     d = json.loads(meta.read_text())
-    return {k: d[k] for k in ("preset", "seed") if k in d}
+    return {k: d[k] for k in ("preset", "seed", "source", "splits", "calibrations") if k in d}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -29,39 +29,17 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import butter, filtfilt
 
+from benchmarks.morpinet import TRAJECTORIES, UNITS, calibrate, imu_file, syncdata
 from benchmarks.report import RESULTS_DIR, write_result
 from firmware_io.rotations import angle_between_rad, quat_yaw, vertical_in_sensor
-from sim.groundtruth import heading_drift, to_enu, vertical_gyro_bias
-from sim.importers import import_recording, read_morpinet
+from sim.groundtruth import heading_drift
+from sim.importers import import_recording
 
 log = logging.getLogger(__name__)
 
-UNITS = ("1", "2", "3", "4")
-CALIBRATION_RUNS = "bcdefg"
-TRAJECTORIES = "hijklmnor"
 REFERENCE_CUTOFF_HZ = 0.3
 QUIET_TURN_RADPS = 0.1
 QUIET_ACCELERATION_MPS2 = 0.2
-
-
-def syncdata(path: Path) -> Path:
-    for candidate in (path / "dataset" / "syncdata", path):
-        if (candidate / "imu").is_dir() and (candidate / "rtk").is_dir():
-            return candidate
-    raise SystemExit(f"{path}: no dataset/syncdata/imu and rtk under it: not a MoRPINet checkout")
-
-
-def calibrate(data: Path, unit: str) -> dict:
-    """The unit's vertical gyro bias from the calibration runs: per run, and their median
-    along the mean vertical (rad/s in sensor axes, for the importer)."""
-    rates, ups = [], []
-    for run in CALIBRATION_RUNS:
-        raw = read_morpinet(data / "imu" / f"IMU_{run}_{unit}.npy")
-        rates.append(vertical_gyro_bias(raw.t_s, raw.gyro_radps, raw.acc_mps2, raw.gt_t_s, to_enu(raw.gt_pos_m, "ned")).rate_radps)
-        ups.append(np.mean(raw.acc_mps2, axis=0) / np.linalg.norm(np.mean(raw.acc_mps2, axis=0)))
-    up = np.mean(ups, axis=0)
-    return {"runs_dps": dict(zip(CALIBRATION_RUNS, np.rad2deg(rates).round(4).tolist())),
-            "vertical_dps": float(np.rad2deg(np.median(rates))), "bias_radps": (np.median(rates) * up / np.linalg.norm(up)).tolist()}
 
 
 def quiet_samples(t_s: np.ndarray, gyro: np.ndarray, reference: np.ndarray, gt_pos_m: np.ndarray) -> np.ndarray:
@@ -78,7 +56,7 @@ def quiet_samples(t_s: np.ndarray, gyro: np.ndarray, reference: np.ndarray, gt_p
 
 def score(data: Path, trajectory: str, unit: str, bias_radps: list[float] | None) -> dict:
     started = time.process_time()
-    recording = import_recording("morpinet", data / "imu" / f"IMU_{trajectory}_{unit}.npy",
+    recording = import_recording("morpinet", imu_file(data, trajectory, unit),
                                  gyro_bias_radps=None if bias_radps is None else np.asarray(bias_radps))
     t, acc, gt = recording.t_s, recording.acc_mps2, recording.groundtruth
     b, a = butter(2, REFERENCE_CUTOFF_HZ, fs=recording.rate_hz)

@@ -3,6 +3,7 @@ and reuses what it trained when nothing changed."""
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 import subprocess
 import sys
@@ -231,7 +232,8 @@ def test_the_daemon_benchmark_reports_what_wakes_and_a_cold_decode_cost(tiny_dat
 def test_the_real_orientation_benchmark_calibrates_a_unit_and_scores_it_both_ways(tmp_path):
     """A MoRPINet layout made of a circle drive, the gyro 0.4 deg/s off about the vertical:
     the calibration runs find the 0.4, and the calibrated import drifts far less than the other."""
-    from benchmarks.real_orientation import CALIBRATION_RUNS, calibrate, main, score
+    from benchmarks.morpinet import CALIBRATION_RUNS, calibrate
+    from benchmarks.real_orientation import main, score
     from conftest import synthetic_recording
     from test_formats import write_morpinet
 
@@ -248,3 +250,38 @@ def test_the_real_orientation_benchmark_calibrates_a_unit_and_scores_it_both_way
     assert abs(calibrated["heading"]["drift_deg_per_min"]) < 1.0 and calibrated["tilt_deg"]["p99"] < 1.0
     with pytest.raises(SystemExit):
         main(["--morpinet", str(tmp_path), "--units", "5"])
+
+
+def test_the_real_accuracy_benchmark_imports_the_splits_calibrated_and_scores_them(tmp_path, caplog):
+    """A MoRPINet layout of circle drives, every unit's gyro 0.4 deg/s off about the vertical:
+    the splits hold the trajectories and units they name, each imported with the 0.4 the
+    calibration runs found, the table carries the references, and a second run reuses the import."""
+    from benchmarks.morpinet import CALIBRATION_RUNS, SPLITS, UNITS
+    from benchmarks.real_accuracy import main
+    from conftest import synthetic_recording
+    from firmware_io.recording import list_sequences, read_recording
+    from test_formats import write_morpinet
+
+    rec = synthetic_recording(seconds=30.0, rate_hz=120.0, magnetometer=False)
+    rec.gyro_radps[:, 2] += np.deg2rad(0.4)
+    for trajectory in CALIBRATION_RUNS + "hijklmnor":
+        for unit in UNITS:
+            write_morpinet(tmp_path / "morpinet" / "dataset", rec, trajectory=trajectory, unit=int(unit))
+    args = ["--morpinet", str(tmp_path / "morpinet"), "--work", str(tmp_path / "work"), "--out", str(tmp_path / "out"),
+            "--systems", "stationary", "ndi", "--jobs", "2"]
+    assert main(args) == 0
+    dataset = tmp_path / "work" / "dataset"
+    for split, (trajectories, units) in SPLITS.items():
+        assert [p.name for p in list_sequences(dataset, split)] == [f"{t}_{u}" for t in trajectories for u in units], split
+    assert [p.name for p in list_sequences(dataset, "test-unseen")] == ["r_1", "r_2", "r_3", "r_4"]
+    bias = read_recording(dataset / "test-seen" / "h_4").info["gyro_bias_dps"]["calibration"]
+    assert bias[2] == pytest.approx(0.4, abs=0.02)
+    result = json.loads((tmp_path / "out" / "accuracy.json").read_text())
+    assert result["command"].startswith("python -m benchmarks.real_accuracy")
+    assert result["data"]["calibrations"]["3"]["vertical_dps"] == pytest.approx(0.4, abs=0.02)
+    assert list(result["systems"]) == ["stationary", "ndi", "true-speed-imported-heading"]
+    assert result["systems"]["true-speed-imported-heading"]["splits"]["test-unseen"]["sequences"] == 4
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="real-accuracy"):
+        assert main(args) == 0
+    assert "importing" not in caplog.text and f"reusing {dataset}" in caplog.text

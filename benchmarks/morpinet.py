@@ -1,0 +1,48 @@
+"""MoRPINet (github.com/ansfl/MoRPINet) as the real-data benchmarks read it: where its files
+are, which runs calibrate a unit, and how its trajectories and units split.
+
+An RC car carrying five consumer 6-axis IMUs with RTK ground truth. Units 1-4 are used;
+unit 5 is held out for an independent check (``sim.importers`` refuses it). The short runs
+b-g belong to no split: each unit's vertical gyro bias is calibrated on them, as a robot
+builder would calibrate an IMU on a short drive with a reference before the real runs.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sim.groundtruth import to_enu, vertical_gyro_bias
+from sim.importers import read_morpinet
+
+UNITS = ("1", "2", "3", "4")
+CALIBRATION_RUNS = "bcdefg"
+TRAJECTORIES = "hijklmnor"
+# split -> (trajectories, units). test-seen: known routes, an IMU never trained on;
+# test-unseen: the long route r, never seen in training and never tuned on.
+SPLITS = {"train": ("hijklmn", "123"), "val": ("o", "123"), "test-seen": ("hijklmno", "4"), "test-unseen": ("r", "1234")}
+
+
+def syncdata(path: Path) -> Path:
+    """``path``'s dataset/syncdata (or ``path`` itself when it is one)."""
+    for candidate in (path / "dataset" / "syncdata", path):
+        if (candidate / "imu").is_dir() and (candidate / "rtk").is_dir():
+            return candidate
+    raise SystemExit(f"{path}: no dataset/syncdata/imu and rtk under it: not a MoRPINet checkout")
+
+
+def imu_file(data: Path, trajectory: str, unit: str) -> Path:
+    return data / "imu" / f"IMU_{trajectory}_{unit}.npy"
+
+
+def calibrate(data: Path, unit: str) -> dict:
+    """The unit's vertical gyro bias from the calibration runs: per run, and their median
+    along the mean vertical (rad/s in sensor axes, for the importer)."""
+    rates, ups = [], []
+    for run in CALIBRATION_RUNS:
+        raw = read_morpinet(imu_file(data, run, unit))
+        rates.append(vertical_gyro_bias(raw.t_s, raw.gyro_radps, raw.acc_mps2, raw.gt_t_s, to_enu(raw.gt_pos_m, "ned")).rate_radps)
+        ups.append(np.mean(raw.acc_mps2, axis=0) / np.linalg.norm(np.mean(raw.acc_mps2, axis=0)))
+    up = np.mean(ups, axis=0)
+    return {"runs_dps": dict(zip(CALIBRATION_RUNS, np.rad2deg(rates).round(4).tolist())),
+            "vertical_dps": float(np.rad2deg(np.median(rates))), "bias_radps": (np.median(rates) * up / np.linalg.norm(up)).tolist()}
