@@ -174,3 +174,32 @@ def write_all(out: Path, rows: dict, evaluations: dict[str, dict[str, DatasetRes
     for split, sequence in chosen:
         paths.append(plot_trajectories(out / f"trajectories-{sequence}.png", sequence, split, rows, evaluations))
     return paths
+
+
+def plot_orientation_per_unit(path: Path, rows: list[dict], trajectories: str, units: tuple[str, ...]) -> Path:
+    """``benchmarks.real_orientation``'s rows: per unit, the tilt p99 and the heading drift of
+    every trajectory, as it comes and calibrated."""
+    fig, axes = plt.subplots(2, len(units), figsize=(3.6 * len(units), 6.0), sharey="row", squeeze=False)
+    by_key = {(r["trajectory"], r["unit"], r["calibrated"]): r for r in rows}
+    for col, unit in enumerate(units):
+        present = [t for t in trajectories if (t, unit, False) in by_key]
+        x = np.arange(len(present))
+        for offset, calibrated, label in ((-0.2, False, "as it comes"), (0.2, True, "calibrated on b-g")):
+            chosen = [by_key[(t, unit, calibrated)] for t in present]
+            axes[0, col].bar(x + offset, [r["tilt_deg"]["p99"] for r in chosen], width=0.4, label=label)
+            axes[1, col].bar(x + offset, [r["heading"]["drift_deg_per_min"] for r in chosen], width=0.4, label=label)
+        for row in (0, 1):
+            axes[row, col].set_xticks(x, list(present))
+            axes[row, col].grid(True, axis="y", alpha=0.3)
+        axes[0, col].axhline(3.0, color="grey", lw=0.8, ls="--")
+        axes[1, col].axhline(3.0, color="grey", lw=0.8, ls="--")
+        axes[1, col].axhline(-3.0, color="grey", lw=0.8, ls="--")
+        axes[0, col].set_title(f"unit {unit}")
+    axes[0, 0].set_ylabel("tilt error p99 (deg)")
+    axes[1, 0].set_ylabel("heading drift (deg/min)")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("Orientation on MoRPINet: tilt and heading drift per unit (dashed: the goals, 3 deg and 3 deg/min)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import butter, filtfilt
 
+from benchmarks import plots
 from benchmarks.morpinet import TRAJECTORIES, UNITS, calibrate, imu_file, syncdata
 from benchmarks.report import RESULTS_DIR, write_result
 from firmware_io.rotations import angle_between_rad, quat_yaw, vertical_in_sensor
@@ -133,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_write:
         log.info("wrote %s", write_result("real_orientation", result))
         (RESULTS_DIR / "real_orientation.md").write_text(table(rows))
+        plots.plot_orientation_per_unit(RESULTS_DIR / "real_orientation.png", rows, args.trajectories, tuple(args.units))
     return 0
 
 
