@@ -97,6 +97,8 @@ def groundtruth_trajectory(recording: Recording) -> Trajectory:
     if gt is None:
         raise EvaluationError("the recording has no groundtruth.npy")
     pos = gt.pos_m[:, :2]
+    if not recording.groundtruth_orientation_measured:  # positions only: the body's yaw is the course
+        return Trajectory.from_positions(gt.t_s, pos)
     return Trajectory(gt.t_s, pos, velocity_from_positions(gt.t_s, pos), quat_yaw(gt.quat_wxyz))
 
 

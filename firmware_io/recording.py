@@ -11,7 +11,10 @@
   rawdata; positions in m in the navigation frame (z up, gravity-aligned), ori the body
   orientation in that frame. Absent for recordings without ground truth.
 - ``info.json``: how the recording came about (generator parameters and seed, or the
-  importer and source), free-form beyond the keys ``rate_hz`` and ``source``.
+  importer and source), free-form beyond the keys ``rate_hz``, ``source`` and
+  ``groundtruth_heading``: ``{"method": "course", ...}`` when the reference measured
+  positions only, so that groundtruth.npy's ori is not a measurement (the body's yaw is
+  then taken to be the direction of motion).
 
 Splits are ``train``, ``val``, ``test-seen`` and ``test-unseen``.
 """
@@ -65,6 +68,11 @@ class Recording:
     @property
     def has_magnetometer(self) -> bool:
         return bool(np.isfinite(self.mag_uT).all())
+
+    @property
+    def groundtruth_orientation_measured(self) -> bool:
+        """False where the reference measured positions only (its ori is a placeholder)."""
+        return (self.info.get("groundtruth_heading") or {}).get("method") != "course"
 
     @property
     def rate_hz(self) -> float:

@@ -219,6 +219,22 @@ def test_morpinet_import_turns_the_frame_up_and_reads_its_rtk_as_ned(tmp_path):
     assert turned[-100] > turned[100]  # counter-clockwise from above, as the gyro says
 
 
+def test_positions_only_ground_truth_scores_the_heading_against_the_course(tmp_path):
+    """RTK gives no orientation: the imported ground truth's ori is a placeholder, so the
+    heading error is the recording's yaw against the direction of motion (the robot drives
+    forwards on its circle), not against one constant quaternion."""
+    from edge.evaluation import evaluate_trajectory, groundtruth_trajectory
+    from edge.trajectory import Trajectory
+    from firmware_io.rotations import quat_yaw
+
+    out = import_recording("morpinet", write_morpinet(tmp_path, synthetic_recording(seconds=20, rate_hz=120.0)))
+    assert not out.groundtruth_orientation_measured
+    truth = groundtruth_trajectory(out)
+    estimate = Trajectory(out.t_s, truth.pos_m, truth.vel_mps, quat_yaw(out.quat_wxyz))
+    metrics = evaluate_trajectory(estimate, out).metrics
+    assert metrics["heading_rmse_deg"] < 3.0 and metrics["ate_m"] < 1e-6
+
+
 def test_morpinet_import_refuses_unit_5_and_files_not_its_own(tmp_path):
     rec = synthetic_recording(seconds=2, rate_hz=120.0)
     with pytest.raises(ImportFormatError, match="unit 5 is held out"):
