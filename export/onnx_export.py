@@ -69,6 +69,20 @@ def load_checkpoint(path: Path) -> tuple[nn.Module, FeatureSpec, dict]:
     return model, FeatureSpec.from_dict(ckpt["feature_spec"]), ckpt
 
 
+# What ``neurit-train --init`` reads, and the provenance behind it; no optimiser, scheduler
+# or random state (the Adam moments alone are twice the weights).
+FINE_TUNING_KEYS = ("model", "architecture", "model_config", "config_name", "train_config", "feature_spec", "epoch", "steps",
+                    "train_seconds", "best_val_ate_m", "data", "init", "command")
+
+
+def write_fine_tuning_checkpoint(checkpoint: Path, out: Path) -> Path:
+    """The checkpoint's weights and what they were trained as, to ship beside a bundle for ``--init``."""
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({key: ckpt[key] for key in FINE_TUNING_KEYS if key in ckpt}, out)
+    return out
+
+
 def has_stages(model: nn.Module) -> bool:
     return hasattr(model, "velocity_stage") and model.initial_state(1) is not None
 
@@ -445,6 +459,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="fit the pose covariance on this split directory of recordings the model never trained on "
                              "(repeatable; default: the dataset's val split)")
     parser.add_argument("--exporter", choices=("torchscript", "dynamo"), default="torchscript")
+    parser.add_argument("--fine-tuning-checkpoint", type=Path, metavar="PATH",
+                        help="also write the checkpoint's weights, without optimiser state, for neurit-train --init")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     if args.rescore:
@@ -464,6 +480,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         export_bundle(args.checkpoint, args.out, args.int8, args.ir_version, args.data, args.verify_recording,
                       args.verify_windows, not args.no_test_metrics, args.exporter)
+        if args.fine_tuning_checkpoint is not None:
+            log.info("wrote %s", write_fine_tuning_checkpoint(args.checkpoint, args.fine_tuning_checkpoint))
     except ExportError as exc:
         log.error("%s", exc)
         return 2

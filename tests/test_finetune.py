@@ -56,3 +56,16 @@ def test_a_fine_tune_run_records_where_it_started(tiny_run, tiny_dataset, tmp_pa
     run = json.loads((out / "run.json").read_text())
     assert run["init"]["checkpoint"] == str(tiny_run / "best.pt")
     assert torch.load(out / "best.pt", map_location="cpu", weights_only=False)["init"] == run["init"]
+
+
+def test_a_shipped_fine_tuning_checkpoint_starts_the_same_run_without_the_optimiser(tiny_run, tiny_dataset, tmp_path):
+    from export.onnx_export import write_fine_tuning_checkpoint
+
+    shipped = write_fine_tuning_checkpoint(tiny_run / "best.pt", tmp_path / "tiny.pt")
+    assert shipped.stat().st_size < 0.6 * (tiny_run / "best.pt").stat().st_size
+    assert "optimizer" not in torch.load(shipped, map_location="cpu", weights_only=False)
+    full = trainer("--data", str(tiny_dataset), "--config", "tiny", "--out", str(tmp_path / "a"), "--init", str(tiny_run / "best.pt"))
+    lean = trainer("--data", str(tiny_dataset), "--config", "tiny", "--out", str(tmp_path / "b"), "--init", str(shipped))
+    for key, value in full.model.state_dict().items():
+        assert torch.equal(lean.model.state_dict()[key], value), key
+    np.testing.assert_array_equal(lean.spec.mean, full.spec.mean)
