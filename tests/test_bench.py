@@ -285,3 +285,24 @@ def test_the_real_accuracy_benchmark_imports_the_splits_calibrated_and_scores_th
     with caplog.at_level(logging.INFO, logger="real-accuracy"):
         assert main(args) == 0
     assert "importing" not in caplog.text and f"reusing {dataset}" in caplog.text
+
+
+def test_the_heading_vertical_study_finds_no_drift_once_the_bias_is_calibrated(tmp_path):
+    """A circle drive, the gyro 0.4 deg/s off about the vertical: projected on any of the
+    verticals with the calibrated bias removed the yaw follows the course; without it, 24 deg/min."""
+    from benchmarks.heading_vertical import CHOICES, drifts, summary
+    from benchmarks.morpinet import CALIBRATION_RUNS, calibrate
+    from conftest import synthetic_recording
+    from test_formats import write_morpinet
+
+    rec = synthetic_recording(seconds=60.0, rate_hz=120.0, magnetometer=False)
+    rec.gyro_radps[:, 2] += np.deg2rad(0.4)
+    for run in CALIBRATION_RUNS + "h":
+        write_morpinet(tmp_path / "dataset", rec, trajectory=run, unit=1)
+    data = tmp_path / "dataset" / "syncdata"
+    calibrated = drifts(data, "h", "1", calibrate(data, "1")["bias_radps"])
+    assert set(calibrated["drift_deg_per_min"]) == set(CHOICES)
+    assert all(abs(v) < 1.0 for v in calibrated["drift_deg_per_min"].values()), calibrated
+    plain = drifts(data, "h", "1", [0.0, 0.0, 0.0])
+    assert all(v == pytest.approx(24.0, abs=2.0) for v in plain["drift_deg_per_min"].values()), plain
+    assert summary([calibrated])["causal 1.5 Hz"]["median_abs"] < 1.0
