@@ -224,3 +224,20 @@ def test_gpu_mode_without_a_gpu_fails_clearly_unless_fallback_is_allowed(tiny_bu
         VelocityModel(load_bundle(tiny_bundle), mode="gpu")
     fallback = VelocityModel(load_bundle(tiny_bundle), mode="gpu", allow_cpu_fallback=True)
     assert fallback.mode == "cpu" and fallback.providers == ["CPUExecutionProvider"]
+
+
+def test_the_shipped_6axis_checkpoint_is_the_network_of_the_shipped_6axis_bundle():
+    """README step 2 fine-tunes from models/default-6axis.pt: it must be the network that
+    models/default-6axis runs, with the same features, and carry no optimiser state."""
+    from pathlib import Path
+
+    from export.onnx_export import stream_onnx, stream_torch
+
+    models = Path(__file__).resolve().parents[1] / "models"
+    bundle = load_bundle(models / "default-6axis")
+    model, spec, ckpt = load_checkpoint(models / "default-6axis.pt")
+    assert len(bundle.manifest["channels"]) == 6 and not spec.magnetometer
+    assert spec.to_dict() == bundle.manifest["features"] and "optimizer" not in ckpt
+    windows = np.random.default_rng(0).standard_normal((3, spec.window, 6)).astype(np.float32)
+    state_shape = tuple(bundle.manifest["state"][0]["shape"])
+    np.testing.assert_allclose(stream_onnx(bundle.path / "model.onnx", windows, state_shape), stream_torch(model, windows), atol=1e-4)
