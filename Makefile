@@ -31,7 +31,12 @@ PROFILE_OUT ?=
 # make bench-accuracy: every system trained for BENCH_BUDGET CPU-minutes (about 2.5 hours on 2 cores)
 BENCH_BUDGET ?= 20
 
-.PHONY: setup system-deps test test-fast demo bench bench-accuracy bench-faults deploy rollback profile clean
+# make bench-real: a MoRPINet checkout (git clone https://github.com/ansfl/MoRPINet); every
+# system trained for REAL_BUDGET CPU-minutes on its real robot (about 1 h 40 min on 2 cores)
+MORPINET ?= ../MoRPINet
+REAL_BUDGET ?= 8
+
+.PHONY: setup system-deps test test-fast demo bench bench-accuracy bench-real bench-faults deploy rollback profile clean
 
 setup: $(STAMP)
 
@@ -75,6 +80,10 @@ bench: setup
 
 bench-accuracy: setup data/bench/dataset.json
 	$(VENV)/bin/neurit-bench accuracy --data data/bench --out benchmarks/results/accuracy --budget-min $(BENCH_BUDGET) --bundles $(BUNDLE)
+
+bench-real: setup
+	$(PY) -m benchmarks.real_orientation --morpinet $(MORPINET)
+	$(PY) -m benchmarks.real_accuracy --morpinet $(MORPINET) --budget-min $(REAL_BUDGET)
 
 # The variables travel in the environment, never through a shell: a quote, a space or a
 # semicolon in BOARD, SSH_OPTS or PREFIX is data that deploy/ship.py checks, not a command.
