@@ -83,7 +83,7 @@ bench-accuracy: setup data/bench/dataset.json
 
 bench-real: setup
 	$(PY) -m benchmarks.real_orientation --morpinet $(MORPINET)
-	$(PY) -m benchmarks.real_accuracy --morpinet $(MORPINET) --budget-min $(REAL_BUDGET)
+	$(PY) -m benchmarks.real_accuracy --morpinet $(MORPINET) --budget-min $(REAL_BUDGET) --bundles models/default-6axis
 
 # The variables travel in the environment, never through a shell: a quote, a space or a
 # semicolon in BOARD, SSH_OPTS or PREFIX is data that deploy/ship.py checks, not a command.

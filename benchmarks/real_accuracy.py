@@ -13,7 +13,8 @@ One command converts, imports, trains, exports and scores:
    standing still, the true speed along the imported heading and NeurIT's speed along the
    true course as references. MoRPINet has no magnetometer, so NeurIT runs without one.
 
-    python -m benchmarks.real_accuracy --morpinet PATH [--budget-min 5] [--out benchmarks/results/real_accuracy]
+    python -m benchmarks.real_accuracy --morpinet PATH [--budget-min 8] [--out benchmarks/results/real_accuracy]
+                                       [--bundles models/default-6axis]
 """
 from __future__ import annotations
 
@@ -89,9 +90,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="the imported dataset and the trained systems (default .cache/morpinet)")
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "real_accuracy", help="results directory")
     parser.add_argument("--systems", nargs="+", metavar="NAME", help="default: every system that needs no magnetometer")
-    parser.add_argument("--budget-min", type=float, default=5.0, help="CPU-minutes of training per learned system")
+    parser.add_argument("--budget-min", type=float, default=8.0, help="CPU-minutes of training per learned system")
     parser.add_argument("--jobs", type=int, default=2, help="imports and trainings at a time, one core each")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--bundles", type=Path, nargs="*", default=[],
+                        help="existing bundles to score beside the systems (models/default-6axis, say)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
     logging.getLogger("sim.importers").setLevel(logging.WARNING)
@@ -101,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     dataset = args.work / "dataset"
     convert(data, dataset, args.jobs)
     bench = argparse.Namespace(data=dataset, out=args.out, systems=args.systems, budget_min=args.budget_min, jobs=args.jobs,
-                               seed=args.seed, bundles=[], cache=args.work / "systems")
+                               seed=args.seed, bundles=args.bundles, cache=args.work / "systems")
     try:
         accuracy.run(bench, program="python -m benchmarks.real_accuracy")
     except (accuracy.BenchmarkError, ValueError) as exc:

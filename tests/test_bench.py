@@ -268,7 +268,7 @@ def test_the_real_accuracy_benchmark_imports_the_splits_calibrated_and_scores_th
         for unit in UNITS:
             write_morpinet(tmp_path / "morpinet" / "dataset", rec, trajectory=trajectory, unit=int(unit))
     args = ["--morpinet", str(tmp_path / "morpinet"), "--work", str(tmp_path / "work"), "--out", str(tmp_path / "out"),
-            "--systems", "stationary", "ndi", "--jobs", "2"]
+            "--systems", "stationary", "ndi", "--jobs", "2", "--bundles", str(ROOT / "models" / "default-6axis")]
     assert main(args) == 0
     dataset = tmp_path / "work" / "dataset"
     for split, (trajectories, units) in SPLITS.items():
@@ -279,7 +279,7 @@ def test_the_real_accuracy_benchmark_imports_the_splits_calibrated_and_scores_th
     result = json.loads((tmp_path / "out" / "accuracy.json").read_text())
     assert result["command"].startswith("python -m benchmarks.real_accuracy")
     assert result["data"]["calibrations"]["3"]["vertical_dps"] == pytest.approx(0.4, abs=0.02)
-    assert list(result["systems"]) == ["stationary", "ndi", "true-speed-imported-heading"]
+    assert list(result["systems"]) == ["stationary", "ndi", "bundle:default-6axis", "true-speed-imported-heading"]
     assert result["systems"]["true-speed-imported-heading"]["splits"]["test-unseen"]["sequences"] == 4
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="real-accuracy"):
