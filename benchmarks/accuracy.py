@@ -18,7 +18,8 @@ the start, no alignment), and its cost per window measured on this CPU: the step
 onnxruntime session with the daemon's options on one thread (or of its numpy filter),
 over real windows, after everything else has finished. Two reference rows split the error
 of dead reckoning in two: the ground truth's speed along the recording's heading (what the
-orientation alone costs) and NeurIT's speed along the true course (what its speed costs).
+orientation alone costs) and NeurIT's speed along the true course (what its speed costs); a third keeps NeurIT's speed and takes the direction from
+the heading, as a wheeled robot's non-holonomic constraint would.
 ``RESULTS_DIR`` gets
 ``accuracy.json`` (everything, per sequence), ``accuracy.md`` (the tables) and the
 figures (``benchmarks.plots``).
@@ -241,9 +242,17 @@ def along(estimate: Trajectory, speed_mps: np.ndarray, course_rad: np.ndarray) -
     return Trajectory(estimate.t_s, integrate_velocity(estimate.t_s, vel, estimate.pos_m[0]), vel, estimate.heading_rad)
 
 
+def forward_speed(estimate: Trajectory) -> np.ndarray:
+    """The estimate's speed, signed by whether it moves along its heading or against it."""
+    heading = np.column_stack([np.cos(estimate.heading_rad), np.sin(estimate.heading_rad)])
+    return np.linalg.norm(estimate.vel_mps, axis=1) * np.where(np.sum(estimate.vel_mps * heading, axis=1) < 0, -1.0, 1.0)
+
+
 def reference_evaluations(evaluations: dict[str, dict[str, DatasetResult]], tests: dict, speed_of: str | None,
                           rows: dict) -> dict[str, dict[str, DatasetResult]]:
-    """The two references per split, scored like the systems; ``speed_of``: the system whose speed is used."""
+    """The references per split, scored like the systems; ``speed_of``: the system whose speed is used.
+    Its speed along the imported heading needs no ground truth: the non-holonomic constraint
+    a wheeled robot could apply to the network's output (a row to show whether it would)."""
     carrier = next(iter(evaluations.values()))  # every system's heading is the recording's: the tracker takes it from there
     references = {"true-speed-imported-heading": {
         split: {r.name: along(r.estimate, np.linalg.norm(r.groundtruth.vel_mps, axis=1), r.estimate.heading_rad) for r in result.sequences}
@@ -254,6 +263,10 @@ def reference_evaluations(evaluations: dict[str, dict[str, DatasetResult]], test
         references[name] = {split: {r.name: along(r.estimate, np.linalg.norm(r.estimate.vel_mps, axis=1), r.groundtruth.course_rad)
                                     for r in result.sequences} for split, result in evaluations[speed_of].items()}
         rows[name] = {"label": f"{rows[speed_of]['label']} speed along the true course", "group": "reference", "parameters": 0}
+        name = f"{speed_of}-speed-imported-heading"
+        references[name] = {split: {r.name: along(r.estimate, forward_speed(r.estimate), r.estimate.heading_rad)
+                                    for r in result.sequences} for split, result in evaluations[speed_of].items()}
+        rows[name] = {"label": f"{rows[speed_of]['label']} speed along the imported heading", "group": "reference", "parameters": 0}
     scored = {}
     for name, splits in references.items():
         scored[name] = {}

@@ -36,7 +36,7 @@ def test_the_benchmark_writes_the_table_the_figures_and_everything_behind_them(f
     root, _, _ = first_run
     out = root / "results"
     result = json.loads((out / "accuracy.json").read_text())
-    references = ["true-speed-imported-heading", "neurit-speed-true-course"]
+    references = ["true-speed-imported-heading", "neurit-speed-true-course", "neurit-speed-imported-heading"]
     assert list(result["systems"]) == ["ndi", "rfnet", "neurit", "bundle:bundle", *references]
     assert result["command"].startswith("neurit-bench accuracy") and result["machine"]["cores"] and result["date"]
     for name, row in result["systems"].items():
@@ -72,7 +72,7 @@ def test_a_second_run_reuses_the_trained_systems(first_run):
 def test_the_references_take_the_speed_and_the_course_from_where_they_say(tiny_dataset):
     """A made-up system that drives at half the true speed along the true course turned by
     0.5 rad: the true speed along its heading is the truth turned, its speed along the true
-    course is its own trajectory turned back."""
+    course is its own trajectory turned back, and along its own heading it is itself."""
     from benchmarks.accuracy import reference_evaluations
     from edge.evaluation import DatasetResult, evaluate_trajectory, groundtruth_trajectory, mean_metrics
     from edge.trajectory import Trajectory, integrate_velocity
@@ -96,9 +96,11 @@ def test_the_references_take_the_speed_and_the_course_from_where_they_say(tiny_d
     evaluations = {"made-up": {"test-unseen": DatasetResult("anchor", mean_metrics(results), results)}}
     rows = {"made-up": {"label": "made up", "group": "baseline"}}
     scored = reference_evaluations(evaluations, tests, "made-up", rows)
-    assert set(scored) == {"true-speed-imported-heading", "made-up-speed-true-course"}
+    assert set(scored) == {"true-speed-imported-heading", "made-up-speed-true-course", "made-up-speed-imported-heading"}
     assert rows["made-up-speed-true-course"]["label"] == "made up speed along the true course"
-    for reference, expected in (("true-speed-imported-heading", turned), ("made-up-speed-true-course", halved)):
+    own = {r.name: r for r in results}  # its heading is its own course: its speed along it is itself
+    for reference, expected in (("true-speed-imported-heading", turned), ("made-up-speed-true-course", halved),
+                                ("made-up-speed-imported-heading", own)):
         for result in scored[reference]["test-unseen"].sequences:
             assert result.metrics["ate_m"] == pytest.approx(expected[result.name].metrics["ate_m"], rel=1e-3, abs=0.05), reference
     assert scored["made-up-speed-true-course"]["test-unseen"].mean["aye"] < 0.05  # the true course
