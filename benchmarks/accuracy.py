@@ -49,7 +49,7 @@ from edge.evaluation import DatasetResult, evaluate_dataset, evaluate_trajectory
 from edge.features import sample_features
 from edge.pipeline import StepModel
 from edge.runtime import VelocityModel
-from edge.trajectory import Trajectory, integrate_velocity
+from edge.trajectory import Trajectory, along_heading, integrate_velocity
 from edge.windowing import window_starts
 from firmware_io.recording import read_split, wire_samples
 
@@ -242,10 +242,10 @@ def along(estimate: Trajectory, speed_mps: np.ndarray, course_rad: np.ndarray) -
     return Trajectory(estimate.t_s, integrate_velocity(estimate.t_s, vel, estimate.pos_m[0]), vel, estimate.heading_rad)
 
 
-def forward_speed(estimate: Trajectory) -> np.ndarray:
-    """The estimate's speed, signed by whether it moves along its heading or against it."""
-    heading = np.column_stack([np.cos(estimate.heading_rad), np.sin(estimate.heading_rad)])
-    return np.linalg.norm(estimate.vel_mps, axis=1) * np.where(np.sum(estimate.vel_mps * heading, axis=1) < 0, -1.0, 1.0)
+def on_heading(estimate: Trajectory) -> Trajectory:
+    """The estimate as ``pipeline.direction = "heading"`` would have made it: its speed along its heading."""
+    vel = along_heading(estimate.vel_mps, estimate.heading_rad)
+    return Trajectory(estimate.t_s, integrate_velocity(estimate.t_s, vel, estimate.pos_m[0]), vel, estimate.heading_rad)
 
 
 def reference_evaluations(evaluations: dict[str, dict[str, DatasetResult]], tests: dict, speed_of: str | None,
@@ -264,8 +264,8 @@ def reference_evaluations(evaluations: dict[str, dict[str, DatasetResult]], test
                                     for r in result.sequences} for split, result in evaluations[speed_of].items()}
         rows[name] = {"label": f"{rows[speed_of]['label']} speed along the true course", "group": "reference", "parameters": 0}
         name = f"{speed_of}-speed-imported-heading"
-        references[name] = {split: {r.name: along(r.estimate, forward_speed(r.estimate), r.estimate.heading_rad)
-                                    for r in result.sequences} for split, result in evaluations[speed_of].items()}
+        references[name] = {split: {r.name: on_heading(r.estimate) for r in result.sequences}
+                            for split, result in evaluations[speed_of].items()}
         rows[name] = {"label": f"{rows[speed_of]['label']} speed along the imported heading", "group": "reference", "parameters": 0}
     scored = {}
     for name, splits in references.items():

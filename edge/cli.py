@@ -23,6 +23,7 @@ import zenoh
 
 from edge.bundle import BundleError, load_bundle
 from edge.config import ConfigError, EdgeConfig, apply_overrides, check_environment, load_config
+from edge.trajectory import DIRECTIONS
 
 log = logging.getLogger("neurit-edge")
 
@@ -115,7 +116,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return 2
     name = Path(args.recording).name
     try:
-        trajectory, result = replay(model, recording, name, args.align, Path(args.mcap) if args.mcap else None, bundle.covariance)
+        trajectory, result = replay(model, recording, name, args.align, Path(args.mcap) if args.mcap else None, bundle.covariance,
+                                    args.direction)
     except (StreamMismatch, EvaluationError, ValueError, OSError) as exc:
         log.error("%s: %s", args.recording, exc)
         return 2
@@ -228,6 +230,9 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--mcap", help="also record the samples, odometry, tf and status as MCAP (ROS 2 messages) here")
     replay.add_argument("--align", choices=("anchor", "se2"), default="anchor",
                         help="anchor: ground truth from the same start (default); se2: also fit rotation and shift")
+    replay.add_argument("--direction", choices=DIRECTIONS, default="model",
+                        help="model: the network's velocity (default); heading: its speed along the body's heading, "
+                             "as the daemon's pipeline.direction")
     replay.set_defaults(func=cmd_replay)
 
     tum = sub.add_parser("tum", help="write the records' per-sample track as a TUM trajectory (for evo)")

@@ -27,6 +27,8 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
     [pipeline]
     fill_max_s = 0.05         # gaps up to this are interpolated; longer ones reset the state
     window_timeout_s = 30.0   # no window this long: systemd watchdog pings stop, so systemd restarts the daemon
+    direction = "model"       # model: the network's velocity | heading: its speed along the body's heading
+                              # (a wheeled robot that does not slip sideways; needs [imu_mount] right)
 
     [odometry]                # poses between windows (edge.highrate)
     rate_hz = 50.0            # 0: a pose per window only; at most the sample rate
@@ -92,6 +94,7 @@ import zenoh
 
 from edge.publish import endpoint_problem, zenoh_config
 from edge.ros_names import fully_qualified
+from edge.trajectory import DIRECTIONS
 from firmware_io.rotations import quat_from_euler
 
 if sys.version_info >= (3, 11):
@@ -129,6 +132,7 @@ class ModelConfig:
 class PipelineConfig:
     fill_max_s: float = 0.05
     window_timeout_s: float = 30.0
+    direction: str = "model"
 
 
 @dataclass
@@ -214,6 +218,7 @@ CHOICES = {
     ("model", "precision"): ("fp32", "fp16"),
     ("zenoh", "mode"): ("peer", "client"),
     ("power", "source"): ("auto", "ina3221", "tegrastats", "rapl", "none"),
+    ("pipeline", "direction"): DIRECTIONS,
 }
 
 BOUNDS = {

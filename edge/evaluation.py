@@ -66,10 +66,11 @@ class DatasetResult:
         }
 
 
-def track_windows(model: StepModel, samples: np.ndarray, chunk: int = 4096) -> list[WindowResult]:
-    """Every window the daemon's pipeline produces from these samples, the state reset first."""
+def track_windows(model: StepModel, samples: np.ndarray, chunk: int = 4096, direction: str = "model") -> list[WindowResult]:
+    """Every window the daemon's pipeline produces from these samples, the state reset first
+    (``direction``: the daemon's ``pipeline.direction``)."""
     model.reset()
-    tracker = Tracker(model)
+    tracker = Tracker(model, direction=direction)
     windows = []
     for start in range(0, len(samples), chunk):
         windows += tracker.push(samples[start : start + chunk])

@@ -26,7 +26,7 @@ from typing import Protocol
 import numpy as np
 
 from edge.features import FeatureSpec, FeatureStream
-from edge.trajectory import body_yaw_rad, course_from_motion, integrate_velocity
+from edge.trajectory import DIRECTIONS, along_heading, body_yaw_rad, course_from_motion, integrate_velocity
 from edge.uncertainty import Extent, extent_along
 from edge.windowing import WindowAssembler
 from firmware_io.rotations import quat_normalize, quat_rotate
@@ -156,14 +156,18 @@ class Tracker:
 
     def __init__(self, model: StepModel, fill_max_s: float = 0.05, check: bool = True,
                  mount_quat_bs: np.ndarray = IDENTITY_QUAT, worker: Executor | None = None,
-                 on_step_done: Callable[[], None] | None = None) -> None:
+                 on_step_done: Callable[[], None] | None = None, direction: str = "model") -> None:
         """``mount_quat_bs``: the IMU's mounting, sensor -> body (``ImuMountConfig.quat_bs``).
+        ``direction``: one of ``DIRECTIONS``.
         ``worker``: a single-thread executor (its owner shuts it down) on which the model steps
         while the caller goes on (the daemon keeps decoding and publishing high-rate odometry
         meanwhile); a window then comes out of a later ``push`` or ``poll``, in order, one
         step in flight at a time; ``on_step_done`` is called on the worker when a step
         finishes, to wake the caller. Without one the model steps in ``push``."""
+        if direction not in DIRECTIONS:
+            raise ValueError(f"direction {direction!r}: expected one of {', '.join(DIRECTIONS)}")
         self.model = model
+        self.direction = direction
         self.mount_quat_bs = np.asarray(mount_quat_bs, dtype=np.float64)
         self.spec = model.features
         self.fill_max = int(round(fill_max_s * self.spec.rate_hz))
@@ -305,9 +309,11 @@ class Tracker:
             self.stats.resets_by_reason["non-finite model output"] = self.stats.resets_by_reason.get("non-finite model output", 0) + 1
             log.warning("the model returned a non-finite velocity: window %d held still, state reset", self._seq)
         t = samples["t_s"].astype(np.float64)
+        heading = body_yaw_rad(samples["quat_wxyz"], self.mount_quat_bs)
+        if self.direction == "heading":
+            vel = along_heading(vel, heading).astype(np.float32)
         pos = integrate_velocity(t, vel, self._pos, self._t_prev)
         course = course_from_motion(vel, self._course)
-        heading = body_yaw_rad(samples["quat_wxyz"], self.mount_quat_bs)
         extent, self._extent = extent_along(t, pos, heading, self._extent)
         self._pos, self._course, self._t_prev = pos[-1], float(course[-1]), float(t[-1])
         result = WindowResult(

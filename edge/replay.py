@@ -23,11 +23,12 @@ log = logging.getLogger(__name__)
 
 
 def replay(model: StepModel, recording: Recording, name: str, alignment: str = "anchor", mcap: Path | None = None,
-           covariance: CovarianceModel | None = None) -> tuple[Trajectory, SequenceResult | None]:
+           covariance: CovarianceModel | None = None, direction: str = "model") -> tuple[Trajectory, SequenceResult | None]:
     """The estimated trajectory, and its evaluation where the recording has ground truth;
-    with ``mcap``, the samples and windows also recorded there (``edge.mcap_record``)."""
+    with ``mcap``, the samples and windows also recorded there (``edge.mcap_record``);
+    ``direction`` as the daemon's ``pipeline.direction``."""
     samples = wire_samples(recording)
-    windows = track_windows(model, samples)
+    windows = track_windows(model, samples, direction=direction)
     if mcap is not None:
         write_mcap(mcap, samples, windows, covariance, model.features.magnetometer)
     trajectory = trajectory_from_windows(windows)

@@ -74,6 +74,21 @@ def integrate_velocity(t_s: np.ndarray, vel_mps: np.ndarray, pos0_m: np.ndarray,
     return np.asarray(pos0_m, dtype=np.float64) + np.cumsum(vel_mps * dt[:, None], axis=0)
 
 
+# Where a pose's direction of motion comes from (``pipeline.direction``): the model's
+# velocity as it is, or the body's heading with the model's speed (``along_heading``).
+DIRECTIONS = ("model", "heading")
+
+
+def along_heading(vel_mps: np.ndarray, heading_rad: np.ndarray) -> np.ndarray:
+    """The velocity's speed along the body's heading (N, 2), signed by whether it moved
+    forwards or backwards: the non-holonomic constraint of a wheeled robot that does not
+    slip sideways, applied to a velocity whose direction is less trustworthy than its norm."""
+    vel_mps = np.asarray(vel_mps, dtype=np.float64)
+    forward = np.column_stack([np.cos(heading_rad), np.sin(heading_rad)])
+    speed = np.linalg.norm(vel_mps, axis=1) * np.where(np.sum(vel_mps * forward, axis=1) < 0, -1.0, 1.0)
+    return speed[:, None] * forward
+
+
 def course_from_motion(vel_mps: np.ndarray, previous_rad: float = 0.0, min_speed_mps: float = MIN_SPEED_FOR_COURSE_MPS) -> np.ndarray:
     """Direction of motion per sample (rad), held through slow stretches."""
     speed = np.linalg.norm(vel_mps, axis=1)

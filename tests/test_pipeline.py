@@ -307,3 +307,39 @@ def test_a_feed_pushes_once_its_samples_can_complete_a_window(model, samples):
         assert a.flags == b.flags
         np.testing.assert_allclose(a.pos_m, b.pos_m, atol=1e-6)
 
+
+
+def test_direction_heading_keeps_the_models_speed_along_the_bodys_heading():
+    """``pipeline.direction = "heading"``: a velocity 35 deg off the heading goes out along
+    the heading at the same speed, one against it backwards; "model" leaves it as it is."""
+    from firmware_io.rotations import quat_about_z
+    from firmware_io.schema import empty_samples
+
+    spec = FeatureSpec(magnetometer=False)
+    n = 2 * spec.window
+    samples = empty_samples(n)
+    samples["t_s"] = np.arange(n) / spec.rate_hz
+    samples["acc_mps2"], samples["gyro_radps"] = [0.0, 0.0, 9.8], [0.0, 0.0, 0.0]
+    samples["quat_wxyz"] = quat_about_z(np.full(n, 0.4))  # heading 0.4 rad
+    off = 0.4 + np.radians(35.0)
+    ahead = np.tile([[np.cos(off), np.sin(off)]], (spec.window, 1)).astype(np.float32)
+    scripted = [ahead, -2.0 * ahead]
+    with pytest.raises(ValueError, match="direction 'course'"):
+        Tracker(ScriptedModel(spec, scripted), direction="course")
+    plain = Tracker(ScriptedModel(spec, scripted)).push(samples)
+    np.testing.assert_allclose(plain[0].vel_mps, ahead)
+    held = Tracker(ScriptedModel(spec, scripted), direction="heading").push(samples)
+    heading = np.array([np.cos(0.4), np.sin(0.4)])
+    np.testing.assert_allclose(held[0].vel_mps, np.tile(heading, (spec.window, 1)), atol=1e-6)
+    np.testing.assert_allclose(held[1].vel_mps, np.tile(-2.0 * heading, (spec.window, 1)), atol=1e-6)
+    np.testing.assert_allclose(held[1].pos_m[-1], -heading, atol=0.01)  # 1 m forwards, then 2 m back, along the heading
+
+
+def test_the_direction_is_a_config_key_with_its_choices(tmp_path):
+    from edge.config import ConfigError, load_config
+
+    (tmp_path / "edge.toml").write_text('[pipeline]\ndirection = "heading"\n')
+    assert load_config(tmp_path / "edge.toml").pipeline.direction == "heading"
+    (tmp_path / "edge.toml").write_text('[pipeline]\ndirection = "course"\n')
+    with pytest.raises(ConfigError, match="pipeline.direction must be one of model, heading"):
+        load_config(tmp_path / "edge.toml")
