@@ -18,9 +18,9 @@ the start, no alignment), and its cost per window measured on this CPU: the step
 onnxruntime session with the daemon's options on one thread (or of its numpy filter),
 over real windows, after everything else has finished. Two reference rows split the error
 of dead reckoning in two: the ground truth's speed along the recording's heading (what the
-orientation alone costs) and NeurIT's speed along the true course (what its speed costs); a third keeps NeurIT's speed and takes the direction from
-the heading, as a wheeled robot's non-holonomic constraint would.
-``RESULTS_DIR`` gets
+orientation alone costs) and NeurIT's speed along the true course (what its speed costs);
+a third keeps NeurIT's speed along the heading (``pipeline.direction = "heading"``, the
+non-holonomic constraint of a wheeled robot). ``RESULTS_DIR`` gets
 ``accuracy.json`` (everything, per sequence), ``accuracy.md`` (the tables) and the
 figures (``benchmarks.plots``).
 """
@@ -230,22 +230,16 @@ def real_windows(model: StepModel, recording, count: int) -> np.ndarray:
 
 
 # -- references that split the error into heading and speed ----------------------------------
-# Neither is a system a robot could run: each takes one half of its motion from the ground
-# truth. "True speed along the imported heading" is what a perfect speed gives with the
-# recording's orientation (the error the heading alone causes); "<model> speed along the true
-# course" is what the model's speed gives with a perfect heading (the speed's share).
+# "True speed along the imported heading" is what a perfect speed gives with the recording's
+# orientation (the error the heading alone causes); "<model> speed along the true course" is
+# what the model's speed gives with a perfect direction (the speed's share). Both take half
+# their motion from the ground truth; "<model> speed along the imported heading" takes none
+# and is what ``pipeline.direction = "heading"`` runs.
 
 
-def along(estimate: Trajectory, speed_mps: np.ndarray, course_rad: np.ndarray) -> Trajectory:
-    """A trajectory that moves at ``speed_mps`` along ``course_rad`` from where ``estimate`` starts."""
-    vel = speed_mps[:, None] * np.column_stack([np.cos(course_rad), np.sin(course_rad)])
-    return Trajectory(estimate.t_s, integrate_velocity(estimate.t_s, vel, estimate.pos_m[0]), vel, estimate.heading_rad)
-
-
-def on_heading(estimate: Trajectory) -> Trajectory:
-    """The estimate as ``pipeline.direction = "heading"`` would have made it: its speed along its heading."""
-    vel = along_heading(estimate.vel_mps, estimate.heading_rad)
-    return Trajectory(estimate.t_s, integrate_velocity(estimate.t_s, vel, estimate.pos_m[0]), vel, estimate.heading_rad)
+def moving_at(estimate: Trajectory, vel_mps: np.ndarray) -> Trajectory:
+    """A trajectory at ``estimate``'s times and heading that moves at ``vel_mps`` from where it starts."""
+    return Trajectory(estimate.t_s, integrate_velocity(estimate.t_s, vel_mps, estimate.pos_m[0]), vel_mps, estimate.heading_rad)
 
 
 def reference_evaluations(evaluations: dict[str, dict[str, DatasetResult]], tests: dict, speed_of: str | None,
@@ -254,19 +248,17 @@ def reference_evaluations(evaluations: dict[str, dict[str, DatasetResult]], test
     Its speed along the imported heading needs no ground truth: the non-holonomic constraint
     a wheeled robot could apply to the network's output (a row to show whether it would)."""
     carrier = next(iter(evaluations.values()))  # every system's heading is the recording's: the tracker takes it from there
-    references = {"true-speed-imported-heading": {
-        split: {r.name: along(r.estimate, np.linalg.norm(r.groundtruth.vel_mps, axis=1), r.estimate.heading_rad) for r in result.sequences}
+    references = {"true-speed-imported-heading": {  # along_heading: a speed along a direction, signed forwards or back
+        split: {r.name: moving_at(r.estimate, along_heading(r.groundtruth.vel_mps, r.estimate.heading_rad)) for r in result.sequences}
         for split, result in carrier.items()}}
     rows["true-speed-imported-heading"] = {"label": "true speed along the imported heading", "group": "reference", "parameters": 0}
     if speed_of is not None:
-        name = f"{speed_of}-speed-true-course"
-        references[name] = {split: {r.name: along(r.estimate, np.linalg.norm(r.estimate.vel_mps, axis=1), r.groundtruth.course_rad)
-                                    for r in result.sequences} for split, result in evaluations[speed_of].items()}
-        rows[name] = {"label": f"{rows[speed_of]['label']} speed along the true course", "group": "reference", "parameters": 0}
-        name = f"{speed_of}-speed-imported-heading"
-        references[name] = {split: {r.name: on_heading(r.estimate) for r in result.sequences}
-                            for split, result in evaluations[speed_of].items()}
-        rows[name] = {"label": f"{rows[speed_of]['label']} speed along the imported heading", "group": "reference", "parameters": 0}
+        directions = {"true course": lambda r: r.groundtruth.course_rad, "imported heading": lambda r: r.estimate.heading_rad}
+        for direction, of in directions.items():
+            name = f"{speed_of}-speed-{direction.replace(' ', '-')}"
+            references[name] = {split: {r.name: moving_at(r.estimate, along_heading(r.estimate.vel_mps, of(r))) for r in result.sequences}
+                                for split, result in evaluations[speed_of].items()}
+            rows[name] = {"label": f"{rows[speed_of]['label']} speed along the {direction}", "group": "reference", "parameters": 0}
     scored = {}
     for name, splits in references.items():
         scored[name] = {}

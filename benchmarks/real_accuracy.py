@@ -11,7 +11,7 @@ One command converts, imports, trains, exports and scores:
 3. ``neurit-bench accuracy`` on that dataset: every learned system trained for the same CPU
    budget and exported to a bundle, every system scored through the daemon's pipeline, with
    standing still, the true speed along the imported heading and NeurIT's speed along the
-   true course as references. MoRPINet has no magnetometer, so NeurIT runs without one.
+   true course and along the imported heading as references. MoRPINet has no magnetometer, so NeurIT runs without one.
 
     python -m benchmarks.real_accuracy --morpinet PATH [--budget-min 8] [--out benchmarks/results/real_accuracy]
                                        [--bundles models/default-6axis]
