@@ -1,0 +1,65 @@
+"""Bundles scored with ``pipeline.direction`` "model" and "heading": what taking the direction
+from the body's heading, and only the speed from the network, does to their accuracy.
+
+Each bundle runs the daemon's pipeline over every test sequence twice (``edge.evaluation``,
+ground truth anchored at the start); the mean and per-sequence ATE go to
+``benchmarks/results/direction_heading.json``.
+
+    python -m benchmarks.direction_heading --data DIR --bundles B [B ...] [--jobs 2]
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.accuracy import TEST_SPLITS
+from benchmarks.report import write_result
+from edge.bundle import load_bundle
+from edge.evaluation import evaluate_trajectory, track_windows, trajectory_from_windows
+from edge.runtime import VelocityModel
+from edge.trajectory import DIRECTIONS
+from firmware_io.recording import read_split, wire_samples
+
+log = logging.getLogger(__name__)
+
+
+def bundle_name(path: Path) -> str:
+    """A bundle's directory name, or its parent's for the accuracy benchmark's ``<system>-<key>/bundle``."""
+    return path.parent.name.rsplit("-", 1)[0] if path.name == "bundle" else path.name
+
+
+def score(bundle: Path, data: Path) -> dict:
+    model = VelocityModel(load_bundle(bundle), threads=1)
+    out = {}
+    for split in TEST_SPLITS:
+        recordings = read_split(data, split)
+        for direction in DIRECTIONS:
+            ate = {name: evaluate_trajectory(trajectory_from_windows(track_windows(model, wire_samples(rec), direction=direction)),
+                                             rec, name).metrics["ate_m"] for name, rec in recordings.items()}
+            out.setdefault(split, {})[direction] = {"mean_ate_m": float(np.mean(list(ate.values()))), "ate_m": ate}
+    return {"bundle": str(bundle), "splits": out}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.direction_heading", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, required=True, help="dataset root with test-seen/ and test-unseen/")
+    parser.add_argument("--bundles", type=Path, nargs="+", required=True)
+    parser.add_argument("--jobs", type=int, default=2)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    with ProcessPoolExecutor(args.jobs) as pool:
+        results = dict(zip((bundle_name(b) for b in args.bundles), pool.map(score, args.bundles, [args.data] * len(args.bundles))))
+    for name, result in results.items():
+        log.info("%-16s %s", name, "  ".join(f"{split} ATE {s['model']['mean_ate_m']:.1f} -> {s['heading']['mean_ate_m']:.1f} m"
+                                            for split, s in result["splits"].items()))
+    log.info("wrote %s", write_result("direction_heading", {"data": str(args.data), "bundles": results}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
