@@ -231,8 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--align", choices=("anchor", "se2"), default="anchor",
                         help="anchor: ground truth from the same start (default); se2: also fit rotation and shift")
     replay.add_argument("--direction", choices=DIRECTIONS, default="model",
-                        help="model: the network's velocity (default); heading: its speed along the body's heading, "
-                             "as the daemon's pipeline.direction")
+                        help="model: the network's velocity (default); heading: its speed along the body's heading; "
+                             "fused: a filter weighing the two by their covariances (edge.fusion); as the daemon's pipeline.direction")
     replay.set_defaults(func=cmd_replay)
 
     tum = sub.add_parser("tum", help="write the records' per-sample track as a TUM trajectory (for evo)")

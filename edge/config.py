@@ -28,7 +28,8 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
     fill_max_s = 0.05         # gaps up to this are interpolated; longer ones reset the state
     window_timeout_s = 30.0   # no window this long: systemd watchdog pings stop, so systemd restarts the daemon
     direction = "model"       # model: the network's velocity | heading: its speed along the body's heading
-                              # (a wheeled robot that does not slip sideways; needs [imu_mount] right)
+                              # (a wheeled robot that does not slip sideways; needs [imu_mount] right) |
+                              # fused: a filter weighing the two by their covariances, the yaw bias learnt at rest
 
     [odometry]                # poses between windows (edge.highrate)
     rate_hz = 50.0            # 0: a pose per window only; at most the sample rate

@@ -167,7 +167,8 @@ class Daemon:
         decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
         # The loop sleeps in the reader's queue; a finished step or a pose query wakes it there.
         tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s, mount_quat_bs=cfg.imu_mount.quat_bs,
-                          worker=self.step_worker, on_step_done=reader.wake, direction=cfg.pipeline.direction)
+                          worker=self.step_worker, on_step_done=reader.wake, direction=cfg.pipeline.direction,
+                          covariance=self.bundle.covariance)
         feed = TrackerFeed(tracker)
         try:
             publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect,

@@ -31,6 +31,7 @@ import numpy as np
 from edge.metrics import METRIC_KEYS, trajectory_metrics
 from edge.pipeline import StepModel, Tracker, WindowResult
 from edge.trajectory import Trajectory, velocity_from_positions
+from edge.uncertainty import CovarianceModel
 from firmware_io.recording import Recording, wire_samples
 from firmware_io.resample import interpolate
 from firmware_io.rotations import interpolate_angle, quat_yaw
@@ -66,11 +67,13 @@ class DatasetResult:
         }
 
 
-def track_windows(model: StepModel, samples: np.ndarray, chunk: int = 4096, direction: str = "model") -> list[WindowResult]:
+def track_windows(model: StepModel, samples: np.ndarray, chunk: int = 4096, direction: str = "model",
+                  covariance: CovarianceModel | None = None) -> list[WindowResult]:
     """Every window the daemon's pipeline produces from these samples, the state reset first
-    (``direction``: the daemon's ``pipeline.direction``)."""
+    (``direction``: the daemon's ``pipeline.direction``; ``covariance``: the bundle's, which
+    the fused filter weighs the network's velocity by)."""
     model.reset()
-    tracker = Tracker(model, direction=direction)
+    tracker = Tracker(model, direction=direction, covariance=covariance)
     windows = []
     for start in range(0, len(samples), chunk):
         windows += tracker.push(samples[start : start + chunk])

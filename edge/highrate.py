@@ -4,7 +4,8 @@ The model's velocities for a window exist only once the window is complete, so a
 published per window is a 1 Hz staircase. Between windows this module propagates the pose
 at every sample from what is known then: the latest window's velocity in the body frame
 (the mean over its last ``VELOCITY_AVERAGE_S``), turned into the navigation frame by the
-body's current yaw from the device orientation, so a turning robot's propagated path turns
+body's current yaw from the device orientation (plus what the fused filter last corrected
+in it, ``WindowResult.heading_correction_rad``), so a turning robot's propagated path turns
 with it. Every ``sample_rate / rate`` samples it emits a pose.
 
 When the next window's velocities arrive, the track is re-based on the window's pose at the
@@ -75,6 +76,7 @@ class HighRateOdometry:
         # Samples since the last window's end: (t_s, yaw_rad), so that a new window re-propagates them.
         self._since_t: list[float] = []
         self._since_yaw: list[float] = []
+        self._yaw_correction = 0.0
         self._pos = (0.0, 0.0)  # propagated from the base through them
         self._count = 0
         self._correction = (0.0, 0.0)
@@ -108,7 +110,7 @@ class HighRateOdometry:
         # (the path kept as it grows: re-summing every sample since the window at each
         # pose was most of the daemon's odometry CPU at 50 Hz).
         rows = slice(None) if len(accepted) == len(t) else accepted
-        yaw = body_yaw_rad(samples["quat_wxyz"][rows], self.mount_quat_bs).tolist()
+        yaw = (body_yaw_rad(samples["quat_wxyz"][rows], self.mount_quat_bs) + self._yaw_correction).tolist()
         gyro = samples["gyro_radps"][rows]
         if self._mounted:
             gyro = quat_rotate(self.mount_quat_bs, gyro)
@@ -135,7 +137,9 @@ class HighRateOdometry:
         shown = self._shown() if self._since_t else None
         keep = [i for i, t in enumerate(self._since_t) if t > t_end]
         self._since_t = [self._since_t[i] for i in keep]
-        self._since_yaw = [self._since_yaw[i] for i in keep]
+        turn = result.heading_correction_rad - self._yaw_correction
+        self._yaw_correction = result.heading_correction_rad
+        self._since_yaw = [self._since_yaw[i] + turn for i in keep]
         recent = result.t_s >= t_end - VELOCITY_AVERAGE_S
         forward, lateral = rotate_planar(result.vel_mps[recent], -result.heading_rad[recent]).mean(axis=0).tolist()
         self._vel_body = (forward, lateral)

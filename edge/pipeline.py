@@ -11,7 +11,9 @@
   how the robot moved meanwhile: the pose carries on from where it was.
 - Poses: velocity integrated with the real timestamps from the last pose; heading the
   body's yaw from the device orientation the velocities are expressed in, turned by the
-  IMU's mounting; course the direction of motion (``edge.trajectory``).
+  IMU's mounting; course the direction of motion (``edge.trajectory``). With
+  ``direction = "fused"`` a filter (``edge.fusion``) gives position, velocity and heading
+  instead, and flags the windows it found at rest ``at_rest``.
 """
 from __future__ import annotations
 
@@ -26,10 +28,11 @@ from typing import Protocol
 import numpy as np
 
 from edge.features import FeatureSpec, FeatureStream
+from edge.fusion import PlanarFilter, RestDetector, noise_for
 from edge.trajectory import DIRECTIONS, along_heading, body_yaw_rad, course_from_motion, integrate_velocity
 from edge.uncertainty import Extent, extent_along
 from edge.windowing import WindowAssembler
-from firmware_io.rotations import quat_normalize, quat_rotate
+from firmware_io.rotations import quat_normalize, quat_rotate, wrap_angle
 from firmware_io.schema import SAMPLE_DTYPE
 
 log = logging.getLogger(__name__)
@@ -69,6 +72,9 @@ class WindowResult:
     last_arrival_s: float  # host receive time (monotonic) of the window's last sample
     preprocess_ms: float
     model_ms: float
+    # the heading less the device orientation's body yaw at the last sample: what the fused
+    # filter has corrected (0 otherwise), for poses propagated from the orientation after it
+    heading_correction_rad: float = 0.0
 
     @property
     def speed_mps(self) -> float:
@@ -156,9 +162,11 @@ class Tracker:
 
     def __init__(self, model: StepModel, fill_max_s: float = 0.05, check: bool = True,
                  mount_quat_bs: np.ndarray = IDENTITY_QUAT, worker: Executor | None = None,
-                 on_step_done: Callable[[], None] | None = None, direction: str = "model") -> None:
+                 on_step_done: Callable[[], None] | None = None, direction: str = "model",
+                 covariance: CovarianceModel | None = None) -> None:
         """``mount_quat_bs``: the IMU's mounting, sensor -> body (``ImuMountConfig.quat_bs``).
-        ``direction``: one of ``DIRECTIONS``.
+        ``direction``: one of ``DIRECTIONS``; "fused" weighs the network's velocity by the
+        bundle's ``covariance`` where it has one (``edge.fusion.noise_for``).
         ``worker``: a single-thread executor (its owner shuts it down) on which the model steps
         while the caller goes on (the daemon keeps decoding and publishing high-rate odometry
         meanwhile); a window then comes out of a later ``push`` or ``poll``, in order, one
@@ -187,6 +195,8 @@ class Tracker:
         self.on_step_done = on_step_done
         self._in_flight: _Step | None = None
         self._finished: list[WindowResult] = []
+        self._filter = PlanarFilter(noise_for(covariance), self.spec.window) if direction == "fused" else None
+        self._rest = RestDetector()
 
     def reset(self, reason: str) -> int:
         """Drop the partial window and start the stream afresh (the pose carries on)."""
@@ -196,6 +206,8 @@ class Tracker:
         self._features.reset()
         self.model.reset()
         self._t_prev = None
+        if self._filter is not None:
+            self._filter.restart_time()
         self._flags.add("state_reset")
         self.stats.state_resets += 1
         self.stats.resets_by_reason[reason] = self.stats.resets_by_reason.get(reason, 0) + 1
@@ -310,9 +322,16 @@ class Tracker:
             log.warning("the model returned a non-finite velocity: window %d held still, state reset", self._seq)
         t = samples["t_s"].astype(np.float64)
         heading = body_yaw_rad(samples["quat_wxyz"], self.mount_quat_bs)
-        if self.direction == "heading":
-            vel = along_heading(vel, heading).astype(np.float32)
-        pos = integrate_velocity(t, vel, self._pos, self._t_prev)
+        correction = 0.0
+        if self._filter is not None:
+            at_rest = self._rest.at_rest(samples["acc_mps2"], samples["gyro_radps"], vel)
+            pos, vel, fused = self._filter.step_window(t, heading, vel, at_rest)
+            correction, heading, vel = float(wrap_angle(fused[-1] - heading[-1])), fused, vel.astype(np.float32)
+            flags |= {"at_rest"} if at_rest else set()
+        else:
+            if self.direction == "heading":
+                vel = along_heading(vel, heading).astype(np.float32)
+            pos = integrate_velocity(t, vel, self._pos, self._t_prev)
         course = course_from_motion(vel, self._course)
         extent, self._extent = extent_along(t, pos, heading, self._extent)
         self._pos, self._course, self._t_prev = pos[-1], float(course[-1]), float(t[-1])
@@ -329,6 +348,7 @@ class Tracker:
             last_arrival_s=float(samples["host_t_s"][-1]),
             preprocess_ms=step.preprocess_s * 1000.0,
             model_ms=model_ms,
+            heading_correction_rad=correction,
         )
         self._seq += 1
         self.stats.windows += 1

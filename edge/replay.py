@@ -28,7 +28,7 @@ def replay(model: StepModel, recording: Recording, name: str, alignment: str = "
     with ``mcap``, the samples and windows also recorded there (``edge.mcap_record``);
     ``direction`` as the daemon's ``pipeline.direction``."""
     samples = wire_samples(recording)
-    windows = track_windows(model, samples, direction=direction)
+    windows = track_windows(model, samples, direction=direction, covariance=covariance)
     if mcap is not None:
         write_mcap(mcap, samples, windows, covariance, model.features.magnetometer)
     trajectory = trajectory_from_windows(windows)

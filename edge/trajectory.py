@@ -75,8 +75,9 @@ def integrate_velocity(t_s: np.ndarray, vel_mps: np.ndarray, pos0_m: np.ndarray,
 
 
 # Where a pose's direction of motion comes from (``pipeline.direction``): the model's
-# velocity as it is, or the body's heading with the model's speed (``along_heading``).
-DIRECTIONS = ("model", "heading")
+# velocity as it is, the body's heading with the model's speed (``along_heading``), or a
+# filter that weighs the two by their covariances (``edge.fusion``).
+DIRECTIONS = ("model", "heading", "fused")
 
 
 def along_heading(vel_mps: np.ndarray, heading_rad: np.ndarray) -> np.ndarray:

@@ -262,6 +262,10 @@ def test_replay_cli(tiny_bundle, tiny_dataset, tmp_path):
     assert np.loadtxt(tmp_path / "out" / "trajectory.tum").shape[1] == 8
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert again.returncode == 2 and "already holds a replay" in again.stderr
+    fused = subprocess.run(cmd[:-1] + [str(tmp_path / "fused"), "--direction", "fused"], capture_output=True, text=True, timeout=120)
+    assert fused.returncode == 0, fused.stderr
+    plain, filtered = (np.loadtxt(tmp_path / d / "trajectory.tum") for d in ("out", "fused"))
+    assert plain.shape == filtered.shape and not np.allclose(plain[:, 1:3], filtered[:, 1:3])  # the filter's track, not the plain one
 
 
 def test_publishing_does_not_wait_for_a_slow_subscriber(tiny_bundle, tiny_dataset):

@@ -340,6 +340,8 @@ def test_the_direction_is_a_config_key_with_its_choices(tmp_path):
 
     (tmp_path / "edge.toml").write_text('[pipeline]\ndirection = "heading"\n')
     assert load_config(tmp_path / "edge.toml").pipeline.direction == "heading"
+    (tmp_path / "edge.toml").write_text('[pipeline]\ndirection = "fused"\n')
+    assert load_config(tmp_path / "edge.toml").pipeline.direction == "fused"
     (tmp_path / "edge.toml").write_text('[pipeline]\ndirection = "course"\n')
-    with pytest.raises(ConfigError, match="pipeline.direction must be one of model, heading"):
+    with pytest.raises(ConfigError, match="pipeline.direction must be one of model, heading, fused"):
         load_config(tmp_path / "edge.toml")
