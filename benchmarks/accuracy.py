@@ -20,7 +20,9 @@ over real windows, after everything else has finished. Two reference rows split 
 of dead reckoning in two: the ground truth's speed along the recording's heading (what the
 orientation alone costs) and NeurIT's speed along the true course (what its speed costs);
 a third keeps NeurIT's speed along the heading (``pipeline.direction = "heading"``, the
-non-holonomic constraint of a wheeled robot). ``RESULTS_DIR`` gets
+non-holonomic constraint of a wheeled robot). Every NeurIT system and added bundle is also
+scored with the fused filter (``pipeline.direction = "fused"``, ``edge.fusion``), a row
+beside its plain integration that counts as a NeurIT system. ``RESULTS_DIR`` gets
 ``accuracy.json`` (everything, per sequence), ``accuracy.md`` (the tables) and the
 figures (``benchmarks.plots``).
 """
@@ -369,6 +371,14 @@ def run(args: argparse.Namespace, program: str = "neurit-bench") -> dict:
         rows[name]["splits"] = {split: result.to_dict() for split, result in evaluations[name].items()}
         log.info("%-28s %s", rows[name]["label"], "  ".join(
             f"{split} ATE {r.mean['ate_m']:.2f} m RTE {r.mean['rte_m']:.2f} m" for split, r in evaluations[name].items()))
+    for name in [n for n in models if rows[n]["group"] in ("neurit", "bundle")]:
+        fused = f"{name}-fused"
+        evaluations[fused] = {split: evaluate_dataset(models[name], recordings, direction="fused",
+                                                      covariance=models[name].bundle.covariance) for split, recordings in tests.items()}
+        rows[fused] = {"label": f"{rows[name]['label']}, fused", "group": rows[name]["group"], "parameters": rows[name]["parameters"],
+                       "splits": {split: result.to_dict() for split, result in evaluations[fused].items()}}
+        log.info("%-28s %s", rows[fused]["label"], "  ".join(
+            f"{split} ATE {r.mean['ate_m']:.2f} m" for split, r in evaluations[fused].items()))
     speed_of = next((n for n in ("neurit", "neurit-no-mag") if n in evaluations), None)
     evaluations |= reference_evaluations(evaluations, tests, speed_of, rows)
     cost_recording = next(iter(next(iter(tests.values())).values()))

@@ -91,9 +91,9 @@ def trajectory_from_windows(windows: list[WindowResult]) -> Trajectory:
     )
 
 
-def track(model: StepModel, recording: Recording) -> Trajectory:
+def track(model: StepModel, recording: Recording, direction: str = "model", covariance: CovarianceModel | None = None) -> Trajectory:
     """The model's trajectory over a recording, as the live daemon would estimate it."""
-    return trajectory_from_windows(track_windows(model, wire_samples(recording)))
+    return trajectory_from_windows(track_windows(model, wire_samples(recording), direction=direction, covariance=covariance))
 
 
 def groundtruth_trajectory(recording: Recording) -> Trajectory:
@@ -148,17 +148,19 @@ def evaluate_trajectory(estimate: Trajectory, recording: Recording, name: str = 
     return SequenceResult(name, est, gt, metrics, alignment)
 
 
-def evaluate_recording(model: StepModel, recording: Recording, name: str = "", alignment: str = "anchor") -> SequenceResult:
-    return evaluate_trajectory(track(model, recording), recording, name, alignment)
+def evaluate_recording(model: StepModel, recording: Recording, name: str = "", alignment: str = "anchor",
+                       direction: str = "model", covariance: CovarianceModel | None = None) -> SequenceResult:
+    return evaluate_trajectory(track(model, recording, direction, covariance), recording, name, alignment)
 
 
 def mean_metrics(results: list[SequenceResult]) -> dict[str, float]:
     return {k: float(np.mean([r.metrics[k] for r in results])) for k in METRIC_KEYS}
 
 
-def evaluate_dataset(model: StepModel, recordings: Mapping[str, Recording], alignment: str = "anchor") -> DatasetResult:
+def evaluate_dataset(model: StepModel, recordings: Mapping[str, Recording], alignment: str = "anchor",
+                     direction: str = "model", covariance: CovarianceModel | None = None) -> DatasetResult:
     """Every recording through ``evaluate_recording``, and the mean over them."""
     if not recordings:
         raise EvaluationError("no recordings to evaluate")
-    results = [evaluate_recording(model, recording, name, alignment) for name, recording in recordings.items()]
+    results = [evaluate_recording(model, recording, name, alignment, direction, covariance) for name, recording in recordings.items()]
     return DatasetResult(alignment, mean_metrics(results), results)

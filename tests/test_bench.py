@@ -37,12 +37,18 @@ def test_the_benchmark_writes_the_table_the_figures_and_everything_behind_them(f
     out = root / "results"
     result = json.loads((out / "accuracy.json").read_text())
     references = ["true-speed-imported-heading", "neurit-speed-true-course", "neurit-speed-imported-heading"]
-    assert list(result["systems"]) == ["ndi", "rfnet", "neurit", "bundle:bundle", *references]
+    fused = ["neurit-fused", "bundle:bundle-fused"]  # NeurIT and the bundles again, through the fused filter
+    assert list(result["systems"]) == ["ndi", "rfnet", "neurit", "bundle:bundle", *fused, *references]
     assert result["command"].startswith("neurit-bench accuracy") and result["machine"]["cores"] and result["date"]
     for name, row in result["systems"].items():
         assert set(row["splits"]) == {"test-seen", "test-unseen"}, name
         assert row["splits"]["test-unseen"]["sequences"] == 2
-        assert (row["step_ms"]["p50"] > 0) if name not in references else ("step_ms" not in row and row["group"] == "reference")
+        assert (row["step_ms"]["p50"] > 0) if name not in references + fused else "step_ms" not in row
+        assert (row["group"] == "reference") == (name in references)
+    for name in fused:
+        plain = result["systems"][name.removesuffix("-fused")]
+        assert result["systems"][name]["group"] == plain["group"] and result["systems"][name]["label"] == plain["label"] + ", fused"
+        assert result["systems"][name]["splits"]["test-seen"]["mean"]["ate_m"] != plain["splits"]["test-seen"]["mean"]["ate_m"]
     neurit = result["systems"]["neurit"]
     assert neurit["parameters"] == 1_443_530 and neurit["training"]["train_minutes"] >= 0.02
     assert result["systems"]["rfnet"]["training"]["rounds"] >= 1
@@ -281,7 +287,8 @@ def test_the_real_accuracy_benchmark_imports_the_splits_calibrated_and_scores_th
     result = json.loads((tmp_path / "out" / "accuracy.json").read_text())
     assert result["command"].startswith("python -m benchmarks.real_accuracy")
     assert result["data"]["calibrations"]["3"]["vertical_dps"] == pytest.approx(0.4, abs=0.02)
-    assert list(result["systems"]) == ["stationary", "ndi", "bundle:default-6axis", "true-speed-imported-heading"]
+    assert list(result["systems"]) == ["stationary", "ndi", "bundle:default-6axis", "bundle:default-6axis-fused",
+                                       "true-speed-imported-heading"]
     assert result["systems"]["true-speed-imported-heading"]["splits"]["test-unseen"]["sequences"] == 4
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="real-accuracy"):
