@@ -317,14 +317,14 @@ def test_the_heading_vertical_study_finds_no_drift_once_the_bias_is_calibrated(t
     assert summary([calibrated])["causal 1.5 Hz"]["median_abs"] < 1.0
 
 
-def test_the_direction_study_scores_each_bundle_both_ways(tiny_bundle, tiny_dataset):
-    from benchmarks.direction_heading import bundle_name, score
+def test_the_direction_study_scores_each_bundle_every_way(tiny_bundle, tiny_dataset):
+    from benchmarks.directions import bundle_name, score
     from firmware_io.recording import list_sequences
 
     assert bundle_name(Path("/cache/units-8a4f0c174f3611bf/bundle")) == "units" and bundle_name(Path("models/default-6axis")) == "default-6axis"
     result = score(tiny_bundle, tiny_dataset)
     for split in ("test-seen", "test-unseen"):
-        model, heading = result["splits"][split]["model"], result["splits"][split]["heading"]
-        assert set(model["ate_m"]) == set(heading["ate_m"]) == {p.name for p in list_sequences(tiny_dataset, split)}
+        model, heading, fused = (result["splits"][split][d] for d in ("model", "heading", "fused"))
+        assert set(model["ate_m"]) == set(heading["ate_m"]) == set(fused["ate_m"]) == {p.name for p in list_sequences(tiny_dataset, split)}
         assert model["mean_ate_m"] == pytest.approx(np.mean(list(model["ate_m"].values())))
-        assert model["ate_m"] != heading["ate_m"]  # the direction came from somewhere else
+        assert model["ate_m"] != heading["ate_m"] != fused["ate_m"] != model["ate_m"]  # each direction from somewhere else

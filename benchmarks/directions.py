@@ -1,11 +1,12 @@
-"""Bundles scored with ``pipeline.direction`` "model" and "heading": what taking the direction
-from the body's heading, and only the speed from the network, does to their accuracy.
+"""Bundles scored with every ``pipeline.direction``: the network's velocity as it is
+("model"), its speed along the body's heading ("heading"), and the fused filter that weighs
+the two by their covariances ("fused", ``edge.fusion``).
 
-Each bundle runs the daemon's pipeline over every test sequence twice (``edge.evaluation``,
-ground truth anchored at the start); the mean and per-sequence ATE go to
-``benchmarks/results/direction_heading.json``.
+Each bundle runs the daemon's pipeline over every test sequence once per direction
+(``edge.evaluation``, ground truth anchored at the start); the mean and per-sequence ATE go
+to ``benchmarks/results/directions.json``.
 
-    python -m benchmarks.direction_heading --data DIR --bundles B [B ...] [--jobs 2]
+    python -m benchmarks.directions --data DIR --bundles B [B ...] [--jobs 2]
 """
 from __future__ import annotations
 
@@ -34,19 +35,21 @@ def bundle_name(path: Path) -> str:
 
 
 def score(bundle: Path, data: Path) -> dict:
-    model = VelocityModel(load_bundle(bundle), threads=1)
+    loaded = load_bundle(bundle)
+    model = VelocityModel(loaded, threads=1)
     out = {}
     for split in TEST_SPLITS:
         recordings = read_split(data, split)
         for direction in DIRECTIONS:
-            ate = {name: evaluate_trajectory(trajectory_from_windows(track_windows(model, wire_samples(rec), direction=direction)),
+            ate = {name: evaluate_trajectory(trajectory_from_windows(track_windows(model, wire_samples(rec), direction=direction,
+                                                                                       covariance=loaded.covariance)),
                                              rec, name).metrics["ate_m"] for name, rec in recordings.items()}
             out.setdefault(split, {})[direction] = {"mean_ate_m": float(np.mean(list(ate.values()))), "ate_m": ate}
     return {"bundle": str(bundle), "splits": out}
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.direction_heading", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.directions", description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, required=True, help="dataset root with test-seen/ and test-unseen/")
     parser.add_argument("--bundles", type=Path, nargs="+", required=True)
     parser.add_argument("--jobs", type=int, default=2)
@@ -55,9 +58,9 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(args.jobs) as pool:
         results = dict(zip((bundle_name(b) for b in args.bundles), pool.map(score, args.bundles, [args.data] * len(args.bundles))))
     for name, result in results.items():
-        log.info("%-16s %s", name, "  ".join(f"{split} ATE {s['model']['mean_ate_m']:.1f} -> {s['heading']['mean_ate_m']:.1f} m"
+        log.info("%-16s %s", name, "  ".join(f"{split} ATE " + " / ".join(f"{d} {s[d]['mean_ate_m']:.1f}" for d in DIRECTIONS) + " m"
                                             for split, s in result["splits"].items()))
-    log.info("wrote %s", write_result("direction_heading", {"data": str(args.data), "bundles": results}))
+    log.info("wrote %s", write_result("directions", {"data": str(args.data), "bundles": results}))
     return 0
 
 
