@@ -31,8 +31,8 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-# hashlib loads OpenSSL's libcrypto: 3.5 MB of the daemon's resident memory (the goal is
-# 100 MB) for the checksums read once at start. CPython's own SHA-256 is enough here; its
+# hashlib loads OpenSSL's libcrypto, megabytes of the daemon's resident memory, for the
+# checksums read once at start. CPython's own SHA-256 is enough here; its
 # module is private, so hashlib stays the fallback (the stdlib's random does the same).
 try:
     from _sha2 import sha256  # Python 3.12 and later

@@ -50,8 +50,9 @@ EXIT_OK, EXIT_CONFIG, EXIT_STREAM = 0, 2, 3
 # and the reader's stall detection counts from the last decoded frames, so at most half of it.
 BATCH_S = 0.5
 # The loop's longest sleep without bytes or a wake (a silent device: watchdog, window timeout).
-# After a sleep this VM runs the first ~0.5 ms of Python and numpy about 3 x slower, so the
-# loop wakes only for work: bytes, a finished step, a query, a signal, a status.
+# After a sleep a core runs the first fraction of a millisecond of Python and numpy several
+# times slower (cold caches, low clocks), so the loop wakes only for work: bytes, a finished
+# step, a query, a signal, a status.
 IDLE_WAKE_S = 1.0
 
 
@@ -118,8 +119,8 @@ class Daemon:
         self.bundle = load_bundle(config.model.bundle)
         m = config.model
         # The model steps on this thread, both stages of a staged bundle: meanwhile the loop
-        # goes on reading, decoding and publishing high-rate odometry (a step is ~15 ms here,
-        # a pose due every 20 ms).
+        # goes on reading, decoding and publishing high-rate odometry (a step can take
+        # about as long as the interval between 50 Hz poses).
         self.step_worker = ThreadPoolExecutor(1, thread_name_prefix="model-step")
         self.model = open_model(self.bundle, backend=m.backend, mode=m.mode, threads=m.threads, precision=m.precision,
                                 allow_cpu_fallback=m.allow_cpu_fallback, trt_cache_dir=m.trt_cache_dir or None,

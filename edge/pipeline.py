@@ -33,7 +33,6 @@ from edge.trajectory import DIRECTIONS, along_heading, body_yaw_rad, course_from
 from edge.uncertainty import Extent, extent_along
 from edge.windowing import WindowAssembler
 from firmware_io.rotations import quat_normalize, quat_rotate, wrap_angle
-from firmware_io.schema import SAMPLE_DTYPE
 
 log = logging.getLogger(__name__)
 
@@ -388,6 +387,3 @@ class TrackerFeed:
     def samples_to_window(self) -> int:
         return max(1, self.tracker.samples_to_window() - self._count)
 
-
-def empty_block() -> np.ndarray:
-    return np.zeros(0, dtype=SAMPLE_DTYPE)

@@ -101,15 +101,15 @@ def _glibc_malloc() -> ctypes.CDLL | None:
 def share_one_malloc_arena() -> bool:
     """Have every thread allocate from one glibc arena; call before threads start. glibc
     gives threads arenas of their own (up to eight per core), and each keeps what its
-    thread frees: the daemon's model threads held ~16 MB that way (125 -> 109 MB), at no
-    measurable cost in step time. False where the C library is not glibc."""
+    thread frees, so a daemon's few model threads each hold megabytes they no longer use.
+    False where the C library is not glibc."""
     libc = _glibc_malloc()
     return bool(libc and libc.mallopt(M_ARENA_MAX, 1))
 
 
 def return_freed_memory() -> bool:
     """Give the memory malloc holds free back to the system (glibc's malloc_trim): once the
-    model's sessions are built, the graph optimiser's scratch (~15 MB here) is free but
+    model's sessions are built, the graph optimiser's scratch is free but
     still resident. False where the C library is not glibc."""
     libc = _glibc_malloc()
     return bool(libc and libc.malloc_trim(0))

@@ -56,9 +56,6 @@ class RetentionPolicy:
     max_age_s: float
     min_free_bytes: int
 
-    def budget_bytes(self, streams: int) -> int:
-        return streams * self.keep * self.max_bytes
-
 
 @dataclass
 class StreamStats:

@@ -46,14 +46,11 @@ def session_options(threads: int, flush_denormals: bool = True) -> ort.SessionOp
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     # No arena and no pre-planned memory pattern: intermediates go back to the allocator
-    # after each run. About 10 MB less resident memory for the paper model's two stages
-    # (106 -> 97 MB for the daemon's imports and sessions; the goal is 100 MB in all).
+    # after each run, so the daemon's resident memory does not keep the largest step's peak.
     options.enable_cpu_mem_arena = False
     options.enable_mem_pattern = False
-    # The causal mask's exp lands in fp32's denormal range, where x86 arithmetic is ~6 x
-    # slower: 1.5 -> 0.26 ms per causal softmax alone, 12.0 -> 10.9 ms for the paper
-    # model's velocity stage on recorded windows on this Xeon. Flushed to zero, as GPUs
-    # do; onnxruntime applies it to the thread that creates the process's first session
+    # The causal mask's exp lands in fp32's denormal range, where x86 arithmetic is several
+    # times slower. Flushed to zero, as GPUs do; onnxruntime applies it to the thread that creates the process's first session
     # and to threads started after it (ours all are).
     if flush_denormals:
         options.add_session_config_entry("session.set_denormal_as_zero", "1")
@@ -106,9 +103,8 @@ class VelocityModel:
         """``options`` replaces the daemon's low-latency session options (``session_options``);
         ``staged`` False runs the whole graph even where the bundle has stages.
         ``state_worker``: the single-thread executor that calls ``step``, for the state stage
-        to run there after it, as the daemon does: on a thread of its own the stage cost the
-        paper model 0.5-0.85 ms more CPU per window on this project's 2-core VM (its inputs
-        cold in the other core's cache). Without one it gets a thread of its own."""
+        to run there after it, as the daemon does: on a thread of its own the stage's inputs
+        are cold in the other core's cache. Without one it gets a thread of its own."""
         self.bundle = bundle
         self.mode = mode
         providers = providers_for(mode, trt_cache_dir, fp16)

@@ -23,10 +23,6 @@ class Notifier:
         self.watchdog_interval_s = usec / 1e6 / 2 if usec else None
         self._last_ping = 0.0
 
-    @property
-    def active(self) -> bool:
-        return self._socket is not None
-
     def _send(self, message: str) -> None:
         if self._socket is not None:
             try:

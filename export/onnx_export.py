@@ -148,11 +148,9 @@ def set_metadata(path: Path, metadata: dict[str, str]) -> None:
 
 
 def quantise_int8(src: Path, dst: Path) -> None:
-    """Dynamic quantisation of the matrix products with unsigned 8-bit weights: on the model
-    shipped before, issue 12 measured signed weights (QInt8) moving velocities by up to
-    0.09 m/s and unsigned ones by 0.012 m/s, at the same speed, on an AVX2 CPU without VNNI;
-    on a Xeon with VNNI both move today's model's by about 0.02 m/s (``benchmarks.step_latency``
-    compares them, and static int8, on every run)."""
+    """Dynamic quantisation of the matrix products with unsigned 8-bit weights: on CPUs
+    without VNNI signed weights (QInt8) moved the velocities several times more than
+    unsigned ones (``benchmarks.step_latency`` compares them, and static int8, on every run)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     quantize_dynamic(str(src), str(dst), weight_type=QuantType.QUInt8)

@@ -216,7 +216,7 @@ class SerialReader:
     a second for nothing. Each hand-over carries the time its last bytes arrived. Knowing
     the stream's ``bytes_per_s``, the reader also naps until shortly (``early_s``) before
     the wanted bytes are due instead of waking for every frame on the way (a read and a
-    wake-up cost ~0.1 ms of CPU each here), but never so long that the tty's buffer fills,
+    wake-up cost a fraction of a millisecond of CPU each), but never so long that the tty's buffer fills,
     also when the stream comes faster than ``bytes_per_s`` (an emulator at 4x or 20x; see
     ``StreamRate``). A read that comes back full means more waits: the next read follows at
     once.
@@ -346,12 +346,3 @@ class SerialReader:
             self._put(first)
         self._restart_at = self.clock()
 
-
-def wait_for_path(path: str, timeout_s: float) -> bool:
-    """Poll (at 20 Hz) until a device path exists; used before the first open."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if os.path.exists(path):
-            return True
-        time.sleep(0.05)
-    return os.path.exists(path)

@@ -9,7 +9,7 @@ about x. Angles are wrapped to [-pi, pi).
 The arithmetic is ``scipy.spatial.transform.Rotation`` and ``Slerp``, imported where a
 function needs it, except for what the daemon runs: rotating vectors, normalising,
 Euler angles both ways, yaw and the product are closed forms in numpy, because importing scipy.spatial costs a
-board's daemon 34 MB of resident memory (issue 12's goal is 100 MB in all). The sign
+board's daemon tens of MB of resident memory. The sign
 flip of a conjugate and the per-sample gyro recurrence are numpy or plain Python too,
 where a Rotation object per step would cost more than the step.
 """
