@@ -67,7 +67,7 @@ test-fast: setup
 
 demo: setup
 	$(PY) -m sim.cli sequence --building $(DEMO_BUILDING) --duration $(DEMO_DURATION) --seed 7 --out $(DEMO_DIR)/sequence --overwrite
-	$(PY) -m edge.demo --recording $(DEMO_DIR)/sequence --bundle $(DEMO_BUNDLE) --speed $(DEMO_SPEED) --work $(DEMO_DIR)
+	$(PY) -m edge.offline.demo --recording $(DEMO_DIR)/sequence --bundle $(DEMO_BUNDLE) --speed $(DEMO_SPEED) --work $(DEMO_DIR)
 
 # The shipped model was trained on the bench preset with seed 0; its test splits score it.
 data/bench/dataset.json: | setup

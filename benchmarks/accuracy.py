@@ -13,7 +13,7 @@ systems need no training. ``--bundles`` adds existing bundles (the shipped model
 as extra rows, trained however their manifests say.
 
 Every system is then scored on ``test-seen`` and ``test-unseen`` through the daemon's
-pipeline and ``edge.evaluation`` (ATE, RTE over 60 s, PDE, AYE; ground truth anchored at
+pipeline and ``edge.offline.evaluation`` (ATE, RTE over 60 s, PDE, AYE; ground truth anchored at
 the start, no alignment), and its cost per window measured on this CPU: the step of its
 onnxruntime session with the daemon's options on one thread (or of its numpy filter),
 over real windows, after everything else has finished. Two reference rows split the error
@@ -21,7 +21,7 @@ of dead reckoning in two: the ground truth's speed along the recording's heading
 orientation alone costs) and NeurIT's speed along the true course (what its speed costs);
 a third keeps NeurIT's speed along the heading (``pipeline.direction = "heading"``, the
 non-holonomic constraint of a wheeled robot). Every NeurIT system and added bundle is also
-scored with the fused filter (``pipeline.direction = "fused"``, ``edge.fusion``), a row
+scored with the fused filter (``pipeline.direction = "fused"``, ``edge.tracking.fusion``), a row
 beside its plain integration that counts as a NeurIT system. ``RESULTS_DIR`` gets
 ``accuracy.json`` (everything, per sequence), ``accuracy.md`` (the tables) and the
 figures (``benchmarks.plots``).
@@ -46,13 +46,13 @@ from tqdm import tqdm
 from benchmarks import plots
 from benchmarks.report import stamp
 from benchmarks.systems import SYSTEMS, System, select
-from edge.bundle import load_bundle
-from edge.evaluation import DatasetResult, evaluate_dataset, evaluate_trajectory, mean_metrics
-from edge.features import sample_features
-from edge.pipeline import StepModel
-from edge.runtime import VelocityModel
-from edge.trajectory import Trajectory, along_heading, integrate_velocity
-from edge.windowing import window_starts
+from edge.inference.bundle import load_bundle
+from edge.offline.evaluation import DatasetResult, evaluate_dataset, evaluate_trajectory, mean_metrics
+from edge.tracking.features import sample_features
+from edge.tracking.pipeline import StepModel
+from edge.inference.runtime import VelocityModel
+from edge.tracking.trajectory import Trajectory, along_heading, integrate_velocity
+from edge.tracking.windowing import window_starts
 from firmware_io.recording import read_split, wire_samples
 
 log = logging.getLogger("neurit-bench")
@@ -392,7 +392,7 @@ def run(args: argparse.Namespace, program: str = "neurit-bench") -> dict:
         "budget": {"minutes": args.budget_min, "clock": "process CPU time, one thread per training", "seed": args.seed,
                    "jobs": args.jobs},
         "conventions": {"ate": "Euclidean RMSE (the paper's formula; the per-axis values, /sqrt 2, are in accuracy.json)",
-                        "alignment": "anchored at the first sample, no rotation (edge.evaluation, alignment 'anchor')"},
+                        "alignment": "anchored at the first sample, no rotation (edge.offline.evaluation, alignment 'anchor')"},
         "splits": list(tests),
         "systems": rows,
         "improvement": {split: {m: improvement(rows, split, m, "neurit") for m in TABLE_METRICS} for split in tests},

@@ -2,7 +2,7 @@
 
 Both read the samples as the CH110 reports them (``FeatureSpec(frame="sensor")``: specific
 force, angular rate, the field, the onboard quaternion) and return a navigation-frame
-velocity per sample, so the daemon's ``Tracker`` integrates and ``edge.evaluation`` scores
+velocity per sample, so the daemon's ``Tracker`` integrates and ``edge.offline.evaluation`` scores
 them exactly as it does the networks. Neither learns; both start each stream from the
 device's own orientation at its first sample (the networks see that orientation too,
 through their navigation-frame features), at rest.
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from ahrs.filters import EKF
 
-from edge.features import FeatureSpec
+from edge.tracking.features import FeatureSpec
 from firmware_io.rotations import integrate_gyro, quat_rotate, quat_to_matrix
 from firmware_io.schema import STANDARD_GRAVITY_MPS2
 

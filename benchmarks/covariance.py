@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.report import write_result
-from edge.bundle import load_bundle
-from edge.evaluation import evaluate_recording
-from edge.runtime import VelocityModel
-from edge.uncertainty import calibration
+from edge.inference.bundle import load_bundle
+from edge.offline.evaluation import evaluate_recording
+from edge.inference.runtime import VelocityModel
+from edge.tracking.uncertainty import calibration
 from export.covariance import sequence_errors
 from firmware_io.recording import list_sequences, read_recording
 

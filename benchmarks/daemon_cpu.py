@@ -30,8 +30,8 @@ import numpy as np
 
 from benchmarks.live_daemon import live_statuses
 from benchmarks.report import write_result
-from edge.highrate import HighRateOdometry
-from edge.pipeline import valid_samples
+from edge.tracking.highrate import HighRateOdometry
+from edge.tracking.pipeline import valid_samples
 from firmware_io.decoder import StreamDecoder
 from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
 from firmware_io.recording import list_sequences, read_recording, wire_samples

@@ -1,9 +1,9 @@
 """Bundles scored with every ``pipeline.direction``: the network's velocity as it is
 ("model"), its speed along the body's heading ("heading"), and the fused filter that weighs
-the two by their covariances ("fused", ``edge.fusion``).
+the two by their covariances ("fused", ``edge.tracking.fusion``).
 
 Each bundle runs the daemon's pipeline over every test sequence once per direction
-(``edge.evaluation``, ground truth anchored at the start); the mean and per-sequence ATE go
+(``edge.offline.evaluation``, ground truth anchored at the start); the mean and per-sequence ATE go
 to ``benchmarks/results/directions.json``.
 
     python -m benchmarks.directions --data DIR --bundles B [B ...] [--jobs 2]
@@ -20,10 +20,10 @@ import numpy as np
 
 from benchmarks.accuracy import TEST_SPLITS
 from benchmarks.report import write_result
-from edge.bundle import load_bundle
-from edge.evaluation import evaluate_trajectory, track_windows, trajectory_from_windows
-from edge.runtime import VelocityModel
-from edge.trajectory import DIRECTIONS
+from edge.inference.bundle import load_bundle
+from edge.offline.evaluation import evaluate_trajectory, track_windows, trajectory_from_windows
+from edge.inference.runtime import VelocityModel
+from edge.tracking.trajectory import DIRECTIONS
 from firmware_io.recording import read_split, wire_samples
 
 log = logging.getLogger(__name__)

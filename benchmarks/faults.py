@@ -1,7 +1,7 @@
 """The daemon under faults: each kind alone and all together, disconnects, a silent device,
 a full disk, a long soak, and the decoder fuzzed.
 
-Every case runs the real processes (``edge.demo``'s emulator, daemon and watcher over a
+Every case runs the real processes (``edge.offline.demo``'s emulator, daemon and watcher over a
 pty and Zenoh on loopback) on one simulated test-unseen sequence and reports: the daemon's
 exit code, windows published against the windows the device time allows, state resets,
 the device seconds from a fault's end to the first pose after it, ATE against the clean
@@ -35,8 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.report import RESULTS_DIR, write_result
-from edge.demo import free_port, read_messages, spawn, stop, summarise
-from edge.records import TRACK_DTYPE, stream_files
+from edge.offline.demo import free_port, read_messages, spawn, stop, summarise
+from edge.service.records import TRACK_DTYPE, stream_files
 from firmware_io.decoder import StreamDecoder, decode_capture
 from firmware_io.protocol import encode_imusol_frames
 from firmware_io.recording import read_recording

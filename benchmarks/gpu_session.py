@@ -59,8 +59,8 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from edge.bundle import load_bundle
-from edge.profile import percentiles_ms, profile
+from edge.inference.bundle import load_bundle
+from edge.offline.profile import percentiles_ms, profile
 from export.onnx_export import export_bundle, load_checkpoint, recording_windows
 from export.train import main as train_main
 from firmware_io.recording import list_sequences

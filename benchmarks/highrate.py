@@ -1,9 +1,9 @@
 """High-rate odometry: its accuracy against the window poses, its corrections, its latency.
 
 Accuracy (offline, the shipped bundle on the test splits): the poses the daemon emits at
-``--rate`` between windows (``edge.highrate``, fed as the daemon feeds it) against the
+``--rate`` between windows (``edge.tracking.highrate``, fed as the daemon feeds it) against the
 window poses a consumer had before (one per window, at its last sample), both scored by
-``edge.evaluation`` against the ground truth at their own times. Goal: the high-rate ATE at
+``edge.offline.evaluation`` against the ground truth at their own times. Goal: the high-rate ATE at
 most 110 % of the window poses'. Reported: the largest correction step between two poses.
 
 Latency (live, ``--live-s`` > 0): the daemon on an emulated CH110 (a real pty, real time,
@@ -24,11 +24,11 @@ import numpy as np
 
 from benchmarks.live_daemon import live_statuses
 from benchmarks.report import write_result
-from edge.backends import open_model
-from edge.bundle import load_bundle
-from edge.evaluation import evaluate_trajectory, track_windows
-from edge.highrate import HighRateOdometry, highrate_track
-from edge.trajectory import Trajectory
+from edge.inference.backends import open_model
+from edge.inference.bundle import load_bundle
+from edge.offline.evaluation import evaluate_trajectory, track_windows
+from edge.tracking.highrate import HighRateOdometry, highrate_track
+from edge.tracking.trajectory import Trajectory
 from firmware_io.recording import list_sequences, read_recording, wire_samples
 from firmware_io.rotations import rotate_planar
 

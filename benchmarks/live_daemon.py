@@ -12,7 +12,7 @@ from pathlib import Path
 
 import zenoh
 
-from edge.publish import zenoh_config
+from edge.transport.publish import zenoh_config
 
 
 def live_statuses(bundle_dir: Path, sequence: Path, seconds: float, config: str = "") -> list[dict]:

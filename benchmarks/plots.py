@@ -18,8 +18,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
 import numpy as np  # noqa: E402
 
-from edge.evaluation import DatasetResult  # noqa: E402
-from edge.metrics import relative_errors_m  # noqa: E402
+from edge.offline.evaluation import DatasetResult  # noqa: E402
+from edge.tracking.metrics import relative_errors_m  # noqa: E402
 
 GROUP_STYLE = {"reference": dict(ls=(0, (1, 3)), lw=1.0), "baseline": dict(ls="--", lw=1.0), "neurit": dict(ls="-", lw=2.0), "ablation": dict(ls=":", lw=1.2),
                "bundle": dict(ls="-.", lw=1.5)}

@@ -9,7 +9,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from edge.process import cpu_name
+from edge.service.process import cpu_name
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 

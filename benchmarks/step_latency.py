@@ -11,7 +11,7 @@ change against the one before:
    heads in the conformer's self-attention too);
 2. ``onnx_before``: the same network exported to one ONNX graph, the daemon's session;
 3. ``onnx_heads16``: conformer heads of d_model / heads, as the research code;
-4. ``onnx_staged``: the same graph as the bundle's stages (``edge.bundle``); time to
+4. ``onnx_staged``: the same graph as the bundle's stages (``edge.inference.bundle``); time to
    velocity is the velocity stage, the whole step with the state stage, which also derives
    the next state's keys and values;
 5. ``onnx_flushed``: the same stages in the runtime's sessions, which flush denormals to
@@ -66,11 +66,11 @@ from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantTy
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from benchmarks.report import write_result
-from edge.process import memory_mb
-from edge.profile import percentiles_ms
-from edge.bundle import MANIFEST_FILE, STAGE_NAMES, load_bundle
-from edge.features import FeatureSpec
-from edge.runtime import VelocityModel, session_options
+from edge.service.process import memory_mb
+from edge.offline.profile import percentiles_ms
+from edge.inference.bundle import MANIFEST_FILE, STAGE_NAMES, load_bundle
+from edge.tracking.features import FeatureSpec
+from edge.inference.runtime import VelocityModel, session_options
 from export.model import CONFIGS, TFBRT, TFBRTConfig
 from export.onnx_export import StagedGraphs, export_bundle, export_onnx, load_checkpoint, quantise_int8, recording_windows, score_bundle, stream_stages
 
@@ -167,7 +167,7 @@ class DaemonStepper:
 
     @classmethod
     def of_bundle(cls, bundle_dir: Path) -> "DaemonStepper":
-        """This runtime on a bundle, its state stage on the model-step thread (``edge.daemon``)."""
+        """This runtime on a bundle, its state stage on the model-step thread (``edge.service.daemon``)."""
         bundle = load_bundle(bundle_dir)
         graphs = [bundle.staged.velocity.path, bundle.staged.state.path] if bundle.staged else [bundle.model_path]
         return cls(lambda worker: VelocityModel(bundle, state_worker=worker), graphs)

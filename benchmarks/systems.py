@@ -12,7 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from benchmarks.classical import ConstrainedEKF, Stationary, StrapdownNDI
-from edge.pipeline import StepModel
+from edge.tracking.pipeline import StepModel
 
 GROUPS = ("reference", "baseline", "neurit", "ablation", "bundle")
 

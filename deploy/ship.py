@@ -31,9 +31,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from edge.bundle import BundleError, load_bundle
+from edge.inference.bundle import BundleError, load_bundle
 from edge.cli import version
-from edge.config import ConfigError, load_config
+from edge.service.config import ConfigError, load_config
 
 log = logging.getLogger("neurit-deploy")
 

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from edge.bundle import BundleError, load_bundle
-from edge.config import ConfigError, EdgeConfig, apply_overrides, check_environment, load_config
-from edge.trajectory import DIRECTIONS
+from edge.inference.bundle import BundleError, load_bundle
+from edge.service.config import ConfigError, EdgeConfig, apply_overrides, check_environment, load_config
+from edge.tracking.trajectory import DIRECTIONS
 
 log = logging.getLogger("neurit-edge")
 
@@ -63,8 +63,8 @@ def daemon_config(args: argparse.Namespace, port_may_be_missing: bool = False) -
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from edge.daemon import EXIT_CONFIG, Daemon
-    from edge.runtime import GpuUnavailable
+    from edge.service.daemon import EXIT_CONFIG, Daemon
+    from edge.inference.runtime import GpuUnavailable
 
     try:
         daemon = Daemon(daemon_config(args, port_may_be_missing=True))
@@ -78,8 +78,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_check(args: argparse.Namespace) -> int:
     """Would ``run`` start here? Everything it does before opening the port and Zenoh: the
     config, the paths, the bundle, and the model session proven by a first step."""
-    from edge.daemon import EXIT_CONFIG, Daemon
-    from edge.runtime import GpuUnavailable
+    from edge.service.daemon import EXIT_CONFIG, Daemon
+    from edge.inference.runtime import GpuUnavailable
 
     try:
         daemon = Daemon(daemon_config(args))
@@ -93,11 +93,11 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from edge.evaluation import EvaluationError
-    from edge.pipeline import StreamMismatch
-    from edge.backends import open_model
-    from edge.replay import metrics_line, replay, write_outputs
-    from edge.runtime import GpuUnavailable
+    from edge.offline.evaluation import EvaluationError
+    from edge.tracking.pipeline import StreamMismatch
+    from edge.inference.backends import open_model
+    from edge.offline.replay import metrics_line, replay, write_outputs
+    from edge.inference.runtime import GpuUnavailable
     from firmware_io.recording import RecordingError, read_recording
 
     out = Path(args.out)
@@ -130,7 +130,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_tum(args: argparse.Namespace) -> int:
     """The records' per-sample track as one TUM trajectory, for evo."""
-    from edge.records import read_track, tum_lines
+    from edge.service.records import read_track, tum_lines
 
     track = read_track(Path(args.log_dir))
     if not len(track):
@@ -142,8 +142,8 @@ def cmd_tum(args: argparse.Namespace) -> int:
 
 
 def cmd_profile(args: argparse.Namespace) -> int:
-    from edge.profile import ProfileError, markdown_report, profile, write_report
-    from edge.runtime import GpuUnavailable
+    from edge.offline.profile import ProfileError, markdown_report, profile, write_report
+    from edge.inference.runtime import GpuUnavailable
     from firmware_io.recording import RecordingError
 
     try:
@@ -163,7 +163,7 @@ def cmd_profile(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
-    from edge.watch import watch
+    from edge.transport.watch import watch
 
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):
@@ -177,7 +177,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
     view = None
     if args.foxglove:
         try:
-            from edge.foxglove_view import FoxgloveView  # the view extra
+            from edge.transport.foxglove_view import FoxgloveView  # the view extra
         except ModuleNotFoundError:
             log.error("--foxglove needs the view extra: pip install 'neurit-edge[view]'")
             return 2
@@ -232,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="anchor: ground truth from the same start (default); se2: also fit rotation and shift")
     replay.add_argument("--direction", choices=DIRECTIONS, default="model",
                         help="model: the network's velocity (default); heading: its speed along the body's heading; "
-                             "fused: a filter weighing the two by their covariances (edge.fusion); as the daemon's pipeline.direction")
+                             "fused: a filter weighing the two by their covariances (edge.tracking.fusion); as the daemon's pipeline.direction")
     replay.set_defaults(func=cmd_replay)
 
     tum = sub.add_parser("tum", help="write the records' per-sample track as a TUM trajectory (for evo)")

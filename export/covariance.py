@@ -1,4 +1,4 @@
-"""Fitting a bundle's covariance model (``edge.uncertainty``) on evaluated sequences.
+"""Fitting a bundle's covariance model (``edge.tracking.uncertainty``) on evaluated sequences.
 
 Maximum likelihood under a zero-mean Gaussian error, every sample counted, coefficients
 kept non-negative by fitting their logarithms: the position error per horizontal axis
@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import minimize
 
-from edge.evaluation import SequenceResult
-from edge.uncertainty import CovarianceModel, calibration, extent_along
+from edge.offline.evaluation import SequenceResult
+from edge.tracking.uncertainty import CovarianceModel, calibration, extent_along
 from firmware_io.rotations import rotate_planar, wrap_angle
 
 # Coefficients below this are zero for any robot's purposes; the bound keeps the logarithm finite.

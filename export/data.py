@@ -1,6 +1,6 @@
 """Training data: recordings in the reference layout turned into features and targets.
 
-Features come from ``edge.features`` on the samples a CH110 would deliver for the
+Features come from ``edge.tracking.features`` on the samples a CH110 would deliver for the
 recording (``firmware_io.recording.wire_samples``): the daemon computes the same numbers.
 Targets are the ground-truth velocity (central differences of the measured positions)
 and the positions themselves, in the navigation frame.
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.features import FeatureSpec, raw_features
-from edge.trajectory import velocity_from_positions
+from edge.tracking.features import FeatureSpec, raw_features
+from edge.tracking.trajectory import velocity_from_positions
 from firmware_io.recording import Recording, read_split, wire_samples
 
 log = logging.getLogger(__name__)

@@ -1,5 +1,5 @@
 """A PyTorch velocity network behind the runtime's step/reset contract, so that training
-validation runs the one evaluation path (``edge.evaluation``) the bundles are scored by."""
+validation runs the one evaluation path (``edge.offline.evaluation``) the bundles are scored by."""
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -8,8 +8,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from edge.evaluation import DatasetResult, evaluate_dataset
-from edge.features import FeatureSpec
+from edge.offline.evaluation import DatasetResult, evaluate_dataset
+from edge.tracking.features import FeatureSpec
 from firmware_io.recording import Recording
 
 

@@ -6,7 +6,7 @@
 Writes ``model.onnx`` (one file, weights inside, metadata in the model) with inputs
 ``imu`` (1, L, C) and ``state`` and outputs ``velocity`` (1, L, 2) and ``next_state``
 (a network without a state has ``imu`` and ``velocity`` only), and ``manifest.json``.
-TF-BRT also gets the same step as three stages (``edge.bundle``): ``state_keys.onnx``
+TF-BRT also gets the same step as three stages (``edge.inference.bundle``): ``state_keys.onnx``
 (state -> its keys and values), ``velocity.onnx`` (the window and the state's keys and
 values -> velocity and the tokens' keys and values) and ``state.onnx`` (-> the next state
 and its keys and values), so the runtime publishes the pose before it computes the next
@@ -17,7 +17,7 @@ absolute difference goes into the manifest and fp32 must stay under 1e-4. With
 ``--int8`` (dynamic quantisation with unsigned 8-bit weights, which moved velocities
 least) the change against fp32 is recorded instead. With the dataset at hand, the
 bundle is scored on its validation and test splits through the runtime and the one
-evaluation path (``edge.evaluation``), and the metrics recorded, with the covariance model
+evaluation path (``edge.offline.evaluation``), and the metrics recorded, with the covariance model
 fitted on the validation split and its calibration on every split (``export.covariance``);
 ``--rescore`` does only that, for a bundle made before the evaluation changed
 (``model.onnx`` is untouched).
@@ -39,11 +39,11 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from edge.bundle import BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, NEXT, STAGE_NAMES, BundleError, load_bundle, sha256_file, write_manifest
-from edge.evaluation import evaluate_dataset
-from edge.features import FeatureSpec, sample_features
-from edge.runtime import VelocityModel, session_options
-from edge.windowing import window_starts
+from edge.inference.bundle import BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, NEXT, STAGE_NAMES, BundleError, load_bundle, sha256_file, write_manifest
+from edge.offline.evaluation import evaluate_dataset
+from edge.tracking.features import FeatureSpec, sample_features
+from edge.inference.runtime import VelocityModel, session_options
+from edge.tracking.windowing import window_starts
 from export.architectures import build_network, config_from_dict
 from export.covariance import covariance_report, fit_covariance
 from export.model import STATE_KEYS_NAMES, TOKEN_KEYS_NAMES, StateKeysStage, StateStage, StepModule, VelocityStage, parameter_count
@@ -388,7 +388,7 @@ def stage_entry(path: Path) -> dict:
 
 def score_bundle(bundle_dir: Path, data: Path, covariance_from: list[Path] | None = None) -> dict:
     """Mean and per-sequence metrics of the bundle on each split of ``data`` it was not
-    trained on, through the runtime and ``edge.evaluation``: the numbers the README shows.
+    trained on, through the runtime and ``edge.offline.evaluation``: the numbers the README shows.
     Also the covariance model, fitted on the split directories ``covariance_from`` (default:
     ``data``'s validation split; recordings the model never trained on), and its calibration
     there and on every split of ``data``. Keys ``metrics`` and, where fitted, ``covariance``;

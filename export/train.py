@@ -12,7 +12,7 @@ validated every tenth of it. The budget is the process's CPU time on a CPU (so t
 sharing a machine each get their full share; ``--threads 1`` makes it one core's minutes)
 and wall-clock time on a GPU; validation is not counted, so every network gets the same
 time to learn. Validation runs the network over whole ``val/`` recordings through
-the daemon's pipeline (``edge.evaluation``); the best validation ATE picks ``best.pt``.
+the daemon's pipeline (``edge.offline.evaluation``); the best validation ATE picks ``best.pt``.
 
 ``--init CHECKPOINT`` fine-tunes: the run starts from another run's weights and keeps the
 input normalisation they were trained with, after checking that the configuration and
@@ -43,7 +43,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from edge.features import FeatureSpec
+from edge.tracking.features import FeatureSpec
 from export.architectures import MODEL_CONFIGS, build_network, config_from_dict, is_stateful
 from export.data import DataError, RandomWindowBatcher, StreamBatcher, fit_feature_spec, load_sequence, read_training_split
 from export.evaluate import validate

@@ -11,10 +11,10 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from edge.backends import open_model
-from edge.bundle import load_bundle
-from edge.runtime import GpuUnavailable, VelocityModel
-from edge.tensorrt_backend import engine_key
+from edge.inference.backends import open_model
+from edge.inference.bundle import load_bundle
+from edge.inference.runtime import GpuUnavailable, VelocityModel
+from edge.inference.tensorrt_backend import engine_key
 
 HAS_TENSORRT = importlib.util.find_spec("tensorrt") is not None
 
@@ -70,8 +70,8 @@ MUL_TO_A_DENORMAL = textwrap.dedent("""
     import numpy as np, onnxruntime as ort
     from onnx import TensorProto, helper
     if sys.argv[1] == "runtime":
-        from edge.backends import open_model
-        from edge.bundle import load_bundle
+        from edge.inference.backends import open_model
+        from edge.inference.bundle import load_bundle
         open_model(load_bundle(sys.argv[2]))
     graph = helper.make_graph([helper.make_node("Mul", ["a", "b"], ["y"])], "mul",
                               [helper.make_tensor_value_info(n, TensorProto.FLOAT, [1, 2]) for n in ("a", "b")],

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import synthetic_recording
-from edge.bundle import write_manifest
+from edge.inference.bundle import write_manifest
 from firmware_io.recording import write_recording
 
 pytestmark = pytest.mark.e2e

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from benchmarks.classical import ConstrainedEKF, StrapdownNDI
-from edge.bundle import load_bundle
-from edge.evaluation import track
-from edge.runtime import VelocityModel
+from edge.inference.bundle import load_bundle
+from edge.offline.evaluation import track
+from edge.inference.runtime import VelocityModel
 from export.architectures import MODEL_CONFIGS, build_network, config_from_dict, is_stateful
 from export.model import parameter_count
 from export.onnx_export import export_bundle, export_onnx, stream_onnx, stream_torch

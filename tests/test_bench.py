@@ -80,8 +80,8 @@ def test_the_references_take_the_speed_and_the_course_from_where_they_say(tiny_d
     0.5 rad: the true speed along its heading is the truth turned, its speed along the true
     course is its own trajectory turned back, and along its own heading it is itself."""
     from benchmarks.accuracy import reference_evaluations
-    from edge.evaluation import DatasetResult, evaluate_trajectory, groundtruth_trajectory, mean_metrics
-    from edge.trajectory import Trajectory, integrate_velocity
+    from edge.offline.evaluation import DatasetResult, evaluate_trajectory, groundtruth_trajectory, mean_metrics
+    from edge.tracking.trajectory import Trajectory, integrate_velocity
     from firmware_io.recording import read_split
     from firmware_io.resample import interpolate
 
@@ -184,7 +184,7 @@ def test_the_latency_benchmarks_int8_forms_and_the_velocity_change_each_costs(ti
     import onnx
 
     from benchmarks.step_latency import int8_forms, stage_feeds, velocity_change_mps
-    from edge.bundle import STAGE_NAMES, load_bundle
+    from edge.inference.bundle import STAGE_NAMES, load_bundle
     from export.onnx_export import recording_windows
 
     bundle = load_bundle(tiny_bundle)

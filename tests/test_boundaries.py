@@ -63,16 +63,43 @@ def test_imports_point_one_way():
     assert violations == []
 
 
+# The rooms of edge/, lowest first: a room imports from itself and the rooms before it only.
+EDGE_ROOMS = ("tracking", "inference", "transport", "service", "offline")
+
+
+def edge_rooms_imported(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    names = set()
+    for node in ast.walk(tree):
+        modules = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+            [node.module] if isinstance(node, ast.ImportFrom) and node.module and node.level == 0 else [])
+        names |= {m.split(".")[1] for m in modules if m.startswith("edge.") and m.count(".") >= 1}
+    return names
+
+
+def test_edge_lives_in_rooms_that_import_downwards():
+    loose = sorted(p.name for p in (ROOT / "edge").glob("*.py"))
+    assert loose == ["__init__.py", "cli.py"], "a module of edge/ outside its rooms"
+    assert sorted(p.name for p in (ROOT / "edge").iterdir() if p.is_dir() and p.name != "__pycache__") == sorted(EDGE_ROOMS)
+    violations = []
+    for level, room in enumerate(EDGE_ROOMS):
+        for path in (ROOT / "edge" / room).rglob("*.py"):
+            above = edge_rooms_imported(path) - set(EDGE_ROOMS[: level + 1])
+            if above:
+                violations.append(f"{path.relative_to(ROOT)} imports edge.{sorted(above)}")
+    assert violations == []
+
+
 def test_the_daemon_and_its_tools_run_without_loading_scipy(tiny_bundle, recording_dir):
     """scipy.spatial alone costs a board 34 MB of resident memory: the daemon, profile and
     watch import, load a bundle and push a recording through the pipeline without it (and
     without rosbags, the ros2 extra, while ROS 2 is off)."""
     code = (
         "import json, sys\n"
-        "import edge.daemon, edge.profile, edge.watch, edge.cli\n"
-        "from edge.backends import open_model\n"
-        "from edge.bundle import load_bundle\n"
-        "from edge.pipeline import Tracker\n"
+        "import edge.service.daemon, edge.offline.profile, edge.transport.watch, edge.cli\n"
+        "from edge.inference.backends import open_model\n"
+        "from edge.inference.bundle import load_bundle\n"
+        "from edge.tracking.pipeline import Tracker\n"
         "from firmware_io.recording import read_recording, wire_samples\n"
         f"tracker = Tracker(open_model(load_bundle({str(tiny_bundle)!r})))\n"
         f"results = tracker.push(wire_samples(read_recording({str(recording_dir)!r})))\n"
@@ -89,8 +116,8 @@ def test_the_daemon_leaves_openssl_and_subprocess_unloaded():
     the daemon unless a part that needs them is switched on (ROS 2, tegrastats, --version)."""
     script = (
         "import json, sys\n"
-        "import edge.daemon, edge.cli\n"
-        "from edge.bundle import load_bundle\n"
+        "import edge.service.daemon, edge.cli\n"
+        "from edge.inference.bundle import load_bundle\n"
         "edge.cli.build_parser().parse_args(['run', '--config', 'edge.toml'])\n"
         "load_bundle('models/default')\n"
         "print(json.dumps(sorted(m for m in ('_hashlib', 'hashlib', 'subprocess', 'importlib.metadata') if m in sys.modules)))\n"

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from edge.cadence import DecodeBatch, StatusCadence
+from edge.service.cadence import DecodeBatch, StatusCadence
 from firmware_io.protocol import IMUSOL_FRAME_LEN
 
 

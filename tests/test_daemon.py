@@ -18,11 +18,11 @@ import pytest
 import zenoh
 
 from conftest import free_port, wait_for, wait_for_route
-from edge.bundle import load_bundle
-from edge.publish import Publisher, zenoh_config
-from edge.records import read_json_lines
-from edge.evaluation import track_windows
-from edge.runtime import VelocityModel
+from edge.inference.bundle import load_bundle
+from edge.transport.publish import Publisher, zenoh_config
+from edge.service.records import read_json_lines
+from edge.offline.evaluation import track_windows
+from edge.inference.runtime import VelocityModel
 from firmware_io.recording import list_sequences, read_recording, wire_samples
 from sim.importers import import_recording
 
@@ -422,7 +422,7 @@ def test_without_windows_the_watchdog_pings_stop(tmp_path, tiny_bundle, tiny_dat
 
 @pytest.mark.parametrize("added", [1, 2, 7, 10, 23])
 def test_latency_percentiles_are_numpy_s_over_the_last_values(added):
-    from edge.daemon import LatencyWindow
+    from edge.service.daemon import LatencyWindow
 
     values = np.random.default_rng(added).exponential(10.0, added)
     window = LatencyWindow(size=10)
@@ -435,7 +435,7 @@ def test_latency_percentiles_are_numpy_s_over_the_last_values(added):
 
 
 def test_latency_percentiles_of_nothing_are_none():
-    from edge.daemon import LatencyWindow
+    from edge.service.daemon import LatencyWindow
 
     assert LatencyWindow().percentiles() == {"p50": None, "p99": None, "max": None}
 

@@ -231,7 +231,7 @@ def test_a_release_with_ros2_asks_the_board_for_the_ros2_extra(tiny_bundle, boar
     shutil.copytree(tiny_bundle, bare)
     manifest = json.loads((bare / "manifest.json").read_text())
     del manifest["covariance"]
-    from edge.bundle import write_manifest
+    from edge.inference.bundle import write_manifest
 
     write_manifest(bare, manifest)
     with pytest.raises(DeployError, match="no covariance model"):

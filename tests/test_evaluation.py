@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from edge.bundle import load_bundle
-from edge.evaluation import (EvaluationError, align_se2, anchor, associate, evaluate_dataset, evaluate_recording,
+from edge.inference.bundle import load_bundle
+from edge.offline.evaluation import (EvaluationError, align_se2, anchor, associate, evaluate_dataset, evaluate_recording,
                              evaluate_trajectory, groundtruth_trajectory, track)
-from edge.features import FeatureSpec
-from edge.metrics import aye, course_rmse_deg, heading_rmse_deg, pde, rte_m, rte_pairs, trajectory_metrics
-from edge.runtime import VelocityModel
-from edge.trajectory import Trajectory
+from edge.tracking.features import FeatureSpec
+from edge.tracking.metrics import aye, course_rmse_deg, heading_rmse_deg, pde, rte_m, rte_pairs, trajectory_metrics
+from edge.inference.runtime import VelocityModel
+from edge.tracking.trajectory import Trajectory
 from export.evaluate import TorchStepModel, validate
 from export.onnx_export import load_checkpoint
 from firmware_io.recording import GroundTruth, Recording, read_split

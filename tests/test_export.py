@@ -9,10 +9,10 @@ import onnx
 import pytest
 import torch
 
-from edge.bundle import BundleError, load_bundle, write_manifest
-from edge.features import sample_features
-from edge.runtime import GpuUnavailable, VelocityModel
-from edge.windowing import window_starts
+from edge.inference.bundle import BundleError, load_bundle, write_manifest
+from edge.tracking.features import sample_features
+from edge.inference.runtime import GpuUnavailable, VelocityModel
+from edge.tracking.windowing import window_starts
 from export.onnx_export import ExportError, export_bundle, load_checkpoint
 from firmware_io.recording import list_sequences, read_recording, wire_samples
 

@@ -223,8 +223,8 @@ def test_positions_only_ground_truth_scores_the_heading_against_the_course(tmp_p
     """RTK gives no orientation: the imported ground truth's ori is a placeholder, so the
     heading error is the recording's yaw against the direction of motion (the robot drives
     forwards on its circle), not against one constant quaternion."""
-    from edge.evaluation import evaluate_trajectory, groundtruth_trajectory
-    from edge.trajectory import Trajectory
+    from edge.offline.evaluation import evaluate_trajectory, groundtruth_trajectory
+    from edge.tracking.trajectory import Trajectory
     from firmware_io.rotations import quat_yaw
 
     out = import_recording("morpinet", write_morpinet(tmp_path, synthetic_recording(seconds=20, rate_hz=120.0)))

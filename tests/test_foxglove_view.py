@@ -14,7 +14,7 @@ import pytest
 import zenoh
 
 from conftest import free_port, wait_matched
-from edge.publish import ODOM_SCHEMA, POSE_SCHEMA, STATUS_SCHEMA, TRACK_SCHEMA, encode, zenoh_config
+from edge.transport.publish import ODOM_SCHEMA, POSE_SCHEMA, STATUS_SCHEMA, TRACK_SCHEMA, encode, zenoh_config
 
 pytest.importorskip("foxglove")
 websockets_sync = pytest.importorskip("websockets.sync.client")

@@ -1,14 +1,14 @@
-"""The fused tracker (``pipeline.direction = "fused"``, ``edge.fusion``): what it takes from
+"""The fused tracker (``pipeline.direction = "fused"``, ``edge.tracking.fusion``): what it takes from
 the network, the orientation and rest, through the daemon's own ``Tracker``."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from edge.features import FeatureSpec
-from edge.fusion import PlanarFilter, RestDetector
-from edge.highrate import HighRateOdometry, highrate_track
-from edge.pipeline import Tracker
+from edge.tracking.features import FeatureSpec
+from edge.tracking.fusion import PlanarFilter, RestDetector
+from edge.tracking.highrate import HighRateOdometry, highrate_track
+from edge.tracking.pipeline import Tracker
 from firmware_io.rotations import quat_about_z
 from firmware_io.schema import empty_samples
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from edge.features import FeatureSpec
-from edge.highrate import HighRateOdometry, highrate_track
-from edge.pipeline import Tracker
+from edge.tracking.features import FeatureSpec
+from edge.tracking.highrate import HighRateOdometry, highrate_track
+from edge.tracking.pipeline import Tracker
 from firmware_io.rotations import quat_about_z
 from firmware_io.schema import empty_samples
 from test_pipeline import ScriptedModel
@@ -78,8 +78,8 @@ def test_a_new_windows_correction_fades_in_without_a_jump():
 
 
 def test_a_rate_above_the_sample_rate_is_refused(tiny_bundle, tmp_path):
-    from edge.config import ConfigError, EdgeConfig
-    from edge.daemon import Daemon
+    from edge.service.config import ConfigError, EdgeConfig
+    from edge.service.daemon import Daemon
 
     config = EdgeConfig()
     config.model.bundle = str(tiny_bundle)

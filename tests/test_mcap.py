@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge.bundle import load_bundle
-from edge.config import Ros2Config
-from edge.evaluation import track_windows
-from edge.runtime import VelocityModel
+from edge.inference.bundle import load_bundle
+from edge.service.config import Ros2Config
+from edge.offline.evaluation import track_windows
+from edge.inference.runtime import VelocityModel
 from firmware_io.recording import list_sequences, read_recording, wire_samples
 
 pytest.importorskip("mcap_ros2")
@@ -63,7 +63,7 @@ def test_replay_writes_an_mcap_that_ros2_tools_read(tiny_bundle, replay_mcap, tm
 
 
 def test_segments_rotate_by_size_each_readable_and_the_oldest_go(tiny_bundle, tiny_dataset, tmp_path):
-    from edge.mcap_record import McapRecorder
+    from edge.transport.mcap_record import McapRecorder
 
     sequence = list_sequences(tiny_dataset, "test-seen")[0]
     samples = wire_samples(read_recording(sequence))

@@ -8,12 +8,12 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from edge.bundle import load_bundle
-from edge.features import FeatureSpec, FeatureStream, raw_features, sample_features
-from edge.pipeline import StreamMismatch, Tracker, TrackerFeed
-from edge.power import Ina3221, Rapl, Unavailable, open_power, parse_tegrastats
-from edge.runtime import VelocityModel
-from edge.trajectory import course_from_motion, integrate_velocity
+from edge.inference.bundle import load_bundle
+from edge.tracking.features import FeatureSpec, FeatureStream, raw_features, sample_features
+from edge.tracking.pipeline import StreamMismatch, Tracker, TrackerFeed
+from edge.service.power import Ina3221, Rapl, Unavailable, open_power, parse_tegrastats
+from edge.inference.runtime import VelocityModel
+from edge.tracking.trajectory import course_from_motion, integrate_velocity
 from firmware_io.recording import list_sequences, read_recording, wire_samples
 
 
@@ -231,7 +231,7 @@ class ScriptedModel:
 
 
 def test_heading_is_the_bodys_yaw_while_turning_in_place_and_backing_up():
-    from edge.config import ImuMountConfig
+    from edge.service.config import ImuMountConfig
     from firmware_io.rotations import quat_about_z
     from firmware_io.schema import empty_samples
 
@@ -336,7 +336,7 @@ def test_direction_heading_keeps_the_models_speed_along_the_bodys_heading():
 
 
 def test_the_direction_is_a_config_key_with_its_choices(tmp_path):
-    from edge.config import ConfigError, load_config
+    from edge.service.config import ConfigError, load_config
 
     (tmp_path / "edge.toml").write_text('[pipeline]\ndirection = "heading"\n')
     assert load_config(tmp_path / "edge.toml").pipeline.direction == "heading"

@@ -8,12 +8,12 @@ import textwrap
 
 import pytest
 
-from edge.process import _glibc_malloc
+from edge.service.process import _glibc_malloc
 
 # Threads that allocate, then glibc's own account of its heaps (malloc_info's XML).
 HEAPS_AFTER_THREADS = textwrap.dedent("""
     import ctypes, sys, tempfile, threading
-    from edge.process import share_one_malloc_arena
+    from edge.service.process import share_one_malloc_arena
     if sys.argv[1] == "shared":
         assert share_one_malloc_arena()
     kept = []
@@ -46,7 +46,7 @@ def test_threads_share_one_malloc_arena():
 # 50 MB in 10 kB blocks, all but every 50th freed: free pages between kept blocks, which
 # glibc does not give back by itself.
 RSS_AFTER_FREEING = textwrap.dedent("""
-    from edge.process import memory_mb, return_freed_memory
+    from edge.service.process import memory_mb, return_freed_memory
     blocks = [bytearray(10_000) for _ in range(5000)]
     kept = blocks[::50]
     del blocks
@@ -67,7 +67,7 @@ def test_freed_memory_goes_back_to_the_system():
 # The same 50 MB held, then all but every 50th block freed: malloc's account of its heap.
 HEAP_ACCOUNT = textwrap.dedent("""
     import json
-    from edge.process import memory_mb
+    from edge.service.process import memory_mb
     start = memory_mb()
     blocks = [bytearray(10_000) for _ in range(5000)]
     held = memory_mb()

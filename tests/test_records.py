@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from edge.records import TRACK_DTYPE, LINES, RecordStream, Records, RetentionPolicy, read_json_lines, read_track, stream_files
+from edge.service.records import TRACK_DTYPE, LINES, RecordStream, Records, RetentionPolicy, read_json_lines, read_track, stream_files
 
 ROOMY = RetentionPolicy(max_bytes=1 << 30, keep=8, max_age_s=3600.0, min_free_bytes=0)
 
@@ -124,7 +124,7 @@ def test_a_file_size_limit_costs_records_not_the_process(tmp_path):
     script = textwrap.dedent(f"""
         import json, sys
         sys.path.insert(0, {str(tmp_path.parent)!r})
-        from edge.records import Records, RetentionPolicy
+        from edge.service.records import Records, RetentionPolicy
         from test_records import window
         records = Records({str(tmp_path)!r}, RetentionPolicy(max_bytes=1 << 20, keep=100, max_age_s=3600.0, min_free_bytes=0))
         for seq in range(40):

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from conftest import free_port, wait_for, wait_for_route
-from edge.config import ConfigError, parse_config
+from edge.service.config import ConfigError, parse_config
 from firmware_io.recording import list_sequences
 
 pytest.importorskip("rosbags")
@@ -32,7 +32,7 @@ DOMAIN = 7
 
 
 def test_type_hashes_are_jazzys():
-    from edge.ros2 import type_hash
+    from edge.transport.ros2 import type_hash
 
     assert type_hash("std_msgs/msg/String") == "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
     for dds, expected in HASHES.items():
@@ -201,7 +201,7 @@ def test_ros2_configuration_is_checked():
         parse_config({"ros2": {"node": "neurit-edge"}})
     with pytest.raises(ConfigError, match=r"ros2\.domain_id must be between 0 and 232"):
         parse_config({"ros2": {"domain_id": 300}})
-    from edge.config import check_ros2
+    from edge.service.config import check_ros2
 
     with pytest.raises(ConfigError, match="must be distinct"):
         check_ros2(parse_config({"ros2": {"enabled": True, "odom_topic": "/tf"}}).ros2)
@@ -212,12 +212,12 @@ def test_without_high_rate_odometry_each_window_goes_out_as_odometry(tiny_bundle
     import zenoh
     from mcap_ros2._dynamic import generate_dynamic
 
-    from edge.bundle import load_bundle
-    from edge.config import Ros2Config
-    from edge.evaluation import track_windows
-    from edge.publish import zenoh_config
-    from edge.ros2 import ODOMETRY, Ros2Bridge, message_definition
-    from edge.runtime import VelocityModel
+    from edge.inference.bundle import load_bundle
+    from edge.service.config import Ros2Config
+    from edge.offline.evaluation import track_windows
+    from edge.transport.publish import zenoh_config
+    from edge.transport.ros2 import ODOMETRY, Ros2Bridge, message_definition
+    from edge.inference.runtime import VelocityModel
     from firmware_io.recording import read_recording, wire_samples
 
     bundle = load_bundle(tiny_bundle)

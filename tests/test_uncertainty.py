@@ -7,10 +7,10 @@ import shutil
 import numpy as np
 import pytest
 
-from edge.bundle import BundleError, load_bundle, write_manifest
-from edge.evaluation import SequenceResult
-from edge.trajectory import Trajectory
-from edge.uncertainty import SIGMA_RADIUS_2D, CovarianceModel, calibration, extent_along
+from edge.inference.bundle import BundleError, load_bundle, write_manifest
+from edge.offline.evaluation import SequenceResult
+from edge.tracking.trajectory import Trajectory
+from edge.tracking.uncertainty import SIGMA_RADIUS_2D, CovarianceModel, calibration, extent_along
 from export.covariance import fit_covariance, sequence_errors
 
 TRUE = CovarianceModel(position_floor_m2=0.01, position_per_m_m2=0.02, position_per_m2=1e-4, position_per_s_m2=0.001,
@@ -109,7 +109,7 @@ def test_the_calibration_benchmark_scores_the_shipped_covariance_as_the_manifest
     split the manifest scored, the pooled shares are the manifest's; per sequence they spread
     around them."""
     from benchmarks.covariance import split_calibration
-    from edge.runtime import VelocityModel
+    from edge.inference.runtime import VelocityModel
     from firmware_io.recording import list_sequences
 
     bundle = load_bundle(tiny_bundle)

@@ -11,7 +11,7 @@ import pytest
 import zenoh
 
 from conftest import OutputLines, free_port, wait_for, wait_for_route, wait_matched
-from edge.publish import POSE_SCHEMA, encode, zenoh_config
+from edge.transport.publish import POSE_SCHEMA, encode, zenoh_config
 
 
 def pose(robot: str, seq: int, source: str) -> dict:
@@ -68,14 +68,14 @@ def test_watch_exits_promptly_on_sigterm_and_needs_neither_onnxruntime_nor_the_p
         watcher.communicate(timeout=10)  # a watcher deaf to the signal watches on, and this times out
         assert watcher.returncode == 0
     probe = ("import sys; from edge.cli import main; main(['watch', '--duration', '0.3', '--no-multicast']); "
-             "print(sorted(m for m in ('onnxruntime', 'edge.pipeline', 'edge.runtime', 'torch') if m in sys.modules))")
+             "print(sorted(m for m in ('onnxruntime', 'edge.tracking.pipeline', 'edge.inference.runtime', 'torch') if m in sys.modules))")
     loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
     assert loaded.returncode == 0, loaded.stderr
     assert loaded.stdout.strip() == "[]"
 
 
 def test_a_second_daemon_under_a_taken_robot_id_is_refused():
-    from edge.publish import Publisher, RobotIdTaken
+    from edge.transport.publish import Publisher, RobotIdTaken
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with Publisher("r1", zenoh_config("peer", [endpoint], [], False)):
@@ -93,7 +93,7 @@ def test_pose_queries_wake_the_loop_and_a_flood_of_them_stays_bounded():
     """Each pose query calls ``on_query`` (the daemon's loop wakes for it); beyond
     MAX_WAITING_QUERIES unanswered ones, further queries are finalised at once, unanswered,
     instead of queueing without bound; the loop's answer drains the rest."""
-    from edge.publish import MAX_WAITING_QUERIES, Publisher
+    from edge.transport.publish import MAX_WAITING_QUERIES, Publisher
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     woken = []
@@ -120,7 +120,7 @@ def test_pose_queries_wake_the_loop_and_a_flood_of_them_stays_bounded():
 def test_a_session_retries_its_connect_endpoints_every_second_unless_its_file_says_otherwise(tmp_path):
     """A watcher started before its daemon connects once the daemon listens, within a
     second, not Zenoh's own four; a config file's own retry stands."""
-    from edge.publish import CONNECT_RETRY
+    from edge.transport.publish import CONNECT_RETRY
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     retry = json.loads(zenoh_config("peer", [], [endpoint], False).get_json("connect/retry"))

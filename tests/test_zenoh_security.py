@@ -15,7 +15,7 @@ import pytest
 import zenoh
 
 from conftest import free_port, wait_for
-from edge.publish import POSE_SCHEMA, encode, zenoh_config
+from edge.transport.publish import POSE_SCHEMA, encode, zenoh_config
 
 pytestmark = pytest.mark.e2e
 

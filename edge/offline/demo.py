@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.evaluation import evaluate_trajectory
-from edge.records import read_json_lines
-from edge.replay import metrics_line, plot_paths
-from edge.trajectory import Trajectory
+from edge.offline.evaluation import evaluate_trajectory
+from edge.service.records import read_json_lines
+from edge.offline.replay import metrics_line, plot_paths
+from edge.tracking.trajectory import Trajectory
 from firmware_io.recording import read_recording
 
 log = logging.getLogger("neurit-demo")

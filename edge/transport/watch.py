@@ -1,6 +1,6 @@
 """``neurit-edge watch``: print live poses and status of one robot, or all of them.
 
-A subscriber needs only the message schema (``edge.publish``): this imports neither the
+A subscriber needs only the message schema (``edge.transport.publish``): this imports neither the
 pipeline nor onnxruntime. Zenoh delivers into channels that the main thread polls, so no
 Python code runs on Zenoh's threads and SIGTERM is seen within one poll. Every message is
 checked against its schema; what fails is skipped and counted, never printed as a pose.
@@ -17,7 +17,7 @@ import time
 
 import zenoh
 
-from edge.publish import message_problem, zenoh_config
+from edge.transport.publish import message_problem, zenoh_config
 
 log = logging.getLogger("neurit-edge")
 
@@ -68,7 +68,7 @@ class SourceTracker:
 def watch(robot: str | None, mode: str, listen: list[str], connect: list[str], multicast: bool,
           duration_s: float | None, as_json: bool, tracks: bool, stop: threading.Event, out=sys.stdout,
           config_file: str = "", view=None) -> int:
-    """Print poses and status; with ``view`` (``edge.foxglove_view.FoxgloveView``) also show
+    """Print poses and status; with ``view`` (``edge.transport.foxglove_view.FoxgloveView``) also show
     them, the tracks and the high-rate odometry there."""
     who = robot or "*"
     leaves = ["pose", "status"] + (["track"] if tracks or view is not None else []) + (["odom"] if view is not None else [])

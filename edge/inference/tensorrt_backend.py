@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.bundle import NEXT, Bundle, sha256_file, sha256_hex
-from edge.features import FeatureSpec
-from edge.runtime import GpuUnavailable
+from edge.inference.bundle import NEXT, Bundle, sha256_file, sha256_hex
+from edge.tracking.features import FeatureSpec
+from edge.inference.runtime import GpuUnavailable
 
 log = logging.getLogger(__name__)
 

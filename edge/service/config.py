@@ -31,7 +31,7 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
                               # (a wheeled robot that does not slip sideways; needs [imu_mount] right) |
                               # fused: a filter weighing the two by their covariances, the yaw bias learnt at rest
 
-    [odometry]                # poses between windows (edge.highrate)
+    [odometry]                # poses between windows (edge.tracking.highrate)
     rate_hz = 50.0            # 0: a pose per window only; at most the sample rate
     blend_s = 0.5             # a window's correction fades in over this
 
@@ -50,7 +50,7 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
     status_interval_s = 1.0
     config_file = ""          # a Zenoh JSON5 config (TLS, mTLS, user/password, access control); the keys above go on top
 
-    [ros2]                    # ROS 2 over Zenoh as rmw_zenoh speaks it (edge.ros2; the ros2 extra)
+    [ros2]                    # ROS 2 over Zenoh as rmw_zenoh speaks it (edge.transport.ros2; the ros2 extra)
     enabled = false
     domain_id = 0             # ROS_DOMAIN_ID
     namespace = ""            # e.g. "/robot1"
@@ -65,7 +65,7 @@ and ``run`` both go through ``load_config`` and ``check_environment``.
     imu_frame = "imu_link"
 
     [records]
-    log_dir = "neurit-logs"   # poses, per-sample track, telemetry (see edge.records)
+    log_dir = "neurit-logs"   # poses, per-sample track, telemetry (see edge.service.records)
     capture = false           # also keep the raw serial bytes, a new capture file per run (neurit-import --format ch110)
     mcap = ""                 # also record IMU, odometry, tf and status as MCAP here (ROS 2 messages; the ros2 extra)
     max_mb = 16.0             # a file is rotated before it passes this size ...
@@ -93,9 +93,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from edge.publish import endpoint_problem, zenoh_config
-from edge.ros_names import fully_qualified
-from edge.trajectory import DIRECTIONS
+from edge.transport.publish import endpoint_problem, zenoh_config
+from edge.transport.ros_names import Ros2Config, fully_qualified
+from edge.tracking.trajectory import DIRECTIONS
 from firmware_io.rotations import quat_from_euler
 
 if sys.version_info >= (3, 11):
@@ -164,22 +164,6 @@ class ZenohConfig:
     shared_memory: bool = False
     status_interval_s: float = 1.0
     config_file: str = ""
-
-
-@dataclass
-class Ros2Config:
-    enabled: bool = False
-    domain_id: int = 0
-    namespace: str = ""
-    node: str = "neurit_edge"
-    odom_topic: str = "odom"
-    tf: bool = True
-    tf_topic: str = "/tf"
-    imu: bool = False
-    imu_topic: str = "imu/data"
-    odom_frame: str = "odom"
-    base_frame: str = "base_link"
-    imu_frame: str = "imu_link"
 
 
 @dataclass

@@ -6,7 +6,7 @@ the server (``foxglove-sdk``, the ``view`` extra) so that Foxglove, opened on
 message:
 
 - ``/neurit/R/pose`` (``foxglove.PoseInFrame``): the pose per window;
-- ``/neurit/R/odom`` (``foxglove.Odometry``): the high-rate odometry (``edge.highrate``),
+- ``/neurit/R/odom`` (``foxglove.Odometry``): the high-rate odometry (``edge.tracking.highrate``),
   twist in the body frame, covariance zero ("unknown": it lives in the ROS 2 messages);
 - ``/neurit/R/trajectory`` (``foxglove.PosesInFrame``): the trajectory so far, from the
   tracks, every ``TRAJECTORY_EVERY``-th sample, the newest ``MAX_TRAJECTORY_POSES`` kept;

@@ -8,7 +8,7 @@ whose files, checksum or declarations do not hold together; ``VelocityModel`` th
 checks the ONNX graph itself against the manifest.
 
 A bundle scored on a dataset also carries a covariance model for its poses (manifest
-``covariance``, ``edge.uncertainty``), fitted on its validation split, with its
+``covariance``, ``edge.tracking.uncertainty``), fitted on its validation split, with its
 calibration; ``Bundle.covariance`` is None for a bundle without one.
 
 A stateful bundle may also carry the step as three stages (manifest ``stages``), each its
@@ -42,8 +42,8 @@ except ImportError:
     except ImportError:
         from hashlib import sha256
 
-from edge.features import FeatureSpec
-from edge.uncertainty import CovarianceError, CovarianceModel
+from edge.tracking.features import FeatureSpec
+from edge.tracking.uncertainty import CovarianceError, CovarianceModel
 
 BUNDLE_FORMAT = "neurit-bundle/1"
 MODEL_FILE = "model.onnx"

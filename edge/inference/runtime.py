@@ -26,8 +26,8 @@ from typing import Callable
 import numpy as np
 import onnxruntime as ort
 
-from edge.bundle import NEXT, Bundle, BundleError, Stage
-from edge.features import FeatureSpec
+from edge.inference.bundle import NEXT, Bundle, BundleError, Stage
+from edge.tracking.features import FeatureSpec
 
 log = logging.getLogger(__name__)
 

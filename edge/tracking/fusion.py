@@ -37,7 +37,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from edge.uncertainty import CovarianceModel
+from edge.tracking.uncertainty import CovarianceModel
 from firmware_io.rotations import wrap_angle
 
 P, PSI, S, B = slice(0, 2), 2, 3, 4
@@ -47,7 +47,7 @@ STATES = 5
 @dataclass(frozen=True)
 class FilterNoise:
     """The filter's noise model, SI units; ``velocity_*`` stand in for a bundle without a
-    covariance model (``edge.uncertainty``; a bundle's own take their place)."""
+    covariance model (``edge.tracking.uncertainty``; a bundle's own take their place)."""
 
     heading_rad_per_sqrt_s: float = 2e-3  # the orientation's yaw noise beyond its bias
     bias_walk_radps_per_sqrt_s: float = 2e-4

@@ -1,8 +1,8 @@
 """Offline replay: the daemon's pipeline over a recording, as fast as it runs.
 
-The recording goes through the CH110 wire format first (``edge.evaluation.track``), so
+The recording goes through the CH110 wire format first (``edge.offline.evaluation.track``), so
 replay sees what the live daemon sees from an emulated CH110 streaming the same
-recording, and it is scored by the one evaluation path (``edge.evaluation``).
+recording, and it is scored by the one evaluation path (``edge.offline.evaluation``).
 """
 from __future__ import annotations
 
@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.evaluation import SequenceResult, evaluate_trajectory, track_windows, trajectory_from_windows
-from edge.pipeline import StepModel, WindowResult
-from edge.records import tum_lines
-from edge.trajectory import Trajectory
-from edge.uncertainty import CovarianceModel
+from edge.offline.evaluation import SequenceResult, evaluate_trajectory, track_windows, trajectory_from_windows
+from edge.tracking.pipeline import StepModel, WindowResult
+from edge.service.records import tum_lines
+from edge.tracking.trajectory import Trajectory
+from edge.tracking.uncertainty import CovarianceModel
 from firmware_io.recording import Recording, wire_samples
 
 log = logging.getLogger(__name__)
@@ -25,7 +25,7 @@ log = logging.getLogger(__name__)
 def replay(model: StepModel, recording: Recording, name: str, alignment: str = "anchor", mcap: Path | None = None,
            covariance: CovarianceModel | None = None, direction: str = "model") -> tuple[Trajectory, SequenceResult | None]:
     """The estimated trajectory, and its evaluation where the recording has ground truth;
-    with ``mcap``, the samples and windows also recorded there (``edge.mcap_record``);
+    with ``mcap``, the samples and windows also recorded there (``edge.transport.mcap_record``);
     ``direction`` as the daemon's ``pipeline.direction``."""
     samples = wire_samples(recording)
     windows = track_windows(model, samples, direction=direction, covariance=covariance)
@@ -41,8 +41,8 @@ def write_mcap(path: Path, samples: np.ndarray, windows: list[WindowResult], cov
                magnetometer: bool) -> None:
     """The replay as the daemon would have recorded it, stamped with the device clock: every
     sample, each window's odometry and tf, and a status per window."""
-    from edge.config import EdgeConfig
-    from edge.mcap_record import McapRecorder  # the ros2 extra
+    from edge.service.config import EdgeConfig
+    from edge.transport.mcap_record import McapRecorder  # the ros2 extra
 
     if covariance is None:
         raise ValueError("--mcap records odometry with a covariance, and this bundle has none "

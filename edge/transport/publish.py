@@ -4,7 +4,7 @@ Key space, under ``neurit/<robot_id>/``:
 
 - ``pose``: the latest pose, once per window; also answered by a queryable.
 - ``track``: every sample's pose of the window.
-- ``odom``: the pose between windows at ``odometry.rate_hz`` (``edge.highrate``).
+- ``odom``: the pose between windows at ``odometry.rate_hz`` (``edge.tracking.highrate``).
 - ``status``: rates, decoder and pipeline counters, latency, power, mode, uptime.
 - ``alive``: a liveliness token while the daemon runs.
 
@@ -13,7 +13,7 @@ schema name (``neurit.pose/2``, ``neurit.track/2``, ``neurit.status/1``) as its 
 Any JSON reader decodes them; times are the device clock in seconds, positions in metres
 in the navigation frame, angles in radians about the vertical, counter-clockwise from x:
 ``heading`` is where the body points (its yaw), ``course`` the direction of motion
-(``edge.trajectory``):
+(``edge.tracking.trajectory``):
 
     neurit.pose/2    {"schema", "robot", "seq", "t", "x", "y", "heading", "course", "speed", "flags"}
     neurit.track/2   {"schema", "robot", "seq", "t": [...], "x": [...], "y": [...], "heading": [...], "flags"}
@@ -38,8 +38,8 @@ import numpy as np
 import zenoh
 
 if TYPE_CHECKING:  # a subscriber needs the schema, not the pipeline
-    from edge.highrate import HighRatePose
-    from edge.pipeline import WindowResult
+    from edge.tracking.highrate import HighRatePose
+    from edge.tracking.pipeline import WindowResult
 
 log = logging.getLogger(__name__)
 

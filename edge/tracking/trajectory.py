@@ -76,7 +76,7 @@ def integrate_velocity(t_s: np.ndarray, vel_mps: np.ndarray, pos0_m: np.ndarray,
 
 # Where a pose's direction of motion comes from (``pipeline.direction``): the model's
 # velocity as it is, the body's heading with the model's speed (``along_heading``), or a
-# filter that weighs the two by their covariances (``edge.fusion``).
+# filter that weighs the two by their covariances (``edge.tracking.fusion``).
 DIRECTIONS = ("model", "heading", "fused")
 
 

@@ -3,7 +3,7 @@
 One MCAP file per segment, profile ``ros2``, schemas ``ros2msg`` (the ``.msg`` text with its
 dependencies), messages CDR: what rosbag2's MCAP storage writes, so ``ros2 bag play -s mcap
 FILE`` and Foxglove open a file directly. Topics are the ROS 2 ones the daemon publishes
-(``edge.ros2``, names resolved in ``ros2.namespace``):
+(``edge.transport.ros2``, names resolved in ``ros2.namespace``):
 
 - ``/imu/data`` (``sensor_msgs/msg/Imu``): every raw sample;
 - ``/odom`` (``nav_msgs/msg/Odometry``) and ``/tf`` (``tf2_msgs/msg/TFMessage``): what the
@@ -29,13 +29,12 @@ import numpy as np
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
-from edge.config import Ros2Config
-from edge.pipeline import WindowResult
-from edge.highrate import OdometryState
-from edge.ros2 import (DIAGNOSTICS, IMU, ODOMETRY, TF_MESSAGE, diagnostics_message, imu_message, message_definition,
+from edge.tracking.pipeline import WindowResult
+from edge.tracking.highrate import OdometryState
+from edge.transport.ros2 import (DIAGNOSTICS, IMU, ODOMETRY, TF_MESSAGE, diagnostics_message, imu_message, message_definition,
                        odometry_message, prepare_serialisers, serialize, tf_message)
-from edge.ros_names import fully_qualified
-from edge.uncertainty import CovarianceModel
+from edge.transport.ros_names import Ros2Config, fully_qualified
+from edge.tracking.uncertainty import CovarianceModel
 
 log = logging.getLogger(__name__)
 

@@ -15,7 +15,7 @@ at once (a jump) but faded out linearly over ``blend_s``: the emitted pose is th
 propagation plus what is left of the correction. ``largest_step_m`` is the largest change
 of the correction between two emitted poses.
 
-Conventions as ``edge.trajectory``: navigation frame, metres, radians, device time in s;
+Conventions as ``edge.tracking.trajectory``: navigation frame, metres, radians, device time in s;
 twist in the body frame (forward, lateral).
 """
 from __future__ import annotations
@@ -25,9 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.pipeline import IDENTITY_QUAT, WindowResult
-from edge.trajectory import body_yaw_rad
-from edge.uncertainty import Extent, extent_of_one
+from edge.tracking.pipeline import IDENTITY_QUAT, WindowResult
+from edge.tracking.trajectory import body_yaw_rad
+from edge.tracking.uncertainty import Extent, extent_of_one
 from firmware_io.rotations import quat_rotate, rotate_planar, rotate_planar_one
 
 VELOCITY_AVERAGE_S = 0.1

@@ -27,7 +27,7 @@ at rest, which the report says):
   tegrastats, RAPL): standby before the model loads and during the timed steps, with
   the energy per window; else ``unavailable``.
 
-The model runs on the backend and precision asked for (``edge.backends``). ``--json``
+The model runs on the backend and precision asked for (``edge.inference.backends``). ``--json``
 prints one object; ``--out DIR`` writes ``profile.json``, ``profile.md`` (the
 paper's power and system-complexity table for this board) and ``latency.png`` (with
 matplotlib, the ``plot`` extra).
@@ -47,17 +47,17 @@ from pathlib import Path
 
 import numpy as np
 
-from edge.backends import Model, open_model
-from edge.bundle import Bundle, load_bundle
-from edge.config import EdgeConfig
-from edge.daemon import retention_policy
-from edge.features import FeatureSpec, sample_features
-from edge.pipeline import Tracker
-from edge.power import Unavailable, open_power
-from edge.process import cpu_name, memory_mb, process_age_s, return_freed_memory, share_one_malloc_arena
-from edge.publish import Publisher, zenoh_config
-from edge.records import Records
-from edge.windowing import window_starts
+from edge.inference.backends import Model, open_model
+from edge.inference.bundle import Bundle, load_bundle
+from edge.service.config import EdgeConfig
+from edge.service.daemon import retention_policy
+from edge.tracking.features import FeatureSpec, sample_features
+from edge.tracking.pipeline import Tracker
+from edge.service.power import Unavailable, open_power
+from edge.service.process import cpu_name, memory_mb, process_age_s, return_freed_memory, share_one_malloc_arena
+from edge.transport.publish import Publisher, zenoh_config
+from edge.service.records import Records
+from edge.tracking.windowing import window_starts
 from firmware_io.decoder import StreamDecoder, decode_capture
 from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
 from firmware_io.recording import read_recording, to_samples

@@ -11,8 +11,8 @@
   how the robot moved meanwhile: the pose carries on from where it was.
 - Poses: velocity integrated with the real timestamps from the last pose; heading the
   body's yaw from the device orientation the velocities are expressed in, turned by the
-  IMU's mounting; course the direction of motion (``edge.trajectory``). With
-  ``direction = "fused"`` a filter (``edge.fusion``) gives position, velocity and heading
+  IMU's mounting; course the direction of motion (``edge.tracking.trajectory``). With
+  ``direction = "fused"`` a filter (``edge.tracking.fusion``) gives position, velocity and heading
   instead, and flags the windows it found at rest ``at_rest``.
 """
 from __future__ import annotations
@@ -27,11 +27,11 @@ from typing import Protocol
 
 import numpy as np
 
-from edge.features import FeatureSpec, FeatureStream
-from edge.fusion import PlanarFilter, RestDetector, noise_for
-from edge.trajectory import DIRECTIONS, along_heading, body_yaw_rad, course_from_motion, integrate_velocity
-from edge.uncertainty import Extent, extent_along
-from edge.windowing import WindowAssembler
+from edge.tracking.features import FeatureSpec, FeatureStream
+from edge.tracking.fusion import PlanarFilter, RestDetector, noise_for
+from edge.tracking.trajectory import DIRECTIONS, along_heading, body_yaw_rad, course_from_motion, integrate_velocity
+from edge.tracking.uncertainty import Extent, extent_along
+from edge.tracking.windowing import WindowAssembler
 from firmware_io.rotations import quat_normalize, quat_rotate, wrap_angle
 
 log = logging.getLogger(__name__)
@@ -66,7 +66,7 @@ class WindowResult:
     heading_rad: np.ndarray  # (L,) the body's yaw
     course_rad: np.ndarray  # (L,) the direction of motion
     gyro_body_radps: np.ndarray  # (L, 3) angular rate in the body frame
-    extent: np.ndarray  # (L, 3) elapsed_s, distance_m, turned_rad since the track started (edge.uncertainty)
+    extent: np.ndarray  # (L, 3) elapsed_s, distance_m, turned_rad since the track started (edge.tracking.uncertainty)
     flags: tuple[str, ...]
     last_arrival_s: float  # host receive time (monotonic) of the window's last sample
     preprocess_ms: float
@@ -165,7 +165,7 @@ class Tracker:
                  covariance: CovarianceModel | None = None) -> None:
         """``mount_quat_bs``: the IMU's mounting, sensor -> body (``ImuMountConfig.quat_bs``).
         ``direction``: one of ``DIRECTIONS``; "fused" weighs the network's velocity by the
-        bundle's ``covariance`` where it has one (``edge.fusion.noise_for``).
+        bundle's ``covariance`` where it has one (``edge.tracking.fusion.noise_for``).
         ``worker``: a single-thread executor (its owner shuts it down) on which the model steps
         while the caller goes on (the daemon keeps decoding and publishing high-rate odometry
         meanwhile); a window then comes out of a later ``push`` or ``poll``, in order, one

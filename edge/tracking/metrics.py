@@ -1,7 +1,7 @@
 """Trajectory error metrics, as the NeurIT paper defines them (Sec. "Evaluation Metrics").
 
 Every function takes an estimate and its ground truth already associated and anchored
-(``edge.evaluation``): the same N sample times ``t_s`` (s), positions ``(N, 2)`` in metres
+(``edge.offline.evaluation``): the same N sample times ``t_s`` (s), positions ``(N, 2)`` in metres
 in one navigation frame, velocities ``(N, 2)`` in m/s, headings ``(N,)`` in radians. Ground truth is the measured
 positions, never positions re-integrated from a smoothed velocity.
 

@@ -1,8 +1,8 @@
 """The model behind the pipeline, chosen by configuration: one Protocol, two backends.
 
-- ``onnxruntime`` (``edge.runtime.VelocityModel``): the CPU provider in CPU mode; in GPU
+- ``onnxruntime`` (``edge.inference.runtime.VelocityModel``): the CPU provider in CPU mode; in GPU
   mode its TensorRT provider, then CUDA.
-- ``tensorrt`` (``edge.tensorrt_backend.TensorRTModel``): TensorRT itself, GPU mode only.
+- ``tensorrt`` (``edge.inference.tensorrt_backend.TensorRTModel``): TensorRT itself, GPU mode only.
 
 The daemon, replay, ``profile`` and the benchmarks call ``open_model`` with the
 configuration's backend, mode and precision; nothing else names a provider.
@@ -13,10 +13,10 @@ import logging
 from concurrent.futures import Executor
 from typing import Protocol
 
-from edge.bundle import Bundle
-from edge.pipeline import StepModel
-from edge.runtime import GpuUnavailable, VelocityModel
-from edge.tensorrt_backend import TensorRTModel
+from edge.inference.bundle import Bundle
+from edge.tracking.pipeline import StepModel
+from edge.inference.runtime import GpuUnavailable, VelocityModel
+from edge.inference.tensorrt_backend import TensorRTModel
 
 log = logging.getLogger(__name__)
 

@@ -18,7 +18,7 @@ checkpoint is the number a bundle and the README report. Each step is its own fu
    the vertical and shifted onto the ground truth by least squares (Umeyama without
    scale, in the plane: evo's ``--align`` for a ground robot). It removes the initial
    heading error; every result says which alignment it used.
-5. ``edge.metrics``: ATE, RTE, PDE, AYE, the course and the heading errors on the associated pair.
+5. ``edge.tracking.metrics``: ATE, RTE, PDE, AYE, the course and the heading errors on the associated pair.
 6. ``evaluate_dataset``: the mean of each metric over sequences (every sequence counts
    once, as in the paper's tables), with the per-sequence results kept.
 """
@@ -28,10 +28,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 import numpy as np
 
-from edge.metrics import METRIC_KEYS, trajectory_metrics
-from edge.pipeline import StepModel, Tracker, WindowResult
-from edge.trajectory import Trajectory, velocity_from_positions
-from edge.uncertainty import CovarianceModel
+from edge.tracking.metrics import METRIC_KEYS, trajectory_metrics
+from edge.tracking.pipeline import StepModel, Tracker, WindowResult
+from edge.tracking.trajectory import Trajectory, velocity_from_positions
+from edge.tracking.uncertainty import CovarianceModel
 from firmware_io.recording import Recording, wire_samples
 from firmware_io.resample import interpolate
 from firmware_io.rotations import interpolate_angle, quat_yaw

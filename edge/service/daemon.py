@@ -2,8 +2,8 @@
 
     read (its own thread) -> decode -> preprocess and step (Tracker) -> integrate -> publish and record
 
-Publishing is our own JSON on Zenoh (``edge.publish``) and, with ``[ros2] enabled``, the same
-poses as ROS 2 odometry and tf on the same Zenoh session, as rmw_zenoh speaks it (``edge.ros2``).
+Publishing is our own JSON on Zenoh (``edge.transport.publish``) and, with ``[ros2] enabled``, the same
+poses as ROS 2 odometry and tf on the same Zenoh session, as rmw_zenoh speaks it (``edge.transport.ros2``).
 
 It starts only with a valid configuration, a loadable bundle and a serial device; it
 checks the stream against the bundle before the first window; it survives the serial
@@ -26,18 +26,18 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from edge.backends import open_model
-from edge.bundle import load_bundle
-from edge.cadence import DecodeBatch, StatusCadence
-from edge.config import ConfigError, EdgeConfig
-from edge.highrate import HighRateOdometry, HighRatePose
-from edge.pipeline import StreamMismatch, Tracker, TrackerFeed, WindowResult, valid_samples
-from edge.power import open_power
-from edge.process import memory_mb, return_freed_memory, share_one_malloc_arena
-from edge.publish import Publisher, RobotIdTaken, zenoh_config
-from edge.records import Records, RetentionPolicy
-from edge.sdnotify import Notifier
-from edge.stamps import SampleStamps
+from edge.inference.backends import open_model
+from edge.inference.bundle import load_bundle
+from edge.service.cadence import DecodeBatch, StatusCadence
+from edge.service.config import ConfigError, EdgeConfig
+from edge.tracking.highrate import HighRateOdometry, HighRatePose
+from edge.tracking.pipeline import StreamMismatch, Tracker, TrackerFeed, WindowResult, valid_samples
+from edge.service.power import open_power
+from edge.service.process import memory_mb, return_freed_memory, share_one_malloc_arena
+from edge.transport.publish import Publisher, RobotIdTaken, zenoh_config
+from edge.service.records import Records, RetentionPolicy
+from edge.service.sdnotify import Notifier
+from edge.service.stamps import SampleStamps
 from firmware_io.decoder import StreamDecoder
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
 from firmware_io.link import SerialLink, SerialReader, check_baud
@@ -279,7 +279,7 @@ class Daemon:
         """The ROS 2 node on the daemon's Zenoh session, or None when ``ros2.enabled`` is false."""
         if not self.config.ros2.enabled:
             return None
-        from edge.ros2 import Ros2Bridge  # the ros2 extra, loaded only when asked for
+        from edge.transport.ros2 import Ros2Bridge  # the ros2 extra, loaded only when asked for
 
         bridge = Ros2Bridge(publisher.session, self.config.ros2, self.bundle.covariance, self.bundle.features.magnetometer)
         log.info("ROS 2 (rmw_zenoh, domain %d): node %s publishing %s", self.config.ros2.domain_id, bridge.node_token_key,
@@ -317,7 +317,7 @@ class Daemon:
         """The MCAP recording of ``records.mcap``, or None when it is not set."""
         if not self.config.records.mcap:
             return None
-        from edge.mcap_record import McapRecorder  # the ros2 extra, loaded only when asked for
+        from edge.transport.mcap_record import McapRecorder  # the ros2 extra, loaded only when asked for
 
         r = self.config.records
         return McapRecorder(Path(r.mcap), self.config.ros2, self.bundle.covariance, self.bundle.features.magnetometer,

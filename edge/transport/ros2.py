@@ -29,7 +29,7 @@ Conventions (REP 103, REP 105): the odometry frame is the navigation frame the m
 velocities are in (origin where tracking started); the pose is planar (z = 0, orientation
 the body's yaw); the twist is in the child frame: forward and lateral velocity, and the
 IMU's angular rate turned into the body frame. Covariances come from the bundle's covariance
-model (``edge.uncertainty``); what the odometry does not estimate (z, roll, pitch and their
+model (``edge.tracking.uncertainty``); what the odometry does not estimate (z, roll, pitch and their
 rates) has variance ``UNOBSERVED_VARIANCE``. The IMU message is the device's own: its frame,
 its orientation (``orientation_covariance`` from the device class, ``-1`` in element 0 when
 the stream has no orientation), rates and specific force in SI units (REP 145), and
@@ -45,11 +45,10 @@ import numpy as np
 import zenoh
 from rosbags.typesys import Stores, get_typestore
 
-from edge.config import Ros2Config
-from edge.highrate import OdometryState
-from edge.pipeline import WindowResult
-from edge.ros_names import fully_qualified, mangle
-from edge.uncertainty import CovarianceModel
+from edge.tracking.highrate import OdometryState
+from edge.tracking.pipeline import WindowResult
+from edge.transport.ros_names import Ros2Config, fully_qualified, mangle
+from edge.tracking.uncertainty import CovarianceModel
 
 log = logging.getLogger(__name__)
 

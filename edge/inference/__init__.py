@@ -1,0 +1,1 @@
+"""The model bundle and the sessions that step it: onnxruntime on CPU or GPU, TensorRT."""
