@@ -31,6 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from edge.inference import MODES
 from edge.inference.bundle import BundleError, load_bundle
 from edge.cli import version
 from edge.service.config import ConfigError, load_config
@@ -45,7 +46,6 @@ _PREFIX = re.compile(r"/[A-Za-z0-9._/-]*")
 ENV_ARGS = {"board": "NEURIT_BOARD", "ssh_port": "NEURIT_SSH_PORT", "ssh_opts": "NEURIT_SSH_OPTS", "prefix": "NEURIT_PREFIX",
             "bundle": "NEURIT_BUNDLE", "config": "NEURIT_CONFIG", "mode": "NEURIT_MODE", "windows": "NEURIT_WINDOWS",
             "paced_windows": "NEURIT_PACED_WINDOWS", "out": "NEURIT_OUT"}
-MODES = ("cpu", "gpu")
 MIN_PROFILE_WINDOWS = 10
 
 

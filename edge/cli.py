@@ -22,8 +22,8 @@ import numpy as np
 import zenoh
 
 from edge.inference.bundle import BundleError, load_bundle
-from edge.service.config import ConfigError, EdgeConfig, apply_overrides, check_environment, load_config
-from edge.tracking.trajectory import DIRECTIONS
+from edge.service.config import (CHOICES, ConfigError, EdgeConfig, apply_overrides, check_environment, default_of, example_toml, help_of,
+                                 load_config)
 
 log = logging.getLogger("neurit-edge")
 
@@ -128,6 +128,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_example_config(args: argparse.Namespace) -> int:
+    """Every key of edge.toml with its default and help (``docs/config.md`` is this output)."""
+    print(example_toml(), end="")
+    return 0
+
+
 def cmd_tum(args: argparse.Namespace) -> int:
     """The records' per-sample track as one TUM trajectory, for evo."""
     from edge.service.records import read_track, tum_lines
@@ -212,9 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
         command.add_argument("--robot-id")
         command.add_argument("--listen", action="append", help="Zenoh endpoint to listen on (repeatable)")
         command.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
-        command.add_argument("--zenoh-mode", choices=("peer", "client"))
+        command.add_argument("--zenoh-mode", choices=CHOICES[("zenoh", "mode")])
         command.add_argument("--log-dir")
-        command.add_argument("--mode", choices=("cpu", "gpu"))
+        command.add_argument("--mode", choices=CHOICES[("model", "mode")])
         command.add_argument("--mcap", help="also record the raw IMU, odometry, tf and status as MCAP here (records.mcap)")
     run.set_defaults(func=cmd_run)
     check.set_defaults(func=cmd_check)
@@ -223,17 +229,19 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--bundle", required=True)
     replay.add_argument("--recording", required=True)
     replay.add_argument("--out", required=True)
-    replay.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
-    replay.add_argument("--backend", choices=("onnxruntime", "tensorrt"), default="onnxruntime")
-    replay.add_argument("--precision", choices=("fp32", "fp16"), default="fp32")
+    replay.add_argument("--mode", choices=CHOICES[("model", "mode")], default=default_of("model", "mode"))
+    replay.add_argument("--backend", choices=CHOICES[("model", "backend")], default=default_of("model", "backend"))
+    replay.add_argument("--precision", choices=CHOICES[("model", "precision")], default=default_of("model", "precision"))
     replay.add_argument("--overwrite", action="store_true")
     replay.add_argument("--mcap", help="also record the samples, odometry, tf and status as MCAP (ROS 2 messages) here")
     replay.add_argument("--align", choices=("anchor", "se2"), default="anchor",
                         help="anchor: ground truth from the same start (default); se2: also fit rotation and shift")
-    replay.add_argument("--direction", choices=DIRECTIONS, default="model",
-                        help="model: the network's velocity (default); heading: its speed along the body's heading; "
-                             "fused: a filter weighing the two by their covariances (edge.tracking.fusion); as the daemon's pipeline.direction")
+    replay.add_argument("--direction", choices=CHOICES[("pipeline", "direction")], default=default_of("pipeline", "direction"),
+                        help=f"as the daemon's pipeline.direction: {help_of('pipeline', 'direction')}")
     replay.set_defaults(func=cmd_replay)
+
+    example = sub.add_parser("example-config", help="print an edge.toml with every key, its default and its help")
+    example.set_defaults(func=cmd_example_config)
 
     tum = sub.add_parser("tum", help="write the records' per-sample track as a TUM trajectory (for evo)")
     tum.add_argument("--log-dir", default="neurit-logs")
@@ -242,16 +250,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     prof = sub.add_parser("profile", help="what a window costs here: model latency, pipeline CPU, memory, power")
     prof.add_argument("--bundle", required=True)
-    prof.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
-    prof.add_argument("--backend", choices=("onnxruntime", "tensorrt"), default="onnxruntime")
-    prof.add_argument("--precision", choices=("fp32", "fp16"), default="fp32", help="fp16: GPU mode")
+    prof.add_argument("--mode", choices=CHOICES[("model", "mode")], default=default_of("model", "mode"))
+    prof.add_argument("--backend", choices=CHOICES[("model", "backend")], default=default_of("model", "backend"))
+    prof.add_argument("--precision", choices=CHOICES[("model", "precision")], default=default_of("model", "precision"),
+                      help=help_of("model", "precision"))
     prof.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (the daemon's model.threads)")
     prof.add_argument("--windows", type=int, default=200, help="timed windows")
     prof.add_argument("--warmup", type=int, default=10)
     prof.add_argument("--paced-windows", type=int, default=20,
                       help="then step this many windows at the device's rate, a window's time apart, as the daemon does (0: none)")
     prof.add_argument("--recording", help="a recording's sequence directory (default: synthetic windows of a robot at rest)")
-    prof.add_argument("--power", choices=("auto", "ina3221", "tegrastats", "rapl"), default="auto")
+    prof.add_argument("--power", choices=CHOICES[("power", "source")], default=default_of("power", "source"))
     prof.add_argument("--allow-cpu-fallback", action="store_true", help="in GPU mode, run on the CPU where no GPU provider runs")
     prof.add_argument("--json", action="store_true", help="print one JSON object")
     prof.add_argument("--out", help="write profile.json, profile.md and latency.png here")
@@ -261,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     watch.add_argument("--robot", help="robot id (default: all)")
     watch.add_argument("--listen", action="append")
     watch.add_argument("--connect", action="append")
-    watch.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer")
+    watch.add_argument("--zenoh-mode", choices=CHOICES[("zenoh", "mode")], default=default_of("zenoh", "mode"))
     watch.add_argument("--no-multicast", action="store_true")
     watch.add_argument("--zenoh-config", help="a Zenoh JSON5 config (TLS certificates, credentials); the flags go on top")
     watch.add_argument("--duration", type=float, help="stop after this many seconds")

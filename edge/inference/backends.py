@@ -13,14 +13,13 @@ import logging
 from concurrent.futures import Executor
 from typing import Protocol
 
+from edge.inference import BACKENDS
 from edge.inference.bundle import Bundle
 from edge.tracking.pipeline import StepModel
 from edge.inference.runtime import GpuUnavailable, VelocityModel
 from edge.inference.tensorrt_backend import TensorRTModel
 
 log = logging.getLogger(__name__)
-
-BACKENDS = ("onnxruntime", "tensorrt")
 
 
 class Model(StepModel, Protocol):

@@ -26,13 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
+from edge.inference import PRECISIONS
 from edge.inference.bundle import NEXT, Bundle, sha256_file, sha256_hex
 from edge.tracking.features import FeatureSpec
 from edge.inference.runtime import GpuUnavailable
 
 log = logging.getLogger(__name__)
 
-PRECISIONS = ("fp32", "fp16")
 _H2D, _D2H = 1, 2
 _ATTR_CC_MAJOR, _ATTR_CC_MINOR = 75, 76
 

@@ -1,82 +1,14 @@
 """``edge.toml``: the daemon's configuration, validated before anything starts.
 
-Every key has a default; a file only states what differs. An unknown key, a value of the
-wrong type, a number that is not finite or outside its bounds (``BOUNDS``), a robot id
-outside ``ROBOT_ID_RULE``, a bundle that is not there, a serial port that is not a
-terminal device, a Zenoh endpoint Zenoh cannot use, or a log directory that cannot be
-written is a ``ConfigError`` whose one-line message names the key or the path. ``check``
+Every key has a default; a file only states what differs. Each key is declared once, in the
+section dataclasses below (``setting``: its default, help, and choices or bounds where it
+has them); the validation (``CHOICES``, ``BOUNDS``), the command line's choices and the
+example with every key (``example_toml``, in ``docs/config.md``) are derived from there.
+An unknown key, a value of the wrong type, a number that is not finite or outside its
+bounds, a robot id outside ``ROBOT_ID_RULE``, a bundle that is not there, a serial port that
+is not a terminal device, a Zenoh endpoint Zenoh cannot use, or a log directory that cannot
+be written is a ``ConfigError`` whose one-line message names the key or the path. ``check``
 and ``run`` both go through ``load_config`` and ``check_environment``.
-
-    [serial]
-    port = "/dev/ttyUSB0"     # device path or a symlink to one
-    baud = 921600
-    rate_hz = 200             # what the device is set to stream
-    configure = false         # send rate and baud commands at start
-    stall_s = 1.0             # connected without frames this long: the stream has stalled ...
-    restart_stalled = true    # ... and the daemon re-enables the device's output (both firmware generations)
-
-    [model]
-    bundle = "models/default"
-    mode = "cpu"              # cpu | gpu
-    backend = "onnxruntime"   # onnxruntime (CPU; in gpu mode its TensorRT, then CUDA provider) | tensorrt (engines built and cached here)
-    precision = "fp32"        # fp32 | fp16 (GPU mode)
-    threads = 1               # onnxruntime intra-op threads in CPU mode
-    allow_cpu_fallback = false
-    trt_cache_dir = ""        # where TensorRT engines are cached (default ~/.cache/neurit/tensorrt)
-
-    [pipeline]
-    fill_max_s = 0.05         # gaps up to this are interpolated; longer ones reset the state
-    window_timeout_s = 30.0   # no window this long: systemd watchdog pings stop, so systemd restarts the daemon
-    direction = "model"       # model: the network's velocity | heading: its speed along the body's heading
-                              # (a wheeled robot that does not slip sideways; needs [imu_mount] right) |
-                              # fused: a filter weighing the two by their covariances, the yaw bias learnt at rest
-
-    [odometry]                # poses between windows (edge.tracking.highrate)
-    rate_hz = 50.0            # 0: a pose per window only; at most the sample rate
-    blend_s = 0.5             # a window's correction fades in over this
-
-    [imu_mount]               # the IMU's orientation on the body (base_link), as a URDF joint's rpy
-    roll_deg = 0.0
-    pitch_deg = 0.0
-    yaw_deg = 0.0             # e.g. 90 for a board whose x axis points to the robot's left
-
-    [zenoh]
-    robot_id = "robot"        # keys live under neurit/<robot_id>/
-    mode = "peer"             # peer | client
-    listen = []               # e.g. ["tcp/0.0.0.0:7447"]
-    connect = []              # e.g. ["tcp/192.168.1.10:7447"] (a router, in client mode)
-    multicast_scouting = true
-    shared_memory = false     # Zenoh's shared-memory transport to peers on this host: ~27 MB more resident memory
-    status_interval_s = 1.0
-    config_file = ""          # a Zenoh JSON5 config (TLS, mTLS, user/password, access control); the keys above go on top
-
-    [ros2]                    # ROS 2 over Zenoh as rmw_zenoh speaks it (edge.transport.ros2; the ros2 extra)
-    enabled = false
-    domain_id = 0             # ROS_DOMAIN_ID
-    namespace = ""            # e.g. "/robot1"
-    node = "neurit_edge"
-    odom_topic = "odom"       # nav_msgs/msg/Odometry; relative names resolve in the namespace
-    tf = true                 # also the odom -> base_link transform ...
-    tf_topic = "/tf"          # ... on this topic (tf2_msgs/msg/TFMessage)
-    imu = false               # also every raw sample as sensor_msgs/msg/Imu ...
-    imu_topic = "imu/data"    # ... on this topic
-    odom_frame = "odom"
-    base_frame = "base_link"
-    imu_frame = "imu_link"
-
-    [records]
-    log_dir = "neurit-logs"   # poses, per-sample track, telemetry (see edge.service.records)
-    capture = false           # also keep the raw serial bytes, a new capture file per run (neurit-import --format ch110)
-    mcap = ""                 # also record IMU, odometry, tf and status as MCAP here (ROS 2 messages; the ros2 extra)
-    max_mb = 16.0             # a file is rotated before it passes this size ...
-    max_age_h = 24.0          # ... or this age
-    keep = 8                  # files kept per stream: at most 4 x keep x max_mb on disk
-    min_free_mb = 256.0       # nothing is written while the disk has less free space
-
-    [power]
-    source = "auto"           # auto | ina3221 | tegrastats | rapl | none
-    sysfs_root = "/sys"
-    tegrastats = "tegrastats"
 """
 from __future__ import annotations
 
@@ -93,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from edge.inference import BACKENDS, MODES, PRECISIONS
 from edge.transport.publish import endpoint_problem, zenoh_config
 from edge.transport.ros_names import Ros2Config, fully_qualified
 from edge.tracking.trajectory import DIRECTIONS
@@ -108,45 +41,62 @@ class ConfigError(ValueError):
     pass
 
 
+def setting(default, help: str, *, choices: tuple | None = None, bounds: tuple | None = None):
+    """A key of ``edge.toml``: its default, its one-line help, and what values it takes."""
+    metadata = {"help": help} | ({"choices": tuple(choices)} if choices else {}) | ({"bounds": bounds} if bounds else {})
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=metadata)
+    return field(default=default, metadata=metadata)
+
+
 @dataclass
 class SerialConfig:
-    port: str = "/dev/ttyUSB0"
-    baud: int = 921600
-    rate_hz: int = 200
-    configure: bool = False
-    stall_s: float = 1.0
-    restart_stalled: bool = True
+    port: str = setting("/dev/ttyUSB0", "device path or a symlink to one")
+    baud: int = setting(921600, "the link's baud rate", bounds=(300, 4_000_000))
+    rate_hz: int = setting(200, "what the device is set to stream", bounds=(1, 1000))
+    configure: bool = setting(False, "send rate and baud commands at start")
+    stall_s: float = setting(1.0, "connected without frames this long: the stream has stalled ...", bounds=(0.2, 60.0))
+    restart_stalled: bool = setting(True, "... and the daemon re-enables the device's output (both firmware generations)")
 
 
 @dataclass
 class ModelConfig:
-    bundle: str = "models/default"
-    mode: str = "cpu"
-    backend: str = "onnxruntime"
-    precision: str = "fp32"
-    threads: int = 1
-    allow_cpu_fallback: bool = False
-    trt_cache_dir: str = ""
+    bundle: str = setting("models/default", "the bundle directory: model.onnx and manifest.json")
+    mode: str = setting("cpu", "where the model runs", choices=MODES)
+    backend: str = setting("onnxruntime", "onnxruntime (CPU; in gpu mode its TensorRT, then CUDA provider) | "
+                           "tensorrt (engines built and cached here)", choices=BACKENDS)
+    precision: str = setting("fp32", "fp16 in GPU mode only", choices=PRECISIONS)
+    threads: int = setting(1, "onnxruntime intra-op threads in CPU mode", bounds=(1, 256))
+    allow_cpu_fallback: bool = setting(False, "GPU mode without a GPU runs on the CPU instead of refusing")
+    trt_cache_dir: str = setting("", "where TensorRT engines are cached (default ~/.cache/neurit/tensorrt)")
 
 
 @dataclass
 class PipelineConfig:
-    fill_max_s: float = 0.05
-    window_timeout_s: float = 30.0
-    direction: str = "model"
+    fill_max_s: float = setting(0.05, "gaps up to this are interpolated; longer ones reset the state", bounds=(0.0, 10.0))
+    window_timeout_s: float = setting(30.0, "no window this long: systemd watchdog pings stop, so systemd restarts the daemon",
+                                      bounds=(1.0, 86400.0))
+    direction: str = setting("model", "model: the network's velocity | heading: its speed along the body's heading "
+                             "(a wheeled robot that does not slip sideways; needs [imu_mount] right) | fused: a filter "
+                             "weighing the two by their covariances, the yaw bias learnt at rest", choices=DIRECTIONS)
 
 
 @dataclass
 class OdometryConfig:
-    rate_hz: float = 50.0
-    blend_s: float = 0.5
+    """Poses between windows (edge.tracking.highrate)."""
+
+    rate_hz: float = setting(50.0, "0: a pose per window only; at most the sample rate", bounds=(0.0, 1000.0))
+    blend_s: float = setting(0.5, "a window's correction fades in over this", bounds=(0.0, 10.0))
 
 
 @dataclass
 class ImuMountConfig:
-    roll_deg: float = 0.0
-    pitch_deg: float = 0.0
-    yaw_deg: float = 0.0
+    """The IMU's orientation on the body (base_link), as a URDF joint's rpy."""
+
+    roll_deg: float = setting(0.0, "about the body's x axis", bounds=(-180.0, 180.0))
+    pitch_deg: float = setting(0.0, "about its y axis", bounds=(-90.0, 90.0))
+    yaw_deg: float = setting(0.0, "about its z axis, e.g. 90 for a board whose x axis points to the robot's left",
+                             bounds=(-180.0, 180.0))
 
     @property
     def quat_bs(self) -> np.ndarray:
@@ -156,32 +106,32 @@ class ImuMountConfig:
 
 @dataclass
 class ZenohConfig:
-    robot_id: str = "robot"
-    mode: str = "peer"
-    listen: list[str] = field(default_factory=list)
-    connect: list[str] = field(default_factory=list)
-    multicast_scouting: bool = True
-    shared_memory: bool = False
-    status_interval_s: float = 1.0
-    config_file: str = ""
+    robot_id: str = setting("robot", "keys live under neurit/<robot_id>/")
+    mode: str = setting("peer", "how the session joins", choices=("peer", "client"))
+    listen: list[str] = setting([], 'e.g. ["tcp/0.0.0.0:7447"]')
+    connect: list[str] = setting([], 'e.g. ["tcp/192.168.1.10:7447"] (a router, in client mode)')
+    multicast_scouting: bool = setting(True, "find peers on the local network by multicast")
+    shared_memory: bool = setting(False, "Zenoh's shared-memory transport to peers on this host: tens of MB more resident memory")
+    status_interval_s: float = setting(1.0, "how often the status goes out", bounds=(0.05, 3600.0))
+    config_file: str = setting("", "a Zenoh JSON5 config (TLS, mTLS, user/password, access control); the keys above go on top")
 
 
 @dataclass
 class RecordsConfig:
-    log_dir: str = "neurit-logs"
-    capture: bool = False
-    mcap: str = ""
-    max_mb: float = 16.0
-    max_age_h: float = 24.0
-    keep: int = 8
-    min_free_mb: float = 256.0
+    log_dir: str = setting("neurit-logs", "poses, per-sample track, telemetry (see edge.service.records)")
+    capture: bool = setting(False, "also keep the raw serial bytes, a new capture file per run (neurit-import --format ch110)")
+    mcap: str = setting("", "also record IMU, odometry, tf and status as MCAP here (ROS 2 messages; the ros2 extra)")
+    max_mb: float = setting(16.0, "a file is rotated before it passes this size ...", bounds=(0.001, 65536.0))
+    max_age_h: float = setting(24.0, "... or this age", bounds=(0.001, 8760.0))
+    keep: int = setting(8, "files kept per stream: at most 4 x keep x max_mb on disk", bounds=(1, 10000))
+    min_free_mb: float = setting(256.0, "nothing is written while the disk has less free space", bounds=(0.0, 1e7))
 
 
 @dataclass
 class PowerConfig:
-    source: str = "auto"
-    sysfs_root: str = "/sys"
-    tegrastats: str = "tegrastats"
+    source: str = setting("auto", "the power sensor", choices=("auto", "ina3221", "tegrastats", "rapl", "none"))
+    sysfs_root: str = setting("/sys", "where the INA3221 and RAPL sensors are read")
+    tegrastats: str = setting("tegrastats", "the tegrastats program")
 
 
 @dataclass
@@ -197,34 +147,50 @@ class EdgeConfig:
     power: PowerConfig = field(default_factory=PowerConfig)
 
 
-CHOICES = {
-    ("model", "mode"): ("cpu", "gpu"),
-    ("model", "backend"): ("onnxruntime", "tensorrt"),
-    ("model", "precision"): ("fp32", "fp16"),
-    ("zenoh", "mode"): ("peer", "client"),
-    ("power", "source"): ("auto", "ina3221", "tegrastats", "rapl", "none"),
-    ("pipeline", "direction"): DIRECTIONS,
-}
+SECTIONS = {f.name: f.default_factory for f in dataclasses.fields(EdgeConfig)}
+CHOICES = {(section, f.name): f.metadata["choices"] for section, cls in SECTIONS.items()
+           for f in dataclasses.fields(cls) if "choices" in f.metadata}
+BOUNDS = {(section, f.name): f.metadata["bounds"] for section, cls in SECTIONS.items()
+          for f in dataclasses.fields(cls) if "bounds" in f.metadata}
 
-BOUNDS = {
-    ("serial", "baud"): (300, 4_000_000),
-    ("serial", "rate_hz"): (1, 1000),
-    ("serial", "stall_s"): (0.2, 60.0),
-    ("pipeline", "window_timeout_s"): (1.0, 86400.0),
-    ("model", "threads"): (1, 256),
-    ("pipeline", "fill_max_s"): (0.0, 10.0),
-    ("zenoh", "status_interval_s"): (0.05, 3600.0),
-    ("records", "max_mb"): (0.001, 65536.0),
-    ("records", "max_age_h"): (0.001, 8760.0),
-    ("records", "keep"): (1, 10000),
-    ("records", "min_free_mb"): (0.0, 1e7),
-    ("ros2", "domain_id"): (0, 232),
-    ("odometry", "rate_hz"): (0.0, 1000.0),
-    ("odometry", "blend_s"): (0.0, 10.0),
-    ("imu_mount", "roll_deg"): (-180.0, 180.0),
-    ("imu_mount", "pitch_deg"): (-90.0, 90.0),
-    ("imu_mount", "yaw_deg"): (-180.0, 180.0),
-}
+
+def _field(section: str, key: str) -> dataclasses.Field:
+    return next(f for f in dataclasses.fields(SECTIONS[section]) if f.name == key)
+
+
+def default_of(section: str, key: str):
+    """A key's default, for the command line's flags."""
+    return _field(section, key).default
+
+
+def help_of(section: str, key: str) -> str:
+    return _field(section, key).metadata["help"]
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+def example_toml() -> str:
+    """Every key with its default and help, as an ``edge.toml`` would state it."""
+    lines = []
+    for section, cls in SECTIONS.items():
+        lines.append(f"[{section}]" + (f"  # {cls.__doc__.strip()}" if cls.__doc__ and not cls.__doc__.startswith(cls.__name__ + "(") else ""))
+        for f in dataclasses.fields(cls):
+            default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+            help = f.metadata["help"]
+            if "choices" in f.metadata and " | " not in help:
+                help += f" ({' | '.join(f.metadata['choices'])})"
+            lines.append(f"{f.name} = {_toml_value(default)}  # {help}")
+        lines.append("")
+    return "\n".join(lines)
+
 
 ROBOT_ID_RULE = "1 to 64 characters: letters, digits, _ and -, starting with a letter or digit"
 _ROBOT_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")

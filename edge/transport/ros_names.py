@@ -6,23 +6,30 @@ ros2 extra, and so that transport takes its settings from here rather than from 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+
+def _key(default, help: str, **limits):
+    """A key of ``[ros2]``, declared as ``edge.service.config.setting`` declares the others."""
+    return field(default=default, metadata={"help": help, **limits})
 
 
 @dataclass
 class Ros2Config:
-    enabled: bool = False
-    domain_id: int = 0
-    namespace: str = ""
-    node: str = "neurit_edge"
-    odom_topic: str = "odom"
-    tf: bool = True
-    tf_topic: str = "/tf"
-    imu: bool = False
-    imu_topic: str = "imu/data"
-    odom_frame: str = "odom"
-    base_frame: str = "base_link"
-    imu_frame: str = "imu_link"
+    """ROS 2 over Zenoh as rmw_zenoh speaks it (edge.transport.ros2; the ros2 extra)."""
+
+    enabled: bool = _key(False, "publish odometry (and tf, the IMU) as ROS 2 messages")
+    domain_id: int = _key(0, "ROS_DOMAIN_ID", bounds=(0, 232))
+    namespace: str = _key("", 'e.g. "/robot1"')
+    node: str = _key("neurit_edge", "the node's name")
+    odom_topic: str = _key("odom", "nav_msgs/msg/Odometry; relative names resolve in the namespace")
+    tf: bool = _key(True, "also the odom -> base_link transform ...")
+    tf_topic: str = _key("/tf", "... on this topic (tf2_msgs/msg/TFMessage)")
+    imu: bool = _key(False, "also every raw sample as sensor_msgs/msg/Imu ...")
+    imu_topic: str = _key("imu/data", "... on this topic")
+    odom_frame: str = _key("odom", "the odometry's frame")
+    base_frame: str = _key("base_link", "the body's frame")
+    imu_frame: str = _key("imu_link", "the IMU's frame")
 
 
 def fully_qualified(namespace: str, name: str) -> str:
