@@ -11,22 +11,9 @@ from edge.tracking.highrate import HighRateOdometry, highrate_track
 from edge.tracking.pipeline import Tracker
 from firmware_io.rotations import quat_about_z
 from firmware_io.schema import empty_samples
+from test_pipeline import ScriptedModel
 
 SPEC = FeatureSpec(magnetometer=False)
-
-
-class ScriptedModel:
-    """Velocities the test chooses, one array per window."""
-
-    def __init__(self, velocities) -> None:
-        self.features = SPEC
-        self._velocities = iter(velocities)
-
-    def step(self, window: np.ndarray) -> np.ndarray:
-        return next(self._velocities)
-
-    def reset(self) -> None:
-        pass
 
 
 def stream(yaw_rad: np.ndarray, vibration_mps2: float, seed: int = 0) -> np.ndarray:
@@ -52,9 +39,9 @@ def test_at_rest_the_filter_learns_the_yaw_drift_as_a_bias_and_holds_the_heading
     drift = 0.01 * np.arange(n) / SPEC.rate_hz
     samples = stream(0.3 + drift, vibration_mps2=0.0)
     still = [np.zeros((SPEC.window, 2), np.float32)] * windows
-    tracker = Tracker(ScriptedModel(still), direction="fused")
+    tracker = Tracker(ScriptedModel(SPEC, still), direction="fused")
     fused = tracker.push(samples)
-    plain = Tracker(ScriptedModel(still)).push(samples)
+    plain = Tracker(ScriptedModel(SPEC, still)).push(samples)
     assert len(fused) == windows and all("at_rest" in w.flags for w in fused)
     assert tracker._filter.bias_radps == pytest.approx(0.01, rel=0.05)
     assert abs(fused[-1].heading_rad[-1] - 0.3) < 0.05 < abs(plain[-1].heading_rad[-1] - 0.3)
@@ -98,7 +85,7 @@ def test_high_rate_poses_turn_with_the_fused_heading():
     n = windows * SPEC.window
     samples = stream(0.3 + 0.01 * np.arange(n) / SPEC.rate_hz, vibration_mps2=0.0)
     still = [np.zeros((SPEC.window, 2), np.float32)] * windows
-    results = Tracker(ScriptedModel(still), direction="fused").push(samples)
+    results = Tracker(ScriptedModel(SPEC, still), direction="fused").push(samples)
     poses = highrate_track(HighRateOdometry(50.0, SPEC.rate_hz), samples, results)
     last = results[-2]  # the last window applied before the final poses
     after = [p for p in poses if last.t_s[-1] < p.t_s <= results[-1].t_s[0]]
