@@ -13,6 +13,7 @@ import logging
 import sys
 
 from benchmarks import accuracy, step_latency
+from firmware_io.logs import setup_logging
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -23,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     step_latency.add_arguments(sub.add_parser("latency", help="the model step: PyTorch eager, onnxruntime fp32 and int8, the floor",
                                               description=step_latency.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    setup_logging()
     if args.command == "latency":
         return step_latency.run(args)
     if args.budget_min <= 0 or args.jobs < 1:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +25,7 @@ from edge.inference.runtime import VelocityModel
 from edge.tracking.uncertainty import calibration
 from export.covariance import sequence_errors
 from firmware_io.recording import list_sequences, read_recording
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--splits", nargs="+", default=["test-seen", "test-unseen"])
     parser.add_argument("--no-write", action="store_true", help="print only; leave benchmarks/results alone")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    setup_logging()
     bundle = load_bundle(args.bundle)
     if bundle.covariance is None:
         log.error("%s ships no covariance model: rescore it on a dataset first (neurit-export --rescore)", args.bundle)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import sys
 import threading
 import time
 from pathlib import Path
@@ -35,6 +34,7 @@ from edge.tracking.pipeline import valid_samples
 from firmware_io.decoder import StreamDecoder
 from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
 from firmware_io.recording import list_sequences, read_recording, wire_samples
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--configs", nargs="+", choices=sorted(CONFIGS), default=list(CONFIGS))
     parser.add_argument("--no-write", action="store_true", help="print only; leave benchmarks/results alone")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    setup_logging()
     sequence = list_sequences(args.data, "test-unseen")[0]
     cases = {}
     for name in args.configs:

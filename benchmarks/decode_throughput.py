@@ -17,6 +17,7 @@ from benchmarks.report import write_result
 from firmware_io.decoder import StreamDecoder, decode_capture
 from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
 from firmware_io.schema import empty_samples
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-save", action="store_true")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    setup_logging()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 

@@ -25,6 +25,7 @@ from edge.offline.evaluation import evaluate_trajectory, track_windows, trajecto
 from edge.inference.runtime import VelocityModel
 from edge.tracking.trajectory import DIRECTIONS
 from firmware_io.recording import read_split, wire_samples
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bundles", type=Path, nargs="+", required=True)
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    setup_logging()
     with ProcessPoolExecutor(args.jobs) as pool:
         results = dict(zip((bundle_name(b) for b in args.bundles), pool.map(score, args.bundles, [args.data] * len(args.bundles))))
     for name, result in results.items():

@@ -41,6 +41,7 @@ from firmware_io.decoder import StreamDecoder, decode_capture
 from firmware_io.protocol import encode_imusol_frames
 from firmware_io.recording import read_recording
 from firmware_io.schema import empty_samples
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger("benchmarks.faults")
 
@@ -271,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fuzz", type=int, default=1_000_000, help="random decoder inputs (0: no fuzzing)")
     parser.add_argument("--only", action="append", help="run only these cases (repeatable)")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    setup_logging()
     with tempfile.TemporaryDirectory(prefix="neurit-faults-") as tmp:
         root = Path(tmp)
         recording = root / "sequence"

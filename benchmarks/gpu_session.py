@@ -65,6 +65,7 @@ from export.onnx_export import export_bundle, load_checkpoint, recording_windows
 from export.train import main as train_main
 from firmware_io.recording import list_sequences
 from sim.generate import generate_dataset
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger("gpu-session")
 
@@ -234,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--windows-per-step", type=int, default=2)
     parser.add_argument("--lr", type=float, default=5e-4)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    setup_logging()
     results = run(args)
     failed = [name for name, value in results.items() if isinstance(value, dict) and "failed" in value]
     log.info("wrote %s%s", args.out / SESSION_FILE, f"; failed: {', '.join(failed)}" if failed else "")

@@ -31,6 +31,7 @@ from firmware_io.rotations import quat_yaw, vertical_in_sensor
 from sim.attitude import estimate_orientation
 from sim.groundtruth import heading_drift, to_enu
 from sim.importers import read_morpinet
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--morpinet", type=Path, required=True, help="a MoRPINet checkout (or its dataset/syncdata)")
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    setup_logging()
     logging.getLogger("sim").setLevel(logging.WARNING)
     data = syncdata(args.morpinet)
     biases = {unit: calibrate(data, unit)["bias_radps"] for unit in UNITS}

@@ -31,6 +31,7 @@ from edge.tracking.highrate import HighRateOdometry, highrate_track
 from edge.tracking.trajectory import Trajectory
 from firmware_io.recording import list_sequences, read_recording, wire_samples
 from firmware_io.rotations import rotate_planar
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--live-s", type=float, default=60.0, help="seconds of the live daemon (0: skip)")
     parser.add_argument("--live-sequence", type=Path, help="the recording the emulator streams (default: the first test-unseen)")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    setup_logging()
     result = {"rate_hz": args.rate, "blend_s": args.blend_s,
               "accuracy": accuracy(args.bundle, args.data, args.splits, args.rate, args.blend_s)}
     if args.live_s > 0:

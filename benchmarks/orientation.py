@@ -32,6 +32,7 @@ from sim.attitude import AttitudeConfig, estimate_orientation, still_windows, tr
 from sim.fusion import mahony
 from sim.generate import SequenceSpec, robot_constants, simulate_with_sensor
 from sim.imu import IMU_PROFILES, measured_vertical
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=3, help="runs, one building after another (A, B, C, A, ...)")
     parser.add_argument("--robot-seed", type=int, default=0, help="the consumer unit (its biases, mounting, coefficients)")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging()
 
     runs = [run_sequence("ABC"[i % 3], 100 + i, args.duration, args.robot_seed) for i in range(args.runs)]
     names = list(runs[0]["systems"])

@@ -35,6 +35,7 @@ from benchmarks.report import RESULTS_DIR, write_result
 from firmware_io.rotations import angle_between_rad, quat_yaw, vertical_in_sensor
 from sim.groundtruth import heading_drift
 from sim.importers import import_recording
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=2, help="processes (default 2)")
     parser.add_argument("--no-write", action="store_true", help="print, do not write benchmarks/results/")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    setup_logging()
     logging.getLogger("sim.importers").setLevel(logging.WARNING)
     if set(args.units) - set(UNITS) or set(args.trajectories) - set(TRAJECTORIES):
         parser.error(f"--units from {''.join(UNITS)} (unit 5 is held out), --trajectories from {TRAJECTORIES}")

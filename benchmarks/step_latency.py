@@ -73,6 +73,7 @@ from edge.tracking.features import FeatureSpec
 from edge.inference.runtime import VelocityModel, session_options
 from export.model import CONFIGS, TFBRT, TFBRTConfig
 from export.onnx_export import StagedGraphs, export_bundle, export_onnx, load_checkpoint, quantise_int8, recording_windows, score_bundle, stream_stages
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -347,7 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    setup_logging()
     return run(args)
 
 

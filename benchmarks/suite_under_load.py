@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 from benchmarks.report import write_result
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--logs", type=Path, default=Path("out/suite-under-load"), help="where each run's output goes")
     parser.add_argument("--no-write", action="store_true", help="print the result, do not write benchmarks/results/")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    setup_logging()
     if args.runs < 1 or args.hogs < 0:
         parser.error("--runs must be at least 1 and --hogs at least 0")
     command = args.command.split() if args.command else ["make", "--no-print-directory", "test-fast" if args.fast else "test"]

@@ -35,6 +35,7 @@ from edge.inference import MODES
 from edge.inference.bundle import BundleError, load_bundle
 from edge.cli import version
 from edge.service.config import ConfigError, load_config
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger("neurit-deploy")
 
@@ -245,7 +246,7 @@ def from_environment(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s", stream=sys.stderr)
+    setup_logging()
     try:
         if args.from_env:
             from_environment(args)

@@ -24,6 +24,7 @@ import zenoh
 from edge.inference.bundle import BundleError, load_bundle
 from edge.service.config import (CHOICES, ConfigError, EdgeConfig, apply_overrides, check_environment, default_of, example_toml, help_of,
                                  load_config)
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger("neurit-edge")
 
@@ -285,8 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    setup_logging(args.verbose)
     return args.func(args)
 
 

@@ -48,6 +48,7 @@ from export.architectures import build_network, config_from_dict
 from export.covariance import covariance_report, fit_covariance
 from export.model import STATE_KEYS_NAMES, TOKEN_KEYS_NAMES, StateKeysStage, StateStage, StepModule, VelocityStage, parameter_count
 from firmware_io.recording import SPLITS, list_sequences, read_recording, read_split, wire_samples
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger("neurit-export")
 
@@ -460,7 +461,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fine-tuning-checkpoint", type=Path, metavar="PATH",
                         help="also write the checkpoint's weights, without optimiser state, for neurit-train --init")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    setup_logging()
     if args.rescore:
         if args.checkpoint or args.out or not args.data:
             parser.error("--rescore BUNDLE_DIR takes --data DIR and no checkpoint or --out")

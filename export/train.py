@@ -49,6 +49,7 @@ from export.data import DataError, RandomWindowBatcher, StreamBatcher, fit_featu
 from export.evaluate import validate
 from export.losses import LOSSES, CoVWeighting, training_losses
 from export.model import parameter_count
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger("neurit-train")
 
@@ -435,7 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    setup_logging()
     if args.budget_min is not None and not args.budget_min > 0:
         log.error("--budget-min must be a positive number of minutes, not %s", args.budget_min)
         return 2

@@ -19,6 +19,7 @@ from firmware_io.emulator import Ch110Emulator, FaultSpec, FaultSpecError
 from firmware_io.link import DEFAULT_BAUD, SerialLink, check_baud
 from firmware_io.recording import RecordingError, read_recording
 from firmware_io.schema import column_names, table_rows
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger("neurit-ch110")
 
@@ -167,11 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-        stream=sys.stderr,
-    )
+    setup_logging(args.verbose)
     return args.func(args)
 
 

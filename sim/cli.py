@@ -11,6 +11,7 @@ from pathlib import Path
 from firmware_io.recording import RecordingError, read_recording
 from sim.generate import PRESETS, generate_dataset
 from sim.imu import IMU_PROFILES
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger("neurit-sim")
 
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     plot.add_argument("--out", type=Path, required=True)
     plot.set_defaults(func=cmd_plot)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    setup_logging()
     return args.func(args)
 
 

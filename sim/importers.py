@@ -95,6 +95,7 @@ from sim.fusion import mahony
 from sim.groundtruth import (GT_FRAMES, GroundTruthFrameError, estimate_clock_offset, fit_heading, groundtruth_yaw_rate,
                              held_rows, to_enu, vertical_rate)
 from sim.plausibility import CHECKS, ImplausibleData, check_heading_residual, check_imu, sample_rate_hz
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -644,7 +645,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="the unit's gyro bias in deg/s from a calibration (sensor axes), where no still period starts the run")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s", stream=sys.stderr)
+    setup_logging()
     try:
         recording = import_recording(args.format, args.src, args.rate, args.fusion, args.source_rate, frozenset(args.allow),
                                      args.gt_frame, args.groundtruth, args.gt_clock_offset,

@@ -25,6 +25,7 @@ from edge.service.records import read_json_lines
 from edge.offline.replay import metrics_line, plot_paths
 from edge.tracking.trajectory import Trajectory
 from firmware_io.recording import read_recording
+from firmware_io.logs import setup_logging
 
 log = logging.getLogger("neurit-demo")
 
@@ -152,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--speed", type=float, default=4.0, help="emulator time scale")
     parser.add_argument("--faults", help="emulator fault spec, e.g. garbage=0.01,crc=0.005")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", stream=sys.stderr)
+    setup_logging()
     started = time.monotonic()
     try:
         summary = run_demo(args.recording, args.bundle.resolve(), args.work.resolve(), args.speed, args.faults)
