@@ -13,14 +13,11 @@ schema name (``neurit.pose/2``, ``neurit.track/2``, ``neurit.status/1``) as its 
 Any JSON reader decodes them; times are the device clock in seconds, positions in metres
 in the navigation frame, angles in radians about the vertical, counter-clockwise from x:
 ``heading`` is where the body points (its yaw), ``course`` the direction of motion
-(``edge.tracking.trajectory``):
-
-    neurit.pose/2    {"schema", "robot", "seq", "t", "x", "y", "heading", "course", "speed", "flags"}
-    neurit.track/2   {"schema", "robot", "seq", "t": [...], "x": [...], "y": [...], "heading": [...], "flags"}
-    neurit.odom/1    {"schema", "robot", "t", "x", "y", "heading", "forward", "lateral", "yaw_rate", "correction"}
-                     (forward and lateral velocity in the body frame, m/s; yaw rate rad/s;
-                     correction: m of the last window's correction still being faded in)
-    neurit.status/1  {"schema", "robot", "uptime_s", "mode", ...}
+(``edge.tracking.trajectory``). Each message's fields are declared once, in ``FIELDS``: the
+builders fill exactly those, ``message_problem`` checks them, and the examples in
+``docs/daemon.md`` are tested against them. In ``neurit.odom/1`` forward and lateral are the
+velocity in the body frame (m/s), yaw_rate in rad/s, correction the metres of the last
+window's correction still being faded in.
 
 Publishers use congestion control DROP: with no listener or a slow one, a put returns at
 once and the pipeline never waits on the network.
@@ -172,27 +169,35 @@ def _flags(value) -> bool:
     return isinstance(value, list) and all(isinstance(v, str) for v in value)
 
 
-_POSE_FIELDS = {"robot": lambda v: isinstance(v, str), "seq": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
-                "t": _is_number, "x": _is_number, "y": _is_number, "heading": _is_number, "course": _is_number,
-                "speed": _is_number, "flags": _flags}
-_TRACK_FIELDS = {"robot": _POSE_FIELDS["robot"], "seq": _POSE_FIELDS["seq"], "t": _numbers, "x": _numbers, "y": _numbers,
-                 "heading": _numbers, "flags": _flags}
-_ODOM_FIELDS = {"robot": _POSE_FIELDS["robot"], **{k: _is_number for k in ("t", "x", "y", "heading", "forward", "lateral",
-                                                                          "yaw_rate", "correction")}}
-_STATUS_FIELDS = {"robot": _POSE_FIELDS["robot"], "uptime_s": _is_number, "mode": lambda v: isinstance(v, str),
-                  "windows": _POSE_FIELDS["seq"]}
+KINDS = {
+    "text": lambda v: isinstance(v, str),
+    "count": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+    "number": _is_number,
+    "numbers": _numbers,
+    "flags": _flags,
+}
+# Every field of each message beside "schema" (and the optional "source" of a replay), and
+# what it holds; a status carries more than these (docs/daemon.md), these it always has.
+FIELDS = {
+    POSE_SCHEMA: {"robot": "text", "seq": "count", "t": "number", "x": "number", "y": "number", "heading": "number",
+                  "course": "number", "speed": "number", "flags": "flags"},
+    TRACK_SCHEMA: {"robot": "text", "seq": "count", "t": "numbers", "x": "numbers", "y": "numbers", "heading": "numbers",
+                   "flags": "flags"},
+    ODOM_SCHEMA: {"robot": "text", "t": "number", "x": "number", "y": "number", "heading": "number", "forward": "number",
+                  "lateral": "number", "yaw_rate": "number", "correction": "number"},
+    STATUS_SCHEMA: {"robot": "text", "uptime_s": "number", "mode": "text", "windows": "count"},
+}
 
 
 def message_problem(message) -> str | None:
     """Why a received message is not a valid ``neurit.*`` message of the current versions, or None."""
     if not isinstance(message, dict):
         return f"not a JSON object but {type(message).__name__}"
-    fields = {POSE_SCHEMA: _POSE_FIELDS, TRACK_SCHEMA: _TRACK_FIELDS, STATUS_SCHEMA: _STATUS_FIELDS,
-              ODOM_SCHEMA: _ODOM_FIELDS}.get(message.get("schema"))
+    fields = FIELDS.get(message.get("schema"))
     if fields is None:
         return f"unknown schema {str(message.get('schema'))[:40]!r}"
-    for name, valid in fields.items():
-        if name not in message or not valid(message[name]):
+    for name, kind in fields.items():
+        if name not in message or not KINDS[kind](message[name]):
             return f"{message['schema']}: field {name!r} missing or malformed"
     if message["schema"] == TRACK_SCHEMA and not len(message["t"]) == len(message["x"]) == len(message["y"]) == len(message["heading"]):
         return f"{TRACK_SCHEMA}: arrays of different lengths"
