@@ -244,14 +244,23 @@ def moving_at(estimate: Trajectory, vel_mps: np.ndarray) -> Trajectory:
     return Trajectory(estimate.t_s, integrate_velocity(estimate.t_s, vel_mps, estimate.pos_m[0]), vel_mps, estimate.heading_rad)
 
 
+def true_speed_along(truth: Trajectory, heading_rad: np.ndarray) -> np.ndarray:
+    """The ground truth's speed along ``heading_rad`` (N, 2), signed forwards or back by the
+    ground truth's own heading: never by the heading under test, which would tell a heading
+    that has drifted past 90 deg which way the robot went."""
+    signed = np.sum(along_heading(truth.vel_mps, truth.heading_rad) * np.column_stack(
+        [np.cos(truth.heading_rad), np.sin(truth.heading_rad)]), axis=1)
+    return signed[:, None] * np.column_stack([np.cos(heading_rad), np.sin(heading_rad)])
+
+
 def reference_evaluations(evaluations: dict[str, dict[str, DatasetResult]], tests: dict, speed_of: str | None,
                           rows: dict) -> dict[str, dict[str, DatasetResult]]:
     """The references per split, scored like the systems; ``speed_of``: the system whose speed is used.
     Its speed along the imported heading needs no ground truth: the non-holonomic constraint
     a wheeled robot could apply to the network's output (a row to show whether it would)."""
     carrier = next(iter(evaluations.values()))  # every system's heading is the recording's: the tracker takes it from there
-    references = {"true-speed-imported-heading": {  # along_heading: a speed along a direction, signed forwards or back
-        split: {r.name: moving_at(r.estimate, along_heading(r.groundtruth.vel_mps, r.estimate.heading_rad)) for r in result.sequences}
+    references = {"true-speed-imported-heading": {
+        split: {r.name: moving_at(r.estimate, true_speed_along(r.groundtruth, r.estimate.heading_rad)) for r in result.sequences}
         for split, result in carrier.items()}}
     rows["true-speed-imported-heading"] = {"label": "true speed along the imported heading", "group": "reference", "parameters": 0}
     if speed_of is not None:

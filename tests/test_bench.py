@@ -75,6 +75,21 @@ def test_a_second_run_reuses_the_trained_systems(first_run):
     assert [p.stat().st_mtime_ns for p in trained] == stamps
 
 
+def test_the_true_speed_is_signed_by_the_truths_heading_not_the_one_under_test():
+    """A heading turned half a turn from the truth: the robot drove forwards, so the true speed
+    along that heading goes the other way (along_heading would have signed it backwards and
+    retraced the truth)."""
+    from benchmarks.accuracy import true_speed_along
+    from edge.tracking.trajectory import Trajectory
+
+    t = np.arange(100) * 0.1
+    truth = Trajectory.from_positions(t, np.column_stack([t, 0.5 * t]))  # forwards, heading = course
+    reversed_heading = truth.heading_rad + np.pi
+    np.testing.assert_allclose(true_speed_along(truth, reversed_heading), -truth.vel_mps, atol=1e-9)
+    np.testing.assert_allclose(true_speed_along(truth, truth.heading_rad + 0.5),
+                               truth.vel_mps @ np.array([[np.cos(0.5), -np.sin(0.5)], [np.sin(0.5), np.cos(0.5)]]).T, atol=1e-9)
+
+
 def test_the_references_take_the_speed_and_the_course_from_where_they_say(tiny_dataset):
     """A made-up system that drives at half the true speed along the true course turned by
     0.5 rad: the true speed along its heading is the truth turned, its speed along the true
