@@ -24,7 +24,7 @@ import zenoh
 from edge.inference.bundle import BundleError, load_bundle
 from edge.service.config import (CHOICES, ConfigError, EdgeConfig, apply_overrides, check_environment, default_of, example_toml, help_of,
                                  load_config)
-from firmware_io.logs import setup_logging
+from firmware_io.logs import run_command
 
 log = logging.getLogger("neurit-edge")
 
@@ -285,9 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
-    return args.func(args)
+    return run_command(build_parser(), argv)
 
 
 if __name__ == "__main__":

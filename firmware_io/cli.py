@@ -19,7 +19,7 @@ from firmware_io.emulator import Ch110Emulator, FaultSpec, FaultSpecError
 from firmware_io.link import DEFAULT_BAUD, SerialLink, check_baud
 from firmware_io.recording import RecordingError, read_recording
 from firmware_io.schema import column_names, table_rows
-from firmware_io.logs import setup_logging
+from firmware_io.logs import run_command
 
 log = logging.getLogger("neurit-ch110")
 
@@ -167,9 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.verbose)
-    return args.func(args)
+    return run_command(build_parser(), argv)
 
 
 if __name__ == "__main__":

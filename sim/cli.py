@@ -11,7 +11,7 @@ from pathlib import Path
 from firmware_io.recording import RecordingError, read_recording
 from sim.generate import PRESETS, generate_dataset
 from sim.imu import IMU_PROFILES
-from firmware_io.logs import setup_logging
+from firmware_io.logs import run_command
 
 log = logging.getLogger("neurit-sim")
 
@@ -94,9 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     plot.add_argument("sequence", type=Path)
     plot.add_argument("--out", type=Path, required=True)
     plot.set_defaults(func=cmd_plot)
-    args = parser.parse_args(argv)
-    setup_logging()
-    return args.func(args)
+    return run_command(parser, argv)
 
 
 if __name__ == "__main__":
