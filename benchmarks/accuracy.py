@@ -54,6 +54,7 @@ from edge.inference.runtime import VelocityModel
 from edge.tracking.trajectory import Trajectory, along_heading, integrate_velocity
 from edge.tracking.windowing import window_starts
 from firmware_io.recording import read_split, wire_samples
+from firmware_io.rotations import rotate_planar
 
 log = logging.getLogger("neurit-bench")
 
@@ -248,9 +249,7 @@ def true_speed_along(truth: Trajectory, heading_rad: np.ndarray) -> np.ndarray:
     """The ground truth's speed along ``heading_rad`` (N, 2), signed forwards or back by the
     ground truth's own heading: never by the heading under test, which would tell a heading
     that has drifted past 90 deg which way the robot went."""
-    signed = np.sum(along_heading(truth.vel_mps, truth.heading_rad) * np.column_stack(
-        [np.cos(truth.heading_rad), np.sin(truth.heading_rad)]), axis=1)
-    return signed[:, None] * np.column_stack([np.cos(heading_rad), np.sin(heading_rad)])
+    return rotate_planar(along_heading(truth.vel_mps, truth.heading_rad), heading_rad - truth.heading_rad)
 
 
 def reference_evaluations(evaluations: dict[str, dict[str, DatasetResult]], tests: dict, speed_of: str | None,

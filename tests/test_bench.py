@@ -86,8 +86,8 @@ def test_the_true_speed_is_signed_by_the_truths_heading_not_the_one_under_test()
     truth = Trajectory.from_positions(t, np.column_stack([t, 0.5 * t]))  # forwards, heading = course
     reversed_heading = truth.heading_rad + np.pi
     np.testing.assert_allclose(true_speed_along(truth, reversed_heading), -truth.vel_mps, atol=1e-9)
-    np.testing.assert_allclose(true_speed_along(truth, truth.heading_rad + 0.5),
-                               truth.vel_mps @ np.array([[np.cos(0.5), -np.sin(0.5)], [np.sin(0.5), np.cos(0.5)]]).T, atol=1e-9)
+    turned = truth.vel_mps @ np.array([[np.cos(0.5), -np.sin(0.5)], [np.sin(0.5), np.cos(0.5)]]).T
+    np.testing.assert_allclose(true_speed_along(truth, truth.heading_rad + 0.5), turned, atol=1e-9)
 
 
 def test_the_references_take_the_speed_and_the_course_from_where_they_say(tiny_dataset):
