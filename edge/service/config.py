@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import json
 import math
 import os
 import re
@@ -167,16 +168,6 @@ def help_of(section: str, key: str) -> str:
     return _field(section, key).metadata["help"]
 
 
-def _toml_value(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    return repr(value)
-
-
 def example_toml() -> str:
     """Every key with its default and help, as an ``edge.toml`` would state it."""
     lines = []
@@ -187,7 +178,7 @@ def example_toml() -> str:
             help = f.metadata["help"]
             if "choices" in f.metadata and " | " not in help:
                 help += f" ({' | '.join(f.metadata['choices'])})"
-            lines.append(f"{f.name} = {_toml_value(default)}  # {help}")
+            lines.append(f"{f.name} = {json.dumps(default)}  # {help}")  # JSON's scalars and string arrays are TOML's
         lines.append("")
     return "\n".join(lines)
 
