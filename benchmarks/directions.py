@@ -2,9 +2,10 @@
 ("model"), its speed along the body's heading ("heading"), and the fused filter that weighs
 the two by their covariances ("fused", ``edge.tracking.fusion``).
 
-Each bundle runs the daemon's pipeline over every test sequence once per direction
-(``edge.offline.evaluation``, ground truth anchored at the start); the mean and per-sequence ATE go
-to ``benchmarks/results/directions.json``.
+Each bundle runs the daemon's pipeline over every validation and test sequence once per
+direction (``edge.offline.evaluation``, ground truth anchored at the start; validation is
+where a direction may be chosen, the tests where it is scored); the mean and per-sequence
+ATE go to ``benchmarks/results/directions.json``.
 
     python -m benchmarks.directions --data DIR --bundles B [B ...] [--jobs 2]
 """
@@ -16,18 +17,18 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-import numpy as np
-
 from benchmarks.accuracy import TEST_SPLITS
 from benchmarks.report import write_result
 from edge.inference.bundle import load_bundle
-from edge.offline.evaluation import evaluate_trajectory, track_windows, trajectory_from_windows
+from edge.offline.evaluation import evaluate_dataset
 from edge.inference.runtime import VelocityModel
 from edge.tracking.trajectory import DIRECTIONS
-from firmware_io.recording import read_split, wire_samples
+from firmware_io.recording import read_split
 from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
+
+SPLITS = ("val", *TEST_SPLITS)
 
 
 def bundle_name(path: Path) -> str:
@@ -39,13 +40,12 @@ def score(bundle: Path, data: Path) -> dict:
     loaded = load_bundle(bundle)
     model = VelocityModel(loaded, threads=1)
     out = {}
-    for split in TEST_SPLITS:
+    for split in SPLITS:
         recordings = read_split(data, split)
         for direction in DIRECTIONS:
-            ate = {name: evaluate_trajectory(trajectory_from_windows(track_windows(model, wire_samples(rec), direction=direction,
-                                                                                       covariance=loaded.covariance)),
-                                             rec, name).metrics["ate_m"] for name, rec in recordings.items()}
-            out.setdefault(split, {})[direction] = {"mean_ate_m": float(np.mean(list(ate.values()))), "ate_m": ate}
+            result = evaluate_dataset(model, recordings, direction=direction, covariance=loaded.covariance)
+            out.setdefault(split, {})[direction] = {"mean_ate_m": result.mean["ate_m"],
+                                                    "ate_m": {r.name: r.metrics["ate_m"] for r in result.sequences}}
     return {"bundle": str(bundle), "splits": out}
 
 

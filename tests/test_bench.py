@@ -338,7 +338,8 @@ def test_the_direction_study_scores_each_bundle_every_way(tiny_bundle, tiny_data
 
     assert bundle_name(Path("/cache/units-8a4f0c174f3611bf/bundle")) == "units" and bundle_name(Path("models/default-6axis")) == "default-6axis"
     result = score(tiny_bundle, tiny_dataset)
-    for split in ("test-seen", "test-unseen"):
+    assert list(result["splits"]) == ["val", "test-seen", "test-unseen"]
+    for split in result["splits"]:
         model, heading, fused = (result["splits"][split][d] for d in ("model", "heading", "fused"))
         assert set(model["ate_m"]) == set(heading["ate_m"]) == set(fused["ate_m"]) == {p.name for p in list_sequences(tiny_dataset, split)}
         assert model["mean_ate_m"] == pytest.approx(np.mean(list(model["ate_m"].values())))
