@@ -284,7 +284,7 @@ def test_publishing_does_not_wait_for_a_slow_subscriber(tiny_bundle, tiny_datase
             wait_for_route(publisher.session, session, "neurit/slow/probe")
             for _ in range(5):
                 for window in windows:
-                    publisher.publish_window(window)
+                    publisher.window(window)
             published_all = len(received)
             sub.undeclare()
     # 5 x 40 windows went out while the slow subscriber had taken only a few of them.
@@ -422,7 +422,7 @@ def test_without_windows_the_watchdog_pings_stop(tmp_path, tiny_bundle, tiny_dat
 
 @pytest.mark.parametrize("added", [1, 2, 7, 10, 23])
 def test_latency_percentiles_are_numpy_s_over_the_last_values(added):
-    from edge.service.daemon import LatencyWindow
+    from edge.service.tracking_loop import LatencyWindow
 
     values = np.random.default_rng(added).exponential(10.0, added)
     window = LatencyWindow(size=10)
@@ -435,7 +435,7 @@ def test_latency_percentiles_are_numpy_s_over_the_last_values(added):
 
 
 def test_latency_percentiles_of_nothing_are_none():
-    from edge.service.daemon import LatencyWindow
+    from edge.service.tracking_loop import LatencyWindow
 
     assert LatencyWindow().percentiles() == {"p50": None, "p99": None, "max": None}
 

@@ -85,3 +85,29 @@ def test_segments_rotate_by_size_each_readable_and_the_oldest_go(tiny_bundle, ti
     assert sum(counts) < len(samples) and counts[-1] > 0
     last = read_mcap(recorder.files[-1])["/imu/data"]
     assert last[-1][0] == stamps[-1]  # the newest sample is in the newest segment
+
+
+@pytest.mark.parametrize("window_odometry", [True, False])
+def test_with_high_rate_odometry_the_poses_between_windows_are_the_odometry(tiny_bundle, tiny_dataset, tmp_path,
+                                                                         window_odometry):
+    """As a sink, the recorder writes each window's last pose as odometry only without
+    high-rate odometry; the poses between windows always."""
+    from edge.tracking.highrate import HighRateOdometry, highrate_track
+    from edge.transport.mcap_record import McapRecorder
+
+    samples = wire_samples(read_recording(list_sequences(tiny_dataset, "test-seen")[0]))
+    model = VelocityModel(load_bundle(tiny_bundle))
+    windows = track_windows(model, samples)[:4]
+    poses = highrate_track(HighRateOdometry(50.0, 200.0), samples, windows)
+    path = tmp_path / "run.mcap"
+    recorder = McapRecorder(path, Ros2Config(), model.bundle.covariance, True, max_bytes=1 << 24, keep=3,
+                            window_odometry=window_odometry)
+    for window in windows:
+        recorder.window(window, int(window.t_s[-1] * 1e9))
+    for pose in poses[:10]:
+        recorder.odometry(pose, int(pose.t_s * 1e9))
+    recorder.close()
+    odometry = read_mcap(path)["/odom"]
+    assert len(odometry) == (len(windows) if window_odometry else 0) + 10
+    by_stamp = {log_time: odom.pose.pose.position.x for log_time, _, odom in odometry}
+    assert by_stamp[int(poses[9].t_s * 1e9)] == pytest.approx(poses[9].state.x_m, abs=1e-9)

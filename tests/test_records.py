@@ -13,17 +13,20 @@ import time
 import numpy as np
 
 from edge.service.records import TRACK_DTYPE, LINES, RecordStream, Records, RetentionPolicy, read_json_lines, read_track, stream_files
+from edge.tracking.pipeline import WindowResult
 
 ROOMY = RetentionPolicy(max_bytes=1 << 30, keep=8, max_age_s=3600.0, min_free_bytes=0)
 
 
 def window(records: Records, seq: int, samples: int = 200) -> None:
+    """A window as the daemon records it: the pose and track, then its telemetry line."""
     t = seq + np.arange(samples) / samples
     pos = np.column_stack([t, -t])
-    records.window({"schema": "neurit.pose/2", "robot": "r", "seq": seq, "t": float(t[-1]), "x": float(pos[-1, 0]),
-                    "y": float(pos[-1, 1]), "heading": 0.5, "speed": 1.0, "flags": []}, t, pos, np.full(samples, 0.5),
-                   {"seq": seq, "t": float(t[-1]), "preprocess_ms": 0.123, "model_ms": 16.789, "publish_ms": 0.05,
-                    "e2e_ms": 18.321, "flags": [], "power": {"source": "ina3221", "total_mw": 7100, "rails": {"VDD_IN": 7100}}})
+    heading = np.full(samples, 0.5)
+    records.window(WindowResult(seq, t, np.ones((samples, 2)), pos, heading, heading, np.zeros((samples, 3)),
+                                np.zeros((samples, 3)), (), 0.0, 0.123, 16.789), 0)
+    records.note({"seq": seq, "t": float(t[-1]), "preprocess_ms": 0.123, "model_ms": 16.789, "publish_ms": 0.05,
+                  "e2e_ms": 18.321, "flags": [], "power": {"source": "ina3221", "total_mw": 7100, "rails": {"VDD_IN": 7100}}})
 
 
 def every_line_parses(log_dir) -> None:
@@ -111,7 +114,7 @@ def test_too_little_free_space_drops_and_counts_without_raising(tmp_path):
     for seq in range(3):
         window(records, seq)
         records.flush()
-    status = records.status()
+    status = records.stats()
     records.close()
     assert status["records_dropped"] == 3 * (1 + 200 + 1) and "records.min_free_mb" in status["last_error"]
     assert read_json_lines(tmp_path, "poses") == []
@@ -131,7 +134,7 @@ def test_a_file_size_limit_costs_records_not_the_process(tmp_path):
             window(records, seq)
             records.flush()
         records.close()
-        print(json.dumps(records.status()))
+        print(json.dumps(records.stats()))
     """)
     shutil.copy(__file__, tmp_path.parent / "test_records.py")
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,

@@ -231,7 +231,7 @@ def test_without_high_rate_odometry_each_window_goes_out_as_odometry(tiny_bundle
         bridge = Ros2Bridge(daemon_side, Ros2Config(enabled=True, domain_id=DOMAIN, tf=False), bundle.covariance)
         wait_for_route(daemon_side, listener, f"{DOMAIN}/probe")
         for k, window in enumerate(windows[:3]):
-            bridge.publish_window(window, 1_765_000_000_000_000_000 + k)
+            bridge.window(window, 1_765_000_000_000_000_000 + k)
         wait_for(lambda: len(received) >= 3, 30, "three odometry messages")
         time.sleep(0.2)  # and no more
         bridge.close()

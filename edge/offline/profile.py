@@ -15,9 +15,9 @@ at rest, which the report says):
 - the pipeline around the model as the daemon runs it: the recording encoded as CH110
   0x91 frames, decoded, checked for gaps, windowed, turned into features, integrated,
   published on a Zenoh session without peers and written to records in a temporary
-  directory, with a model that costs nothing; fed twice, in the daemon's batches (the
-  bytes that complete the next window) and a frame per read, as a serial port delivers
-  them: CPU ms per window, and the features' share of it. Offline and without the 50 Hz
+  directory, by the daemon's own loop (``edge.service.tracking_loop``) with a model that
+  costs nothing; fed twice, in the daemon's batches (the bytes that complete the next
+  window) and a frame per read, as a serial port delivers them: CPU ms per window, and the features' share of it. Offline and without the 50 Hz
   odometry or the serial reader's wake-ups: the running daemon's own account is its
   status's ``cpu_ms_per_window`` (``benchmarks/daemon_cpu.py`` runs it live);
 - resident memory (now and the peak), start to first pose (what the daemon's start
@@ -57,8 +57,9 @@ from edge.service.power import Unavailable, open_power
 from edge.service.process import cpu_name, memory_mb, process_age_s, return_freed_memory, share_one_malloc_arena
 from edge.transport.publish import Publisher, zenoh_config
 from edge.service.records import Records
+from edge.service.tracking_loop import TrackingLoop
 from edge.tracking.windowing import window_starts
-from firmware_io.decoder import StreamDecoder, decode_capture
+from firmware_io.decoder import decode_capture
 from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
 from firmware_io.recording import read_recording, to_samples
 from firmware_io.schema import empty_samples
@@ -116,6 +117,8 @@ def wire_bytes(samples: np.ndarray) -> bytes:
 class FreeModel:
     """A model that costs nothing, so that what is timed is the pipeline around it."""
 
+    cpu_s = 0.0
+
     def __init__(self, spec: FeatureSpec) -> None:
         self.features = spec
         self._velocity = np.zeros((spec.window, 2), dtype=np.float32)
@@ -154,32 +157,32 @@ def time_model(model: Model, windows: np.ndarray, warmup: int, power, step_worke
 
 
 def time_pipeline(spec: FeatureSpec, data: bytes, batched: bool) -> dict:
-    """The daemon's loop from bytes to published and recorded poses, with a free model."""
-    tracker = Tracker(FreeModel(spec))
-    decoder = StreamDecoder(rate_hz=spec.rate_hz)
-    with tempfile.TemporaryDirectory(prefix="neurit-profile-") as log_dir, \
-            Publisher("profile", zenoh_config("peer", ["tcp/127.0.0.1:0"], [], False), id_check_s=0.1) as publisher:
+    """The daemon's loop (``TrackingLoop``) from bytes to published and recorded poses, with a
+    free model: fed the bytes that complete the next window at a time, or a frame at a time."""
+    with tempfile.TemporaryDirectory(prefix="neurit-profile-") as log_dir:
+        publisher = Publisher("profile", zenoh_config("peer", ["tcp/127.0.0.1:0"], [], False), id_check_s=0.1)
         # The daemon's retention, without its free-space floor: a full /tmp must not silence the records timed here.
-        records = Records(Path(log_dir), dataclasses.replace(retention_policy(EdgeConfig()), min_free_bytes=0))
-        windows, preprocess_ms = 0, []
+        records = Records(Path(log_dir), dataclasses.replace(retention_policy(EdgeConfig()), min_free_bytes=0),
+                          robot_id="profile", source=publisher.source)
+        loop = TrackingLoop(Tracker(FreeModel(spec)), [publisher, records], records=records)
+        preprocess_ms = []
         pending = bytearray()
-        cpu_started = time.process_time()
-        for offset in range(0, len(data), IMUSOL_FRAME_LEN):
-            pending += data[offset : offset + IMUSOL_FRAME_LEN]
-            if batched and len(pending) < tracker.samples_to_window() * IMUSOL_FRAME_LEN:
-                continue
-            samples = decoder.feed(bytes(pending), time.monotonic())
-            pending.clear()
-            for result in tracker.push(samples) if len(samples) else ():
-                pose = publisher.publish_window(result)
-                records.window(pose, result.t_s, result.pos_m, result.heading_rad, {"seq": result.seq})
-                preprocess_ms.append(result.preprocess_ms)
-                windows += 1
-        records.close()
+        try:
+            cpu_started = time.process_time()
+            for offset in range(0, len(data), IMUSOL_FRAME_LEN):
+                pending += data[offset : offset + IMUSOL_FRAME_LEN]
+                if batched and len(pending) < loop.samples_due() * IMUSOL_FRAME_LEN:
+                    continue
+                results = loop.decode(bytes(pending), time.monotonic()) + loop.poll()
+                pending.clear()
+                loop.emit(results)
+                preprocess_ms += [r.preprocess_ms for r in results]
+        finally:
+            loop.close()
         cpu_s = time.process_time() - cpu_started
-    if not windows:
+    if not loop.windows:
         raise ProfileError("the pipeline made no window of the data")
-    return {"cpu_ms_per_window": round(cpu_s * 1000.0 / windows, 3), "windows": windows,
+    return {"cpu_ms_per_window": round(cpu_s * 1000.0 / loop.windows, 3), "windows": loop.windows,
             "preprocess_ms": percentiles_ms(np.asarray(preprocess_ms) / 1000.0)}
 
 

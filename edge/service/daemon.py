@@ -2,7 +2,9 @@
 
     read (its own thread) -> decode -> preprocess and step (Tracker) -> integrate -> publish and record
 
-Publishing is our own JSON on Zenoh (``edge.transport.publish``) and, with ``[ros2] enabled``, the same
+The path from a batch of bytes to the sinks is ``edge.service.tracking_loop.TrackingLoop``;
+the daemon around it reads the serial port, keeps the cadence of batches and statuses, the
+watchdog and the signals. Publishing is our own JSON on Zenoh (``edge.transport.publish``) and, with ``[ros2] enabled``, the same
 poses as ROS 2 odometry and tf on the same Zenoh session, as rmw_zenoh speaks it (``edge.transport.ros2``).
 
 It starts only with a valid configuration, a loadable bundle and a serial device; it
@@ -23,22 +25,20 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from edge.inference.backends import open_model
 from edge.inference.bundle import load_bundle
 from edge.service.cadence import DecodeBatch, StatusCadence
 from edge.service.config import ConfigError, EdgeConfig
-from edge.tracking.highrate import HighRateOdometry, HighRatePose
-from edge.tracking.pipeline import StreamMismatch, Tracker, TrackerFeed, WindowResult, valid_samples
-from edge.service.power import open_power
+from edge.service.power import PowerSource, open_power
 from edge.service.process import memory_mb, return_freed_memory, share_one_malloc_arena
-from edge.transport.publish import Publisher, RobotIdTaken, zenoh_config
 from edge.service.records import Records, RetentionPolicy
 from edge.service.sdnotify import Notifier
-from edge.service.stamps import SampleStamps
-from firmware_io.decoder import StreamDecoder
+from edge.service.tracking_loop import TrackingLoop
+from edge.tracking.highrate import HighRateOdometry
+from edge.tracking.pipeline import StreamMismatch, Tracker, WindowResult
+from edge.transport.publish import Publisher, RobotIdTaken, zenoh_config
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
 from firmware_io.link import SerialLink, SerialReader, check_baud
 from firmware_io.protocol import IMUSOL_FRAME_LEN
@@ -54,55 +54,6 @@ BATCH_S = 0.5
 # times slower (cold caches, low clocks), so the loop wakes only for work: bytes, a finished
 # step, a query, a signal, a status.
 IDLE_WAKE_S = 1.0
-
-
-class CpuPerWindow:
-    """The process's CPU per window from the first window on, as the model's steps and the
-    rest (the pipeline: reading, decoding, features, odometry, publishing, records)."""
-
-    def __init__(self, model) -> None:
-        self.model = model
-        self._first: tuple[float, float, int] | None = None  # process CPU s, model CPU s, windows
-
-    def window(self, windows: int) -> None:
-        if self._first is None:
-            self._first = (time.process_time(), self.model.cpu_s, windows)
-
-    def summary(self, windows: int) -> dict[str, float | None]:
-        if self._first is None or windows <= self._first[2]:
-            return {"process": None, "model": None, "pipeline": None}
-        process_s, model_s, first = self._first
-        n = windows - first
-        process = (time.process_time() - process_s) * 1000.0 / n
-        model = (self.model.cpu_s - model_s) * 1000.0 / n
-        return {"process": round(process, 3), "model": round(model, 3), "pipeline": round(process - model, 3)}
-
-
-class LatencyWindow:
-    """Rolling percentiles of the last ``size`` values, interpolated as numpy's
-    ``percentile`` does. The values live in a numpy ring: the status reads them once a
-    second, and a deque of ten minutes of 50 Hz poses cost ~1.4 ms to turn into an array."""
-
-    QUANTILES = np.array([0.5, 0.99])
-
-    def __init__(self, size: int = 600) -> None:
-        self._ring = np.empty(size)
-        self.count = 0
-
-    def add(self, value: float) -> None:
-        self._ring[self.count % len(self._ring)] = value
-        self.count += 1
-
-    def percentiles(self) -> dict[str, float | None]:
-        n = min(self.count, len(self._ring))
-        if not n:
-            return {"p50": None, "p99": None, "max": None}
-        position = self.QUANTILES * (n - 1)
-        below = position.astype(np.int64)
-        above = np.minimum(below + 1, n - 1)
-        ordered = np.partition(self._ring[:n], np.unique(np.concatenate([below, above, [n - 1]])))
-        p50, p99 = ordered[below] + (ordered[above] - ordered[below]) * (position - below)
-        return {"p50": round(float(p50), 3), "p99": round(float(p99), 3), "max": round(float(ordered[n - 1]), 3)}
 
 
 def retention_policy(config: EdgeConfig) -> RetentionPolicy:
@@ -135,15 +86,9 @@ class Daemon:
             raise ConfigError(f"ros2.enabled / records.mcap: the bundle {config.model.bundle} has no covariance model for the "
                               "odometry; score it on a dataset (neurit-export --rescore BUNDLE --data DIR)")
         self.started = time.monotonic()
-        self.stamps = SampleStamps()  # ROS and MCAP stamps: wall-clock time of the device's sample times
-        self.model_ms, self.e2e_ms = LatencyWindow(), LatencyWindow()
-        self.odom_ms = LatencyWindow(size=30_000)  # ten minutes of poses at 50 Hz
-        # From the sample's stamp (its device time at the least delay seen): what any wait
-        # before the reader took the bytes adds, which the arrival time cannot show.
-        self.odom_stamp_ms = LatencyWindow(size=30_000)
         self.odometry = self._highrate()
-        self.windows = 0
-        self.cpu = CpuPerWindow(self.model)
+        self.loop: TrackingLoop | None = None  # made by run, with the sinks
+        self.mcap = None
         self._wake: Callable[[], None] | None = None  # wakes the loop's wait (the reader's queue)
 
     def install_signal_handlers(self) -> None:
@@ -165,12 +110,10 @@ class Daemon:
         reader = SerialReader(link, stall_s=cfg.serial.stall_s, restart=self._restarter(configurator) if cfg.serial.restart_stalled else None,
                               hold_s=batch_s, bytes_per_s=IMUSOL_FRAME_LEN * self.bundle.rate_hz)
         self._wake = reader.wake
-        decoder = StreamDecoder(rate_hz=self.bundle.rate_hz)
         # The loop sleeps in the reader's queue; a finished step or a pose query wakes it there.
         tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s, mount_quat_bs=cfg.imu_mount.quat_bs,
                           worker=self.step_worker, on_step_done=reader.wake, direction=cfg.pipeline.direction,
                           covariance=self.bundle.covariance)
-        feed = TrackerFeed(tracker)
         try:
             publisher = Publisher(cfg.zenoh.robot_id, zenoh_config(cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.connect,
                                                                    cfg.zenoh.multicast_scouting, cfg.zenoh.config_file,
@@ -179,10 +122,13 @@ class Daemon:
         except (zenoh.ZError, RobotIdTaken) as exc:
             log.error("zenoh: %s", str(exc).splitlines()[0][:300])
             return EXIT_CONFIG
-        ros = self._ros_bridge(publisher)
-        mcap = self._mcap_recorder()
         power = open_power(cfg.power.source, cfg.power.sysfs_root, cfg.power.tegrastats)
-        records = Records(Path(cfg.records.log_dir), retention_policy(cfg), capture=cfg.records.capture)
+        records = Records(Path(cfg.records.log_dir), retention_policy(cfg), capture=cfg.records.capture,
+                          robot_id=cfg.zenoh.robot_id, source=publisher.source)
+        self.mcap = self._mcap_recorder()
+        sinks = [publisher, *self._ros_bridge(publisher), *([self.mcap] if self.mcap is not None else []), records]
+        self.loop = loop = TrackingLoop(tracker, sinks, records=records, odometry=self.odometry, power=power,
+                                        on_frames=reader.frames_seen)
         exit_code = EXIT_OK
         try:
             # The stream's first frames arrive with the device's last reply.
@@ -206,33 +152,17 @@ class Daemon:
                     records.raw(chunk)
                     batch.add(chunk, arrived_s)
                 finished: list[WindowResult] = []  # windows come out here, or later from poll
-                if batch.due(time.monotonic(), self._samples_due(feed)):
-                    frames = decoder.stats.frames
-                    samples = decoder.feed(batch.take(time.monotonic()), batch.arrived_s)
-                    if decoder.stats.frames > frames:
-                        reader.frames_seen()
-                    # what goes out at once; the Tracker drops and counts the rest
-                    usable = samples[valid_samples(samples, self.bundle.features.magnetometer)]
-                    self.stamps.observe(usable["t_s"], usable["host_t_s"])
-                    if self.odometry is not None:
-                        for pose in self.odometry.push(usable):
-                            self._emit_odometry(pose, publisher, ros, mcap)
-                    if len(usable) and (ros is not None or mcap is not None):
-                        stamps = self.stamps.stamp_ns(usable["t_s"])
-                        if ros is not None:
-                            ros.publish_imu(usable, stamps)
-                        if mcap is not None:
-                            mcap.imu(usable, stamps)
-                    finished = feed.add(samples)
-                finished += tracker.poll()
+                if batch.due(time.monotonic(), loop.samples_due()):
+                    finished = loop.decode(batch.take(time.monotonic()), batch.arrived_s)
+                finished += loop.poll()
                 now = time.monotonic()
                 status_due = cadence.due(now, with_window=bool(finished))
                 if status_due:  # the status counts every sample decoded
-                    finished += feed.push_held()
-                for result in finished:
-                    self._emit_window(result, publisher, records, power, ros, mcap)
+                    finished += loop.push_held()
+                if finished:
+                    loop.emit(finished)
                     last_window = time.monotonic()
-                reader.wanted_bytes = batch.bytes_wanted(self._samples_due(feed))
+                reader.wanted_bytes = batch.bytes_wanted(loop.samples_due())
                 publisher.answer_queries()
                 if time.monotonic() - last_window < cfg.pipeline.window_timeout_s:
                     notifier.watchdog()
@@ -242,13 +172,7 @@ class Daemon:
                     log.error("no window for %.0f s: watchdog pings stopped, so that systemd restarts the daemon",
                               cfg.pipeline.window_timeout_s)
                 if status_due:
-                    status = self._status(decoder, tracker, link, reader, power, records, mcap)
-                    publisher.publish_status(status)
-                    if mcap is not None:
-                        mcap.status(status, time.time_ns())
-                    # A power cut loses the records since the last status: one interval on
-                    # average, at most two (an early status, then none until the next one's slack ends).
-                    records.flush()
+                    loop.status(self._status(link, reader, power, records))
                     cadence.sent(now)
         except StreamMismatch as exc:
             log.error("stream does not match the bundle: %s", exc)
@@ -257,40 +181,28 @@ class Daemon:
             self.stop.set()
             reader.join()
             notifier.stopping()
-            for result in feed.push_held() + tracker.close():
-                self._emit_window(result, publisher, records, power, ros, mcap)
+            dropped = loop.finish()
             self.step_worker.shutdown()
-            dropped = tracker.drop_partial()
-            log.info("stopped: %d windows published; partial window of %d samples dropped", self.windows, dropped)
-            records.note({"event": "stop", "utc": time.time(), "windows": self.windows, "partial_window_dropped_samples": dropped,
-                          "decoder": decoder.stats.as_dict(), "cpu_ms_per_window": self.cpu.summary(self.windows)})
-            records.close()
-            if mcap is not None:
-                mcap.close()
+            log.info("stopped: %d windows published; partial window of %d samples dropped", loop.windows, dropped)
+            records.note({"event": "stop", "utc": time.time(), "windows": loop.windows, "partial_window_dropped_samples": dropped,
+                          "decoder": loop.decoder.stats.as_dict(), "cpu_ms_per_window": loop.cpu.summary(loop.windows)})
+            loop.close()
             link.close()
-            if ros is not None:
-                ros.close()
-            publisher.close()
             power.close()
             notifier.close()
         return exit_code
 
-    def _ros_bridge(self, publisher: Publisher):
-        """The ROS 2 node on the daemon's Zenoh session, or None when ``ros2.enabled`` is false."""
+    def _ros_bridge(self, publisher: Publisher) -> list:
+        """The ROS 2 node on the daemon's Zenoh session; none when ``ros2.enabled`` is false."""
         if not self.config.ros2.enabled:
-            return None
+            return []
         from edge.transport.ros2 import Ros2Bridge  # the ros2 extra, loaded only when asked for
 
-        bridge = Ros2Bridge(publisher.session, self.config.ros2, self.bundle.covariance, self.bundle.features.magnetometer)
+        bridge = Ros2Bridge(publisher.session, self.config.ros2, self.bundle.covariance, self.bundle.features.magnetometer,
+                            window_odometry=self.odometry is None)
         log.info("ROS 2 (rmw_zenoh, domain %d): node %s publishing %s", self.config.ros2.domain_id, bridge.node_token_key,
-                 ", ".join(p.topic for p in (bridge.odometry, bridge.tf, bridge.imu) if p is not None))
-        return bridge
-
-    def _samples_due(self, feed: TrackerFeed) -> int:
-        """Samples until the next one that completes something: a window, or a pose due."""
-        if self.odometry is None:
-            return feed.samples_to_window()
-        return min(feed.samples_to_window(), self.odometry.samples_to_pose())
+                 ", ".join(p.topic for p in bridge.publishers))
+        return [bridge]
 
     def _highrate(self):
         """High-rate odometry (``odometry.rate_hz`` > 0), or None."""
@@ -301,18 +213,6 @@ class Daemon:
             raise ConfigError(f"odometry.rate_hz {o.rate_hz:g} is above the bundle's sample rate of {self.bundle.rate_hz:g} Hz")
         return HighRateOdometry(o.rate_hz, self.bundle.rate_hz, o.blend_s, self.config.imu_mount.quat_bs)
 
-    def _emit_odometry(self, pose: HighRatePose, publisher: Publisher, ros, mcap) -> None:
-        """A pose between windows, out as soon as its sample is in; the latency is from its
-        arrival, and from its stamp."""
-        publisher.publish_odom(pose)
-        stamp = int(self.stamps.stamp_ns(pose.t_s))
-        if ros is not None:
-            ros.publish_odometry(pose.state, stamp)
-        if mcap is not None:
-            mcap.odometry(pose.state, stamp)
-        self.odom_ms.add((time.monotonic() - pose.arrival_s) * 1000.0)
-        self.odom_stamp_ms.add((time.time_ns() - stamp) / 1e6)
-
     def _mcap_recorder(self):
         """The MCAP recording of ``records.mcap``, or None when it is not set."""
         if not self.config.records.mcap:
@@ -321,7 +221,7 @@ class Daemon:
 
         r = self.config.records
         return McapRecorder(Path(r.mcap), self.config.ros2, self.bundle.covariance, self.bundle.features.magnetometer,
-                            max_bytes=int(r.max_mb * 2**20), keep=r.keep)
+                            max_bytes=int(r.max_mb * 2**20), keep=r.keep, window_odometry=self.odometry is None)
 
     def _configure_device(self, link: SerialLink, configurator: DeviceConfigurator) -> bytes:
         """Set the device's rate; returns the stream's first bytes, read with the last reply."""
@@ -341,59 +241,27 @@ class Daemon:
             return configurator.last_raw
         return restart
 
-    def _emit_window(self, result: WindowResult, publisher: Publisher, records: Records, power, ros, mcap) -> None:
-        """A window's pose out everywhere; with high-rate odometry, its correction in."""
-        self._emit(result, publisher, records, power)
-        if self.odometry is not None:
-            self.odometry.on_window(result)
-            return
-        stamp = int(self.stamps.stamp_ns(result.t_s[-1]))
-        if ros is not None:
-            ros.publish_window(result, stamp)
-        if mcap is not None:
-            mcap.window(result, stamp)
-
-    def _emit(self, result: WindowResult, publisher: Publisher, records: Records, power) -> None:
-        started = time.perf_counter()
-        pose = publisher.publish_window(result)
-        publish_ms = (time.perf_counter() - started) * 1000.0
-        e2e_ms = (time.monotonic() - result.last_arrival_s) * 1000.0
-        self.windows += 1
-        self.cpu.window(self.windows)
-        self.model_ms.add(result.model_ms)
-        self.e2e_ms.add(e2e_ms)
-        records.window(pose, result.t_s, result.pos_m, result.heading_rad, {
-            "seq": result.seq, "t": float(result.t_s[-1]), "preprocess_ms": round(result.preprocess_ms, 3),
-            "model_ms": round(result.model_ms, 3), "publish_ms": round(publish_ms, 3), "e2e_ms": round(e2e_ms, 3),
-            "flags": list(result.flags), "power": power.read() or {"source": "pending"},
-        })
-
-    def _status(self, decoder: StreamDecoder, tracker: Tracker, link: SerialLink, reader: SerialReader, power, records: Records,
-                mcap=None) -> dict:
-        stats = decoder.stats
-        p = tracker.stats
+    def _status(self, link: SerialLink, reader: SerialReader, power: PowerSource, records: Records) -> dict:
+        loop = self.loop
+        counters = loop.counters()
         return {
             "uptime_s": round(time.monotonic() - self.started, 3),
             "mode": self.model.mode,
             "providers": self.model.providers,
             "bundle": str(self.bundle.path),
             "sample_rate_hz": self.bundle.rate_hz,
-            "windows": self.windows,
+            "windows": counters["windows"],
             "serial": {"port": self.config.serial.port, "connected": link.connected, "reconnects": link.reconnects,
                        "disconnects": link.disconnects} | asdict(reader.stats),
-            "decoder": {"frames": stats.frames, "crc_errors": stats.crc_errors, "resyncs": stats.resyncs,
-                        "bytes_skipped": stats.bytes_skipped, "bad_lengths": stats.bad_lengths, "dropped_samples": stats.dropped_samples,
-                        "frames_rejected": stats.frames_rejected},
-            "pipeline": {"gaps_filled": p.gaps_filled, "samples_filled": p.samples_filled, "state_resets": p.state_resets,
-                         "partial_dropped": p.partial_dropped, "invalid_dropped": p.invalid_dropped, "nonfinite_steps": p.nonfinite_steps},
-            "cpu_ms_per_window": self.cpu.summary(self.windows),
-            "latency_ms": {"model": self.model_ms.percentiles(), "end_to_end": self.e2e_ms.percentiles(),
-                           "odometry": self.odom_ms.percentiles(), "odometry_from_stamp": self.odom_stamp_ms.percentiles()},
-            "odometry": {"rate_hz": self.config.odometry.rate_hz, "poses": self.odom_ms.count,
+            "decoder": counters["decoder"],
+            "pipeline": counters["pipeline"],
+            "cpu_ms_per_window": counters["cpu_ms_per_window"],
+            "latency_ms": counters["latency_ms"],
+            "odometry": {"rate_hz": self.config.odometry.rate_hz, "poses": loop.odom_ms.count,
                          "largest_correction_step_m": round(self.odometry.largest_step_m, 4) if self.odometry else None},
             "power": power.read() or {"source": "pending"},
             "memory": memory_mb(),
-            "records": records.status(),
-            **({"mcap": {"files": [str(p) for p in mcap.files], "messages": mcap.messages, "failed": mcap.failed}}
-               if mcap is not None else {}),
+            "records": records.stats(),
+            **({"mcap": {"files": [str(p) for p in self.mcap.files], "messages": self.mcap.messages, "failed": self.mcap.failed}}
+               if self.mcap is not None else {}),
         }

@@ -140,7 +140,10 @@ class Unavailable:
         pass
 
 
-def open_power(source: str = "auto", sysfs_root: str = "/sys", tegrastats: str = "tegrastats"):
+PowerSource = Ina3221 | Tegrastats | Rapl | Unavailable  # each: read() -> a reading or None, close()
+
+
+def open_power(source: str = "auto", sysfs_root: str = "/sys", tegrastats: str = "tegrastats") -> PowerSource:
     makers = {
         "ina3221": lambda: Ina3221(sysfs_root),
         "tegrastats": lambda: Tegrastats(tegrastats),

@@ -36,7 +36,15 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+from edge.transport.publish import pose_message
+from edge.transport.sink import Sink
+
+if TYPE_CHECKING:
+    from edge.tracking.pipeline import WindowResult
 
 log = logging.getLogger(__name__)
 
@@ -273,12 +281,18 @@ class RecordStream:
             self._failing = True
 
 
-class Records:
-    """The daemon's streams: poses, track, telemetry and, when asked, the raw serial bytes."""
+class Records(Sink):
+    """The daemon's streams: poses, track, telemetry and, when asked, the raw serial bytes.
+
+    As a sink it records each window (the pose as Zenoh publishes it, under ``robot_id``
+    and ``source``, and every sample's pose) and flushes at each status: a power cut loses
+    the records since the last status, one interval on average."""
 
     STREAMS = 4
 
-    def __init__(self, log_dir: Path, policy: RetentionPolicy, capture: bool = False) -> None:
+    def __init__(self, log_dir: Path, policy: RetentionPolicy, capture: bool = False, robot_id: str = "",
+                 source: str | None = None) -> None:
+        self.robot_id, self.source = robot_id, source
         self.poses = RecordStream(log_dir, "poses", ".jsonl", policy)
         self.track = RecordStream(log_dir, "track", ".bin", policy, unit=TRACK_DTYPE.itemsize)
         self.telemetry = RecordStream(log_dir, "telemetry", ".jsonl", policy)
@@ -292,15 +306,19 @@ class Records:
         if self.capture is not None:
             self.capture.append(chunk)
 
-    def window(self, pose: dict, t_s: np.ndarray, pos_m: np.ndarray, heading_rad: np.ndarray, telemetry: dict) -> None:
-        self.poses.append(_json_line(pose))
-        rows = np.empty(len(t_s), TRACK_DTYPE)
-        rows["t_s"], rows["x_m"], rows["y_m"], rows["heading_rad"] = t_s, pos_m[:, 0], pos_m[:, 1], heading_rad
+    def window(self, result: WindowResult, stamp_ns: int = 0) -> None:
+        self.poses.append(_json_line(pose_message(self.robot_id, result, self.source)))
+        rows = np.empty(len(result.t_s), TRACK_DTYPE)
+        rows["t_s"], rows["x_m"], rows["y_m"], rows["heading_rad"] = (result.t_s, result.pos_m[:, 0], result.pos_m[:, 1],
+                                                                      result.heading_rad)
         self.track.append(rows.tobytes())
-        self.telemetry.append(_json_line(telemetry))
 
-    def note(self, event: dict) -> None:
-        self.telemetry.append(_json_line(event))
+    def note(self, line: dict) -> None:
+        """A telemetry line: a window's timing and power, or an event (start, stop)."""
+        self.telemetry.append(_json_line(line))
+
+    def status(self, status: dict, stamp_ns: int = 0) -> None:
+        self.flush()
 
     def flush(self) -> None:
         for stream in self._streams():
@@ -316,7 +334,8 @@ class Records:
         for stream in self._streams():
             stream.close()
 
-    def status(self) -> dict:
+    def stats(self) -> dict:
+        """The records' part of the daemon's status."""
         streams = self._streams()
         return {
             "dir": str(streams[0].log_dir),

@@ -29,10 +29,9 @@ import numpy as np
 from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
-from edge.tracking.pipeline import WindowResult
 from edge.tracking.highrate import OdometryState
-from edge.transport.ros2 import (DIAGNOSTICS, IMU, ODOMETRY, TF_MESSAGE, diagnostics_message, imu_message, message_definition,
-                       odometry_message, prepare_serialisers, serialize, tf_message)
+from edge.transport.ros2 import (DIAGNOSTICS, IMU, ODOMETRY, TF_MESSAGE, OdometrySink, diagnostics_message, imu_message,
+                                 message_definition, odometry_message, prepare_serialisers, serialize, tf_message)
 from edge.transport.ros_names import Ros2Config, fully_qualified
 from edge.tracking.uncertainty import CovarianceModel
 
@@ -42,10 +41,14 @@ CHUNK_BYTES = 256 * 1024
 DIAGNOSTICS_TOPIC = "/diagnostics"
 
 
-class McapRecorder:
+class McapRecorder(OdometrySink):
+    """What the daemon would publish over ROS 2, and its status as diagnostics, in MCAP
+    files; ``window_odometry`` as ``Ros2Bridge``'s."""
+
     def __init__(self, path: Path, names: Ros2Config, covariance: CovarianceModel, magnetometer: bool,
-                 max_bytes: int, keep: int) -> None:
+                 max_bytes: int, keep: int, window_odometry: bool = True) -> None:
         self.path = Path(path)
+        self.window_odometry = window_odometry
         self.names = names
         self.covariance = covariance
         self.magnetometer = magnetometer
@@ -66,20 +69,17 @@ class McapRecorder:
         prepare_serialisers(covariance)
         self._open(self._next_free())
 
-    def imu(self, samples: np.ndarray, time_ns: np.ndarray) -> None:
-        for sample, stamp in zip(samples, time_ns):
+    def imu(self, samples: np.ndarray, stamps_ns: np.ndarray) -> None:
+        for sample, stamp in zip(samples, stamps_ns):
             self._add(IMU, imu_message(sample, int(stamp), self.names.imu_frame, self.magnetometer), int(stamp))
 
-    def window(self, result: WindowResult, time_ns: int) -> None:
-        self.odometry(OdometryState.from_window(result), time_ns)
-
-    def odometry(self, state: OdometryState, time_ns: int) -> None:
+    def odometry_state(self, state: OdometryState, stamp_ns: int) -> None:
         n = self.names
-        self._add(ODOMETRY, odometry_message(state, time_ns, n.odom_frame, n.base_frame, self.covariance), time_ns)
-        self._add(TF_MESSAGE, tf_message(state, time_ns, n.odom_frame, n.base_frame), time_ns)
+        self._add(ODOMETRY, odometry_message(state, stamp_ns, n.odom_frame, n.base_frame, self.covariance), stamp_ns)
+        self._add(TF_MESSAGE, tf_message(state, stamp_ns, n.odom_frame, n.base_frame), stamp_ns)
 
-    def status(self, status: dict, time_ns: int) -> None:
-        self._add(DIAGNOSTICS, diagnostics_message(status, time_ns, self.names.node), time_ns)
+    def status(self, status: dict, stamp_ns: int) -> None:
+        self._add(DIAGNOSTICS, diagnostics_message(status, stamp_ns, self.names.node), stamp_ns)
 
     def close(self) -> None:
         self._finish()

@@ -34,6 +34,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import zenoh
 
+from edge.transport.sink import Sink
+
 if TYPE_CHECKING:  # a subscriber needs the schema, not the pipeline
     from edge.tracking.highrate import HighRatePose
     from edge.tracking.pipeline import WindowResult
@@ -207,8 +209,9 @@ def message_problem(message) -> str | None:
 MAX_WAITING_QUERIES = 64  # pose queries held for the daemon's loop; beyond, a peer's flood is dropped
 
 
-class Publisher:
-    """One Zenoh session with the daemon's publishers, queryable and liveliness token.
+class Publisher(Sink):
+    """One Zenoh session with the daemon's publishers, queryable and liveliness token; as a
+    sink it puts each window's pose and track, each pose between windows and each status.
 
     It refuses a robot id whose liveliness token another session holds: two daemons under
     one id would interleave their poses. (Sessions that are not connected yet, such as a
@@ -258,18 +261,15 @@ class Publisher:
         if self.on_query is not None:
             self.on_query()
 
-    def publish_window(self, result: WindowResult) -> dict:
-        """Put the window's pose and track; returns the pose message."""
-        message = pose_message(self.robot_id, result, self.source)
-        self._latest = encode(message)
+    def window(self, result: WindowResult, stamp_ns: int = 0) -> None:
+        self._latest = encode(pose_message(self.robot_id, result, self.source))
         self._pose.put(self._latest)
         self._track.put(encode(track_message(self.robot_id, result, self.source)))
-        return message
 
-    def publish_odom(self, pose: HighRatePose) -> None:
+    def odometry(self, pose: HighRatePose, stamp_ns: int = 0) -> None:
         self._odom.put(encode(odom_message(self.robot_id, pose, self.source)))
 
-    def publish_status(self, status: dict) -> None:
+    def status(self, status: dict, stamp_ns: int = 0) -> None:
         self._status.put(encode({"schema": STATUS_SCHEMA, "robot": self.robot_id, "source": self.source} | status))
 
     def close(self) -> None:

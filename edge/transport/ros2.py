@@ -45,9 +45,10 @@ import numpy as np
 import zenoh
 from rosbags.typesys import Stores, get_typestore
 
-from edge.tracking.highrate import OdometryState
+from edge.tracking.highrate import HighRatePose, OdometryState
 from edge.tracking.pipeline import WindowResult
 from edge.transport.ros_names import Ros2Config, fully_qualified, mangle
+from edge.transport.sink import Sink
 from edge.tracking.uncertainty import CovarianceModel
 
 log = logging.getLogger(__name__)
@@ -232,41 +233,58 @@ class _RosPublisher:
                 log.debug("undeclare: %s", exc)
 
 
-class Ros2Bridge:
+class OdometrySink(Sink):
+    """A sink of ROS odometry: each window's last pose, unless ``window_odometry`` is off
+    (high-rate odometry then publishes the poses between windows), and each pose between."""
+
+    window_odometry = True
+
+    def window(self, result: WindowResult, stamp_ns: int) -> None:
+        if self.window_odometry:
+            self.odometry_state(OdometryState.from_window(result), stamp_ns)
+
+    def odometry(self, pose: HighRatePose, stamp_ns: int) -> None:
+        self.odometry_state(pose.state, stamp_ns)
+
+    def odometry_state(self, state: OdometryState, stamp_ns: int) -> None:
+        raise NotImplementedError
+
+
+class Ros2Bridge(OdometrySink):
     """The daemon's poses (and, if asked, its IMU samples) as a ROS 2 node on a Zenoh session."""
 
-    def __init__(self, session: zenoh.Session, config: Ros2Config, covariance: CovarianceModel, magnetometer: bool = True) -> None:
+    def __init__(self, session: zenoh.Session, config: Ros2Config, covariance: CovarianceModel, magnetometer: bool = True,
+                 window_odometry: bool = True) -> None:
+        """``window_odometry``: each window's last pose as odometry; off where high-rate
+        odometry publishes the poses between windows instead."""
         self.config = config
+        self.window_odometry = window_odometry
         self.covariance = covariance
         self.magnetometer = magnetometer
         prepare_serialisers(covariance)
         zid = str(session.info.zid())
         self.node_token_key = node_token(config.domain_id, zid, 0, config.namespace, config.node)
         self._node_token = session.liveliness().declare_token(self.node_token_key)
-        self.odometry = _RosPublisher(session, config, zid, 1, config.odom_topic, ODOMETRY, depth=10)
-        self.tf = _RosPublisher(session, config, zid, 2, config.tf_topic, TF_MESSAGE, depth=100) if config.tf else None
-        self.imu = _RosPublisher(session, config, zid, 3, config.imu_topic, IMU, depth=10) if config.imu else None
+        self.odometry_publisher = _RosPublisher(session, config, zid, 1, config.odom_topic, ODOMETRY, depth=10)
+        self.tf_publisher = _RosPublisher(session, config, zid, 2, config.tf_topic, TF_MESSAGE, depth=100) if config.tf else None
+        self.imu_publisher = _RosPublisher(session, config, zid, 3, config.imu_topic, IMU, depth=10) if config.imu else None
+        self.publishers = [p for p in (self.odometry_publisher, self.tf_publisher, self.imu_publisher) if p is not None]
 
-    def publish_window(self, result: WindowResult, time_ns: int) -> None:
-        """The window's last pose as odometry (and tf), stamped ``time_ns`` (without high-rate odometry)."""
-        self.publish_odometry(OdometryState.from_window(result), time_ns)
-
-    def publish_odometry(self, state: OdometryState, time_ns: int) -> None:
+    def odometry_state(self, state: OdometryState, stamp_ns: int) -> None:
         c = self.config
-        self.odometry.put(odometry_message(state, time_ns, c.odom_frame, c.base_frame, self.covariance), time_ns)
-        if self.tf is not None:
-            self.tf.put(tf_message(state, time_ns, c.odom_frame, c.base_frame), time_ns)
+        self.odometry_publisher.put(odometry_message(state, stamp_ns, c.odom_frame, c.base_frame, self.covariance), stamp_ns)
+        if self.tf_publisher is not None:
+            self.tf_publisher.put(tf_message(state, stamp_ns, c.odom_frame, c.base_frame), stamp_ns)
 
-    def publish_imu(self, samples: np.ndarray, time_ns: np.ndarray) -> None:
-        if self.imu is None:
+    def imu(self, samples: np.ndarray, stamps_ns: np.ndarray) -> None:
+        if self.imu_publisher is None:
             return
-        for sample, stamp in zip(samples, time_ns):
-            self.imu.put(imu_message(sample, int(stamp), self.config.imu_frame, self.magnetometer), int(stamp))
+        for sample, stamp in zip(samples, stamps_ns):
+            self.imu_publisher.put(imu_message(sample, int(stamp), self.config.imu_frame, self.magnetometer), int(stamp))
 
     def close(self) -> None:
-        for publisher in (self.odometry, self.tf, self.imu):
-            if publisher is not None:
-                publisher.close()
+        for publisher in self.publishers:
+            publisher.close()
         try:
             self._node_token.undeclare()
         except zenoh.ZError as exc:
