@@ -24,6 +24,7 @@ from edge.offline.evaluation import evaluate_trajectory
 from edge.service.records import read_json_lines
 from edge.offline.replay import metrics_line, plot_paths
 from edge.tracking.trajectory import Trajectory
+from edge.transport.publish import Status
 from firmware_io.recording import read_recording
 from firmware_io.logs import setup_logging
 
@@ -87,11 +88,12 @@ def summarise(recording_dir: Path, work: Path, messages: list[dict]) -> dict:
         power = telemetry[-1].get("power", {})
         summary["power"] = f"{power['total_mw'] / 1000:.2f} W ({power['source']})" if "total_mw" in power else power.get("source", "unavailable")
     if statuses:
-        summary["mode"] = statuses[-1].get("mode")
-        summary["daemon_memory"] = statuses[-1].get("memory")
-        summary["daemon_cpu_ms_per_window"] = statuses[-1].get("cpu_ms_per_window")
-        summary["decoder"] = statuses[-1].get("decoder")
-        summary["odometry"] = statuses[-1].get("odometry", {}) | {"latency_ms": statuses[-1].get("latency_ms", {}).get("odometry")}
+        status = Status.from_message(statuses[-1])
+        summary["mode"] = status.mode
+        summary["daemon_memory"] = status.memory
+        summary["daemon_cpu_ms_per_window"] = status.cpu_ms_per_window
+        summary["decoder"] = status.decoder
+        summary["odometry"] = status.odometry | {"latency_ms": status.latency_ms["odometry"]}
     return summary
 
 

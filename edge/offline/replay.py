@@ -58,7 +58,7 @@ def write_mcap(path: Path, samples: np.ndarray, windows: list[WindowResult], cov
         done = until
         stamp = int(window.t_s[-1] * 1e9)
         recorder.window(window, stamp)
-        recorder.status({"windows": window.seq + 1, "flags": ",".join(window.flags) or "-",
+        recorder.diagnostics({"windows": window.seq + 1, "flags": ",".join(window.flags) or "-",
                          "model_ms": round(window.model_ms, 3), "preprocess_ms": round(window.preprocess_ms, 3)}, stamp)
     recorder.imu(samples[done:], stamps[done:])
     recorder.close()

@@ -38,7 +38,7 @@ from edge.service.sdnotify import Notifier
 from edge.service.tracking_loop import TrackingLoop
 from edge.tracking.highrate import HighRateOdometry
 from edge.tracking.pipeline import StreamMismatch, Tracker, WindowResult
-from edge.transport.publish import Publisher, RobotIdTaken, zenoh_config
+from edge.transport.publish import Publisher, RobotIdTaken, Status, zenoh_config
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
 from firmware_io.link import SerialLink, SerialReader, check_baud
 from firmware_io.protocol import IMUSOL_FRAME_LEN
@@ -241,27 +241,22 @@ class Daemon:
             return configurator.last_raw
         return restart
 
-    def _status(self, link: SerialLink, reader: SerialReader, power: PowerSource, records: Records) -> dict:
+    def _status(self, link: SerialLink, reader: SerialReader, power: PowerSource, records: Records) -> Status:
         loop = self.loop
-        counters = loop.counters()
-        return {
-            "uptime_s": round(time.monotonic() - self.started, 3),
-            "mode": self.model.mode,
-            "providers": self.model.providers,
-            "bundle": str(self.bundle.path),
-            "sample_rate_hz": self.bundle.rate_hz,
-            "windows": counters["windows"],
-            "serial": {"port": self.config.serial.port, "connected": link.connected, "reconnects": link.reconnects,
-                       "disconnects": link.disconnects} | asdict(reader.stats),
-            "decoder": counters["decoder"],
-            "pipeline": counters["pipeline"],
-            "cpu_ms_per_window": counters["cpu_ms_per_window"],
-            "latency_ms": counters["latency_ms"],
-            "odometry": {"rate_hz": self.config.odometry.rate_hz, "poses": loop.odom_ms.count,
-                         "largest_correction_step_m": round(self.odometry.largest_step_m, 4) if self.odometry else None},
-            "power": power.read() or {"source": "pending"},
-            "memory": memory_mb(),
-            "records": records.stats(),
-            **({"mcap": {"files": [str(p) for p in self.mcap.files], "messages": self.mcap.messages, "failed": self.mcap.failed}}
-               if self.mcap is not None else {}),
-        }
+        return Status(
+            uptime_s=round(time.monotonic() - self.started, 3),
+            mode=self.model.mode,
+            providers=self.model.providers,
+            bundle=str(self.bundle.path),
+            sample_rate_hz=self.bundle.rate_hz,
+            serial={"port": self.config.serial.port, "connected": link.connected, "reconnects": link.reconnects,
+                    "disconnects": link.disconnects} | asdict(reader.stats),
+            **loop.counters(),
+            odometry={"rate_hz": self.config.odometry.rate_hz, "poses": loop.odom_ms.count,
+                      "largest_correction_step_m": round(self.odometry.largest_step_m, 4) if self.odometry else None},
+            power=power.read() or {"source": "pending"},
+            memory=memory_mb(),
+            records=records.stats(),
+            mcap=None if self.mcap is None else {"files": [str(p) for p in self.mcap.files], "messages": self.mcap.messages,
+                                                 "failed": self.mcap.failed},
+        )

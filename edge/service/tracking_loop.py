@@ -18,6 +18,7 @@ from edge.service.records import Records
 from edge.service.stamps import SampleStamps
 from edge.tracking.highrate import HighRateOdometry, HighRatePose
 from edge.tracking.pipeline import Tracker, TrackerFeed, WindowResult, valid_samples
+from edge.transport.publish import Status
 from edge.transport.sink import Sink
 from firmware_io.decoder import StreamDecoder
 
@@ -138,7 +139,7 @@ class TrackingLoop:
         for result in results:
             self._window(result)
 
-    def status(self, status: dict) -> None:
+    def status(self, status: Status) -> None:
         stamp = time.time_ns()
         for sink in self.sinks:
             sink.status(status, stamp)

@@ -22,6 +22,7 @@ the recording stops; tracking never does.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 
@@ -32,6 +33,7 @@ from mcap.writer import CompressionType, Writer
 from edge.tracking.highrate import OdometryState
 from edge.transport.ros2 import (DIAGNOSTICS, IMU, ODOMETRY, TF_MESSAGE, OdometrySink, diagnostics_message, imu_message,
                                  message_definition, odometry_message, prepare_serialisers, serialize, tf_message)
+from edge.transport.publish import Status
 from edge.transport.ros_names import Ros2Config, fully_qualified
 from edge.tracking.uncertainty import CovarianceModel
 
@@ -78,8 +80,12 @@ class McapRecorder(OdometrySink):
         self._add(ODOMETRY, odometry_message(state, stamp_ns, n.odom_frame, n.base_frame, self.covariance), stamp_ns)
         self._add(TF_MESSAGE, tf_message(state, stamp_ns, n.odom_frame, n.base_frame), stamp_ns)
 
-    def status(self, status: dict, stamp_ns: int) -> None:
-        self._add(DIAGNOSTICS, diagnostics_message(status, stamp_ns, self.names.node), stamp_ns)
+    def status(self, status: Status, stamp_ns: int) -> None:
+        self.diagnostics({k: v for k, v in dataclasses.asdict(status).items() if v is not None}, stamp_ns)
+
+    def diagnostics(self, table: dict, stamp_ns: int) -> None:
+        """``table`` (nested sections of values) on /diagnostics, one key per value."""
+        self._add(DIAGNOSTICS, diagnostics_message(table, stamp_ns, self.names.node), stamp_ns)
 
     def close(self) -> None:
         self._finish()

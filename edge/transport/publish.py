@@ -24,11 +24,13 @@ once and the pipeline never waits on the network.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
 import queue
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -171,15 +173,51 @@ def _flags(value) -> bool:
     return isinstance(value, list) and all(isinstance(v, str) for v in value)
 
 
+def _texts(value) -> bool:
+    return isinstance(value, list) and all(isinstance(v, str) for v in value)
+
+
 KINDS = {
     "text": lambda v: isinstance(v, str),
     "count": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
     "number": _is_number,
     "numbers": _numbers,
     "flags": _flags,
+    "texts": _texts,
+    "section": lambda v: isinstance(v, dict),
 }
+
+
+@dataclass(frozen=True)
+class Status:
+    """``neurit.status/1``, section by section (each section's keys: docs/daemon.md). The
+    daemon builds one a status interval; readers take one with ``from_message``."""
+
+    uptime_s: float
+    mode: str  # "cpu" or "gpu"
+    providers: list[str]  # the execution providers that run
+    bundle: str
+    sample_rate_hz: float
+    windows: int
+    serial: dict  # port, connected, reconnects, disconnects, the reader's counters
+    decoder: dict  # frames, crc_errors, resyncs, bytes_skipped, bad_lengths, dropped_samples, frames_rejected
+    pipeline: dict  # gaps_filled, samples_filled, state_resets, partial_dropped, invalid_dropped, nonfinite_steps
+    cpu_ms_per_window: dict  # process, model, pipeline
+    latency_ms: dict  # model, end_to_end, odometry, odometry_from_stamp: p50, p99, max each
+    odometry: dict  # rate_hz, poses, largest_correction_step_m
+    power: dict  # source, and total_mw / rails_mw where a sensor reads
+    memory: dict  # rss_mb, peak_rss_mb and the parts of the heap
+    records: dict  # dir, bytes_written, records_dropped, write_errors, rotations, last_error, streams
+    mcap: dict | None = None  # files, messages, failed; only with records.mcap
+
+    @classmethod
+    def from_message(cls, message: dict) -> "Status":
+        return cls(**{f.name: message.get(f.name) for f in dataclasses.fields(cls)})
+
+
+_STATUS_KINDS = {"float": "number", "str": "text", "int": "count", "list[str]": "texts", "dict": "section"}
 # Every field of each message beside "schema" (and the optional "source" of a replay), and
-# what it holds; a status carries more than these (docs/daemon.md), these it always has.
+# what it holds: the builders fill exactly these, ``message_problem`` checks them.
 FIELDS = {
     POSE_SCHEMA: {"robot": "text", "seq": "count", "t": "number", "x": "number", "y": "number", "heading": "number",
                   "course": "number", "speed": "number", "flags": "flags"},
@@ -187,8 +225,15 @@ FIELDS = {
                    "flags": "flags"},
     ODOM_SCHEMA: {"robot": "text", "t": "number", "x": "number", "y": "number", "heading": "number", "forward": "number",
                   "lateral": "number", "yaw_rate": "number", "correction": "number"},
-    STATUS_SCHEMA: {"robot": "text", "uptime_s": "number", "mode": "text", "windows": "count"},
+    # the optional sections (a default of None) are left out
+    STATUS_SCHEMA: {"robot": "text"} | {f.name: _STATUS_KINDS[f.type] for f in dataclasses.fields(Status)
+                                        if f.default is dataclasses.MISSING},
 }
+
+
+def status_message(robot_id: str, status: Status, source: str | None = None) -> dict:
+    return {"schema": STATUS_SCHEMA, "robot": robot_id, **({"source": source} if source else {}),
+            **{k: v for k, v in dataclasses.asdict(status).items() if v is not None}}
 
 
 def message_problem(message) -> str | None:
@@ -269,8 +314,8 @@ class Publisher(Sink):
     def odometry(self, pose: HighRatePose, stamp_ns: int = 0) -> None:
         self._odom.put(encode(odom_message(self.robot_id, pose, self.source)))
 
-    def status(self, status: dict, stamp_ns: int = 0) -> None:
-        self._status.put(encode({"schema": STATUS_SCHEMA, "robot": self.robot_id, "source": self.source} | status))
+    def status(self, status: Status, stamp_ns: int = 0) -> None:
+        self._status.put(encode(status_message(self.robot_id, status, self.source)))
 
     def close(self) -> None:
         for entity in (self._token, self._queryable, self._pose, self._track, self._status, self._odom):

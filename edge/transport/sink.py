@@ -18,6 +18,7 @@ import numpy as np
 if TYPE_CHECKING:  # a sink needs the result types, not the pipeline
     from edge.tracking.highrate import HighRatePose
     from edge.tracking.pipeline import WindowResult
+    from edge.transport.publish import Status
 
 
 class Sink:
@@ -30,8 +31,8 @@ class Sink:
     def imu(self, samples: np.ndarray, stamps_ns: np.ndarray) -> None:
         """Decoded samples (``firmware_io.schema``), as they go out."""
 
-    def status(self, status: dict, stamp_ns: int) -> None:
-        """The daemon's status (``neurit.status/1`` without its envelope)."""
+    def status(self, status: Status, stamp_ns: int) -> None:
+        """The daemon's status."""
 
     def close(self) -> None:
         """Flush and release; nothing is handed on after it."""

@@ -17,7 +17,7 @@ import time
 
 import zenoh
 
-from edge.transport.publish import message_problem, zenoh_config
+from edge.transport.publish import Status, message_problem, zenoh_config
 
 log = logging.getLogger("neurit-edge")
 
@@ -32,15 +32,14 @@ def describe(message: dict) -> str:
         return (f"pose   {message['robot']} #{message['seq']} t={message['t']:.3f}s x={message['x']:+.2f} y={message['y']:+.2f} "
                 f"heading={math.degrees(message['heading']):+.0f}deg course={math.degrees(message['course']):+.0f}deg speed={message['speed']:.2f}m/s flags={flags}")
     if schema.startswith("neurit.status/"):
-        lat = message.get("latency_ms", {})
-        dec = message.get("decoder", {})
-        power = message.get("power", {})
+        status = Status.from_message(message)
+        lat, dec, power = status.latency_ms, status.decoder, status.power
         watts = f"{power['total_mw'] / 1000:.2f}W ({power['source']})" if "total_mw" in power else power.get("source", "?")
-        return (f"status {message['robot']} up={message['uptime_s']:.0f}s mode={message['mode']} windows={message['windows']} "
+        model, e2e = lat.get("model", {}), lat.get("end_to_end", {})
+        return (f"status {message['robot']} up={status.uptime_s:.0f}s mode={status.mode} windows={status.windows} "
                 f"crc={dec.get('crc_errors')} resyncs={dec.get('resyncs')} dropped={dec.get('dropped_samples')} "
-                f"resets={message.get('pipeline', {}).get('state_resets')} "
-                f"model p50/p99={lat.get('model', {}).get('p50')}/{lat.get('model', {}).get('p99')}ms "
-                f"e2e p50/p99={lat.get('end_to_end', {}).get('p50')}/{lat.get('end_to_end', {}).get('p99')}ms power={watts}")
+                f"resets={status.pipeline.get('state_resets')} "
+                f"model p50/p99={model.get('p50')}/{model.get('p99')}ms e2e p50/p99={e2e.get('p50')}/{e2e.get('p99')}ms power={watts}")
     return json.dumps(message)
 
 
