@@ -40,9 +40,9 @@ log = logging.getLogger(__name__)
 
 PIPELINE_GOAL_MS = 2.0
 CONFIGS = {
-    "odometry_50hz_ros2": "[odometry]\nrate_hz = 50\n\n[ros2]\nenabled = true\n",
-    "odometry_50hz": "[odometry]\nrate_hz = 50\n",
-    "window_poses_only": "[odometry]\nrate_hz = 0\n",
+    "odometry_50hz_ros2": {"odometry": {"rate_hz": 50}, "ros2": {"enabled": True}},
+    "odometry_50hz": {"odometry": {"rate_hz": 50}},
+    "window_poses_only": {"odometry": {"rate_hz": 0}},
 }
 
 

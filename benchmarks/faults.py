@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import re
 import subprocess
 import sys
@@ -35,7 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.report import RESULTS_DIR, write_result
-from edge.offline.demo import free_port, read_messages, spawn, stop, summarise
+from edge.offline.demo import summarise
+from edge.offline.harness import Harness
 from edge.service.records import TRACK_DTYPE, stream_files
 from firmware_io.decoder import StreamDecoder, decode_capture
 from firmware_io.protocol import encode_imusol_frames
@@ -124,30 +124,18 @@ def rss_kb(pid: int) -> int | None:
 
 
 def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
-    work.mkdir(parents=True, exist_ok=True)
-    link, endpoint = work / "ch110", f"tcp/127.0.0.1:{free_port()}"
-    log_dir = work / "logs"
-    disk = FullDisk(log_dir) if case.full_disk else None
-    (work / "edge.toml").write_text(
-        f'[serial]\nport = "{link}"\nconfigure = true\n\n[model]\nbundle = "{bundle}"\n\n'
-        f'[zenoh]\nrobot_id = "bench"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\nstatus_interval_s = 1.0\n\n'
-        f'[records]\nlog_dir = "{log_dir}"\nmin_free_mb = 0\n')
-    pace = ["--max-speed"] if case.speed == "max" else ["--speed", case.speed]
-    # The device starts with its output off and the daemon enables it: every second streamed is one it sees.
-    emulator = spawn(["firmware_io.cli", "emulate", "--recording", str(recording), "--link", str(link), *pace,
-                      "--start-disabled", "--repeat", str(case.repeat), *(["--faults", case.faults] if case.faults else [])], work / "emulator.log")
-    started = time.monotonic()
     rss: list[tuple[float, int]] = []
-    try:
-        while not os.path.lexists(link) and time.monotonic() - started < 20:
-            time.sleep(0.05)
-        watch_out = open(work / "watch.jsonl", "w")
-        tracks = ["--tracks"] if case.repeat == 1 else []  # a soak's tracks would be hundreds of MB
-        watcher = spawn(["edge.cli", "watch", "--robot", "bench", "--connect", endpoint, "--no-multicast", "--json", *tracks],
-                        work / "watch.log", stdout=watch_out)
-        daemon_log = open(work / "daemon.log", "w")
-        daemon = subprocess.Popen([sys.executable, "-m", "edge.cli", "run", "--config", str(work / "edge.toml")],
-                                  stderr=daemon_log, stdout=daemon_log, preexec_fn=disk.preexec() if disk else None)
+    with Harness(work, robot_id="bench") as harness:
+        log_dir = harness.log_dir
+        disk = FullDisk(log_dir) if case.full_disk else None
+        harness.write_config(bundle, serial={"configure": True}, zenoh={"status_interval_s": 1.0}, records={"min_free_mb": 0})
+        pace = ["--max-speed"] if case.speed == "max" else ["--speed", case.speed]
+        started = time.monotonic()
+        # The device starts with its output off and the daemon enables it: every second streamed is one it sees.
+        emulator = harness.start_emulator(recording, *pace, "--start-disabled", "--repeat", str(case.repeat),
+                                          *(["--faults", case.faults] if case.faults else []))
+        harness.start_watcher(*(["--tracks"] if case.repeat == 1 else []))  # a soak's tracks would be hundreds of MB
+        daemon = harness.start_daemon(preexec_fn=disk.preexec() if disk else None)
         next_rss = time.monotonic()
         while emulator.poll() is None and daemon.poll() is None:
             if time.monotonic() >= next_rss:
@@ -157,14 +145,11 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
             time.sleep(0.2)
         time.sleep(1.5)
         crashed = daemon.poll() is not None
-        daemon_rc = stop(daemon)
+        daemon_rc = harness.stop("daemon")
         time.sleep(0.5)
-        stop(watcher)
-        watch_out.close()
-    finally:
-        stop(emulator)
+        harness.stop("watcher")
+        messages = harness.messages()
     wall_s = time.monotonic() - started
-    messages = read_messages(work / "watch.jsonl")
     summary = summarise(recording, work, messages) if case.repeat == 1 else {}
     statuses = [m for m in messages if m.get("schema", "").startswith("neurit.status/")]
     poses = sorted((m for m in messages if m.get("schema", "").startswith("neurit.pose/")), key=lambda m: m["seq"])

@@ -72,7 +72,7 @@ def accuracy(bundle_dir: Path, data: Path, splits: list[str], rate_hz: float, bl
 
 def live_latency(bundle_dir: Path, sequence: Path, seconds: float, rate_hz: float) -> dict:
     """The running daemon's own measure of sample arrival -> pose publication."""
-    last = live_statuses(bundle_dir, sequence, seconds, f"[odometry]\nrate_hz = {rate_hz}\n\n[ros2]\nenabled = true\n")[-1]
+    last = live_statuses(bundle_dir, sequence, seconds, {"odometry": {"rate_hz": rate_hz}, "ros2": {"enabled": True}})[-1]
     return {"seconds": seconds, "poses": last["odometry"]["poses"], "windows": last["windows"],
             "latency_ms": last["latency_ms"]["odometry"], "latency_from_stamp_ms": last["latency_ms"]["odometry_from_stamp"],
             "window_latency_ms": last["latency_ms"]["end_to_end"],

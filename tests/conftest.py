@@ -4,7 +4,6 @@ makes things later, never a test wrong)."""
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -21,6 +20,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+from edge.offline.harness import free_port  # noqa: E402,F401 (the tests' free ports)
 from firmware_io.recording import GroundTruth, Recording, write_recording  # noqa: E402
 
 
@@ -112,12 +112,6 @@ class OutputLines:
         """Every line, once the pipe closed (the process exited)."""
         self._thread.join(timeout_s)
         return list(self.lines)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="session")

@@ -3,7 +3,6 @@ systemd notification, and configuration errors."""
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
 import socket
@@ -19,6 +18,7 @@ import zenoh
 
 from conftest import free_port, wait_for, wait_for_route
 from edge.inference.bundle import load_bundle
+from edge.offline.harness import Harness, stop_process
 from edge.transport.publish import Publisher, zenoh_config
 from edge.service.records import read_json_lines
 from edge.offline.evaluation import track_windows
@@ -29,18 +29,6 @@ from sim.importers import import_recording
 
 def python(*args: str) -> list[str]:
     return [sys.executable, "-m", *args]
-
-
-def messages(path: Path, schema: str) -> list[dict]:
-    out = []
-    for line in path.read_text().splitlines():
-        try:
-            m = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if m.get("schema", "").startswith(schema):
-            out.append(m)
-    return out
 
 
 @pytest.fixture
@@ -71,30 +59,17 @@ def notify_socket(tmp_path):
 @pytest.mark.e2e
 def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
     recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
-    link = tmp_path / "ch110"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    logs = tmp_path / "logs"
-    config = tmp_path / "edge.toml"
-    config.write_text(
-        f'[serial]\nport = "{link}"\nconfigure = true\n\n[model]\nbundle = "{tiny_bundle}"\n\n'
-        f'[zenoh]\nrobot_id = "r7"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\nstatus_interval_s = 0.5\n\n'
-        f'[records]\nlog_dir = "{logs}"\ncapture = true\n'
-    )
+    harness = Harness(tmp_path, robot_id="r7")
+    endpoint, logs = harness.endpoint, harness.log_dir
+    harness.write_config(tiny_bundle, serial={"configure": True}, zenoh={"status_interval_s": 0.5}, records={"capture": True})
     sock_path, notes = notify_socket
-    # The device starts silent and the daemon enables it, so the daemon sees the recording from
-    # its first sample. A 2 s stall at 20 s is a long gap.
-    emulator_log = open(tmp_path / "emulator.log", "w")
-    emulator = subprocess.Popen(python("firmware_io.cli", "emulate", "--recording", str(recording_dir), "--link", str(link),
-                                       "--speed", "4", "--start-disabled", "--faults", "stall=20:2"), stderr=emulator_log)
-    wait_for(lambda: os.path.lexists(link), 20, "the emulator's pty")
-    watch_out = open(tmp_path / "watch.jsonl", "w")
-    watcher = subprocess.Popen(python("edge.cli", "watch", "--robot", "r7", "--connect", endpoint, "--no-multicast", "--json", "--tracks"),
-                               stdout=watch_out, stderr=subprocess.DEVNULL)
-    env = dict(os.environ, NOTIFY_SOCKET=str(sock_path), WATCHDOG_USEC="2000000")
-    daemon_log = open(tmp_path / "daemon.log", "w")
-    daemon = subprocess.Popen(python("edge.cli", "run", "--config", str(config)), stderr=daemon_log, env=env)
-    try:
-        wait_for(lambda: len(messages(tmp_path / "watch.jsonl", "neurit.pose/")) >= 3, 60, "poses over Zenoh")
+    with harness:
+        # The device starts silent and the daemon enables it, so the daemon sees the recording from
+        # its first sample. A 2 s stall at 20 s is a long gap.
+        harness.start_emulator(recording_dir, "--speed", "4", "--start-disabled", "--faults", "stall=20:2")
+        harness.start_watcher("--tracks")
+        daemon = harness.start_daemon(env={"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "2000000"})
+        wait_for(lambda: len(harness.messages("neurit.pose/")) >= 3, 60, "poses over Zenoh")
         maps = Path(f"/proc/{daemon.pid}/maps").read_text()
         assert "onnxruntime" in maps and "torch" not in maps  # the daemon never loads torch
 
@@ -105,21 +80,17 @@ def test_daemon_end_to_end(tiny_bundle, tiny_dataset, tmp_path, notify_socket):
             replies = [json.loads(r.ok.payload.to_bytes()) for r in session.get("neurit/r7/pose", timeout=3.0) if r.ok]
             assert replies and replies[0]["schema"] == "neurit.pose/2" and replies[0]["robot"] == "r7"
 
-        wait_for(lambda: any("state_reset" in m["flags"] for m in messages(tmp_path / "watch.jsonl", "neurit.pose/")), 30,
+        wait_for(lambda: any("state_reset" in m["flags"] for m in harness.messages("neurit.pose/")), 30,
                  "the window after the stall")
         time.sleep(0.3)  # somewhere in the next window
         daemon.send_signal(signal.SIGTERM)
         assert daemon.wait(20) == 0
-    finally:
-        stop_all(daemon, emulator, watcher)
-        for f in (watch_out, emulator_log, daemon_log):
-            f.close()
     stderr = (tmp_path / "daemon.log").read_text()
 
     assert "partial window of" in stderr and "dropped" in stderr
-    poses = messages(tmp_path / "watch.jsonl", "neurit.pose/")
-    tracks = sorted(messages(tmp_path / "watch.jsonl", "neurit.track/"), key=lambda m: m["seq"])
-    statuses = messages(tmp_path / "watch.jsonl", "neurit.status/")
+    poses = harness.messages("neurit.pose/")
+    tracks = sorted(harness.messages("neurit.track/"), key=lambda m: m["seq"])
+    statuses = harness.messages("neurit.status/")
     seqs = [p["seq"] for p in poses]
     assert seqs == sorted(seqs)  # the first may go out before the watcher's route is up
     # The watcher connects once the daemon listens: a busy machine may cost it the first windows.
@@ -240,7 +211,8 @@ def test_run_waits_for_a_port_that_appears_after_it_starts(tmp_path, tiny_bundle
                                            "--link", str(link), "--speed", "2"), stderr=subprocess.DEVNULL)
         statuses = statuses_until(endpoint, lambda got: got[-1]["windows"] >= 2, 60)
     finally:
-        stop_all(daemon, *([emulator] if emulator else []))
+        for process in (daemon, *([emulator] if emulator else [])):
+            stop_process(process)
     assert statuses[-1]["windows"] >= 2
 
 
@@ -333,24 +305,15 @@ def test_check_says_whether_run_would_start(tmp_path, tiny_bundle, serial_pty):
     assert missing.returncode == 2 and "serial.port" in missing.stderr and not missing.stdout
 
 
-def daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, faults: str, toml_extra: str = "", speed: str = "2",
-                         env_extra: dict | None = None):
-    """An emulated CH110 with ``faults`` and a daemon reading it; returns both processes,
-    the status messages file and the Zenoh endpoint."""
-    link = tmp_path / "ch110"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    config = tmp_path / "edge.toml"
-    config.write_text(
-        f'[serial]\nport = "{link}"\n{toml_extra}\n[model]\nbundle = "{tiny_bundle}"\n\n'
-        f'[zenoh]\nrobot_id = "r8"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\nstatus_interval_s = 0.25\n\n'
-        f'[records]\nlog_dir = "{tmp_path / "logs"}"\n'
-    )
-    emulator = subprocess.Popen(python("firmware_io.cli", "emulate", "--recording", str(recording_dir), "--link", str(link),
-                                       "--speed", speed, "--faults", faults), stderr=subprocess.DEVNULL)
-    wait_for(lambda: os.path.lexists(link), 20, "the emulator's pty")
-    daemon = subprocess.Popen(python("edge.cli", "run", "--config", str(config)), stderr=open(tmp_path / "daemon.log", "w"),
-                              env=dict(os.environ, **(env_extra or {})))
-    return emulator, daemon, endpoint
+def daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, faults: str, config: dict | None = None, speed: str = "2",
+                         env_extra: dict | None = None) -> Harness:
+    """An emulated CH110 with ``faults`` and a daemon reading it (``config``: tables added to
+    its edge.toml), in a harness that stops both when the block ends."""
+    harness = Harness(tmp_path, robot_id="r8")
+    harness.write_config(tiny_bundle, zenoh={"status_interval_s": 0.25}, **(config or {}))
+    harness.start_emulator(recording_dir, "--speed", speed, "--faults", faults)
+    harness.start_daemon(env=env_extra)
+    return harness
 
 
 def statuses_over(endpoint: str, seconds: float) -> list[dict]:
@@ -372,28 +335,15 @@ def statuses_until(endpoint: str, done, timeout_s: float) -> list[dict]:
     return received
 
 
-def stop_all(*processes) -> None:
-    for process in processes:
-        if process.poll() is None:
-            process.terminate()
-            try:
-                process.wait(10)
-            except subprocess.TimeoutExpired:
-                process.kill()
-
-
 @pytest.mark.e2e
 def test_a_device_that_goes_silent_is_switched_on_again(tmp_path, tiny_bundle, tiny_dataset):
     """The device's output goes off 12 s in (as after a power cycle with a saved disabled
     configuration; the daemon has started by then): the daemon notices within
     serial.stall_s, enables it, and tracks on."""
     recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
-    emulator, daemon, endpoint = daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, "mute=12", speed="1")
-    try:
-        statuses = statuses_until(endpoint, lambda got: got[-1]["pipeline"]["state_resets"] >= 1 and not got[-1]["serial"]["stalled"]
-                                  and got[-1]["windows"] >= 10, 120)
-    finally:
-        stop_all(daemon, emulator)
+    with daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, "mute=12", speed="1") as harness:
+        statuses = statuses_until(harness.endpoint, lambda got: got[-1]["pipeline"]["state_resets"] >= 1
+                                  and not got[-1]["serial"]["stalled"] and got[-1]["windows"] >= 10, 120)
     log_text = (tmp_path / "daemon.log").read_text()
     assert "connected but no frames" in log_text and "frames again" in log_text
     last = statuses[-1]
@@ -407,17 +357,14 @@ def test_a_device_that_goes_silent_is_switched_on_again(tmp_path, tiny_bundle, t
 def test_without_windows_the_watchdog_pings_stop(tmp_path, tiny_bundle, tiny_dataset, notify_socket):
     recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
     sock_path, notes = notify_socket
-    emulator, daemon, endpoint = daemon_with_emulator(
-        tmp_path, tiny_bundle, recording_dir, "mute=3", toml_extra="restart_stalled = false\n\n[pipeline]\nwindow_timeout_s = 2.0\n",
-        speed="1", env_extra={"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "1000000"})
-    try:
-        wait_for(lambda: "no window for" in (tmp_path / "daemon.log").read_text(), 30, "the watchdog to stop")
+    with daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, "mute=3",
+                              config={"serial": {"restart_stalled": False}, "pipeline": {"window_timeout_s": 2.0}},
+                              speed="1", env_extra={"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "1000000"}) as harness:
+        wait_for(lambda: "no window for" in harness.log("daemon"), 30, "the watchdog to stop")
         pings = notes.count("WATCHDOG=1")
         time.sleep(2.0)
         assert notes.count("WATCHDOG=1") == pings and pings > 0  # systemd would restart it now
-        assert daemon.poll() is None  # it is systemd's call, not the daemon's
-    finally:
-        stop_all(daemon, emulator)
+        assert harness.processes["daemon"].poll() is None  # it is systemd's call, not the daemon's
 
 
 @pytest.mark.parametrize("added", [1, 2, 7, 10, 23])
@@ -446,12 +393,9 @@ def test_the_daemon_sends_statuses_at_its_configured_interval(tmp_path, tiny_bun
     about that often, never more often (test_cadence holds the cadence itself to its bounds,
     in simulated time; a busy machine can only make the live ones later)."""
     recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
-    emulator, daemon, endpoint = daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, "", speed="1")
-    try:
-        wait_for(lambda: statuses_over(endpoint, 0.6), 30, "a first status")
-        statuses = statuses_over(endpoint, 6.0)
-    finally:
-        stop_all(daemon, emulator)
+    with daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, "", speed="1") as harness:
+        wait_for(lambda: statuses_over(harness.endpoint, 0.6), 30, "a first status")
+        statuses = statuses_over(harness.endpoint, 6.0)
     uptime_s = np.array([s["uptime_s"] for s in statuses])
     gaps_s = np.diff(uptime_s)
     assert statuses[-1]["windows"] > statuses[0]["windows"]

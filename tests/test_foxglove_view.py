@@ -14,7 +14,8 @@ import pytest
 import zenoh
 
 from conftest import free_port, wait_matched
-from edge.transport.publish import ODOM_SCHEMA, POSE_SCHEMA, STATUS_SCHEMA, TRACK_SCHEMA, encode, zenoh_config
+from edge.transport.publish import (ODOM_SCHEMA, POSE_SCHEMA, STATUS_SCHEMA, TRACK_SCHEMA, Status, encode, status_message,
+                                    zenoh_config)
 
 pytest.importorskip("foxglove")
 websockets_sync = pytest.importorskip("websockets.sync.client")
@@ -49,7 +50,10 @@ def publish_robot(session: zenoh.Session, rounds: int) -> None:
         for k in range(10):
             pubs["odom"].put(encode({"schema": ODOM_SCHEMA, "robot": "r1", "t": t + 0.02 * k, "x": 0.1 * seq + 0.002 * k, "y": 2.0,
                                      "heading": 0.5, "forward": 0.4, "lateral": 0.01, "yaw_rate": 0.2, "correction": 0.0}))
-        pubs["status"].put(encode({"schema": STATUS_SCHEMA, "robot": "r1", "uptime_s": float(seq), "mode": "cpu", "windows": seq}))
+        pubs["status"].put(encode(status_message("r1", Status(
+            uptime_s=float(seq), mode="cpu", providers=["CPUExecutionProvider"], bundle="b", sample_rate_hz=200.0, windows=seq,
+            serial={}, decoder={}, pipeline={}, cpu_ms_per_window={}, latency_ms={}, odometry={}, power={"source": "unavailable"},
+            memory={}, records={}))))
         time.sleep(0.2)
 
 

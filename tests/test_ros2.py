@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import signal
 import subprocess
@@ -16,6 +15,7 @@ import numpy as np
 import pytest
 
 from conftest import free_port, wait_for, wait_for_route
+from edge.offline.harness import Harness
 from edge.service.config import ConfigError, parse_config
 from firmware_io.recording import list_sequences
 
@@ -51,35 +51,25 @@ def qos_from_key(qos: str) -> dict:
 
 @pytest.mark.e2e
 def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, tiny_dataset, tmp_path):
-    link, endpoint = tmp_path / "ch110", f"tcp/127.0.0.1:{free_port()}"
-    config = tmp_path / "edge.toml"
-    config.write_text(
-        f'[serial]\nport = "{link}"\n\n[model]\nbundle = "{tiny_bundle}"\n\n'
-        f'[zenoh]\nrobot_id = "r1"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\n\n'
-        f'[ros2]\nenabled = true\ndomain_id = {DOMAIN}\nnamespace = "/robot1"\nimu = true\n\n'
-        f'[records]\nlog_dir = "{tmp_path / "logs"}"\nmcap = "{tmp_path / "run.mcap"}"\n'
-    )
+    harness = Harness(tmp_path, robot_id="r1")
+    endpoint = harness.endpoint
+    harness.write_config(tiny_bundle, ros2={"enabled": True, "domain_id": DOMAIN, "namespace": "/robot1", "imu": True},
+                         records={"mcap": str(tmp_path / "run.mcap")})
     recording = list_sequences(tiny_dataset, "test-unseen")[0]
-    emulator = subprocess.Popen([sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(recording),
-                                 "--link", str(link), "--speed", "2"], stderr=subprocess.DEVNULL)
-    listener = subprocess.Popen([sys.executable, str(Path(__file__).with_name("ros2_listener.py")), endpoint, str(DOMAIN), "250"],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
-    while not os.path.lexists(link) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    daemon_log = open(tmp_path / "daemon.log", "w")
-    daemon = subprocess.Popen([sys.executable, "-m", "edge.cli", "run", "--config", str(config)], stderr=daemon_log)
-    try:
-        out, err = listener.communicate(timeout=180)
-        assert listener.returncode == 0, err
-        daemon.send_signal(signal.SIGTERM)
-        assert daemon.wait(20) == 0
-    finally:
-        for process in (daemon, emulator, listener):
-            if process.poll() is None:
-                process.kill()
-                process.wait()
-        daemon_log.close()
+    with harness:
+        harness.start_emulator(recording, "--speed", "2", timeout_s=60)
+        listener = subprocess.Popen([sys.executable, str(Path(__file__).with_name("ros2_listener.py")), endpoint, str(DOMAIN), "250"],
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        daemon = harness.start_daemon()
+        try:
+            out, err = listener.communicate(timeout=180)
+            assert listener.returncode == 0, err
+            daemon.send_signal(signal.SIGTERM)
+            assert daemon.wait(20) == 0
+        finally:
+            if listener.poll() is None:
+                listener.kill()
+                listener.wait()
     seen = json.loads(out)
     messages, tokens, own = seen["messages"], seen["tokens"], seen["poses"]
     poses = [m for m in own if m["schema"].startswith("neurit.pose/")]

@@ -4,10 +4,8 @@ peer can put poses under neurit/ through it."""
 from __future__ import annotations
 
 import json
-import os
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -15,6 +13,7 @@ import pytest
 import zenoh
 
 from conftest import free_port, wait_for
+from edge.offline.harness import Harness
 from edge.transport.publish import POSE_SCHEMA, encode, zenoh_config
 
 pytestmark = pytest.mark.e2e
@@ -60,17 +59,13 @@ def shipped_mtls(pki: Path, out: Path, cert: str, ca: str = "ca") -> Path:
     return out
 
 
-def start_daemon(tmp_path: Path, tiny_bundle: Path, recording_dir: Path, zenoh_lines: str) -> tuple[subprocess.Popen, subprocess.Popen]:
-    link = tmp_path / "ch110"
-    emulator = subprocess.Popen([sys.executable, "-m", "firmware_io.cli", "emulate", "--recording", str(recording_dir),
-                                 "--link", str(link), "--speed", "2"], stderr=subprocess.DEVNULL)
-    wait_for(lambda: os.path.lexists(link), 60, "the emulator's pty")
-    (tmp_path / "edge.toml").write_text(
-        f'[serial]\nport = "{link}"\n\n[model]\nbundle = "{tiny_bundle}"\n\n[zenoh]\nrobot_id = "r1"\nmulticast_scouting = false\n'
-        f'{zenoh_lines}\n[records]\nlog_dir = "{tmp_path / "logs"}"\n')
-    daemon = subprocess.Popen([sys.executable, "-m", "edge.cli", "run", "--config", str(tmp_path / "edge.toml")],
-                              stderr=open(tmp_path / "daemon.log", "w"))
-    return emulator, daemon
+def start_daemon(tmp_path: Path, tiny_bundle: Path, recording_dir: Path, zenoh_keys: dict) -> Harness:
+    """An emulated CH110 and the daemon on it, its [zenoh] table with ``zenoh_keys``."""
+    harness = Harness(tmp_path, robot_id="r1")
+    harness.write_config(tiny_bundle, zenoh=zenoh_keys)
+    harness.start_emulator(recording_dir, "--speed", "2", timeout_s=60)
+    harness.start_daemon()
+    return harness
 
 
 def poses_received(config: zenoh.Config, seconds: float, key: str = "neurit/r1/pose", enough: int | None = None) -> list[dict]:
@@ -91,24 +86,15 @@ def listening(port: int) -> bool:
         return probe.connect_ex(("127.0.0.1", port)) == 0
 
 
-def stop(*processes) -> None:
-    for process in processes:
-        process.terminate()
-        try:
-            process.wait(10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-
-
 def test_behind_mutual_tls_only_a_client_with_the_fleets_certificate_receives_poses(tmp_path, pki, tiny_bundle, tiny_dataset):
     from firmware_io.recording import list_sequences
 
     port = free_port()
     endpoint = f"tls/localhost:{port}"
     server = shipped_mtls(pki, tmp_path / "daemon.json5", "daemon")
-    emulator, daemon = start_daemon(tmp_path, tiny_bundle, list_sequences(tiny_dataset, "test-unseen")[0],
-                                    f'listen = ["{endpoint}"]\nconfig_file = "{server}"\n')
-    try:
+    with start_daemon(tmp_path, tiny_bundle, list_sequences(tiny_dataset, "test-unseen")[0],
+                      {"listen": [endpoint], "config_file": str(server)}) as harness:
+        daemon = harness.processes["daemon"]
         # The fleet's client, once the daemon listens (a client's session fails without a router), until its poses come.
         member_config = zenoh_config("client", [], [endpoint], False, str(shipped_mtls(pki, tmp_path / "c.json5", "client")))
         wait_for(lambda: daemon.poll() is not None or listening(port), 60, "the daemon's TLS endpoint")
@@ -121,8 +107,6 @@ def test_behind_mutual_tls_only_a_client_with_the_fleets_certificate_receives_po
         stranger = poses_received(zenoh_config("peer", [], [endpoint], False, stranger_config), 3.0)
         without_certificate = poses_received(zenoh_config("peer", [], [endpoint], False), 3.0)
         plain_tcp = poses_received(zenoh_config("peer", [], [f"tcp/127.0.0.1:{port}"], False), 3.0)
-    finally:
-        stop(daemon, emulator)
     assert len(member) >= 2 and all(m["schema"] == POSE_SCHEMA and m["robot"] == "r1" for m in member)
     assert stranger == [] and without_certificate == [] and plain_tcp == []
 
@@ -132,10 +116,10 @@ def test_with_the_acl_example_no_peer_puts_poses_through_the_daemon(tmp_path, ti
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    emulator, daemon = start_daemon(tmp_path, tiny_bundle, list_sequences(tiny_dataset, "test-unseen")[0],
-                                    f'listen = ["{endpoint}"]\nconfig_file = "{DEPLOY / "acl.json5"}"\n')
     received: list[dict] = []
-    try:
+    with start_daemon(tmp_path, tiny_bundle, list_sequences(tiny_dataset, "test-unseen")[0],
+                      {"listen": [endpoint], "config_file": str(DEPLOY / "acl.json5")}) as harness:
+        daemon = harness.processes["daemon"]
         wait_for(lambda: daemon.poll() is not None or listening(port), 60, "the daemon's endpoint")
         with zenoh.open(zenoh_config("client", [], [endpoint], False)) as forger:
             fake = forger.declare_publisher("neurit/r1/pose")
@@ -149,6 +133,4 @@ def test_with_the_acl_example_no_peer_puts_poses_through_the_daemon(tmp_path, ti
                 forged_at = len(received)
                 wait_for(lambda: len(received) >= forged_at + 2, 60, "the daemon's poses after the forged ones")
                 sub.undeclare()
-    finally:
-        stop(daemon, emulator)
     assert not [m for m in received if m.get("source") == "forger"]

@@ -10,10 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import signal
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -21,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.offline.evaluation import evaluate_trajectory
+from edge.offline.harness import Harness, HarnessError
 from edge.service.records import read_json_lines
 from edge.offline.replay import metrics_line, plot_paths
 from edge.tracking.trajectory import Trajectory
@@ -29,37 +26,6 @@ from firmware_io.recording import read_recording
 from firmware_io.logs import setup_logging
 
 log = logging.getLogger("neurit-demo")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def spawn(args: list[str], log_path: Path, stdout=None) -> subprocess.Popen:
-    err = open(log_path, "w")
-    return subprocess.Popen([sys.executable, "-m", *args], stdout=stdout or err, stderr=err, text=True)
-
-
-def stop(process: subprocess.Popen, timeout_s: float = 15.0) -> int:
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-    try:
-        return process.wait(timeout_s)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        return process.wait()
-
-
-def read_messages(path: Path) -> list[dict]:
-    messages = []
-    for line in path.read_text().splitlines():
-        try:
-            messages.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return messages
 
 
 def summarise(recording_dir: Path, work: Path, messages: list[dict]) -> dict:
@@ -98,51 +64,30 @@ def summarise(recording_dir: Path, work: Path, messages: list[dict]) -> dict:
 
 
 def run_demo(recording: Path, bundle: Path, work: Path, speed: float, faults: str | None) -> dict:
-    work.mkdir(parents=True, exist_ok=True)
-    link = work / "ch110"
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    config = work / "edge.toml"
-    config.write_text(
-        f'[serial]\nport = "{link}"\nconfigure = true\n\n[model]\nbundle = "{bundle}"\n\n'
-        f'[zenoh]\nrobot_id = "demo"\nlisten = ["{endpoint}"]\nmulticast_scouting = false\nstatus_interval_s = 1.0\n\n'
-        f'[records]\nlog_dir = "{work / "logs"}"\n'
-    )
-    # Like a CH110 saved with its output off: the stream starts when the daemon configures and
-    # enables it, so the daemon sees the recording from its first sample.
-    emulate = ["firmware_io.cli", "emulate", "--recording", str(recording), "--link", str(link), "--speed", str(speed),
-               "--start-disabled"]
-    if faults:
-        emulate += ["--faults", faults]
-    emulator = spawn(emulate, work / "emulator.log")
-    processes = [emulator]
-    try:
-        deadline = time.monotonic() + 20
-        while not os.path.lexists(link) and time.monotonic() < deadline and emulator.poll() is None:
-            time.sleep(0.05)
-        if not os.path.lexists(link):
-            raise RuntimeError(f"the emulator did not come up; see {work / 'emulator.log'}")
-        watch_out = open(work / "watch.jsonl", "w")
-        watcher = spawn(["edge.cli", "watch", "--robot", "demo", "--connect", endpoint, "--no-multicast", "--json", "--tracks"],
-                        work / "watch.log", stdout=watch_out)
-        daemon = spawn(["edge.cli", "run", "--config", str(config)], work / "daemon.log")
-        processes += [watcher, daemon]
+    with Harness(work, robot_id="demo") as harness:
+        harness.write_config(bundle, serial={"configure": True}, zenoh={"status_interval_s": 1.0})
+        # Like a CH110 saved with its output off: the stream starts when the daemon configures and
+        # enables it, so the daemon sees the recording from its first sample.
+        try:
+            emulator = harness.start_emulator(recording, "--speed", str(speed), "--start-disabled",
+                                              *(["--faults", faults] if faults else []))
+        except HarnessError as exc:
+            raise RuntimeError(f"the emulator did not come up ({exc}); see {work / 'emulator.log'}") from exc
+        harness.start_watcher("--tracks")
+        daemon = harness.start_daemon()
         log.info("emulator, daemon and watcher running; streaming %s at %gx", recording, speed)
         while emulator.poll() is None:
             if daemon.poll() is not None:
                 raise RuntimeError(f"the daemon exited early ({daemon.returncode}); see {work / 'daemon.log'}")
             time.sleep(0.2)
         time.sleep(1.5)  # the last window's poses on their way
-        daemon_rc = stop(daemon)
+        daemon_rc = harness.stop("daemon")
         time.sleep(0.5)
-        stop(watcher)
-        watch_out.close()
+        harness.stop("watcher")
         if daemon_rc != 0:
             raise RuntimeError(f"the daemon stopped with exit code {daemon_rc}; see {work / 'daemon.log'}")
-    finally:
-        for process in processes:
-            stop(process)
-    summary = summarise(recording, work, read_messages(work / "watch.jsonl"))
+        messages = harness.messages()
+    summary = summarise(recording, work, messages)
     (work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

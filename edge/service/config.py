@@ -168,6 +168,17 @@ def help_of(section: str, key: str) -> str:
     return _field(section, key).metadata["help"]
 
 
+def toml_value(value) -> str:
+    """A key's value in TOML: JSON's scalars, strings and string arrays are TOML's too."""
+    return json.dumps(value)
+
+
+def toml_text(tables: dict[str, dict]) -> str:
+    """``{section: {key: value}}`` as an ``edge.toml``."""
+    return "\n".join(f"[{section}]\n" + "".join(f"{key} = {toml_value(value)}\n" for key, value in keys.items())
+                     for section, keys in tables.items())
+
+
 def example_toml() -> str:
     """Every key with its default and help, as an ``edge.toml`` would state it."""
     lines = []
@@ -178,7 +189,7 @@ def example_toml() -> str:
             help = f.metadata["help"]
             if "choices" in f.metadata and " | " not in help:
                 help += f" ({' | '.join(f.metadata['choices'])})"
-            lines.append(f"{f.name} = {json.dumps(default)}  # {help}")  # JSON's scalars and string arrays are TOML's
+            lines.append(f"{f.name} = {toml_value(default)}  # {help}")
         lines.append("")
     return "\n".join(lines)
 
