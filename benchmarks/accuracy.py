@@ -32,11 +32,11 @@ import argparse
 import hashlib
 import json
 import logging
-import os
+import multiprocessing
 import shutil
-import subprocess
 import sys
 import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -138,9 +138,23 @@ class TrainedSystem:
                 "best_val": {k: best["val"][k] for k in TABLE_METRICS}, "run_dir": str(self.run_dir)}
 
 
-def train_command(system: System, data: Path, run_dir: Path, budget_min: float, seed: int) -> list[str]:
-    return [sys.executable, "-m", "export.train", "--data", str(data), "--config", system.config, "--out", str(run_dir),
-            "--budget-min", str(budget_min), "--seed", str(seed), "--threads", "1", *system.train_args]
+def training_run(system: System, data: Path, run_dir: Path, budget_min: float, seed: int):
+    """The system's run as ``neurit-train`` with its flags would make it, on one thread."""
+    from export.train import TrainingRun, build_parser  # torch is imported only where something trains
+
+    argv = ["--data", str(data), "--config", system.config, "--out", str(run_dir), "--budget-min", str(budget_min),
+            "--seed", str(seed), "--threads", "1", *system.train_args]
+    return TrainingRun.from_args(build_parser().parse_args(argv))
+
+
+def train_logged(run, log_path: Path) -> None:
+    """A training run in a worker process, its log in ``log_path``."""
+    from export.train import train
+
+    handler = logging.FileHandler(log_path)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=logging.INFO, handlers=[handler], force=True)
+    train(run)
 
 
 def export_trained(trained: TrainedSystem, data: Path) -> None:
@@ -170,38 +184,30 @@ def train_systems(systems: list[System], data: Path, cache: Path, budget_min: fl
     if not pending:
         return trained
     log.info("training %d systems for %g CPU-minutes each, %d at a time", len(pending), budget_min, jobs)
-    queue, running = list(pending), {}
-    with tqdm(total=round(len(pending) * budget_min * 60), desc="training", unit="s", file=sys.stderr) as bar:
-        while queue or running:
-            while queue and len(running) < jobs:
-                job = queue.pop(0)
-                if job.directory.exists():  # an interrupted earlier attempt
-                    shutil.rmtree(job.directory)
-                job.directory.mkdir(parents=True, exist_ok=True)
-                logfile = open(job.directory / "train.log", "w")
-                env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-                running[job.system.name] = (job, subprocess.Popen(train_command(job.system, data, job.run_dir, budget_min, seed),
-                                                                  stdout=logfile, stderr=subprocess.STDOUT, cwd=ROOT, env=env), logfile)
-                bar.set_postfix_str(", ".join(running))
-            time.sleep(2.0)
+    for job in pending:
+        if job.directory.exists():  # an interrupted earlier attempt
+            shutil.rmtree(job.directory)
+        job.directory.mkdir(parents=True, exist_ok=True)
+    # A fresh process per run (spawned: torch's threads never fork), one thread each, ``jobs`` at a time.
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), max_tasks_per_child=1) as pool, \
+            tqdm(total=round(len(pending) * budget_min * 60), desc="training", unit="s", file=sys.stderr) as bar:
+        running = {pool.submit(train_logged, training_run(job.system, data, job.run_dir, budget_min, seed),
+                               job.directory / "train.log"): job for job in pending}
+        while running:
+            done, _ = wait(running, timeout=2.0, return_when=FIRST_COMPLETED)
             done_seconds = sum(min(budget_min * 60, progress_seconds(t.run_dir)) for t in pending if t.run_dir.exists())
             bar.update(round(done_seconds) - bar.n)
-            for name, (job, process, logfile) in list(running.items()):
-                if process.poll() is None:
-                    continue
-                logfile.close()
-                del running[name]
-                bar.set_postfix_str(", ".join(running))
-                if process.returncode != 0:
-                    tail = (job.directory / "train.log").read_text(errors="replace").splitlines()[-5:]
-                    job.error = f"training failed (exit {process.returncode}): {' / '.join(tail)}"
-                    log.error("%s: %s", name, job.error)
+            for future in done:
+                job = running.pop(future)
+                if (exc := future.exception()) is not None:
+                    job.error = f"training failed: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
+                    log.error("%s: %s (log: %s)", job.system.name, job.error, job.directory / "train.log")
                     continue
                 try:
                     export_trained(job, data)
                 except Exception as exc:  # an export failure is reported in the table, not fatal to the benchmark
                     job.error = f"export failed: {exc}"
-                    log.error("%s: %s", name, job.error)
+                    log.error("%s: %s", job.system.name, job.error)
     return trained
 
 

@@ -112,20 +112,57 @@ def rotate_about_vertical(x: torch.Tensor, vel: torch.Tensor, pos: torch.Tensor,
     return x, turn(vel), turn(pos)
 
 
-def recipe(args: argparse.Namespace) -> TrainConfig:
-    """The configuration's recipe with the command line's overrides."""
-    overrides = {k: getattr(args, k) for k in ("epochs", "batch", "lr", "seed", "windows_per_step", "budget_min")
-                 if getattr(args, k) is not None}
-    if args.losses:
-        overrides["losses"] = tuple(args.losses)
-    if not args.augment:
-        overrides["augment"] = False
-    return replace(TRAIN_CONFIGS[args.config], **overrides)
+@dataclass(frozen=True)
+class TrainingRun:
+    """One run of training, as ``neurit-train``'s flags state it (``from_args``) and as the
+    benchmarks build it: the data, the run directory, the model configuration and its recipe."""
+
+    data: Path
+    out: Path
+    config: str = "paper"  # a key of MODEL_CONFIGS and TRAIN_CONFIGS
+    recipe: TrainConfig = PAPER_RECIPE
+    magnetometer: bool = True  # False: 6 channels, no field derivative
+    magnetometer_input: str = "derivative"  # or "raw": the body-frame field itself
+    init: Path | None = None  # fine-tune from this checkpoint's weights and input normalisation
+    resume: bool = False  # continue from out/last.pt
+    threads: int | None = None  # torch's intra-op threads
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "TrainingRun":
+        overrides = {k: getattr(args, k) for k in ("epochs", "batch", "lr", "seed", "windows_per_step", "budget_min")
+                     if getattr(args, k) is not None}
+        if args.losses:
+            overrides["losses"] = tuple(args.losses)
+        if not args.augment:
+            overrides["augment"] = False
+        return cls(data=Path(args.data), out=Path(args.out), config=args.config, recipe=replace(TRAIN_CONFIGS[args.config], **overrides),
+                   magnetometer=args.magnetometer, magnetometer_input=args.magnetometer_input, init=args.init, resume=args.resume,
+                   threads=args.threads)
+
+    def problem(self) -> str | None:
+        """What makes this run impossible before any data is read, or None."""
+        if self.recipe.budget_min is not None and not self.recipe.budget_min > 0:
+            return f"--budget-min must be a positive number of minutes, not {self.recipe.budget_min}"
+        if self.threads is not None and self.threads < 1:
+            return f"--threads must be at least 1, not {self.threads}"
+        if not self.resume and (self.out / "last.pt").exists():
+            return f"{self.out} already holds a run; pass --resume to continue it or choose another --out"
+        return None
+
+
+def train(run: TrainingRun) -> None:
+    """The whole run: checked, trained, its checkpoints in ``run.out``. DataError for bad data
+    or settings."""
+    if problem := run.problem():
+        raise DataError(problem)
+    if run.threads is not None:
+        torch.set_num_threads(run.threads)
+    Trainer(run).run()
 
 
 class Trainer:
-    def __init__(self, args: argparse.Namespace) -> None:
-        self.args = args
+    def __init__(self, run: TrainingRun) -> None:
+        self.run_config = run
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
         self.rank = int(os.environ.get("RANK", "0"))
         if self.distributed:
@@ -138,33 +175,33 @@ class Trainer:
         else:
             self.device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
         self.main = self.rank == 0
-        self.out = Path(args.out)
+        self.out = run.out
         self.clock = time.process_time if self.device.type == "cpu" else time.monotonic
         self._progress_at = 0.0
 
-        self.train_cfg = recipe(args)
+        self.train_cfg = run.recipe
         self.init_from: dict | None = None
         torch.manual_seed(self.train_cfg.seed + self.rank)
         self.rng = np.random.default_rng(self.train_cfg.seed + 1000 * self.rank)
 
-        train_recordings = read_training_split(args.data, "train")
-        self.val_recordings = read_training_split(args.data, "val")
+        train_recordings = read_training_split(run.data, "train")
+        self.val_recordings = read_training_split(run.data, "val")
         first = next(iter(train_recordings.values()))
         rates = {round(r.rate_hz) for r in train_recordings.values()}
         if len(rates) > 1:
-            raise DataError(f"{args.data}/train: the recordings have different rates ({sorted(rates)} Hz); resample them to one")
-        magnetometer = first.has_magnetometer if args.magnetometer else False
-        base_cfg = MODEL_CONFIGS[args.config]
+            raise DataError(f"{run.data}/train: the recordings have different rates ({sorted(rates)} Hz); resample them to one")
+        magnetometer = first.has_magnetometer if run.magnetometer else False
+        base_cfg = MODEL_CONFIGS[run.config]
         spec = FeatureSpec(rate_hz=float(rates.pop()), window=base_cfg.window, magnetometer=magnetometer,
-                           magnetometer_input=args.magnetometer_input)
+                           magnetometer_input=run.magnetometer_input)
         self.train_seqs = [load_sequence(name, rec, spec) for name, rec in train_recordings.items()]
         for name, rec in self.val_recordings.items():
             load_sequence(name, rec, spec)  # the same checks on validation data, before hours of training
         self.spec = fit_feature_spec(self.train_seqs, spec)
         self.model_cfg = base_cfg.with_channels(self.spec.num_channels)
         self.model = build_network(self.model_cfg).to(self.device)
-        if args.init is not None and not args.resume:
-            self._initialise(args.init)
+        if run.init is not None and not run.resume:
+            self._initialise(run.init)
         self.stateful = is_stateful(self.model)
         if self.stateful and (self.train_cfg.detach_every or self.train_cfg.windows_per_step) < 2:
             raise DataError("the backpropagation horizon must span at least 2 windows for the state update to learn")
@@ -174,7 +211,7 @@ class Trainer:
         )
         self.weighting = CoVWeighting(len(self.train_cfg.losses))
         self.epoch, self.steps, self.rounds, self.train_seconds, self.best_ate = 0, 0, 0, 0.0, float("inf")
-        if args.resume:
+        if run.resume:
             self._resume()
         self.net = DistributedDataParallel(self.model) if self.distributed else self.model
         if self.stateful:
@@ -193,7 +230,7 @@ class Trainer:
             "model": self.model.state_dict(),
             "architecture": self.model_cfg.architecture,
             "model_config": self.model_cfg.to_dict(),
-            "config_name": self.args.config,
+            "config_name": self.run_config.config,
             "train_config": asdict(self.train_cfg),
             "feature_spec": self.spec.to_dict(),
             "optimizer": self.optimizer.state_dict(),
@@ -211,10 +248,10 @@ class Trainer:
         }
 
     def data_description(self) -> dict:
-        meta_path = Path(self.args.data) / "dataset.json"
+        meta_path = Path(self.run_config.data) / "dataset.json"
         meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
         return {
-            "root": str(self.args.data),
+            "root": str(self.run_config.data),
             "preset": meta.get("preset"),
             "seed": meta.get("seed"),
             "train_sequences": [s.name for s in self.train_seqs],
@@ -237,7 +274,7 @@ class Trainer:
             differences = {k: (v, self.model_cfg.to_dict().get(k)) for k, v in source_cfg.to_dict().items()
                            if self.model_cfg.to_dict().get(k) != v}
             raise DataError(f"--init {path}: trained as {ckpt.get('config_name')} ({source_cfg.architecture}); this run's "
-                            f"--config {self.args.config} and data differ in {differences} (source, this run)")
+                            f"--config {self.run_config.config} and data differ in {differences} (source, this run)")
         source_spec = FeatureSpec.from_dict(ckpt["feature_spec"])
         mismatched = [field for field in ("rate_hz", "window", "magnetometer", "magnetometer_input", "frame")
                       if getattr(source_spec, field) != getattr(self.spec, field)]
@@ -310,14 +347,14 @@ class Trainer:
         if self.main:
             self.out.mkdir(parents=True, exist_ok=True)
             (self.out / "run.json").write_text(json.dumps({
-                "config": self.args.config, "architecture": self.model_cfg.architecture,
+                "config": self.run_config.config, "architecture": self.model_cfg.architecture,
                 "model_config": self.model_cfg.to_dict(), "train_config": asdict(cfg),
                 "parameters": parameter_count(self.model), "device": str(self.device), "threads": torch.get_num_threads(),
                 "budget_clock": "process CPU time" if self.device.type == "cpu" else "wall clock",
                 "world_size": dist.get_world_size() if self.distributed else 1, "data": self.data_description(),
                 "init": self.init_from,
             }, indent=2) + "\n")
-            log.info("%s (%s): %d parameters on %s", self.args.config, self.model_cfg.architecture, parameter_count(self.model),
+            log.info("%s (%s): %d parameters on %s", self.run_config.config, self.model_cfg.architecture, parameter_count(self.model),
                      self.device)
         steps = self.steps_per_epoch()
         budget_s = cfg.budget_min * 60.0 if cfg.budget_min is not None else None
@@ -329,10 +366,10 @@ class Trainer:
                 round_start = self.train_seconds
                 round_end = min(budget_s, (self.rounds + 1) * budget_s / VALIDATIONS_PER_BUDGET)
                 total, unit = max(1, round(round_end - round_start)), "s"
-                label = f"{self.args.config} {self.train_seconds / 60:.1f}-{round_end / 60:.1f}/{cfg.budget_min:g} min"
+                label = f"{self.run_config.config} {self.train_seconds / 60:.1f}-{round_end / 60:.1f}/{cfg.budget_min:g} min"
             else:
                 round_start, round_end, total, unit = 0.0, None, steps, "step"
-                label = f"{self.args.config} epoch {self.epoch + 1}/{cfg.epochs}"
+                label = f"{self.run_config.config} epoch {self.epoch + 1}/{cfg.epochs}"
             with tqdm(total=total, desc=label, unit=unit, disable=not self.main, leave=False, file=sys.stderr) as progress:
                 while True:
                     started = self.clock()
@@ -401,7 +438,7 @@ class Trainer:
                 f.write(json.dumps(record) + "\n")
             losses = " ".join(f"{name[0]} {mean[i]:.3f}" for i, name in enumerate(names))
             log.info("%s round %d (epoch %.1f, %.1f min): train loss %.4f (%s) | val ATE %.2f m RTE %.2f m AYE %.3f%s",
-                     self.args.config, self.rounds, self.epoch, self.train_seconds / 60, mean[len(names)], losses,
+                     self.run_config.config, self.rounds, self.epoch, self.train_seconds / 60, mean[len(names)], losses,
                      val["ate_m"], val["rte_m"], val["aye"], " best" if improved else "")
             self.scheduler.step(val["ate_m"])
         if self.distributed:
@@ -437,19 +474,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging()
-    if args.budget_min is not None and not args.budget_min > 0:
-        log.error("--budget-min must be a positive number of minutes, not %s", args.budget_min)
-        return 2
-    if args.threads is not None:
-        if args.threads < 1:
-            log.error("--threads must be at least 1, not %d", args.threads)
-            return 2
-        torch.set_num_threads(args.threads)
-    if not args.resume and (args.out / "last.pt").exists():
-        log.error("%s already holds a run; pass --resume to continue it or choose another --out", args.out)
-        return 2
     try:
-        Trainer(args).run()
+        train(TrainingRun.from_args(args))
     except DataError as exc:
         log.error("%s", exc)
         return 2

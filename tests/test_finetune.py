@@ -7,12 +7,12 @@ import pytest
 import torch
 
 from export.data import DataError
-from export.train import Trainer, build_parser
+from export.train import Trainer, TrainingRun, build_parser
 from export.train import main as train_main
 
 
 def trainer(*argv: str) -> Trainer:
-    return Trainer(build_parser().parse_args(list(argv)))
+    return Trainer(TrainingRun.from_args(build_parser().parse_args(list(argv))))
 
 
 def test_the_first_loss_is_the_source_models_on_the_same_batch(tiny_run, tiny_dataset, tmp_path):
