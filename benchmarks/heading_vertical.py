@@ -10,7 +10,7 @@ is projected on:
 - the accelerometer low-passed both ways at 0.5 Hz (no lag; an import could, a daemon cannot);
 - the vertical of ``sim.attitude``'s estimate, and that estimate's own yaw (what imports use).
 
-Each yaw's drift against the RTK course (``sim.groundtruth.heading_drift``), deg/min.
+Each yaw's drift against the RTK course (``dataset_import.groundtruth.heading_drift``), deg/min.
 
     python -m benchmarks.heading_vertical --morpinet PATH
 """
@@ -29,8 +29,8 @@ from benchmarks.morpinet import TRAJECTORIES, UNITS, calibrate, imu_file, syncda
 from benchmarks.report import write_result
 from firmware_io.rotations import quat_yaw, vertical_in_sensor
 from sim.attitude import estimate_orientation
-from sim.groundtruth import heading_drift, to_enu
-from sim.importers import read_morpinet
+from dataset_import.groundtruth import heading_drift, to_enu
+from dataset_import.importers import read_morpinet
 from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)

@@ -2,7 +2,7 @@
 are, which runs calibrate a unit, and how its trajectories and units split.
 
 An RC car carrying five consumer 6-axis IMUs with RTK ground truth. Units 1-4 are used;
-unit 5 is held out for an independent check (``sim.importers`` refuses it). The short runs
+unit 5 is held out for an independent check (``dataset_import.importers`` refuses it). The short runs
 b-g belong to no split: each unit's vertical gyro bias is calibrated on them, as a robot
 builder would calibrate an IMU on a short drive with a reference before the real runs.
 """
@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.groundtruth import to_enu, vertical_gyro_bias
-from sim.importers import read_morpinet
+from dataset_import.groundtruth import to_enu, vertical_gyro_bias
+from dataset_import.importers import read_morpinet
 
 UNITS = ("1", "2", "3", "4")
 CALIBRATION_RUNS = "bcdefg"

@@ -33,7 +33,7 @@ from benchmarks import accuracy
 from benchmarks.morpinet import SPLITS, UNITS, calibrate, imu_file, syncdata
 from benchmarks.report import RESULTS_DIR
 from firmware_io.recording import write_recording
-from sim.importers import import_recording
+from dataset_import.importers import import_recording
 from firmware_io.logs import setup_logging
 
 log = logging.getLogger("real-accuracy")
@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="existing bundles to score beside the systems (models/default-6axis, say)")
     args = parser.parse_args(argv)
     setup_logging()
-    logging.getLogger("sim.importers").setLevel(logging.WARNING)
+    logging.getLogger("dataset_import.importers").setLevel(logging.WARNING)
     if args.budget_min <= 0 or args.jobs < 1:
         parser.error("--budget-min must be positive and --jobs at least 1")
     data = syncdata(args.morpinet)

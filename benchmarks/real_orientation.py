@@ -4,7 +4,7 @@ MoRPINet (github.com/ansfl/MoRPINet) is an RC car carrying five consumer 6-axis 
 RTK ground truth; units 1-4 are read here, unit 5 never (the importer refuses it). Each
 trajectory and unit is imported as ``neurit-import --format morpinet`` does, twice: as it
 comes, and with the unit's vertical gyro bias from a calibration, the median over the short
-runs b-g (``sim.groundtruth.vertical_gyro_bias``: the gyro's turn about gravity against the
+runs b-g (``dataset_import.groundtruth.vertical_gyro_bias``: the gyro's turn about gravity against the
 RTK course), which belong to no split of the real-data benchmark.
 
 - Tilt error: the angle between the vertical the estimate puts in the sensor frame and the
@@ -13,7 +13,7 @@ RTK course), which belong to no split of the real-data benchmark.
   under 0.2 m/s^2 by the RTK (elsewhere a turn's centripetal force tilts the reference by
   degrees, whatever the estimate does).
 - Heading drift: the slope of the estimate's yaw minus the RTK course over the moving fixes
-  (``sim.groundtruth.heading_drift``), deg/min, with the RMS left about it.
+  (``dataset_import.groundtruth.heading_drift``), deg/min, with the RMS left about it.
 
     python -m benchmarks.real_orientation --morpinet PATH   # PATH: a MoRPINet checkout, or its dataset/syncdata
 """
@@ -33,8 +33,8 @@ from benchmarks import plots
 from benchmarks.morpinet import TRAJECTORIES, UNITS, calibrate, imu_file, syncdata
 from benchmarks.report import RESULTS_DIR, write_result
 from firmware_io.rotations import angle_between_rad, quat_yaw, vertical_in_sensor
-from sim.groundtruth import heading_drift
-from sim.importers import import_recording
+from dataset_import.groundtruth import heading_drift
+from dataset_import.importers import import_recording
 from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-write", action="store_true", help="print, do not write benchmarks/results/")
     args = parser.parse_args(argv)
     setup_logging()
-    logging.getLogger("sim.importers").setLevel(logging.WARNING)
+    logging.getLogger("dataset_import.importers").setLevel(logging.WARNING)
     if set(args.units) - set(UNITS) or set(args.trajectories) - set(TRAJECTORIES):
         parser.error(f"--units from {''.join(UNITS)} (unit 5 is held out), --trajectories from {TRAJECTORIES}")
     data = syncdata(args.morpinet)

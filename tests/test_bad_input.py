@@ -169,4 +169,4 @@ def test_a_bad_import_is_refused(tmp_path, case, message):
         src.write_text("t_s,gyro_x_radps,gyro_y_radps,gyro_z_radps,acc_x_mps2,acc_y_mps2,acc_z_mps2\n"
                        + ("0.0,a,b,c,d,e,f\n" if case == "strings" else "".join(f"{i / 200},0,0,0,0,0,9.8\n" for i in range(400))))
     rate = ["--rate", "1e7"] if case == "rate" else []
-    refused(["sim.importers", "--format", "generic", str(src), "--out", str(tmp_path / "seq"), *rate], tmp_path, message)
+    refused(["dataset_import.importers", "--format", "generic", str(src), "--out", str(tmp_path / "seq"), *rate], tmp_path, message)

@@ -8,14 +8,15 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-TORCH_FREE = ("firmware_io", "sim", "edge")
+TORCH_FREE = ("firmware_io", "sim", "dataset_import", "edge")
 # Which top-level packages each floor may import from the project.
 ALLOWED = {
     "firmware_io": set(),
     "sim": {"firmware_io"},
+    "dataset_import": {"sim", "firmware_io"},
     "edge": {"firmware_io"},
     "export": {"edge", "firmware_io"},
-    "benchmarks": {"export", "edge", "firmware_io", "sim"},
+    "benchmarks": {"export", "edge", "firmware_io", "sim", "dataset_import"},
 }
 
 

@@ -10,7 +10,7 @@ import pytest
 from conftest import record_from_emulator
 from firmware_io.recording import write_recording
 from sim.generate import SequenceSpec, robot_constants, simulate
-from sim.importers import ImportFormatError, import_recording
+from dataset_import.importers import ImportFormatError, import_recording
 
 
 def ch110(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:

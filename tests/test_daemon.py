@@ -24,7 +24,7 @@ from edge.service.records import read_json_lines
 from edge.offline.evaluation import track_windows
 from edge.inference.runtime import VelocityModel
 from firmware_io.recording import list_sequences, read_recording, wire_samples
-from sim.importers import import_recording
+from dataset_import.importers import import_recording
 
 
 def python(*args: str) -> list[str]:

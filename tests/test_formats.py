@@ -13,7 +13,7 @@ import pytest
 from conftest import synthetic_recording
 from firmware_io.recording import RecordingError, read_recording, write_recording
 from firmware_io.rotations import quat_yaw
-from sim.importers import ImportFormatError, import_recording
+from dataset_import.importers import ImportFormatError, import_recording
 
 DEG = np.pi / 180
 
@@ -105,7 +105,7 @@ def test_generic_import_converts_units_and_interpolates_ground_truth(tmp_path, u
 def test_generic_import_of_a_faster_six_axis_imu_without_orientation(tmp_path, caplog):
     fast = synthetic_recording(seconds=6, rate_hz=400, magnetometer=False)
     write_generic(tmp_path / "src", fast, mag=False, quat=False)
-    with caplog.at_level(logging.INFO, logger="sim.importers"):
+    with caplog.at_level(logging.INFO, logger="dataset_import.importers"):
         out = import_recording("generic", tmp_path / "src", rate_hz=200)
     assert out.rate_hz == 200 and not out.has_magnetometer
     np.testing.assert_allclose(np.diff(out.t_s), 1 / 200, atol=1e-9)
@@ -252,7 +252,7 @@ def test_morpinet_import_refuses_unit_5_and_files_not_its_own(tmp_path):
 def test_neurit_import_cli(tmp_path):
     rec = synthetic_recording(seconds=1)
     write_generic(tmp_path / "src", rec)
-    cmd = [sys.executable, "-m", "sim.importers", "--format", "generic", str(tmp_path / "src"), "--out", str(tmp_path / "out")]
+    cmd = [sys.executable, "-m", "dataset_import.importers", "--format", "generic", str(tmp_path / "src"), "--out", str(tmp_path / "out")]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert read_recording(tmp_path / "out").groundtruth is not None

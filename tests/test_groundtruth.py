@@ -5,8 +5,8 @@ import pytest
 
 from firmware_io.rotations import quat_about_z, quat_rotate
 from sim.generate import SequenceSpec, robot_constants, simulate
-from sim.importers import ImportFormatError, import_recording
-from sim.plausibility import ImplausibleData
+from dataset_import.importers import ImportFormatError, import_recording
+from dataset_import.plausibility import ImplausibleData
 
 OFFSET_DEG = 40.0  # the reference system's heading origin, against the IMU's
 
@@ -80,7 +80,7 @@ def test_a_slow_receiver_logged_at_a_higher_rate_imports_as_its_fixes(tmp_path, 
     fixes = slice(None, None, 10)  # a 1 Hz receiver ...
     held = np.repeat(enu[fixes], 10, axis=0)[: len(t)]  # ... whose last fix a logger repeats at 10 Hz
     columns = {"t_s": t, "pos_x_m": held[:, 0], "pos_y_m": held[:, 1], "pos_z_m": held[:, 2]}
-    with caplog.at_level("INFO", logger="sim.importers"):
+    with caplog.at_level("INFO", logger="dataset_import.importers"):
         out = import_recording("generic", write(tmp_path / "held", simulated, columns))
     assert any("repeat the previous position" in r.getMessage() for r in caplog.records)
     only_fixes = {"t_s": t[fixes], "pos_x_m": enu[fixes, 0], "pos_y_m": enu[fixes, 1], "pos_z_m": enu[fixes, 2]}
@@ -94,7 +94,7 @@ def test_a_vertical_gyro_bias_is_read_off_the_drift_against_the_course():
     """A robot on a circle, its gyro off by 0.3 deg/s about a tilted vertical: the
     calibration finds the 0.3, and a yaw drifting at 2 deg/min drifts at 2 by the course."""
     from conftest import synthetic_recording
-    from sim.groundtruth import heading_drift, vertical_gyro_bias
+    from dataset_import.groundtruth import heading_drift, vertical_gyro_bias
 
     rec = synthetic_recording(seconds=120.0, rate_hz=100.0)  # 0.3 rad/s at 0.5 m/s, yaw from the start's course
     up = np.array([np.sin(np.deg2rad(8.0)), 0.0, np.cos(np.deg2rad(8.0))])  # the mount leans 8 degrees

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from sim.generate import SequenceSpec, robot_constants, simulate
-from sim.importers import import_recording
-from sim.plausibility import ImplausibleData, rotation_consistency
+from dataset_import.importers import import_recording
+from dataset_import.plausibility import ImplausibleData, rotation_consistency
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +69,7 @@ def test_a_time_column_in_the_wrong_unit_or_rate_is_refused(tmp_path, simulated)
 @pytest.mark.e2e
 def test_the_cli_names_the_check_and_exits_2(tmp_path, simulated):
     src = write_imu(tmp_path / "dps", simulated.t_s, np.rad2deg(simulated.gyro_radps), simulated.acc_mps2)
-    cmd = [sys.executable, "-m", "sim.importers", "--format", "generic", str(src), "--out", str(tmp_path / "out")]
+    cmd = [sys.executable, "-m", "dataset_import.importers", "--format", "generic", str(src), "--out", str(tmp_path / "out")]
     refused = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "--allow gyro-units" in refused.stderr and not (tmp_path / "out").exists()
     allowed = subprocess.run(cmd + ["--allow", "gyro-units"], capture_output=True, text=True, timeout=120)
@@ -79,7 +79,7 @@ def test_the_cli_names_the_check_and_exits_2(tmp_path, simulated):
 def test_a_course_that_swings_about_the_heading_passes_when_its_mirror_fits_far_worse():
     """A slithering car's course swings about its heading (MoRPINet j: 20 deg left, 47 for the
     mirror image); a frame read as its mirror, or off the IMU's clock, fits neither way well."""
-    from sim.plausibility import check_heading_residual
+    from dataset_import.plausibility import check_heading_residual
 
     deg = np.deg2rad
     check_heading_residual(deg(12.0), "ned")

@@ -61,7 +61,7 @@ def write_bag(path: Path, recording, storage: StoragePlugin, imu_topics=("/imu/d
 
 
 def neurit_import(src: Path, out: Path, *flags: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "sim.importers", "--format", "rosbag2", str(src), "--out", str(out), *flags],
+    return subprocess.run([sys.executable, "-m", "dataset_import.importers", "--format", "rosbag2", str(src), "--out", str(out), *flags],
                           capture_output=True, text=True, timeout=300)
 
 

@@ -14,7 +14,7 @@ Formats
             decoded with the daemon's decoder; the device clock and the onboard
             orientation are kept.
 ``rosbag2`` a ROS 2 bag (SQLite 3 or MCAP storage) or an ``.mcap`` file: an IMU topic, an
-            optional magnetometer topic and ground-truth topic (``sim.rosbag_import``;
+            optional magnetometer topic and ground-truth topic (``dataset_import.rosbag``;
             ``--imu-topic``, ``--mag-topic``, ``--gt-topic``, guessed when one fits).
 ``morpinet`` one IMU of the MoRPINet RC car (github.com/ansfl/MoRPINet):
             ``dataset/syncdata/imu/IMU_<trajectory>_<unit>.npy``, (N, 6) accelerometer
@@ -52,7 +52,7 @@ gyro bias estimation, smooth accelerometer trust and still-period bias updates),
 9-axis complementary filter ``sim.fusion.mahony`` with ``--fusion 9axis``. Ground truth at a lower rate is interpolated (linear
 positions, spherical-linear orientation) and cropped to the span both cover.
 
-Before anything is resampled, ``sim.plausibility`` checks that the numbers agree with
+Before anything is resampled, ``dataset_import.plausibility`` checks that the numbers agree with
 the units and frame the columns claim (a time column that gives an impossible rate or
 disagrees with ``--source-rate``, deg/s under ``_radps`` or the reverse, g under
 ``_mps2``, a mirrored axis) and refuses with the column's name; ``--allow CHECK``
@@ -61,7 +61,7 @@ overrides one for data known to be right.
 Frames: the navigation frame is the onboard (or computed) orientation's. Ground-truth
 positions come in ENU, NED or latitude/longitude/height (``--gt-frame enu|ned|lla``;
 ``lat_deg, lon_deg, height_m`` columns for the last) and are converted to ENU
-(``sim.groundtruth``), then start at zero. An ENU ground truth with an orientation is
+(``dataset_import.groundtruth``), then start at zero. An ENU ground truth with an orientation is
 turned about the vertical so that its yaw agrees with the onboard yaw at the first
 sample (as RoNIN's own tools do); without one, its course over the first stretch of
 motion is matched with the IMU's yaw, and ``info.json`` records the fitted offset and
@@ -92,9 +92,9 @@ from firmware_io.schema import STANDARD_GRAVITY_MPS2
 from firmware_io.tum import TumFormatError, read_tum
 from sim.attitude import AttitudeConfig, estimate_orientation, still_windows
 from sim.fusion import mahony
-from sim.groundtruth import (GT_FRAMES, GroundTruthFrameError, estimate_clock_offset, fit_heading, groundtruth_yaw_rate,
+from dataset_import.groundtruth import (GT_FRAMES, GroundTruthFrameError, estimate_clock_offset, fit_heading, groundtruth_yaw_rate,
                              held_rows, to_enu, vertical_rate)
-from sim.plausibility import CHECKS, ImplausibleData, check_heading_residual, check_imu, sample_rate_hz
+from dataset_import.plausibility import CHECKS, ImplausibleData, check_heading_residual, check_imu, sample_rate_hz
 from firmware_io.logs import setup_logging
 
 log = logging.getLogger(__name__)
@@ -297,7 +297,7 @@ def read_ch110_capture(path: Path, rate_hz: float | None = None) -> RawImu:
 
 
 def read_rosbag2(src: Path, imu_topic: str | None, mag_topic: str | None, gt_topic: str | None) -> RawImu:
-    from sim.rosbag_import import BagError, read_bag
+    from dataset_import.rosbag import BagError, read_bag
 
     try:
         bag = read_bag(src, imu_topic, mag_topic, gt_topic)
