@@ -35,7 +35,7 @@ from edge.inference import MODES
 from edge.inference.bundle import BundleError, load_bundle
 from edge.cli import version
 from edge.service.config import ConfigError, load_config
-from firmware_io.logs import setup_logging
+from firmware_io.logs import exit_status, setup_logging
 
 log = logging.getLogger("neurit-deploy")
 
@@ -247,7 +247,8 @@ def from_environment(args: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging()
-    try:
+
+    def run() -> None:
         if args.from_env:
             from_environment(args)
         board = Board(args.board, args.ssh_port, args.ssh_opts, args.prefix)
@@ -257,13 +258,8 @@ def main(argv: list[str] | None = None) -> int:
             profile(board, args.mode, args.windows, args.out, args.paced_windows)
         else:
             rollback(board)
-    except DeployInputError as exc:
-        log.error("%s", exc)
-        return 2
-    except DeployError as exc:
-        log.error("%s", exc)
-        return 1
-    return 0
+
+    return exit_status(run, {DeployInputError: 2, DeployError: 1}, log)
 
 
 if __name__ == "__main__":

@@ -48,7 +48,7 @@ from export.architectures import build_network, config_from_dict
 from export.covariance import covariance_report, fit_covariance
 from export.model import STATE_KEYS_NAMES, TOKEN_KEYS_NAMES, StateKeysStage, StateStage, StepModule, VelocityStage, parameter_count
 from firmware_io.recording import SPLITS, list_sequences, read_recording, read_split, wire_samples
-from firmware_io.logs import setup_logging
+from firmware_io.logs import exit_status, setup_logging
 
 log = logging.getLogger("neurit-export")
 
@@ -465,26 +465,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.rescore:
         if args.checkpoint or args.out or not args.data:
             parser.error("--rescore BUNDLE_DIR takes --data DIR and no checkpoint or --out")
-        try:
-            rescore(args.rescore, args.data, args.covariance_from)
-        except (ExportError, BundleError) as exc:
-            log.error("%s", exc)
-            return 2
-        return 0
+        return exit_status(lambda: rescore(args.rescore, args.data, args.covariance_from), {ExportError: 2, BundleError: 2}, log)
     if not args.checkpoint or not args.out:
         parser.error("a CHECKPOINT and --out BUNDLE_DIR are required")
     if not args.checkpoint.is_file():
         log.error("checkpoint %s does not exist", args.checkpoint)
         return 2
-    try:
+
+    def export() -> None:
         export_bundle(args.checkpoint, args.out, args.int8, args.ir_version, args.data, args.verify_recording,
                       args.verify_windows, not args.no_test_metrics, args.exporter)
         if args.fine_tuning_checkpoint is not None:
             log.info("wrote %s", write_fine_tuning_checkpoint(args.checkpoint, args.fine_tuning_checkpoint))
-    except ExportError as exc:
-        log.error("%s", exc)
-        return 2
-    return 0
+
+    return exit_status(export, {ExportError: 2}, log)
 
 
 if __name__ == "__main__":

@@ -49,7 +49,7 @@ from export.data import DataError, RandomWindowBatcher, StreamBatcher, fit_featu
 from export.evaluate import validate
 from export.losses import LOSSES, CoVWeighting, training_losses
 from export.model import parameter_count
-from firmware_io.logs import setup_logging
+from firmware_io.logs import exit_status, setup_logging
 
 log = logging.getLogger("neurit-train")
 
@@ -474,12 +474,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging()
-    try:
-        train(TrainingRun.from_args(args))
-    except DataError as exc:
-        log.error("%s", exc)
-        return 2
-    return 0
+    return exit_status(lambda: train(TrainingRun.from_args(args)), {DataError: 2}, log)
 
 
 if __name__ == "__main__":

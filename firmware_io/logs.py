@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from collections.abc import Callable
 
 FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
 
@@ -20,3 +21,14 @@ def run_command(parser: argparse.ArgumentParser, argv: list[str] | None = None) 
     args = parser.parse_args(argv)
     setup_logging(getattr(args, "verbose", False))
     return args.func(args)
+
+
+def exit_status(action: Callable[[], object], errors: dict[type[Exception], int], log: logging.Logger) -> int:
+    """Run a command's ``action``: 0 when it returns; when it raises one of ``errors``' kinds
+    (the first that matches), that error as one line on ``log`` and its exit status."""
+    try:
+        action()
+    except tuple(errors) as exc:
+        log.error("%s", exc)
+        return next(status for kind, status in errors.items() if isinstance(exc, kind))
+    return 0

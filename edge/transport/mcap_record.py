@@ -51,11 +51,8 @@ class McapRecorder(OdometrySink):
                  max_bytes: int, keep: int, window_odometry: bool = True) -> None:
         self.path = Path(path)
         self.window_odometry = window_odometry
-        self.names = names
-        self.covariance = covariance
-        self.magnetometer = magnetometer
-        self.max_bytes = max_bytes
-        self.keep = keep
+        self.names, self.covariance, self.magnetometer = names, covariance, magnetometer
+        self.max_bytes, self.keep = max_bytes, keep  # per segment, and how many segments stay
         self.files: list[Path] = []
         self.messages = 0
         self.failed: str | None = None
