@@ -243,8 +243,8 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
         model.reset()
         timed = time_model(model, feature_windows[: windows + warmup], warmup, power, step_worker)
         # Stepped back to back, a step finds the one before it in the caches; in the daemon a
-        # window's step comes a window's time after the last, by when this project's VM had
-        # lost them (1.3-1.7 x the CPU, whether the core slept or spun in between).
+        # window's step comes a window's time after the last, by when a core may have lost
+        # them whether it slept or spun in between: the paced figures show what that costs.
         window_s = L / bundle.rate_hz
         paced = time_model(model, feature_windows[windows + warmup :], 0, Unavailable(), step_worker, window_s) if paced_windows else None
         step_worker.shutdown()

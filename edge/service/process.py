@@ -27,9 +27,9 @@ def memory_mb() -> dict[str, float | None]:
     """Resident memory now and the peak, MB, the part of it backed by files (``rss_file_mb``:
     the libraries' pages, which grow as code paths are first run), malloc's account
     (``heap_in_use_mb``, ``heap_free_mb``: ``heap_mb``) and the blocks Python's own
-    allocator has handed out (``python_blocks``). The daemon asks once a second: all of it
-    costs 18 us warm on this project's VM (``mallinfo2`` 2 us of it), where parsing
-    ``/proc/self/status`` alone took 29 us (and 300 in the running daemon)."""
+    allocator has handed out (``python_blocks``). The daemon asks once a second, so each
+    figure comes from the cheapest source that has it: ``statm`` and ``mallinfo2`` rather
+    than parsing ``/proc/self/status``."""
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     try:
         with open("/proc/self/statm", "rb") as statm:
