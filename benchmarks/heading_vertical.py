@@ -16,16 +16,14 @@ Each yaw's drift against the RTK course (``dataset_import.groundtruth.heading_dr
 """
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 from scipy.signal import butter, filtfilt, lfilter, lfilter_zi
 
-from benchmarks.morpinet import TRAJECTORIES, UNITS, calibrate, imu_file, syncdata
+from benchmarks.morpinet import imu_file, over_calibrated_sequences, study_data
 from benchmarks.report import write_result
 from firmware_io.rotations import quat_yaw, vertical_in_sensor
 from sim.attitude import estimate_orientation
@@ -69,17 +67,10 @@ def summary(rows: list[dict]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.heading_vertical", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--morpinet", type=Path, required=True, help="a MoRPINet checkout (or its dataset/syncdata)")
-    parser.add_argument("--jobs", type=int, default=2)
-    args = parser.parse_args(argv)
+    data, jobs = study_data("benchmarks.heading_vertical", __doc__, argv)
     setup_logging()
     logging.getLogger("sim").setLevel(logging.WARNING)
-    data = syncdata(args.morpinet)
-    biases = {unit: calibrate(data, unit)["bias_radps"] for unit in UNITS}
-    jobs = [(data, trajectory, unit, biases[unit]) for trajectory in TRAJECTORIES for unit in UNITS]
-    with ProcessPoolExecutor(args.jobs) as pool:
-        rows = list(pool.map(drifts, *zip(*jobs)))
+    rows = over_calibrated_sequences(drifts, data, jobs)
     for row in rows:
         log.info("%s_%s %s", row["trajectory"], row["unit"], "  ".join(f"{k} {v:+.1f}" for k, v in row["drift_deg_per_min"].items()))
     result = {"sequences": rows, "summary": summary(rows)}

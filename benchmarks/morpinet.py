@@ -8,6 +8,9 @@ builder would calibrate an IMU on a short drive with a reference before the real
 """
 from __future__ import annotations
 
+import argparse
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -46,3 +49,23 @@ def calibrate(data: Path, unit: str) -> dict:
     up = np.mean(ups, axis=0)
     return {"runs_dps": dict(zip(CALIBRATION_RUNS, np.rad2deg(rates).round(4).tolist())),
             "vertical_dps": float(np.rad2deg(np.median(rates))), "bias_radps": (np.median(rates) * up / np.linalg.norm(up)).tolist()}
+
+
+def over_calibrated_sequences(score: Callable[[Path, str, str, list[float]], dict], data: Path, jobs: int,
+                              trajectories: str = TRAJECTORIES, units: tuple[str, ...] = UNITS) -> list[dict]:
+    """``score(data, trajectory, unit, bias_radps)`` for every trajectory of every unit, each
+    given its unit's calibrated bias, ``jobs`` processes at a time; in that order."""
+    biases = {unit: calibrate(data, unit)["bias_radps"] for unit in units}
+    runs = [(data, trajectory, unit, biases[unit]) for trajectory in trajectories for unit in units]
+    with ProcessPoolExecutor(jobs) as pool:
+        return list(pool.map(score, *zip(*runs)))
+
+
+def study_data(module: str, doc: str, argv: list[str] | None) -> tuple[Path, int]:
+    """The command line of a study over every calibrated sequence (``--morpinet PATH [--jobs N]``):
+    the syncdata directory and the number of processes."""
+    parser = argparse.ArgumentParser(prog=f"python -m {module}", description=doc.split("\n\n")[0])
+    parser.add_argument("--morpinet", type=Path, required=True, help="a MoRPINet checkout (or its dataset/syncdata)")
+    parser.add_argument("--jobs", type=int, default=2)
+    args = parser.parse_args(argv)
+    return syncdata(args.morpinet), args.jobs

@@ -47,6 +47,11 @@ from firmware_io.rotations import quat_about_z, quat_from_euler, quat_multiply, 
 class AttitudeConfig:
     k_p: float = 1.0  # 1/s: the tilt follows gravity with a 1 s time constant when fully trusted
     k_i: float = 0.02  # 1/s^2: horizontal gyro bias from the tilt residual, over a minute or two
+    # ... or from k_i_start at the first sample, decaying to k_i with k_i_start_tau_s: a bias
+    # that no still period gave is learnt sooner, the tilt with it, but the heading drifts
+    # more (benchmarks/tilt_gains.py measures both), so it is off unless asked for
+    k_i_start: float | None = None
+    k_i_start_tau_s: float = 20.0
     gravity_cutoff_hz: float = 1.5  # below wheel, motor and floor vibration, above the suspension's sway
     magnitude_tolerance: float = 0.03  # |a_lowpassed| / g_measured - 1 at which trust halves
     gravity_tau_s: float = 60.0  # g_measured: the mean |a_lowpassed| over about this long
@@ -157,11 +162,13 @@ def estimate_orientation(t_s: np.ndarray, gyro_radps: np.ndarray, acc_mps2: np.n
     mahony = Mahony(frequency=rate_hz, k_P=cfg.k_p, k_I=cfg.k_i, q0=q, b0=bias.copy())
     quat, biases = np.empty((len(t_s), 4)), np.empty((len(t_s), 3))
     gyro_list, acc_list = gyro.tolist(), acc_lp.tolist()
+    k_i_start = cfg.k_i if cfg.k_i_start is None else cfg.k_i_start
+    k_i = (cfg.k_i + (k_i_start - cfg.k_i) * np.exp(-(t_s - t_s[0]) / cfg.k_i_start_tau_s)).tolist()
     for k in range(len(t_s)):
         if still[k] and np.linalg.norm(still_mean[k] - mahony.b) < cfg.still_bias_step_radps:
             mahony.b = mahony.b + cfg.still_bias_gain * (still_mean[k] - mahony.b)
         weight = 1.0 if still[k] else trust[k] * residual_weight(q, acc_list[k], cfg)
-        mahony.k_P, mahony.k_I = cfg.k_p * weight, cfg.k_i * weight
+        mahony.k_P, mahony.k_I = cfg.k_p * weight, k_i[k] * weight
         q = mahony.updateIMU(q, gyr=np.asarray(gyro_list[k]), acc=np.asarray(acc_list[k]), dt=float(dt[k]))
         quat[k], biases[k] = q, mahony.b
     # yaw origin at the first sample, as for the onboard filters

@@ -102,3 +102,19 @@ def test_neurit_sim_writes_a_consumer_dataset_without_orientation_or_magnetomete
     recording = read_recording(out / "test-unseen" / "B-000")
     assert not recording.has_magnetometer and recording.info["orientation"].startswith("computed: sim.attitude")
     assert recording.info["imu"]["gyro_turn_on_bias_dps"] == 1.0
+
+
+def test_a_start_integral_gain_learns_a_horizontal_bias_sooner_and_is_off_unless_asked_for():
+    """Driving a slow circle, never still, the gyro 2 deg/s off about x: with k_i_start the
+    bias is learnt within the first minute; without it the estimate is the shipped one."""
+    n, rate_hz = 60 * 200, 200.0
+    t = np.arange(n) / rate_hz
+    rng = np.random.default_rng(3)
+    # vibration keeps every window from looking still
+    acc = np.tile([0.0, 0.0, 9.81], (n, 1)) + rng.normal(0.0, 0.5, (n, 3))
+    gyro = np.column_stack([np.full(n, np.deg2rad(2.0)), np.zeros(n), np.full(n, 0.2)]) + rng.normal(0.0, 0.01, (n, 3))
+    shipped, shipped_bias = estimate_orientation(t, gyro, acc)
+    same, _ = estimate_orientation(t, gyro, acc, AttitudeConfig(k_i_start=AttitudeConfig().k_i))
+    np.testing.assert_array_equal(shipped, same)
+    _, started_bias = estimate_orientation(t, gyro, acc, AttitudeConfig(k_i_start=0.5, k_i_start_tau_s=20.0))
+    assert abs(np.rad2deg(started_bias[-1, 0]) - 2.0) < 0.3 < abs(np.rad2deg(shipped_bias[-1, 0]) - 2.0)

@@ -275,6 +275,23 @@ def test_the_real_orientation_benchmark_calibrates_a_unit_and_scores_it_both_way
         main(["--morpinet", str(tmp_path), "--units", "5"])
 
 
+def test_the_tilt_gains_study_scores_every_variant_on_a_calibrated_import(tmp_path):
+    """The circle drive of a unit whose gyro is 0.4 deg/s off about the vertical, given its
+    calibration: every variant holds the tilt and the heading on it."""
+    from benchmarks.tilt_gains import VARIANTS, score, summary
+    from conftest import synthetic_recording
+    from test_formats import write_morpinet
+
+    rec = synthetic_recording(seconds=60.0, rate_hz=120.0)
+    rec.gyro_radps[:, 2] += np.deg2rad(0.4)
+    write_morpinet(tmp_path / "dataset", rec, trajectory="h", unit=1)
+    row = score(tmp_path / "dataset" / "syncdata", "h", "1", [0.0, 0.0, float(np.deg2rad(0.4))])
+    assert set(row) == {"trajectory", "unit", *VARIANTS}
+    for name in VARIANTS:
+        assert row[name]["tilt_p99_deg"] < 1.0 and abs(row[name]["drift_deg_per_min"]) < 1.0, name
+    assert summary([row])["shipped"]["tilt_p99_deg_max"] == row["shipped"]["tilt_p99_deg"]
+
+
 def test_the_real_accuracy_benchmark_imports_the_splits_calibrated_and_scores_them(tmp_path, caplog):
     """A MoRPINet layout of circle drives, every unit's gyro 0.4 deg/s off about the vertical:
     the splits hold the trajectories and units they name, each imported with the 0.4 the
