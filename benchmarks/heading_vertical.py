@@ -46,9 +46,10 @@ def lowpassed_vertical(acc: np.ndarray, rate_hz: float, cutoff_hz: float, zero_p
     return up / np.linalg.norm(up, axis=1, keepdims=True)
 
 
-def drifts(data: Path, trajectory: str, unit: str, bias_radps: list[float]) -> dict:
+def drifts(data: Path, trajectory: str, unit: str, calibration: dict) -> dict:
+    """``calibration``: the unit's ``benchmarks.morpinet.calibrate``; its vertical bias is used."""
     raw = read_morpinet(imu_file(data, trajectory, unit))
-    t, rate_hz, bias = raw.t_s, 1.0 / float(np.median(np.diff(raw.t_s))), np.asarray(bias_radps)
+    t, rate_hz, bias = raw.t_s, 1.0 / float(np.median(np.diff(raw.t_s))), np.asarray(calibration["bias_radps"])
     gyro, gt = raw.gyro_radps - bias, to_enu(raw.gt_pos_m, "ned")
     quat, _ = estimate_orientation(t, raw.gyro_radps, raw.acc_mps2, gyro_bias_radps=bias)
     verticals = {"causal 1.5 Hz": lowpassed_vertical(raw.acc_mps2, rate_hz, 1.5, False),

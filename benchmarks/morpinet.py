@@ -17,12 +17,15 @@ import numpy as np
 
 from dataset_import.groundtruth import to_enu, vertical_gyro_bias
 from dataset_import.importers import read_morpinet
+from sim.attitude import AttitudeConfig, estimate_orientation
 
 UNITS = ("1", "2", "3", "4")
 CALIBRATION_RUNS = "bcdefg"
 TRAJECTORIES = "hijklmnor"
 # split -> (trajectories, units). test-seen: known routes, an IMU never trained on;
 # test-unseen: the long route r, never seen in training and never tuned on.
+# The horizontal bias is learnt on a 40-s run only with a large integral gain (benchmarks/tilt_gains.py).
+HORIZONTAL_CALIBRATION = AttitudeConfig(k_i=0.3)
 SPLITS = {"train": ("hijklmn", "123"), "val": ("o", "123"), "test-seen": ("hijklmno", "4"), "test-unseen": ("r", "1234")}
 
 
@@ -39,24 +42,35 @@ def imu_file(data: Path, trajectory: str, unit: str) -> Path:
 
 
 def calibrate(data: Path, unit: str) -> dict:
-    """The unit's vertical gyro bias from the calibration runs: per run, and their median
-    along the mean vertical (rad/s in sensor axes, for the importer)."""
-    rates, ups = [], []
+    """The unit's gyro bias from the calibration runs (rad/s in sensor axes, for the importer):
+    the vertical one against the RTK course, per run and their median along the mean vertical
+    (``bias_radps``); and with it the horizontal one (``bias_3axis_radps``), the median over
+    the runs of where ``sim.attitude`` with a large integral gain ends, started from the
+    vertical bias (the horizontal axes are what gravity observes)."""
+    rates, ups, raws = [], [], []
     for run in CALIBRATION_RUNS:
         raw = read_morpinet(imu_file(data, run, unit))
         rates.append(vertical_gyro_bias(raw.t_s, raw.gyro_radps, raw.acc_mps2, raw.gt_t_s, to_enu(raw.gt_pos_m, "ned")).rate_radps)
         ups.append(np.mean(raw.acc_mps2, axis=0) / np.linalg.norm(np.mean(raw.acc_mps2, axis=0)))
+        raws.append(raw)
     up = np.mean(ups, axis=0)
+    up /= np.linalg.norm(up)
+    vertical = np.median(rates) * up
+    ends = [estimate_orientation(raw.t_s, raw.gyro_radps, raw.acc_mps2, HORIZONTAL_CALIBRATION, gyro_bias_radps=vertical)[1][-1]
+            for raw in raws]
+    horizontal = np.median(ends, axis=0)
+    horizontal -= np.dot(horizontal, up) * up
     return {"runs_dps": dict(zip(CALIBRATION_RUNS, np.rad2deg(rates).round(4).tolist())),
-            "vertical_dps": float(np.rad2deg(np.median(rates))), "bias_radps": (np.median(rates) * up / np.linalg.norm(up)).tolist()}
+            "vertical_dps": float(np.rad2deg(np.median(rates))), "bias_radps": vertical.tolist(),
+            "horizontal_dps": np.rad2deg(horizontal).round(4).tolist(), "bias_3axis_radps": (vertical + horizontal).tolist()}
 
 
-def over_calibrated_sequences(score: Callable[[Path, str, str, list[float]], dict], data: Path, jobs: int,
+def over_calibrated_sequences(score: Callable[[Path, str, str, dict], dict], data: Path, jobs: int,
                               trajectories: str = TRAJECTORIES, units: tuple[str, ...] = UNITS) -> list[dict]:
-    """``score(data, trajectory, unit, bias_radps)`` for every trajectory of every unit, each
-    given its unit's calibrated bias, ``jobs`` processes at a time; in that order."""
-    biases = {unit: calibrate(data, unit)["bias_radps"] for unit in units}
-    runs = [(data, trajectory, unit, biases[unit]) for trajectory in trajectories for unit in units]
+    """``score(data, trajectory, unit, calibration)`` for every trajectory of every unit, each
+    given its unit's ``calibrate``, ``jobs`` processes at a time; in that order."""
+    calibrations = {unit: calibrate(data, unit) for unit in units}
+    runs = [(data, trajectory, unit, calibrations[unit]) for trajectory in trajectories for unit in units]
     with ProcessPoolExecutor(jobs) as pool:
         return list(pool.map(score, *zip(*runs)))
 

@@ -275,6 +275,23 @@ def test_the_real_orientation_benchmark_calibrates_a_unit_and_scores_it_both_way
         main(["--morpinet", str(tmp_path), "--units", "5"])
 
 
+def test_the_calibration_runs_give_the_horizontal_gyro_bias_too(tmp_path):
+    """The circle drive with the gyro 1 deg/s off about x and 0.4 about the vertical: the
+    calibration finds both."""
+    from benchmarks.morpinet import CALIBRATION_RUNS, calibrate
+    from conftest import synthetic_recording
+    from test_formats import write_morpinet
+
+    rec = synthetic_recording(seconds=40.0, rate_hz=120.0)
+    rec.gyro_radps[:, 0] += np.deg2rad(1.0)
+    rec.gyro_radps[:, 2] += np.deg2rad(0.4)
+    for run in CALIBRATION_RUNS:
+        write_morpinet(tmp_path / "dataset", rec, trajectory=run, unit=1)
+    calibration = calibrate(tmp_path / "dataset" / "syncdata", "1")
+    assert calibration["vertical_dps"] == pytest.approx(0.4, abs=0.02)
+    assert np.rad2deg(calibration["bias_3axis_radps"]) == pytest.approx([1.0, 0.0, 0.4], abs=0.15)
+
+
 def test_the_tilt_gains_study_scores_every_variant_on_a_calibrated_import(tmp_path):
     """The circle drive of a unit whose gyro is 0.4 deg/s off about the vertical, given its
     calibration: every variant holds the tilt and the heading on it."""
@@ -285,8 +302,10 @@ def test_the_tilt_gains_study_scores_every_variant_on_a_calibrated_import(tmp_pa
     rec = synthetic_recording(seconds=60.0, rate_hz=120.0)
     rec.gyro_radps[:, 2] += np.deg2rad(0.4)
     write_morpinet(tmp_path / "dataset", rec, trajectory="h", unit=1)
-    row = score(tmp_path / "dataset" / "syncdata", "h", "1", [0.0, 0.0, float(np.deg2rad(0.4))])
-    assert set(row) == {"trajectory", "unit", *VARIANTS}
+    bias = [0.0, 0.0, float(np.deg2rad(0.4))]
+    row = score(tmp_path / "dataset" / "syncdata", "h", "1", {"bias_radps": bias, "bias_3axis_radps": bias, "vertical_dps": 0.4,
+                                                            "horizontal_dps": [0.0, 0.0, 0.0]})
+    assert set(row) == {"trajectory", "unit", "calibration_dps", *VARIANTS}
     for name in VARIANTS:
         assert row[name]["tilt_p99_deg"] < 1.0 and abs(row[name]["drift_deg_per_min"]) < 1.0, name
     assert summary([row])["shipped"]["tilt_p99_deg_max"] == row["shipped"]["tilt_p99_deg"]
@@ -341,10 +360,10 @@ def test_the_heading_vertical_study_finds_no_drift_once_the_bias_is_calibrated(t
     for run in CALIBRATION_RUNS + "h":
         write_morpinet(tmp_path / "dataset", rec, trajectory=run, unit=1)
     data = tmp_path / "dataset" / "syncdata"
-    calibrated = drifts(data, "h", "1", calibrate(data, "1")["bias_radps"])
+    calibrated = drifts(data, "h", "1", calibrate(data, "1"))
     assert set(calibrated["drift_deg_per_min"]) == set(CHOICES)
     assert all(abs(v) < 1.0 for v in calibrated["drift_deg_per_min"].values()), calibrated
-    plain = drifts(data, "h", "1", [0.0, 0.0, 0.0])
+    plain = drifts(data, "h", "1", {"bias_radps": [0.0, 0.0, 0.0]})
     assert all(v == pytest.approx(24.0, abs=2.0) for v in plain["drift_deg_per_min"].values()), plain
     assert summary([calibrated])["causal 1.5 Hz"]["median_abs"] < 1.0
 
