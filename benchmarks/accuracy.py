@@ -39,6 +39,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -54,7 +55,11 @@ from edge.inference.runtime import VelocityModel
 from edge.tracking.trajectory import Trajectory, along_heading, integrate_velocity
 from edge.tracking.windowing import window_starts
 from firmware_io.recording import read_split, wire_samples
+from firmware_io.logs import FORMAT
 from firmware_io.rotations import rotate_planar
+
+if TYPE_CHECKING:  # torch is imported only where something trains
+    from export.train import TrainingRun
 
 log = logging.getLogger("neurit-bench")
 
@@ -138,7 +143,7 @@ class TrainedSystem:
                 "best_val": {k: best["val"][k] for k in TABLE_METRICS}, "run_dir": str(self.run_dir)}
 
 
-def training_run(system: System, data: Path, run_dir: Path, budget_min: float, seed: int):
+def training_run(system: System, data: Path, run_dir: Path, budget_min: float, seed: int) -> TrainingRun:
     """The system's run as ``neurit-train`` with its flags would make it, on one thread."""
     from export.train import TrainingRun, build_parser  # torch is imported only where something trains
 
@@ -147,12 +152,12 @@ def training_run(system: System, data: Path, run_dir: Path, budget_min: float, s
     return TrainingRun.from_args(build_parser().parse_args(argv))
 
 
-def train_logged(run, log_path: Path) -> None:
+def train_logged(run: TrainingRun, log_path: Path) -> None:
     """A training run in a worker process, its log in ``log_path``."""
     from export.train import train
 
     handler = logging.FileHandler(log_path)
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler.setFormatter(logging.Formatter(FORMAT))
     logging.basicConfig(level=logging.INFO, handlers=[handler], force=True)
     train(run)
 

@@ -22,10 +22,10 @@ from sim.attitude import AttitudeConfig, estimate_orientation
 UNITS = ("1", "2", "3", "4")
 CALIBRATION_RUNS = "bcdefg"
 TRAJECTORIES = "hijklmnor"
-# split -> (trajectories, units). test-seen: known routes, an IMU never trained on;
-# test-unseen: the long route r, never seen in training and never tuned on.
 # The horizontal bias is learnt on a 40-s run only with a large integral gain (benchmarks/tilt_gains.py).
 HORIZONTAL_CALIBRATION = AttitudeConfig(k_i=0.3)
+# split -> (trajectories, units). test-seen: known routes, an IMU never trained on;
+# test-unseen: the long route r, never seen in training and never tuned on.
 SPLITS = {"train": ("hijklmn", "123"), "val": ("o", "123"), "test-seen": ("hijklmno", "4"), "test-unseen": ("r", "1234")}
 
 

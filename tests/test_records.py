@@ -164,3 +164,14 @@ def test_a_line_stream_counts_lines_as_records(tmp_path):
     stream.append(b"{}\n{}\n")
     stream.flush()
     assert stream.stats.records_dropped == 2 and stream.stats.bytes_dropped == 6
+
+
+def test_each_status_flushes_what_was_recorded_since_the_last(tmp_path):
+    """As a sink, the records reach the disk at every status, not only at close: a power cut
+    loses at most what came after the last status."""
+    records = Records(tmp_path, ROOMY)
+    window(records, 0)
+    assert read_json_lines(tmp_path, "poses") == []  # held in memory until a flush
+    records.status(None, 0)
+    assert [p["seq"] for p in read_json_lines(tmp_path, "poses")] == [0] and len(read_track(tmp_path)) == 200
+    records.close()

@@ -24,6 +24,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import zenoh
 
@@ -42,6 +43,9 @@ from edge.transport.publish import Publisher, RobotIdTaken, Status, zenoh_config
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
 from firmware_io.link import SerialLink, SerialReader, check_baud
 from firmware_io.protocol import IMUSOL_FRAME_LEN
+
+if TYPE_CHECKING:  # the ros2 extra
+    from edge.transport.mcap_record import McapRecorder
 
 log = logging.getLogger("neurit-edge")
 
@@ -87,8 +91,6 @@ class Daemon:
                               "odometry; score it on a dataset (neurit-export --rescore BUNDLE --data DIR)")
         self.started = time.monotonic()
         self.odometry = self._highrate()
-        self.loop: TrackingLoop | None = None  # made by run, with the sinks
-        self.mcap = None
         self._wake: Callable[[], None] | None = None  # wakes the loop's wait (the reader's queue)
 
     def install_signal_handlers(self) -> None:
@@ -125,9 +127,9 @@ class Daemon:
         power = open_power(cfg.power.source, cfg.power.sysfs_root, cfg.power.tegrastats)
         records = Records(Path(cfg.records.log_dir), retention_policy(cfg), capture=cfg.records.capture,
                           robot_id=cfg.zenoh.robot_id, source=publisher.source)
-        self.mcap = self._mcap_recorder()
-        sinks = [publisher, *self._ros_bridge(publisher), *([self.mcap] if self.mcap is not None else []), records]
-        self.loop = loop = TrackingLoop(tracker, sinks, records=records, odometry=self.odometry, power=power,
+        mcap = self._mcap_recorder()
+        sinks = [publisher, *self._ros_bridge(publisher), *([mcap] if mcap is not None else []), records]
+        loop = TrackingLoop(tracker, sinks, records=records, odometry=self.odometry, power=power,
                                         on_frames=reader.frames_seen)
         exit_code = EXIT_OK
         try:
@@ -172,7 +174,7 @@ class Daemon:
                     log.error("no window for %.0f s: watchdog pings stopped, so that systemd restarts the daemon",
                               cfg.pipeline.window_timeout_s)
                 if status_due:
-                    loop.status(self._status(link, reader, power, records))
+                    loop.status(self._status(loop, link, reader, power, records, mcap))
                     cadence.sent(now)
         except StreamMismatch as exc:
             log.error("stream does not match the bundle: %s", exc)
@@ -241,8 +243,8 @@ class Daemon:
             return configurator.last_raw
         return restart
 
-    def _status(self, link: SerialLink, reader: SerialReader, power: PowerSource, records: Records) -> Status:
-        loop = self.loop
+    def _status(self, loop: TrackingLoop, link: SerialLink, reader: SerialReader, power: PowerSource, records: Records,
+                mcap: McapRecorder | None) -> Status:
         return Status(
             uptime_s=round(time.monotonic() - self.started, 3),
             mode=self.model.mode,
@@ -257,6 +259,5 @@ class Daemon:
             power=power.read() or {"source": "pending"},
             memory=memory_mb(),
             records=records.stats(),
-            mcap=None if self.mcap is None else {"files": [str(p) for p in self.mcap.files], "messages": self.mcap.messages,
-                                                 "failed": self.mcap.failed},
+            mcap=None if mcap is None else mcap.stats(),
         )

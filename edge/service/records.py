@@ -35,7 +35,6 @@ import re
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -45,6 +44,7 @@ from edge.transport.sink import Sink
 
 if TYPE_CHECKING:
     from edge.tracking.pipeline import WindowResult
+    from edge.transport.publish import Status
 
 log = logging.getLogger(__name__)
 
@@ -317,7 +317,7 @@ class Records(Sink):
         """A telemetry line: a window's timing and power, or an event (start, stop)."""
         self.telemetry.append(_json_line(line))
 
-    def status(self, status: dict, stamp_ns: int = 0) -> None:
+    def status(self, status: Status, stamp_ns: int = 0) -> None:
         self.flush()
 
     def flush(self) -> None:

@@ -22,7 +22,6 @@ the recording stops; tracking never does.
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 from pathlib import Path
 
@@ -78,11 +77,15 @@ class McapRecorder(OdometrySink):
         self._add(TF_MESSAGE, tf_message(state, stamp_ns, n.odom_frame, n.base_frame), stamp_ns)
 
     def status(self, status: Status, stamp_ns: int) -> None:
-        self.diagnostics({k: v for k, v in dataclasses.asdict(status).items() if v is not None}, stamp_ns)
+        self.diagnostics(status.sections(), stamp_ns)
 
     def diagnostics(self, table: dict, stamp_ns: int) -> None:
         """``table`` (nested sections of values) on /diagnostics, one key per value."""
         self._add(DIAGNOSTICS, diagnostics_message(table, stamp_ns, self.names.node), stamp_ns)
+
+    def stats(self) -> dict:
+        """The recording's part of the daemon's status."""
+        return {"files": [str(p) for p in self.files], "messages": self.messages, "failed": self.failed}
 
     def close(self) -> None:
         self._finish()

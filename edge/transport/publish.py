@@ -169,11 +169,7 @@ def _numbers(value) -> bool:
     return isinstance(value, list) and all(_is_number(v) for v in value)
 
 
-def _flags(value) -> bool:
-    return isinstance(value, list) and all(isinstance(v, str) for v in value)
-
-
-def _texts(value) -> bool:
+def _strings(value) -> bool:
     return isinstance(value, list) and all(isinstance(v, str) for v in value)
 
 
@@ -182,8 +178,8 @@ KINDS = {
     "count": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
     "number": _is_number,
     "numbers": _numbers,
-    "flags": _flags,
-    "texts": _texts,
+    "flags": _strings,
+    "texts": _strings,
     "section": lambda v: isinstance(v, dict),
 }
 
@@ -214,6 +210,10 @@ class Status:
     def from_message(cls, message: dict) -> "Status":
         return cls(**{f.name: message.get(f.name) for f in dataclasses.fields(cls)})
 
+    def sections(self) -> dict:
+        """Its fields by name, the optional ones only where set (the sections themselves, not copies)."""
+        return {f.name: value for f in dataclasses.fields(self) if (value := getattr(self, f.name)) is not None}
+
 
 _STATUS_KINDS = {"float": "number", "str": "text", "int": "count", "list[str]": "texts", "dict": "section"}
 # Every field of each message beside "schema" (and the optional "source" of a replay), and
@@ -233,7 +233,7 @@ FIELDS = {
 
 def status_message(robot_id: str, status: Status, source: str | None = None) -> dict:
     return {"schema": STATUS_SCHEMA, "robot": robot_id, **({"source": source} if source else {}),
-            **{k: v for k, v in dataclasses.asdict(status).items() if v is not None}}
+            **status.sections()}
 
 
 def message_problem(message) -> str | None:
