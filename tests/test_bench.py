@@ -2,6 +2,7 @@
 and reuses what it trained when nothing changed."""
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import shutil
@@ -366,6 +367,32 @@ def test_the_heading_vertical_study_finds_no_drift_once_the_bias_is_calibrated(t
     plain = drifts(data, "h", "1", {"bias_radps": [0.0, 0.0, 0.0]})
     assert all(v == pytest.approx(24.0, abs=2.0) for v in plain["drift_deg_per_min"].values()), plain
     assert summary([calibrated])["causal 1.5 Hz"]["median_abs"] < 1.0
+
+
+def test_the_bias_session_study_tells_a_unit_that_moved_from_all_that_did(tmp_path):
+    """Circle drives, every unit 0.4 deg/s off about the vertical; on run m unit 3 is 0.3 more
+    off, on run r every unit is: m's move shows against the other units, r's against none."""
+    from benchmarks.morpinet import CALIBRATION_RUNS, TRAJECTORIES, UNITS
+    from benchmarks.vertical_bias_sessions import biases_dps, summary
+    from conftest import synthetic_recording
+    from test_formats import write_morpinet
+
+    base = synthetic_recording(seconds=30.0, rate_hz=120.0, magnetometer=False)
+    base.gyro_radps[:, 2] += np.deg2rad(0.4)
+    for run in CALIBRATION_RUNS + TRAJECTORIES:
+        for unit in UNITS:
+            rec = copy.deepcopy(base)
+            rec.gyro_radps[:, 2] += np.deg2rad(0.3) * ((run == "m" and unit == "3") or run == "r")
+            write_morpinet(tmp_path / "dataset", rec, trajectory=run, unit=int(unit))
+    data = tmp_path / "dataset" / "syncdata"
+    rows = [biases_dps(data, run, unit) for run in CALIBRATION_RUNS + TRAJECTORIES for unit in UNITS]
+    assert rows[0]["whole_dps"] == pytest.approx(0.4, abs=0.02) and rows[0]["segments_dps"] == [rows[0]["whole_dps"]]
+    moves = summary(rows)
+    assert moves["m"]["moved_from_calibration_dps"]["3"] == pytest.approx(0.3, abs=0.02)
+    assert moves["m"]["moved_against_other_units_dps"]["3"] == pytest.approx(0.3, abs=0.02)
+    assert abs(moves["m"]["moved_against_other_units_dps"]["1"]) < 0.02
+    assert all(v == pytest.approx(0.3, abs=0.02) for v in moves["r"]["moved_from_calibration_dps"].values())
+    assert all(abs(v) < 0.02 for v in moves["r"]["moved_against_other_units_dps"].values())
 
 
 def test_the_direction_study_scores_each_bundle_every_way(tiny_bundle, tiny_dataset):
