@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 from typing import ClassVar
 
 import torch
@@ -139,7 +140,8 @@ class Rotary(nn.Module):
 
     def rotate(self, x: torch.Tensor) -> torch.Tensor:  # x: (B, H, n, hd), pairs as ``halves``
         first, second = x.chunk(2, dim=-1)
-        return x * self.cos + torch.cat((second, first), dim=-1) * self.sin
+        # in x's precision: under bf16 autocast, fp32 tables would promote the heads to fp32
+        return x * self.cos.to(x.dtype) + torch.cat((second, first), dim=-1) * self.sin.to(x.dtype)
 
 
 def head_major(weight: torch.Tensor, heads: int) -> torch.Tensor:
@@ -148,12 +150,27 @@ def head_major(weight: torch.Tensor, heads: int) -> torch.Tensor:
     return weight.unflatten(0, (heads, -1)).transpose(1, 2)
 
 
+def project_heads(x: torch.Tensor, weight: torch.Tensor, training: bool) -> torch.Tensor:
+    """x (B, n, d) through head-major weights (H, d, hd) -> the heads (B, H, n, hd). The
+    exported graph multiplies x (B, 1, n, d) by them directly, with no transpose; training
+    takes one (B n, d) x (d, H hd) product instead, because autograd differentiates a
+    product broadcast over B and H as many small ones and sums them (slow on a CPU)."""
+    if training:
+        return F.linear(x, weight.transpose(1, 2).flatten(0, 1)).unflatten(-1, (weight.shape[0], -1)).transpose(1, 2)
+    return torch.matmul(x.unsqueeze(1), weight)
+
+
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """softmax(q k^T * scale + bias) v over (B, H, n, hd) tensors; scale is 1 / sqrt(hd)."""
-    scores = torch.matmul(q, k.transpose(-1, -2)) * scale
+    """softmax((q scale) k^T + bias) v over (B, H, n, hd) tensors; scale is 1 / sqrt(hd),
+    applied to the queries (hd wide) rather than the scores (n wide)."""
+    scores = torch.matmul(q * scale, k.transpose(-1, -2))
     if bias is not None:
-        scores = scores + bias
-    return torch.matmul(torch.softmax(scores, dim=-1), v)
+        scores = scores + bias.to(scores.dtype)
+    # In the scores' precision: bf16 autocast would run softmax in fp32 and cast the
+    # (B, H, n, n) probabilities back for the product (torch accumulates in fp32 anyway).
+    with torch.autocast(q.device.type, enabled=False):
+        weights = torch.softmax(scores, dim=-1)
+    return torch.matmul(weights, v)
 
 
 class BlockRecurrentLayer(nn.Module):
@@ -225,21 +242,21 @@ class BlockRecurrentLayer(nn.Module):
     def state_keys(self, s: torch.Tensor) -> KeysValues:
         """The state's keys and values, s (B, Ls, d) -> (B, H, Ls, hd) each: computed when the
         state is made, so that the next window's velocity does not wait for them."""
-        s1 = self.norm_state(s).unsqueeze(1)  # (B, 1, Ls, d)
+        s1 = self.norm_state(s)  # (B, Ls, d)
         w_k_s, w_v_s = self._keys_values(self.kv_state)
-        return torch.matmul(s1, w_k_s), torch.matmul(s1, w_v_s)
+        return project_heads(s1, w_k_s, self.training), project_heads(s1, w_v_s, self.training)
 
     def tokens(self, e: torch.Tensor, state_kv: KeysValues) -> tuple[torch.Tensor, KeysValues]:
         """The token direction, all the velocity needs: e (B, L, d) and the state's keys and
         values -> E', and the tokens' keys and values, which the state direction reuses."""
         k_s, v_s = state_kv
-        e1 = e.unsqueeze(1)  # (B, 1, L, d)
+        heads = partial(project_heads, e, training=self.training)  # weights (H, d, hd) -> (B, H, L, hd)
         w_k_e, w_v_e = self._keys_values(self.kv_tokens)
         w_q_ee, w_q_es = self._queries(self.q_tokens)
-        k_e, v_e = torch.matmul(e1, w_k_e), torch.matmul(e1, w_v_e)  # (B, H, L, hd)
+        k_e, v_e = heads(w_k_e), heads(w_v_e)
         rope = self.rope_tokens.rotate
-        token_self = attend(rope(torch.matmul(e1, w_q_ee)), rope(k_e), v_e, self.scale, self.causal)
-        token_cross = attend(torch.matmul(e1, w_q_es), k_s, v_s, self.scale)
+        token_self = attend(rope(heads(w_q_ee)), rope(k_e), v_e, self.scale, self.causal)
+        token_cross = attend(heads(w_q_es), k_s, v_s, self.scale)
         e = e + self.dropout(self._project_out(self.proj_tokens, token_self, token_cross))
         e = e + self.dropout(self.mlp(e))
         return e, (k_e, v_e)
@@ -247,11 +264,11 @@ class BlockRecurrentLayer(nn.Module):
     def state(self, s: torch.Tensor, state_kv: KeysValues, token_kv: KeysValues) -> torch.Tensor:
         """The state direction: s (B, Ls, d), its keys and values and the tokens' -> S'."""
         (k_s, v_s), (k_e, v_e) = state_kv, token_kv
-        s1 = self.norm_state(s).unsqueeze(1)  # (B, 1, Ls, d)
+        s1 = self.norm_state(s)  # (B, Ls, d)
         w_q_ss, w_q_se = self._queries(self.q_state)
         rope = self.rope_state.rotate
-        state_self = attend(rope(torch.matmul(s1, w_q_ss)), rope(k_s), v_s, self.scale)
-        state_cross = attend(torch.matmul(s1, w_q_se), k_e, v_e, self.scale)
+        state_self = attend(rope(project_heads(s1, w_q_ss, self.training)), rope(k_s), v_s, self.scale)
+        state_cross = attend(project_heads(s1, w_q_se, self.training), k_e, v_e, self.scale)
         h = self._project_out(self.proj_state, state_self, state_cross)
         s = self._gate(self.gate_attention, s, h)
         return self._gate(self.gate_mlp, s, self.state_mlp(s))
@@ -281,9 +298,9 @@ class SelfAttentionLayer(nn.Module):
 
     def forward(self, e: torch.Tensor) -> torch.Tensor:  # (B, L, d)
         w_q, w_k, w_v = (head_major(w, self.heads) for w in self.qkv.weight.chunk(3, dim=0))
-        e1, rope = e.unsqueeze(1), self.rope  # (B, 1, L, d)
-        q, k = (rope.rotate(torch.matmul(e1, rope.halves(w))) for w in (w_q, w_k))  # (B, H, L, hd)
-        h = attend(q, k, torch.matmul(e1, w_v), self.scale, self.causal).transpose(1, 2).flatten(-2)
+        rope = self.rope
+        q, k = (rope.rotate(project_heads(e, rope.halves(w), self.training)) for w in (w_q, w_k))  # (B, H, L, hd)
+        h = attend(q, k, project_heads(e, w_v, self.training), self.scale, self.causal).transpose(1, 2).flatten(-2)
         e = e + self.dropout(self.proj(h))
         return e + self.dropout(self.mlp(e))
 

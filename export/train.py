@@ -75,6 +75,7 @@ class TrainConfig:
     seed: int = 0
     losses: tuple[str, ...] = PAPER_LOSSES  # combined by coefficient-of-variation weighting
     budget_min: float | None = None
+    precision: str = "auto"  # of the forward pass: a key of PRECISIONS
 
 
 # The paper's recipe for TF-BRT (Adam 3e-4, batch 72, 300 epochs, plateau 10 / 0.75, chunks of
@@ -97,6 +98,28 @@ TRAIN_CONFIGS = {
     "units": TrainConfig(epochs=300, batch=128, windows_per_step=1, lr=1e-3, losses=("velocity",)),
     "rfnet": TrainConfig(epochs=300, batch=128, windows_per_step=1, lr=1e-3, losses=("velocity",)),
 }
+
+
+PRECISIONS = {
+    "auto": "bf16 where the hardware computes it natively (a CUDA GPU that supports it, a CPU with "
+            "AVX512-BF16 or AMX), fp32 elsewhere",
+    "bf16": "mixed precision: matrix products and attention in bfloat16 under autocast, weights, "
+            "optimiser and losses in fp32",
+    "fp32": "everything in fp32",
+}
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``fp32`` or ``bf16`` for a ``TrainConfig.precision`` on this device. A CPU without
+    native bfloat16 emulates it, slower than fp32, so ``auto`` leaves it in fp32."""
+    if precision not in PRECISIONS:
+        raise DataError(f"precision {precision!r}: expected one of {', '.join(PRECISIONS)}")
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    capabilities = torch.cpu.get_capabilities()
+    return "bf16" if capabilities.get("avx512_bf16") or capabilities.get("amx_bf16") else "fp32"
 
 
 def rotate_about_vertical(x: torch.Tensor, vel: torch.Tensor, pos: torch.Tensor, angle: torch.Tensor):
@@ -129,7 +152,7 @@ class TrainingRun:
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "TrainingRun":
-        overrides = {k: getattr(args, k) for k in ("epochs", "batch", "lr", "seed", "windows_per_step", "budget_min")
+        overrides = {k: getattr(args, k) for k in ("epochs", "batch", "lr", "seed", "windows_per_step", "budget_min", "precision")
                      if getattr(args, k) is not None}
         if args.losses:
             overrides["losses"] = tuple(args.losses)
@@ -180,6 +203,7 @@ class Trainer:
         self._progress_at = 0.0
 
         self.train_cfg = run.recipe
+        self.precision = resolve_precision(self.train_cfg.precision, self.device)
         self.init_from: dict | None = None
         torch.manual_seed(self.train_cfg.seed + self.rank)
         self.rng = np.random.default_rng(self.train_cfg.seed + 1000 * self.rank)
@@ -316,8 +340,9 @@ class Trainer:
         if state is not None:
             state = state.detach()
             state = torch.where(t["fresh"].view(-1, 1, 1), torch.zeros_like(state), state)
-        pred, self.state = self.net(x, state, self.train_cfg.detach_every)
-        losses = training_losses(self.train_cfg.losses, pred, vel, pos, t["dt"])
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            pred, self.state = self.net(x, state, self.train_cfg.detach_every)
+        losses = training_losses(self.train_cfg.losses, pred.float(), vel, pos, t["dt"])
         weights = self.weighting.weights(losses)
         return losses, weights, torch.sum(weights * losses)
 
@@ -350,12 +375,13 @@ class Trainer:
                 "config": self.run_config.config, "architecture": self.model_cfg.architecture,
                 "model_config": self.model_cfg.to_dict(), "train_config": asdict(cfg),
                 "parameters": parameter_count(self.model), "device": str(self.device), "threads": torch.get_num_threads(),
+                "precision": self.precision,
                 "budget_clock": "process CPU time" if self.device.type == "cpu" else "wall clock",
                 "world_size": dist.get_world_size() if self.distributed else 1, "data": self.data_description(),
                 "init": self.init_from,
             }, indent=2) + "\n")
-            log.info("%s (%s): %d parameters on %s", self.run_config.config, self.model_cfg.architecture, parameter_count(self.model),
-                     self.device)
+            log.info("%s (%s): %d parameters on %s, %s", self.run_config.config, self.model_cfg.architecture,
+                     parameter_count(self.model), self.device, self.precision)
         steps = self.steps_per_epoch()
         budget_s = cfg.budget_min * 60.0 if cfg.budget_min is not None else None
         record = {}
@@ -463,6 +489,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--losses", nargs="+", choices=LOSSES, help="the losses to combine (default: the configuration's)")
     parser.add_argument("--no-augment", dest="augment", action="store_false", help="no random rotation about the vertical")
     parser.add_argument("--threads", type=int, help="torch's intra-op threads (default: torch's choice)")
+    parser.add_argument("--precision", choices=tuple(PRECISIONS), help="; ".join(f"{k}: {v}" for k, v in PRECISIONS.items())
+                        + " (default auto)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
     parser.add_argument("--init", type=Path, help="fine-tune: start from this checkpoint's weights and input normalisation")
     parser.add_argument("--no-magnetometer", dest="magnetometer", action="store_false", help="6 channels, no field derivative")

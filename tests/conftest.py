@@ -126,11 +126,12 @@ def tiny_dataset(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_run(tiny_dataset, tmp_path_factory):
-    """A tiny TF-BRT trained for a few seconds on it."""
+    """A tiny TF-BRT trained for a few seconds on it, in fp32 (``auto`` would pick by the CPU)."""
     from export.train import main as train_main
 
     out = tmp_path_factory.mktemp("tiny-run") / "run"
-    assert train_main(["--data", str(tiny_dataset), "--config", "tiny", "--out", str(out), "--epochs", "3", "--seed", "1"]) == 0
+    assert train_main(["--data", str(tiny_dataset), "--config", "tiny", "--out", str(out), "--epochs", "3", "--seed", "1",
+                       "--precision", "fp32"]) == 0
     return out
 
 

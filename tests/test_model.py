@@ -158,6 +158,52 @@ def test_resume_continues_the_run(tiny_run, tiny_dataset, tmp_path):
     assert epochs == [1, 2, 3, 4]
 
 
+def test_precision_auto_takes_bf16_only_where_the_cpu_computes_it(monkeypatch):
+    from export.data import DataError
+    from export.train import resolve_precision
+
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: {"avx512_bf16": True, "amx_bf16": False})
+    assert resolve_precision("auto", cpu) == "bf16"
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: {"avx512_bf16": False, "amx_bf16": True})
+    assert resolve_precision("auto", cpu) == "bf16"
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: {"avx512_bf16": False, "amx_bf16": False, "avx512_f": True})
+    assert resolve_precision("auto", cpu) == "fp32"
+    assert resolve_precision("bf16", cpu) == "bf16" and resolve_precision("fp32", cpu) == "fp32"
+    with pytest.raises(DataError, match="precision 'fp16': expected one of auto, bf16, fp32"):
+        resolve_precision("fp16", cpu)
+
+
+def test_a_bf16_run_keeps_fp32_weights_and_exports_within_parity(tiny_dataset, tmp_path):
+    """Mixed precision on any CPU (emulated where not native): the weights, the checkpoint
+    and the exported graph stay fp32, and the export's parity check against the network holds."""
+    from export.onnx_export import export_bundle
+    from export.train import main as train_main
+
+    run = tmp_path / "run"
+    assert train_main(["--data", str(tiny_dataset), "--config", "tiny", "--out", str(run), "--epochs", "2", "--seed", "1",
+                       "--precision", "bf16"]) == 0
+    assert json.loads((run / "run.json").read_text())["precision"] == "bf16"
+    records = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["train"]["total"]) and np.isfinite(r["val"]["ate_m"]) for r in records)
+    checkpoint = torch.load(run / "best.pt", weights_only=False)
+    assert checkpoint["train_config"]["precision"] == "bf16"
+    assert {t.dtype for t in checkpoint["model"].values() if t.is_floating_point()} == {torch.float32}
+    manifest = export_bundle(run / "best.pt", tmp_path / "bundle", data=tiny_dataset, test_metrics=False)
+    assert manifest["model"]["precision"] == "fp32"
+    assert manifest["verification"]["fp32_max_abs_diff"] < manifest["verification"]["tolerance"]
+
+
+def test_training_projects_the_heads_as_the_exported_graph_does():
+    """The head projection's two forms (one product for autograd, head-major for the graph)."""
+    from export.model import project_heads
+
+    torch.manual_seed(0)
+    x, weight = torch.randn(3, 50, 32), torch.randn(4, 32, 8)
+    torch.testing.assert_close(project_heads(x, weight, training=True), project_heads(x, weight, training=False))
+    assert project_heads(x, weight, training=True).shape == (3, 4, 50, 8)
+
+
 def test_training_data_errors_are_clear(tmp_path):
     from export.train import main as train_main
 
