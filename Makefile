@@ -69,17 +69,21 @@ demo: setup
 	$(PY) -m sim.cli sequence --building $(DEMO_BUILDING) --duration $(DEMO_DURATION) --seed 7 --out $(DEMO_DIR)/sequence --overwrite
 	$(PY) -m edge.offline.demo --recording $(DEMO_DIR)/sequence --bundle $(DEMO_BUNDLE) --speed $(DEMO_SPEED) --work $(DEMO_DIR)
 
-# The shipped model was trained on the bench preset with seed 0; its test splits score it.
+# The shipped model was trained on the bench preset with seed 0; bench-eval has the same
+# training and validation sequences and test splits large enough to rank systems (20 and 30).
 data/bench/dataset.json: | setup
 	$(PY) -m sim.cli generate --preset bench --out data/bench --seed 0
+
+data/bench-eval/dataset.json: | setup
+	$(PY) -m sim.cli generate --preset bench-eval --out data/bench-eval --seed 0
 
 bench: setup
 	$(PY) -m benchmarks.decode_throughput
 	$(PY) -m benchmarks.step_latency $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT))
 	$(PY) -m benchmarks.orientation
 
-bench-accuracy: setup data/bench/dataset.json
-	$(VENV)/bin/neurit-bench accuracy --data data/bench --out benchmarks/results/accuracy --budget-min $(BENCH_BUDGET) --bundles $(BUNDLE)
+bench-accuracy: setup data/bench-eval/dataset.json
+	$(VENV)/bin/neurit-bench accuracy --data data/bench-eval --out benchmarks/results/accuracy --budget-min $(BENCH_BUDGET) --bundles $(BUNDLE)
 
 bench-real: setup
 	$(PY) -m benchmarks.real_orientation --morpinet $(MORPINET)

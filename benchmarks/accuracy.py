@@ -46,6 +46,7 @@ from tqdm import tqdm
 
 from benchmarks import plots
 from benchmarks.report import stamp
+from benchmarks.statistics import mean_interval, paired_comparison
 from benchmarks.systems import SYSTEMS, System, select
 from edge.inference.bundle import load_bundle
 from edge.offline.evaluation import DatasetResult, evaluate_dataset, evaluate_trajectory, mean_metrics
@@ -302,6 +303,59 @@ def improvement(rows: dict, split: str, metric: str, system: str) -> dict | None
             "improvement": (baselines[best] - value) / baselines[best] if baselines[best] else None}
 
 
+def per_sequence(row: dict, split: str, metric: str) -> dict[str, float]:
+    return {s["sequence"]: s[metric] for s in row["splits"][split]["per_sequence"]}
+
+
+def ranking(rows: dict, split: str, metric: str = "ate_m") -> dict:
+    """Every system's mean on one split with its 95 % interval over sequences, and the best
+    NeurIT row (a NeurIT system or an added bundle, plain or fused; chosen on this split, so
+    its interval is if anything optimistic) against the best baseline, paired by sequence."""
+    scored = {name: row for name, row in rows.items() if split in row.get("splits", {})}
+    intervals = {name: mean_interval(list(per_sequence(row, split, metric).values())) for name, row in scored.items()}
+
+    def best(groups: tuple[str, ...]) -> str | None:
+        names = [name for name, row in scored.items() if row["group"] in groups]
+        return min(names, key=lambda name: intervals[name]["mean"]) if names else None
+
+    neurit, baseline = best(("neurit", "bundle")), best(("baseline",))
+    paired = None
+    if neurit and baseline:
+        paired = {"neurit": neurit, "baseline": baseline} | paired_comparison(
+            per_sequence(scored[neurit], split, metric), per_sequence(scored[baseline], split, metric))
+    return {"metric": metric, "intervals": intervals, "paired": paired}
+
+
+def _interval(interval: dict) -> str:
+    if interval["low"] is None:
+        return f"{interval['mean']:.2f}"
+    return f"{interval['mean']:.2f} [{interval['low']:.2f}, {interval['high']:.2f}]"
+
+
+def ranking_markdown(result: dict) -> list[str]:
+    rows, rankings = result["systems"], result["ranking"]
+    splits = list(rankings)
+    lines = ["", "ATE in m, mean over sequences with its 95 % interval (Student's t over the sequences: each "
+             "is one random walk, so they, not the samples, are the independent draws):", "",
+             "| system | " + " | ".join(f"{s} ({len(result['data']['test_sequences'][s])} sequences)" for s in splits) + " |",
+             "|---|" + "---|" * len(splits)]
+    for name, row in rows.items():
+        if all(name in rankings[s]["intervals"] for s in splits):
+            lines.append(f"| {row['label']} | " + " | ".join(_interval(rankings[s]["intervals"][name]) for s in splits) + " |")
+    lines += ["", "The best NeurIT row against the best baseline, paired by sequence (NeurIT minus baseline; "
+              "negative: NeurIT is better):", "", "| split | NeurIT | baseline | difference m | relative | decided |",
+              "|---|---|---|---|---|---|"]
+    for split in splits:
+        paired = rankings[split]["paired"]
+        if paired:
+            d, r = paired["difference"], paired["relative"]
+            relative = f"{100 * r['mean']:+.1f} %" + (f" [{100 * r['low']:+.1f}, {100 * r['high']:+.1f}]" if r["low"] is not None else "")
+            verdict = ("NeurIT better" if paired["candidate_better"] else "baseline better") if paired["excludes_zero"] else "no"
+            lines.append(f"| {split} | {rows[paired['neurit']]['label']} | {rows[paired['baseline']]['label']} | "
+                         f"{_interval(d)} | {relative} | {verdict} |")
+    return lines
+
+
 def markdown(result: dict) -> str:
     rows, splits = result["systems"], [s for s in TEST_SPLITS if s in result["splits"]]
     lines = [f"# Accuracy on `{result['data']['root']}`", "",
@@ -334,6 +388,7 @@ def markdown(result: dict) -> str:
             if gain:
                 lines.append(f"| {split} | {metric} | {rows[gain['best_baseline']]['label']} | {gain['best_baseline_value']:.3f} | "
                              f"{gain['value']:.3f} | {100 * gain['improvement']:+.1f} % |")
+    lines += ranking_markdown(result)
     if result["skipped"]:
         lines += ["", "Not run: " + "; ".join(f"{name} ({why})" for name, why in result["skipped"].items())]
     lines += ["", "Figures: " + ", ".join(f"[{Path(p).name}]({Path(p).name})" for p in result["figures"]), ""]
@@ -415,6 +470,7 @@ def run(args: argparse.Namespace, program: str = "neurit-bench") -> dict:
         "splits": list(tests),
         "systems": rows,
         "improvement": {split: {m: improvement(rows, split, m, "neurit") for m in TABLE_METRICS} for split in tests},
+        "ranking": {split: ranking(rows, split) for split in tests},
         "skipped": skipped,
         "figures": [str(p.relative_to(out)) for p in figures],
         "paper": PAPER_TABLE,

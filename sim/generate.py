@@ -68,6 +68,12 @@ PRESETS = {
         duration_s=(300.0, 300.0),
         splits={"train": (("A", 12),), "val": (("A", 2),), "test-seen": (("A", 2),), "test-unseen": (("B", 2), ("C", 1))},
     ),
+    # bench's train and val sequences (the seeds depend on split and index, not on the
+    # preset), with test splits large enough to tell systems apart (benchmarks.statistics).
+    "bench-eval": Preset(
+        duration_s=(300.0, 300.0),
+        splits={"train": (("A", 12),), "val": (("A", 2),), "test-seen": (("A", 20),), "test-unseen": (("B", 15), ("C", 15))},
+    ),
     "paper": Preset(
         duration_s=(360.0, 600.0),
         splits={"train": (("A", 66),), "val": (("A", 13),), "test-seen": (("A", 13),), "test-unseen": (("B", 9), ("C", 9))},

@@ -56,7 +56,22 @@ def test_the_benchmark_writes_the_table_the_figures_and_everything_behind_them(f
     gain = result["improvement"]["test-unseen"]["ate_m"]
     assert gain["best_baseline"] in ("ndi", "rfnet")
     assert gain["improvement"] == pytest.approx((gain["best_baseline_value"] - gain["value"]) / gain["best_baseline_value"])
+    for split in ("test-seen", "test-unseen"):
+        ranked = result["ranking"][split]
+        assert set(ranked["intervals"]) == set(result["systems"])
+        interval = ranked["intervals"]["rfnet"]
+        assert interval["mean"] == pytest.approx(result["systems"]["rfnet"]["splits"][split]["mean"]["ate_m"])
+        assert interval["sequences"] == len(result["data"]["test_sequences"][split])
+        if interval["sequences"] > 1:
+            assert interval["low"] < interval["mean"] < interval["high"]
+        else:
+            assert interval["low"] is None
+        paired = ranked["paired"]
+        assert paired["baseline"] in ("ndi", "rfnet") and paired["neurit"] in ("neurit", "bundle:bundle", *fused)
+        assert paired["difference"]["mean"] == pytest.approx(ranked["intervals"][paired["neurit"]]["mean"]
+                                                             - ranked["intervals"][paired["baseline"]]["mean"])
     table = (out / "accuracy.md").read_text()
+    assert "95 % interval" in table and "paired by sequence" in table
     neurit_line = next(line for line in table.splitlines() if line.startswith("| NeurIT |"))
     assert neurit_line.split(" | ")[2] == f"{neurit['training']['epochs']:.1f}"
     assert "| RF-Net (small) |" in table and "Euclidean" in table
@@ -407,3 +422,27 @@ def test_the_direction_study_scores_each_bundle_every_way(tiny_bundle, tiny_data
         assert set(model["ate_m"]) == set(heading["ate_m"]) == set(fused["ate_m"]) == {p.name for p in list_sequences(tiny_dataset, split)}
         assert model["mean_ate_m"] == pytest.approx(np.mean(list(model["ate_m"].values())))
         assert model["ate_m"] != heading["ate_m"] != fused["ate_m"] != model["ate_m"]  # each direction from somewhere else
+
+
+def test_intervals_and_the_paired_comparison_agree_with_scipy():
+    from scipy import stats
+
+    from benchmarks.statistics import mean_interval, paired_comparison
+
+    values = [3.0, 5.0, 4.0, 8.0]
+    low, high = stats.t.interval(0.95, 3, loc=np.mean(values), scale=stats.sem(values))
+    assert mean_interval(values) == pytest.approx({"mean": 5.0, "low": low, "high": high, "sequences": 4})
+    assert mean_interval([2.0])["low"] is None
+    # the same offset on every sequence: decided however spread the sequences are
+    baseline = {"a": 1.0, "b": 10.0, "c": 100.0, "extra": 5.0}
+    candidate = {"a": 0.5, "b": 9.4, "c": 99.6}
+    paired = paired_comparison(candidate, baseline)
+    assert paired["sequences"] == 3 and paired["excludes_zero"] and paired["candidate_better"]
+    assert paired["difference"]["mean"] == pytest.approx(-0.5)
+    assert paired["relative"]["mean"] == pytest.approx(-0.5 / 37.0)
+    unpaired = mean_interval(list(candidate.values()))
+    assert unpaired["low"] < mean_interval([1.0, 10.0, 100.0])["mean"] < unpaired["high"]  # alone they overlap
+    noisy = paired_comparison({"a": 2.0, "b": 0.0, "c": 1.0}, {"a": 1.0, "b": 1.0, "c": 1.0})
+    assert not noisy["excludes_zero"] and not noisy["candidate_better"]
+    with pytest.raises(ValueError, match="share no sequence"):
+        paired_comparison({"a": 1.0}, {"b": 1.0})

@@ -150,3 +150,15 @@ def test_generate_refuses_to_overwrite(tiny):
 def test_plot_writes_a_png(tmp_path, recordings):
     out = plot_sequence(recordings[0], tmp_path / "seq.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_ranking_preset_has_the_bench_training_data_and_larger_test_splits():
+    from sim.generate import dataset_plan
+
+    bench, ranked = dataset_plan("bench", 0), dataset_plan("bench-eval", 0)
+    for split in ("train", "val"):
+        assert [(n, s) for sp, n, s in ranked if sp == split] == [(n, s) for sp, n, s in bench if sp == split]
+    count = {split: sum(1 for sp, _, _ in ranked if sp == split) for split in ("test-seen", "test-unseen")}
+    assert count == {"test-seen": 20, "test-unseen": 30}
+    assert {s.building for sp, _, s in ranked if sp == "test-unseen"} == {"B", "C"}
+    assert len({s.seed for _, _, s in ranked}) == len(ranked)
