@@ -446,3 +446,24 @@ def test_intervals_and_the_paired_comparison_agree_with_scipy():
     assert not noisy["excludes_zero"] and not noisy["candidate_better"]
     with pytest.raises(ValueError, match="share no sequence"):
         paired_comparison({"a": 1.0}, {"b": 1.0})
+
+
+def test_the_training_speed_benchmark_times_each_case_and_the_revision_alike(tiny_dataset, tmp_path):
+    """Every case steps in turn; the case at a revision steps that revision's network with
+    the same weights; a loss curve validates along the way."""
+    from benchmarks.systems import BY_NAME
+    from benchmarks.training_speed import CURVE_SYSTEM, loss_curve, throughput, trainer, with_model_at
+
+    cases = {"rfnet fp32": trainer(BY_NAME["rfnet"], tiny_dataset, tmp_path / "a", "fp32"),
+             "rfnet bf16": trainer(BY_NAME["rfnet"], tiny_dataset, tmp_path / "b", "bf16"),
+             "at HEAD": with_model_at(trainer(BY_NAME[CURVE_SYSTEM], tiny_dataset, tmp_path / "c", "fp32"), "HEAD")}
+    assert type(cases["at HEAD"].model).__module__ == "model_at_revision"
+    assert cases["rfnet bf16"].precision == "bf16" and cases["rfnet fp32"].precision == "fp32"
+    rates = throughput(cases, rounds=1)
+    assert set(rates) == set(cases)
+    for name, row in rates.items():
+        assert len(row["windows_per_cpu_s"]) == 1 and row["median"] > 0, name
+    assert rates["at HEAD"]["windows_per_step"] == 16 * 2  # the accuracy benchmark's CPU recipe for TF-BRT
+    curve = loss_curve(tiny_dataset, "bf16", steps=2)
+    assert curve["precision"] == "bf16" and len(curve["loss"]) == 2 and all(np.isfinite(curve["loss"]))
+    assert [v["step"] for v in curve["validations"]] == [1, 2] and curve["cpu_s"] > 0
