@@ -39,7 +39,7 @@ from firmware_io.logs import setup_logging
 
 log = logging.getLogger("training-speed")
 
-PRECISIONS = ("fp32", "bf16")
+COMPARED = ("fp32", "bf16")  # TrainConfig.precision values, each case in both
 STEPS_PER_ROUND = 2
 VALIDATIONS = 4  # along each loss curve
 CURVE_SYSTEM = "neurit-no-mag"
@@ -56,12 +56,13 @@ def trainer(system: System, data: Path, out: Path, precision: str, seed: int = 0
 def model_at(revision: str):
     """``export/model.py`` as it was at ``revision``, imported as a module of its own."""
     source = subprocess.run(["git", "show", f"{revision}:export/model.py"], cwd=ROOT, check=True, capture_output=True, text=True).stdout
-    path = Path(tempfile.mkdtemp()) / "model_at_revision.py"
-    path.write_text(source)
-    spec = importlib.util.spec_from_file_location("model_at_revision", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "model_at_revision.py"
+        path.write_text(source)
+        spec = importlib.util.spec_from_file_location("model_at_revision", path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # dataclasses look their module up
+        spec.loader.exec_module(module)
     return module
 
 
@@ -167,13 +168,13 @@ def main(argv: list[str] | None = None) -> int:
     result: dict = {"threads": 1}
     if args.curve_steps:
         with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {p: pool.submit(loss_curve, args.data, p, args.curve_steps) for p in PRECISIONS}
+            futures = {p: pool.submit(loss_curve, args.data, p, args.curve_steps) for p in COMPARED}
             curves = {p: f.result() for p, f in futures.items()}
         result["loss_curves"] = curves
         result["loss_curves_summary"] = curve_summary(curves)
         log.info("loss curves: %s", result["loss_curves_summary"])
     with tempfile.TemporaryDirectory() as out:
-        cases = {f"{s.name} {p}": trainer(s, args.data, Path(out) / f"{s.name}-{p}", p) for s in systems for p in PRECISIONS}
+        cases = {f"{s.name} {p}": trainer(s, args.data, Path(out) / f"{s.name}-{p}", p) for s in systems for p in COMPARED}
         if args.against:
             name = f"{CURVE_SYSTEM} fp32 at {args.against}"
             cases[name] = with_model_at(trainer(BY_NAME[CURVE_SYSTEM], args.data, Path(out) / "against", "fp32"), args.against)

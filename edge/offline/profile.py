@@ -18,8 +18,8 @@ at rest, which the report says):
   directory, by the daemon's own loop (``edge.service.tracking_loop``) with a model that
   costs nothing; fed twice, in the daemon's batches (the bytes that complete the next
   window) and a frame per read, as a serial port delivers them: CPU ms per window, and the
-  features' share of it. Offline and without the 50 Hz odometry or the serial reader's wake-ups: the running daemon's own account is its
-  status's ``cpu_ms_per_window`` (``benchmarks/daemon_cpu.py`` runs it live);
+  features' share of it. Offline and without the 50 Hz odometry or the serial reader's
+  wake-ups: the running daemon's own account is its status's ``cpu_ms_per_window`` (``benchmarks/daemon_cpu.py`` runs it live);
 - resident memory (now and the peak), start to first pose (what the daemon's start
   costs before its first full window's velocity: interpreter, imports, bundle, session,
   a step; the waiting for data and the profile's own preparation left out),

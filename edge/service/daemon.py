@@ -129,8 +129,7 @@ class Daemon:
                           robot_id=cfg.zenoh.robot_id, source=publisher.source)
         mcap = self._mcap_recorder()
         sinks = [publisher, *self._ros_bridge(publisher), *([mcap] if mcap is not None else []), records]
-        loop = TrackingLoop(tracker, sinks, records=records, odometry=self.odometry, power=power,
-                                        on_frames=reader.frames_seen)
+        loop = TrackingLoop(tracker, sinks, records=records, odometry=self.odometry, power=power, on_frames=reader.frames_seen)
         exit_code = EXIT_OK
         try:
             # The stream's first frames arrive with the device's last reply.
