@@ -49,6 +49,10 @@ SYSTEMS: tuple[System, ...] = (
     System("rfnet", "RF-Net (small)", "baseline", "rfnet", SIX_AXIS),
     System("neurit-no-mag", "NeurIT w/o magn", "neurit", "paper", NEURIT_CPU + SIX_AXIS),
     System("neurit", "NeurIT", "neurit", "paper", NEURIT_CPU, needs_magnetometer=True),
+    # The family: the paper's architecture narrower, with fewer heads and a shorter state
+    # (export.model.CONFIGS), trained with the same recipe.
+    System("neurit-small", "NeurIT small", "neurit", "small", NEURIT_CPU, needs_magnetometer=True),
+    System("neurit-tiny", "NeurIT tiny", "neurit", "tiny", NEURIT_CPU, needs_magnetometer=True),
     # Ablations (paper, Sec. "Ablation Study", "Augmentation Study", "Magnetometer Study").
     System("neurit-time-only", "NeurIT, time-only input", "ablation", "paper-time-only", NEURIT_CPU, needs_magnetometer=True),
     System("neurit-self-attention", "NeurIT, self-attention for BR", "ablation", "paper-self-attention", NEURIT_CPU,

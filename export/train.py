@@ -19,9 +19,10 @@ input normalisation they were trained with, after checking that the configuratio
 the channels match (your robot's recordings on top of a model trained on more data).
 
 The run directory gets ``best.pt``, ``last.pt``, ``log.jsonl`` (one JSON object per
-validation round), ``run.json``, and ``progress.json`` (training time and steps so far,
-rewritten every few seconds, for a supervisor such as ``neurit-bench``). The progress bar
-shows the loss and windows per second of each step and the time left in the epoch. Uses
+validation round), ``run.json``, with ``--keep-rounds`` every round's weights
+(``round-NNN.pt``), and ``progress.json`` (training time and steps so far, rewritten every
+few seconds, for a supervisor such as ``neurit-bench``). The progress bar shows the loss
+and windows per second of each step and the time left in the epoch. Uses
 a GPU when there is one; under ``torchrun`` it trains with DistributedDataParallel, one
 process per GPU (or CPU process with gloo).
 """
@@ -56,6 +57,7 @@ log = logging.getLogger("neurit-train")
 VALIDATIONS_PER_BUDGET = 10
 PROGRESS_EVERY_S = 5.0
 PAPER_LOSSES = ("velocity", "position", "orientation")
+RESUME_ONLY = ("optimizer", "scheduler", "weighting", "rng")  # what only --resume reads of a checkpoint
 
 
 @dataclass(frozen=True)
@@ -149,6 +151,7 @@ class TrainingRun:
     init: Path | None = None  # fine-tune from this checkpoint's weights and input normalisation
     resume: bool = False  # continue from out/last.pt
     threads: int | None = None  # torch's intra-op threads
+    keep_rounds: bool = False  # also keep every validation round's weights, as round-NNN.pt
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "TrainingRun":
@@ -160,7 +163,7 @@ class TrainingRun:
             overrides["augment"] = False
         return cls(data=Path(args.data), out=Path(args.out), config=args.config, recipe=replace(TRAIN_CONFIGS[args.config], **overrides),
                    magnetometer=args.magnetometer, magnetometer_input=args.magnetometer_input, init=args.init, resume=args.resume,
-                   threads=args.threads)
+                   threads=args.threads, keep_rounds=args.keep_rounds)
 
     def problem(self) -> str | None:
         """What makes this run impossible before any data is read, or None."""
@@ -460,6 +463,8 @@ class Trainer:
             torch.save(ckpt, self.out / "last.pt")
             if improved:
                 torch.save(ckpt, self.out / "best.pt")
+            if self.run_config.keep_rounds:  # the weights as they were at this round, for a learning curve
+                torch.save({k: v for k, v in ckpt.items() if k not in RESUME_ONLY}, self.out / f"round-{self.rounds:03d}.pt")
             with open(self.out / "log.jsonl", "a") as f:
                 f.write(json.dumps(record) + "\n")
             losses = " ".join(f"{name[0]} {mean[i]:.3f}" for i, name in enumerate(names))
@@ -493,6 +498,8 @@ def build_parser() -> argparse.ArgumentParser:
                         + " (default auto)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
     parser.add_argument("--init", type=Path, help="fine-tune: start from this checkpoint's weights and input normalisation")
+    parser.add_argument("--keep-rounds", action="store_true",
+                        help="also keep each validation round's weights as RUN_DIR/round-NNN.pt (for learning curves)")
     parser.add_argument("--no-magnetometer", dest="magnetometer", action="store_false", help="6 channels, no field derivative")
     parser.add_argument("--magnetometer-input", choices=("derivative", "raw"), default="derivative",
                         help="the body-frame field's time derivative (the paper's) or the field itself")

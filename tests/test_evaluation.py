@@ -15,7 +15,7 @@ from edge.tracking.features import FeatureSpec
 from edge.tracking.metrics import aye, course_rmse_deg, heading_rmse_deg, pde, rte_m, rte_pairs, trajectory_metrics
 from edge.inference.runtime import VelocityModel
 from edge.tracking.trajectory import Trajectory
-from export.evaluate import TorchStepModel, validate
+from export.evaluate import TorchStepModel, WindowRecorder, validate
 from export.onnx_export import load_checkpoint
 from firmware_io.recording import GroundTruth, Recording, read_split
 from conftest import synthetic_recording
@@ -169,6 +169,34 @@ def test_training_validation_and_the_bundle_report_the_same_numbers(tiny_run, ti
     assert manifest["metrics"]["val"]["mean"]["ate_m"] == pytest.approx(in_training["ate_m"], abs=1e-4)
     assert manifest["metrics"]["test-unseen"]["alignment"] == "anchor"
     assert len(manifest["metrics"]["test-unseen"]["per_sequence"]) == 2
+
+
+def with_gap(recording: Recording, start_s: float, seconds: float) -> Recording:
+    """The recording with ``seconds`` of samples missing from ``start_s`` on."""
+    t = recording.t_s - recording.t_s[0]
+    keep = (t < start_s) | (t >= start_s + seconds)
+    return Recording(recording.t_s[keep], recording.gyro_radps[keep], recording.acc_mps2[keep], recording.mag_uT[keep],
+                     recording.quat_wxyz[keep], recording.groundtruth, recording.info)
+
+
+def test_batched_validation_scores_what_stepping_window_by_window_does(tiny_run, tiny_dataset):
+    """The streams stepped together, the shorter ones padded and one reset by a gap, give
+    every sequence the metrics of the one-window-at-a-time adapter."""
+    model, spec, _ = load_checkpoint(tiny_run / "best.pt")
+    recordings = dict(read_split(tiny_dataset, "test-unseen")) | dict(read_split(tiny_dataset, "test-seen"))
+    first = next(iter(recordings))
+    recordings["gapped"] = with_gap(recordings[first], 7.3, 1.0)  # a long gap: the pipeline resets the state
+    recordings["short"] = with_gap(recordings[first], 12.0, 1e9)  # fewer windows than the others
+    one_by_one = evaluate_dataset(TorchStepModel(model, spec, torch.device("cpu")), recordings)
+    batched = validate(model, spec, recordings, torch.device("cpu"), batch=3)
+    assert [r.name for r in batched.sequences] == [r.name for r in one_by_one.sequences]
+    for ours, reference in zip(batched.sequences, one_by_one.sequences):
+        for key in ("ate_m", "rte_m", "pde", "aye"):
+            assert ours.metrics[key] == pytest.approx(reference.metrics[key], rel=1e-4, abs=1e-5), (ours.name, key)
+    recorder = WindowRecorder(spec)
+    evaluate_recording(recorder, recordings["gapped"], "gapped")
+    assert len(recorder.streams) == 2 and all(recorder.streams)  # the gap split it into two streams
+    assert model.training is False  # load_checkpoint's eval mode is left as it was
 
 
 def test_the_torch_adapter_carries_the_state_like_the_runtime(tiny_run, tiny_bundle, tiny_dataset):
