@@ -69,6 +69,10 @@ CODE_PACKAGES = ("firmware_io", "edge", "export")
 TEST_SPLITS = ("test-seen", "test-unseen")
 TABLE_METRICS = ("ate_m", "rte_m", "pde", "aye")
 COST_WINDOWS, COST_WARMUP = 100, 10
+# Every system's heading is the recording's, and the networks are trained equivariant to a
+# turn about the vertical (the augmentation), so none can see, let alone undo, an error in
+# it: the true speed along that heading is the error left with a perfect speed.
+PERFECT_SPEED = "true-speed-imported-heading"
 # The paper's Table "Evaluation on NeurIT Dataset" (its robot data; per-axis ATE and RTE, m).
 PAPER_TABLE = {
     "source": "NeurIT paper, Table 'Evaluation on NeurIT Dataset' (real robot data; its ATE/RTE follow the per-axis convention)",
@@ -270,10 +274,10 @@ def reference_evaluations(evaluations: dict[str, dict[str, DatasetResult]], test
     Its speed along the imported heading needs no ground truth: the non-holonomic constraint
     a wheeled robot could apply to the network's output (a row to show whether it would)."""
     carrier = next(iter(evaluations.values()))  # every system's heading is the recording's: the tracker takes it from there
-    references = {"true-speed-imported-heading": {
+    references = {PERFECT_SPEED: {
         split: {r.name: moving_at(r.estimate, true_speed_along(r.groundtruth, r.estimate.heading_rad)) for r in result.sequences}
         for split, result in carrier.items()}}
-    rows["true-speed-imported-heading"] = {"label": "true speed along the imported heading", "group": "reference", "parameters": 0}
+    rows[PERFECT_SPEED] = {"label": "true speed along the imported heading", "group": "reference", "parameters": 0}
     if speed_of is not None:
         directions = {"true course": lambda r: r.groundtruth.course_rad, "imported heading": lambda r: r.estimate.heading_rad}
         for direction, of in directions.items():
@@ -310,7 +314,9 @@ def per_sequence(row: dict, split: str, metric: str) -> dict[str, float]:
 def ranking(rows: dict, split: str, metric: str = "ate_m") -> dict:
     """Every system's mean on one split with its 95 % interval over sequences, and the best
     NeurIT row (a NeurIT system or an added bundle, plain or fused; chosen on this split, so
-    its interval is if anything optimistic) against the best baseline, paired by sequence."""
+    its interval is if anything optimistic) against the best baseline, paired by sequence.
+    ``headroom``: the best baseline against a perfect speed along the imported heading, paired:
+    how much any network that takes its heading from the recording could still gain."""
     scored = {name: row for name, row in rows.items() if split in row.get("splits", {})}
     intervals = {name: mean_interval(list(per_sequence(row, split, metric).values())) for name, row in scored.items()}
 
@@ -319,11 +325,14 @@ def ranking(rows: dict, split: str, metric: str = "ate_m") -> dict:
         return min(names, key=lambda name: intervals[name]["mean"]) if names else None
 
     neurit, baseline = best(("neurit", "bundle")), best(("baseline",))
-    paired = None
+    paired = headroom = None
     if neurit and baseline:
         paired = {"neurit": neurit, "baseline": baseline} | paired_comparison(
             per_sequence(scored[neurit], split, metric), per_sequence(scored[baseline], split, metric))
-    return {"metric": metric, "intervals": intervals, "paired": paired}
+    if baseline and PERFECT_SPEED in scored:
+        headroom = {"baseline": baseline, "reference": PERFECT_SPEED} | paired_comparison(
+            per_sequence(scored[baseline], split, metric), per_sequence(scored[PERFECT_SPEED], split, metric))
+    return {"metric": metric, "intervals": intervals, "paired": paired, "headroom": headroom}
 
 
 def _interval(interval: dict) -> str:
@@ -353,6 +362,22 @@ def ranking_markdown(result: dict) -> list[str]:
             verdict = ("NeurIT better" if paired["candidate_better"] else "baseline better") if paired["excludes_zero"] else "no"
             lines.append(f"| {split} | {rows[paired['neurit']]['label']} | {rows[paired['baseline']]['label']} | "
                          f"{_interval(d)} | {relative} | {verdict} |")
+    headrooms = {split: rankings[split].get("headroom") for split in splits if rankings[split].get("headroom")}
+    if headrooms:
+        lines += ["", "Headroom: the best baseline against the true speed along the imported heading, paired (what a "
+                  "perfect speed would leave: every system takes its heading from the recording, and no network trained "
+                  "equivariant to a turn about the vertical can correct it). The last column, 0.7 x the baseline's ATE, is "
+                  "a NeurIT 30 % better; where the perfect speed's ATE is above it, no speed along the imported heading "
+                  "reaches that on average.", "",
+                  "| split | baseline | its ATE | perfect speed's ATE | baseline minus perfect speed | relative | "
+                  "target (0.7 x baseline) |", "|---|---|---|---|---|---|---|"]
+        for split, h in headrooms.items():
+            d, r = h["difference"], h["relative"]
+            baseline_mean = rankings[split]["intervals"][h["baseline"]]["mean"]
+            lines.append(f"| {split} | {rows[h['baseline']]['label']} | {baseline_mean:.2f} | "
+                         f"{_interval(rankings[split]['intervals'][h['reference']])} | {_interval(d)} | "
+                         f"{100 * r['mean']:+.1f} %" + (f" [{100 * r['low']:+.1f}, {100 * r['high']:+.1f}]" if r["low"] is not None else "")
+                         + f" | {0.7 * baseline_mean:.2f} |")
     return lines
 
 

@@ -70,8 +70,12 @@ def test_the_benchmark_writes_the_table_the_figures_and_everything_behind_them(f
         assert paired["baseline"] in ("ndi", "rfnet") and paired["neurit"] in ("neurit", "bundle:bundle", *fused)
         assert paired["difference"]["mean"] == pytest.approx(ranked["intervals"][paired["neurit"]]["mean"]
                                                              - ranked["intervals"][paired["baseline"]]["mean"])
+        headroom = ranked["headroom"]
+        assert headroom["baseline"] == paired["baseline"] and headroom["reference"] == "true-speed-imported-heading"
+        assert headroom["difference"]["mean"] == pytest.approx(ranked["intervals"][paired["baseline"]]["mean"]
+                                                               - ranked["intervals"]["true-speed-imported-heading"]["mean"])
     table = (out / "accuracy.md").read_text()
-    assert "95 % interval" in table and "paired by sequence" in table
+    assert "95 % interval" in table and "paired by sequence" in table and "Headroom" in table
     neurit_line = next(line for line in table.splitlines() if line.startswith("| NeurIT |"))
     assert neurit_line.split(" | ")[2] == f"{neurit['training']['epochs']:.1f}"
     assert "| RF-Net (small) |" in table and "Euclidean" in table
