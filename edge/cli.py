@@ -170,6 +170,7 @@ def cmd_profile(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
+    from edge.transport.publish import ZenohConfigError
     from edge.transport.watch import watch
 
     stop = threading.Event()
@@ -196,7 +197,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
     try:
         return watch(args.robot, args.zenoh_mode, args.listen or [], args.connect or [], not args.no_multicast,
                      args.duration, args.json, args.tracks, stop, config_file=args.zenoh_config or "", view=view)
-    except zenoh.ZError as exc:
+    except (zenoh.ZError, ZenohConfigError) as exc:
         log.error("zenoh: %s", str(exc).splitlines()[0][:300])
         return 2
     finally:

@@ -50,12 +50,20 @@ CONFIGS = [
     ('[records]\nlog_dir = "afile/logs"\n', "records.log_dir: afile is not a directory"),
     ("[records]\nkeep = 0\n", "records.keep must be between"),
     ("[records]\nmax_mb = inf\n", "records.max_mb must be a finite number"),
+    (f"[pipeline]\nfill_max_s = {'[' * 5000}{']' * 5000}\n", "edge.toml nests 5000 levels deep, over the limit of 64"),
+    ('[zenoh]\nconfig_file = "deep.json5"\n', "deep.json5 nests 100001 levels deep"),  # Zenoh's parser would crash
+    ('[zenoh]\nconfig_file = "bad.json5"\n', "zenoh.config_file: bad.json5: line 3, column 23: expected"),
+    ('[zenoh]\nconfig_file = "adir"\n', "zenoh.config_file: adir is a directory, not a Zenoh config file"),
+    ('[zenoh]\nconfig_file = "missing.json5"\n', "zenoh.config_file: missing.json5 does not exist"),
 ]
 
 
 @pytest.mark.parametrize("toml,message", CONFIGS, ids=[m for _, m in CONFIGS])
 def test_a_bad_config_is_refused_by_check_and_run(tmp_path, tiny_bundle, serial_pty, toml, message):
     (tmp_path / "afile").write_text("not a directory")
+    (tmp_path / "adir").mkdir()
+    (tmp_path / "deep.json5").write_text("{a: " + "[" * 100000 + "]" * 100000 + "}")
+    (tmp_path / "bad.json5").write_text('{\n mode: "peer",\n listen: {endpoints: ["tcp/127.0.0.1:0"]\n bad bad\n}\n')
     (tmp_path / "edge.toml").write_text(toml)
     for command in ("check", "run"):
         refused(["edge.cli", command, "--config", "edge.toml", "--bundle", str(tiny_bundle), "--port", serial_pty], tmp_path, message)

@@ -36,7 +36,9 @@ def test_malformed_messages_are_skipped_and_a_shared_robot_id_is_a_conflict():
         wait_matched(hostile)
         wait_matched(second)
         for payload in (b"[1,2,3]", b'{"schema":"neurit.pose/2","robot":"r1","seq":1,"x":NaN}', b"\xff\xfe",
-                        json.dumps({"schema": POSE_SCHEMA, "robot": "r1", "seq": "one"}).encode()):
+                        json.dumps({"schema": POSE_SCHEMA, "robot": "r1", "seq": "one"}).encode(),
+                        b"[" * 100000 + b"]" * 100000,  # Python's parser would recurse out of its stack
+                        b'{"schema":"neurit.pose/2","pad":"' + b"x" * 300000 + b'"}'):  # over the message limit
             hostile.put(payload)
         hostile.put(encode(pose("r1", 1, "aaaa")))
         second.put(encode(pose("r1", 7, "bbbb")))
@@ -51,7 +53,7 @@ def test_malformed_messages_are_skipped_and_a_shared_robot_id_is_a_conflict():
     assert watcher.returncode == 0, err
     shown = [json.loads(line) for line in printed.join()]
     assert sorted((m["seq"], m["source"]) for m in shown) == [(1, "aaaa"), (2, "aaaa"), (7, "bbbb")]
-    assert "skipped 4 messages" in err and "1 robot id conflicts" in err
+    assert "skipped 6 messages" in err and "1 robot id conflicts" in err and "Traceback" not in err
     assert "conflict: robot r1 has poses from 2 sources at once (aaaa, bbbb)" in err
 
 

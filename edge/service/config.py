@@ -27,9 +27,10 @@ import numpy as np
 import zenoh
 
 from edge.inference import BACKENDS, MODES, PRECISIONS
-from edge.transport.publish import endpoint_problem, zenoh_config
+from edge.transport.publish import ZenohConfigError, endpoint_problem, zenoh_config, zenoh_problem
 from edge.transport.ros_names import Ros2Config, fully_qualified
 from edge.tracking.trajectory import DIRECTIONS
+from firmware_io.bounded import BoundsError, loads_toml
 from firmware_io.rotations import quat_from_euler
 
 if sys.version_info >= (3, 11):
@@ -194,6 +195,7 @@ def example_toml() -> str:
     return "\n".join(lines)
 
 
+MAX_CONFIG_BYTES = 1024 * 1024
 ROBOT_ID_RULE = "1 to 64 characters: letters, digits, _ and -, starting with a letter or digit"
 _ROBOT_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
 
@@ -268,7 +270,9 @@ def load_config(path: Path | None) -> EdgeConfig:
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not a text file (not UTF-8)") from None
     try:
-        data = tomllib.loads(text)
+        data = loads_toml(text, str(path), MAX_CONFIG_BYTES)
+    except BoundsError as exc:
+        raise ConfigError(str(exc)) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     return parse_config(data, str(path))
@@ -315,12 +319,12 @@ def check_zenoh(z: ZenohConfig) -> None:
         for endpoint in getattr(z, key):
             if problem := endpoint_problem(endpoint):
                 raise ConfigError(f"zenoh.{key}: {problem}")
-    if z.config_file and not Path(z.config_file).is_file():
-        raise ConfigError(f"zenoh.config_file: {z.config_file} does not exist")
     try:
         zenoh_config(z.mode, z.listen, z.connect, z.multicast_scouting, z.config_file, z.shared_memory)
+    except ZenohConfigError as exc:
+        raise ConfigError(f"zenoh.config_file: {exc}") from None
     except zenoh.ZError as exc:
-        raise ConfigError(f"zenoh.config_file: {z.config_file}: {str(exc).splitlines()[0][:200]}") from None
+        raise ConfigError(f"zenoh.config_file: {z.config_file}: {zenoh_problem(exc)}") from None
 
 
 def check_ros2(r: Ros2Config, mcap: str = "") -> None:

@@ -39,7 +39,7 @@ from edge.service.sdnotify import Notifier
 from edge.service.tracking_loop import TrackingLoop
 from edge.tracking.highrate import HighRateOdometry
 from edge.tracking.pipeline import StreamMismatch, Tracker, WindowResult
-from edge.transport.publish import Publisher, RobotIdTaken, Status, zenoh_config
+from edge.transport.publish import Publisher, RobotIdTaken, Status, ZenohConfigError, zenoh_config
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
 from firmware_io.link import SerialLink, SerialReader, check_baud
 from firmware_io.protocol import IMUSOL_FRAME_LEN
@@ -121,7 +121,7 @@ class Daemon:
                                                                    cfg.zenoh.multicast_scouting, cfg.zenoh.config_file,
                                                                    cfg.zenoh.shared_memory),
                                   on_query=reader.wake)
-        except (zenoh.ZError, RobotIdTaken) as exc:
+        except (zenoh.ZError, ZenohConfigError, RobotIdTaken) as exc:
             log.error("zenoh: %s", str(exc).splitlines()[0][:300])
             return EXIT_CONFIG
         power = open_power(cfg.power.source, cfg.power.sysfs_root, cfg.power.tegrastats)

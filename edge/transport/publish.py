@@ -29,14 +29,17 @@ import json
 import logging
 import math
 import queue
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import zenoh
 
 from edge.transport.sink import Sink
+from firmware_io.bounded import BoundsError, check_bounds, loads_json
 
 if TYPE_CHECKING:  # a subscriber needs the schema, not the pipeline
     from edge.tracking.highrate import HighRatePose
@@ -50,6 +53,9 @@ STATUS_SCHEMA = "neurit.status/1"
 ODOM_SCHEMA = "neurit.odom/1"
 # How a session retries a connect endpoint that does not answer yet (Zenoh's own: 1 s, then 4 s at most).
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+# What a subscriber parses of a message: a track (200 samples) is about 30 kB.
+MAX_MESSAGE_BYTES = 256 * 1024
+MAX_CONFIG_FILE_BYTES = 1024 * 1024
 
 
 def key(robot_id: str, leaf: str) -> str:
@@ -58,6 +64,50 @@ def key(robot_id: str, leaf: str) -> str:
 
 class RobotIdTaken(RuntimeError):
     """Another live daemon already publishes under this robot id."""
+
+
+class ZenohConfigError(ValueError):
+    """A Zenoh config file that cannot be read or parsed; the message names the file and why."""
+
+
+def zenoh_problem(exc: zenoh.ZError) -> str:
+    """Zenoh's error as one line: where in the file, and what it expected there."""
+    text = str(exc)
+    at = re.search(r"-->\s*(\d+):(\d+)", text)
+    why = re.search(r"=\s*(.+?)(?: at /\S+)?\.?$", text, re.MULTILINE)
+    if at and why:
+        return f"line {at.group(1)}, column {at.group(2)}: {why.group(1)}"
+    return re.sub(r" at /\S+\.?$", "", text.splitlines()[0] if text else type(exc).__name__)[:300]
+
+
+def read_config_file(path: str) -> zenoh.Config:
+    """A Zenoh config file (JSON5 or YAML), checked for size and nesting before Zenoh's parser
+    sees it: that parser recurses per level and crashes the process on deep nesting."""
+    file = Path(path)
+    try:
+        text = file.read_bytes().decode("utf-8")
+    except IsADirectoryError:
+        raise ZenohConfigError(f"{path} is a directory, not a Zenoh config file") from None
+    except FileNotFoundError:
+        raise ZenohConfigError(f"{path} does not exist") from None
+    except OSError as exc:
+        raise ZenohConfigError(f"cannot read {path}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ZenohConfigError(f"{path}: not a text file (not UTF-8)") from None
+    try:
+        check_bounds(text, path, MAX_CONFIG_FILE_BYTES, "json5")
+    except BoundsError as exc:
+        raise ZenohConfigError(str(exc)) from None
+    try:
+        return zenoh.Config.from_file(path)
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(f"{path}: {zenoh_problem(exc)}") from None
+
+
+def decode_message(payload: bytes) -> dict | list | str | int | float | None:
+    """A received message's JSON, within ``MAX_MESSAGE_BYTES`` and the nesting limit;
+    ValueError (BoundsError, UnicodeDecodeError, json.JSONDecodeError) otherwise."""
+    return loads_json(payload, "the message", MAX_MESSAGE_BYTES)
 
 
 def zenoh_config(mode: str, listen: list[str], connect: list[str], multicast_scouting: bool, config_file: str = "",
@@ -70,7 +120,7 @@ def zenoh_config(mode: str, listen: list[str], connect: list[str], multicast_sco
     move every message over 3 kB (the track) through a 16 MB pool each maps, which cost
     the daemon 27 MB of resident memory once a local subscriber took its tracks, for
     messages it sends once a second."""
-    config = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    config = read_config_file(config_file) if config_file else zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     if listen:
         config.insert_json5("listen/endpoints", json.dumps(listen))

@@ -17,7 +17,7 @@ import time
 
 import zenoh
 
-from edge.transport.publish import Status, message_problem, zenoh_config
+from edge.transport.publish import Status, decode_message, message_problem, zenoh_config
 
 log = logging.getLogger("neurit-edge")
 
@@ -84,10 +84,11 @@ def watch(robot: str | None, mode: str, listen: list[str], connect: list[str], m
                     continue
                 for sample in samples:
                     try:
-                        message = json.loads(sample.payload.to_bytes())
-                    except (json.JSONDecodeError, UnicodeDecodeError):
-                        message = None
-                    problem = message_problem(message) if message is not None else "not JSON"
+                        message, problem = decode_message(sample.payload.to_bytes()), None
+                    except ValueError as exc:  # not JSON, not UTF-8, too large or nested too deeply
+                        message, problem = None, str(exc).splitlines()[0][:200]
+                    if problem is None:
+                        problem = message_problem(message)
                     if problem is not None:
                         skipped += 1
                         log.debug("skipped a message on %s: %s", sample.key_expr, problem)
