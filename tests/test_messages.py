@@ -11,8 +11,8 @@ import numpy as np
 
 from edge.tracking.highrate import HighRatePose, OdometryState
 from edge.tracking.pipeline import WindowResult
-from edge.transport.publish import (FIELDS, ODOM_SCHEMA, POSE_SCHEMA, STATUS_SCHEMA, TRACK_SCHEMA, Status, message_problem,
-                                    odom_message, pose_message, status_message, track_message)
+from edge.transport.publish import (CLAIM_SCHEMA, FIELDS, ODOM_SCHEMA, POSE_SCHEMA, STATUS_SCHEMA, TRACK_SCHEMA, Status, message_problem,
+                                    claim_message, odom_message, pose_message, status_message, track_message)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,7 +34,8 @@ def status() -> Status:
 def test_the_builders_fill_exactly_the_declared_fields():
     pose = HighRatePose(1.0, 0.0, OdometryState(0.1, 0.2, 0.3, (0.5, 0.0), (0.0, 0.0, 0.01), (1.0, 0.5, 0.0)), 0.002)
     built = {POSE_SCHEMA: pose_message("r1", window()), TRACK_SCHEMA: track_message("r1", window()),
-             ODOM_SCHEMA: odom_message("r1", pose), STATUS_SCHEMA: status_message("r1", status())}
+             ODOM_SCHEMA: odom_message("r1", pose), STATUS_SCHEMA: status_message("r1", status()),
+             CLAIM_SCHEMA: claim_message("r1", "zid")}
     for schema, message in built.items():
         assert message["schema"] == schema
         assert set(message) - {"schema"} == set(FIELDS[schema]), schema

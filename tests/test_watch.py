@@ -5,13 +5,14 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
 import zenoh
 
 from conftest import OutputLines, free_port, wait_for, wait_for_route, wait_matched
-from edge.transport.publish import POSE_SCHEMA, encode, zenoh_config
+from edge.transport.publish import POSE_SCHEMA, RobotIdTaken, encode, zenoh_config
 
 
 def pose(robot: str, seq: int, source: str) -> dict:
@@ -89,6 +90,62 @@ def test_a_second_daemon_under_a_taken_robot_id_is_refused():
             assert "zenoh.robot_id 'r1' is taken" in str(exc)
         else:
             raise AssertionError("a second publisher under r1 was allowed")
+
+
+@pytest.mark.parametrize("token", ["neurit/*/alive", "neurit/**", "neurit/r4/alive"])
+def test_a_token_alone_claims_no_robot_id(token, caplog):
+    """A peer that declares a wildcard token, or the exact one without answering for it as a
+    daemon does, cannot keep a daemon from starting."""
+    from edge.transport.publish import Publisher
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(zenoh_config("peer", [endpoint], [], False)) as hostile:
+        hostile_token = hostile.liveliness().declare_token(token)
+        with caplog.at_level("WARNING", logger="edge.transport.publish"):
+            with Publisher("r4", zenoh_config("peer", [], [endpoint], False)) as daemon:
+                assert daemon.robot_id == "r4"
+        hostile_token.undeclare()
+    warned = " ".join(r.getMessage() for r in caplog.records)
+    if token == "neurit/r4/alive":
+        assert "nothing answers for it as a daemon does: not taken as a claim" in warned
+    else:
+        assert f"ignoring liveliness tokens {token}" in warned
+
+
+def test_a_claim_for_another_robot_or_from_a_wildcard_queryable_is_no_claim():
+    """The token and an answer that is not a claim on this id (another robot's, or junk) let
+    the daemon start; the answer must be on the exact key and name this robot."""
+    from edge.transport.publish import Publisher, claim_message, encode
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(zenoh_config("peer", [endpoint], [], False)) as hostile:
+        token = hostile.liveliness().declare_token("neurit/r4/alive")
+        answers = [encode(claim_message("r5", "someone")), b"[" * 1000 + b"]" * 1000]
+        queryable = hostile.declare_queryable("neurit/r4/alive", handler=zenoh.handlers.FifoChannel(16))
+        stop = threading.Event()
+
+        def answer() -> None:
+            while not stop.is_set():
+                if (query := queryable.try_recv()) is None:
+                    time.sleep(0.01)
+                    continue
+                with query:
+                    for payload in answers:
+                        query.reply("neurit/r4/alive", payload)
+
+        answering = threading.Thread(target=answer, daemon=True)
+        answering.start()
+        try:
+            with Publisher("r4", zenoh_config("peer", [], [endpoint], False)):
+                pass
+            answers.append(encode(claim_message("r4", "someone")))  # now a claim on r4: refused
+            with pytest.raises(RobotIdTaken, match="the daemon of session someone is alive"):
+                Publisher("r4", zenoh_config("peer", [], [endpoint], False))
+        finally:
+            stop.set()
+            answering.join()
+            queryable.undeclare()
+            token.undeclare()
 
 
 def test_pose_queries_wake_the_loop_and_a_flood_of_them_stays_bounded():

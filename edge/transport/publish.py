@@ -6,7 +6,8 @@ Key space, under ``neurit/<robot_id>/``:
 - ``track``: every sample's pose of the window.
 - ``odom``: the pose between windows at ``odometry.rate_hz`` (``edge.tracking.highrate``).
 - ``status``: rates, decoder and pipeline counters, latency, power, mode, uptime.
-- ``alive``: a liveliness token while the daemon runs.
+- ``alive``: a liveliness token while the daemon runs, and a queryable answering
+  ``neurit.claim/1`` (its robot id and session): the two together claim the id.
 
 Encoding: UTF-8 JSON objects, Zenoh encoding ``application/json`` with the
 schema name (``neurit.pose/2``, ``neurit.track/2``, ``neurit.status/1``) as its schema.
@@ -30,6 +31,7 @@ import logging
 import math
 import queue
 import re
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +53,7 @@ POSE_SCHEMA = "neurit.pose/2"
 TRACK_SCHEMA = "neurit.track/2"
 STATUS_SCHEMA = "neurit.status/1"
 ODOM_SCHEMA = "neurit.odom/1"
+CLAIM_SCHEMA = "neurit.claim/1"
 # How a session retries a connect endpoint that does not answer yet (Zenoh's own: 1 s, then 4 s at most).
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 # What a subscriber parses of a message: a track (200 samples) is about 30 kB.
@@ -275,10 +278,15 @@ FIELDS = {
                    "flags": "flags"},
     ODOM_SCHEMA: {"robot": "text", "t": "number", "x": "number", "y": "number", "heading": "number", "forward": "number",
                   "lateral": "number", "yaw_rate": "number", "correction": "number"},
+    CLAIM_SCHEMA: {"robot": "text", "source": "text"},
     # the optional sections (a default of None) are left out
     STATUS_SCHEMA: {"robot": "text"} | {f.name: _STATUS_KINDS[f.type] for f in dataclasses.fields(Status)
                                         if f.default is dataclasses.MISSING},
 }
+
+
+def claim_message(robot_id: str, source: str) -> dict:
+    return {"schema": CLAIM_SCHEMA, "robot": robot_id, "source": source}
 
 
 def status_message(robot_id: str, status: Status, source: str | None = None) -> dict:
@@ -305,17 +313,21 @@ MAX_WAITING_QUERIES = 64  # pose queries held for the daemon's loop; beyond, a p
 
 
 class Publisher(Sink):
-    """One Zenoh session with the daemon's publishers, queryable and liveliness token; as a
+    """One Zenoh session with the daemon's publishers, queryables and liveliness token; as a
     sink it puts each window's pose and track, each pose between windows and each status.
 
-    It refuses a robot id whose liveliness token another session holds: two daemons under
-    one id would interleave their poses. (Sessions that are not connected yet, such as a
-    peer still being scouted, cannot be seen; ``watch`` reports those as a conflict.)
+    It refuses a robot id another daemon claims: two daemons under one id would interleave
+    their poses. A claim is the liveliness token ``neurit/<id>/alive`` itself (a wildcard
+    token such as ``neurit/*/alive`` names no robot) together with an answer to a query on
+    that key from a session other than this one: what every daemon's loop gives, and a
+    peer that only declares a token does not. (Without access control a peer can still
+    answer as a daemon would; the ACL that ties certificates to robot ids stops that.
+    Sessions not connected yet cannot be seen; ``watch`` reports those as a conflict.)
     """
 
     def __init__(self, robot_id: str, config: zenoh.Config, id_check_s: float = 1.0,
                  on_query: Callable[[], None] | None = None) -> None:
-        """``on_query`` is called (on a Zenoh thread) when a pose query arrives, so that the
+        """``on_query`` is called (on a Zenoh thread) when a query arrives, so that the
         daemon's loop wakes to answer it rather than polling for queries."""
         self.robot_id = robot_id
         self.on_query = on_query
@@ -323,11 +335,11 @@ class Publisher(Sink):
         # Which session sent a message: two daemons under one robot id show as a conflict.
         self.source = str(self.session.info.zid())
         if id_check_s > 0:
-            holders = [r for r in self.session.liveliness().get(key(robot_id, "alive"), timeout=id_check_s) if r.ok]
-            if holders:
+            try:
+                self._check_robot_id(id_check_s)
+            except RobotIdTaken:
                 self.session.close()
-                raise RobotIdTaken(f"zenoh.robot_id {robot_id!r} is taken: another daemon is alive under neurit/{robot_id}/; "
-                                   "give each robot its own id")
+                raise
         drop = zenoh.CongestionControl.DROP
         self._encodings = {s: zenoh.Encoding.APPLICATION_JSON.with_schema(s)
                            for s in (POSE_SCHEMA, TRACK_SCHEMA, STATUS_SCHEMA, ODOM_SCHEMA)}
@@ -336,11 +348,41 @@ class Publisher(Sink):
         self._status = self.session.declare_publisher(key(robot_id, "status"), encoding=self._encodings[STATUS_SCHEMA], congestion_control=drop)
         self._odom = self.session.declare_publisher(key(robot_id, "odom"), encoding=self._encodings[ODOM_SCHEMA], congestion_control=drop)
         self._latest: bytes | None = None
-        # Queries wait in a queue and are answered from the daemon's loop: Zenoh's own
-        # threads must not call back into the Zenoh API.
+        # Queries wait in queues, since Zenoh's own threads must not call back into the Zenoh
+        # API: pose queries for the daemon's loop, claim queries for a thread of their own,
+        # which answers them even while the loop is busy starting the device.
         self._queries: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
-        self._queryable = self.session.declare_queryable(key(robot_id, "pose"), self._on_query)
+        self._claims: queue.SimpleQueue[zenoh.Query | None] = queue.SimpleQueue()
+        self._claimer = threading.Thread(target=self._answer_claims, args=(encode(claim_message(robot_id, self.source)),),
+                                         name="robot-id-claim", daemon=True)
+        self._claimer.start()
+        self._queryables = [self.session.declare_queryable(key(robot_id, "pose"), self._on_query),
+                            self.session.declare_queryable(key(robot_id, "alive"), self._on_claim_query)]
         self._token = self.session.liveliness().declare_token(key(robot_id, "alive"))
+
+    def _check_robot_id(self, timeout_s: float) -> None:
+        alive = key(self.robot_id, "alive")
+        tokens = {str(r.ok.key_expr) for r in self.session.liveliness().get(alive, timeout=timeout_s) if r.ok}
+        if alive not in tokens:
+            if tokens:
+                log.warning("ignoring liveliness tokens %s: a wildcard names no robot", ", ".join(sorted(tokens))[:200])
+            return
+        claimants = set()
+        for reply in self.session.get(alive, timeout=timeout_s):
+            if not reply.ok or str(reply.ok.key_expr) != alive:
+                continue
+            try:
+                message = decode_message(reply.ok.payload.to_bytes())
+            except ValueError:
+                continue
+            if (message_problem(message) is None and message["schema"] == CLAIM_SCHEMA and message["robot"] == self.robot_id
+                    and message["source"] != self.source):
+                claimants.add(message["source"])
+        if claimants:
+            raise RobotIdTaken(f"zenoh.robot_id {self.robot_id!r} is taken: the daemon of session {min(claimants)} is alive "
+                               f"under neurit/{self.robot_id}/; give each robot its own id")
+        log.warning("a liveliness token holds %s but nothing answers for it as a daemon does: not taken as a claim on "
+                    "robot id %r", alive, self.robot_id)
 
     def answer_queries(self) -> None:
         """Reply to the pose queries waiting now, with the latest pose."""
@@ -356,6 +398,18 @@ class Publisher(Sink):
         if self.on_query is not None:
             self.on_query()
 
+    def _on_claim_query(self, query: zenoh.Query) -> None:
+        if self._claims.qsize() < MAX_WAITING_QUERIES:
+            self._claims.put(query)
+
+    def _answer_claims(self, claim: bytes) -> None:
+        while (query := self._claims.get()) is not None:
+            with query:
+                try:
+                    query.reply(key(self.robot_id, "alive"), claim, encoding=zenoh.Encoding.APPLICATION_JSON.with_schema(CLAIM_SCHEMA))
+                except zenoh.ZError as exc:  # the session closing under it
+                    log.debug("claim reply: %s", exc)
+
     def window(self, result: WindowResult, stamp_ns: int = 0) -> None:
         self._latest = encode(pose_message(self.robot_id, result, self.source))
         self._pose.put(self._latest)
@@ -368,11 +422,13 @@ class Publisher(Sink):
         self._status.put(encode(status_message(self.robot_id, status, self.source)))
 
     def close(self) -> None:
-        for entity in (self._token, self._queryable, self._pose, self._track, self._status, self._odom):
+        for entity in (self._token, *self._queryables, self._pose, self._track, self._status, self._odom):
             try:
                 entity.undeclare()
             except zenoh.ZError as exc:
                 log.debug("undeclare: %s", exc)
+        self._claims.put(None)
+        self._claimer.join(timeout=5.0)
         self.session.close()
 
     def __enter__(self) -> "Publisher":
