@@ -50,6 +50,8 @@ CONFIGS = [
     ('[records]\nlog_dir = "afile/logs"\n', "records.log_dir: afile is not a directory"),
     ("[records]\nkeep = 0\n", "records.keep must be between"),
     ("[records]\nmax_mb = inf\n", "records.max_mb must be a finite number"),
+    ('[records]\nlog_dir = "/proc/nope"\n', "records.log_dir: cannot write in /proc/nope"),  # root may, /proc does not
+    ('[records]\nmcap = "/proc/x.mcap"\n', "records.mcap: cannot write in /proc"),
     (f"[pipeline]\nfill_max_s = {'[' * 5000}{']' * 5000}\n", "edge.toml nests 5000 levels deep, over the limit of 64"),
     ('[zenoh]\nconfig_file = "deep.json5"\n', "deep.json5 nests 100001 levels deep"),  # Zenoh's parser would crash
     ('[zenoh]\nconfig_file = "bad.json5"\n', "zenoh.config_file: bad.json5: line 3, column 23: expected"),
@@ -99,6 +101,16 @@ def broken_manifest(manifest: dict, case: str):
         manifest["features"]["normalisation"]["std"][2] = 0.0
     elif case == "std of NaN":
         manifest["features"]["normalisation"]["std"][2] = float("nan")
+    elif case == "std of 1e-300":
+        manifest["features"]["normalisation"]["std"][0] = 1e-300
+    elif case == "a window of 10**12":
+        manifest["window"] = 10**12
+    elif case == "a rate of NaN":
+        manifest["rate_hz"] = float("nan")
+    elif case == "other channels":
+        manifest["channels"] = list(reversed(manifest["channels"]))
+    elif case == "a random initial state":
+        manifest["state"][0]["initial"] = "random"
     return manifest
 
 
@@ -107,7 +119,10 @@ BUNDLES = [
     ("unsealed edit", "checksum does not match"), ("model as a string", "manifest model must be an object"),
     ("inputs as a list", "manifest inputs must be an object"), ("no shape", "inputs.imu: shape must be"),
     ("no state output", "state[0] must name its input and output"), ("std of zero", "std must be positive"),
-    ("std of NaN", "not a finite number"),
+    ("std of NaN", "not a finite number"), ("std of 1e-300", "std 1e-300 of channel acc_nav_x_mps2 is below 1e-06"),
+    ("a window of 10**12", "window 1000000000000 is not features.window 200"),
+    ("a rate of NaN", "rate_hz nan is not features.rate_hz 200.0"), ("other channels", "top-level channels disagree with features.channels"),
+    ("a random initial state", "state[0].initial 'random': this runtime starts every state at zeros"),
 ]
 
 

@@ -204,6 +204,12 @@ def load_bundle(path: Path | str) -> Bundle:
         features = FeatureSpec.from_dict(_table(manifest["features"], "features"))
     except (KeyError, TypeError, ValueError) as exc:
         raise BundleError(f"{manifest_path}: features: {exc}") from None
+    # the top-level copies an exporter writes for a reader's convenience must say what the features say
+    for name, value in (("window", features.window), ("rate_hz", features.rate_hz)):
+        if name in manifest and manifest[name] != value:
+            raise BundleError(f"{manifest_path}: {name} {str(manifest[name])[:40]} is not features.{name} {value}")
+    if "channels" in manifest and manifest["channels"] != list(features.channels):
+        raise BundleError(f"{manifest_path}: top-level channels disagree with features.channels")
     inputs, outputs = _shapes(manifest["inputs"], "inputs"), _shapes(manifest["outputs"], "outputs")
     imu, vel = manifest["imu_input"], manifest["velocity_output"]
     if inputs.get(imu) != (1, features.window, features.num_channels):
@@ -220,6 +226,9 @@ def load_bundle(path: Path | str) -> Bundle:
         pair = _table(pair, f"state[{i}]")
         if not isinstance(pair.get("input"), str) or not isinstance(pair.get("output"), str):
             raise BundleError(f"{manifest_path}: state[{i}] must name its input and output")
+        if pair.get("initial", "zeros") != "zeros":
+            raise BundleError(f"{manifest_path}: state[{i}].initial {str(pair['initial'])[:40]!r}: this runtime starts every "
+                              "state at zeros")
         shape = _shape(pair.get("shape"), f"state[{i}]")
         if inputs.get(pair["input"]) != shape or outputs.get(pair["output"]) != shape:
             raise BundleError(f"{manifest_path}: state {pair['input']!r} -> {pair['output']!r} does not match its input/output shapes")

@@ -20,6 +20,7 @@ import os
 import re
 import stat
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -302,7 +303,7 @@ def check_environment(config: EdgeConfig, port_may_be_missing: bool = False) -> 
     check_ros2(config.ros2, config.records.mcap)
     check_log_dir(Path(config.records.log_dir))
     if config.records.mcap:
-        check_log_dir(Path(config.records.mcap).parent)
+        check_log_dir(Path(config.records.mcap).parent, "records.mcap")
 
 
 def check_model(m: ModelConfig) -> None:
@@ -364,14 +365,28 @@ def check_serial_device(port: str) -> None:
         os.close(fd)
 
 
-def check_log_dir(log_dir: Path) -> None:
-    """The log directory, or the nearest directory above it that exists, must be writable."""
+def check_log_dir(log_dir: Path, key: str = "records.log_dir") -> None:
+    """The directory must be one this process can create and write a file in: tried, as ``run``
+    will, with whatever the check made removed again (permission bits say nothing to root,
+    and /proc or a read-only mount refuse what they seem to allow)."""
     probe = log_dir
     while not probe.exists():
         if probe.parent == probe:
             break
         probe = probe.parent
     if probe.exists() and not probe.is_dir():
-        raise ConfigError(f"records.log_dir: {probe} is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise ConfigError(f"records.log_dir: {probe} is not writable by this user")
+        raise ConfigError(f"{key}: {probe} is not a directory")
+    made = [d for d in (log_dir, *log_dir.parents) if not d.exists()]
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(prefix=".neurit-check-", dir=log_dir)
+        os.close(fd)
+        os.unlink(name)
+    except OSError as exc:
+        raise ConfigError(f"{key}: cannot write in {log_dir}: {exc.strerror}") from None
+    finally:
+        for directory in made:  # deepest first
+            try:
+                directory.rmdir()
+            except OSError:
+                pass

@@ -38,6 +38,7 @@ QUAT_CHANNELS = ("quat_w", "quat_x", "quat_y", "quat_z")
 FRAMES = ("navigation", "sensor")
 MAGNETOMETER_INPUTS = ("derivative", "raw")
 FEATURE_VERSION = 1
+MIN_STD = 1e-6  # of a channel's normalisation: the smallest any bundle here has is 0.0099
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,10 @@ class FeatureSpec:
             raise ValueError("normalisation holds a value that is not a finite number")
         if not all(v > 0 for v in spec.std):
             raise ValueError("normalisation std must be positive for every channel (a zero std divides by zero)")
+        for channel, std in zip(spec.channels, spec.std):
+            if std < MIN_STD:
+                raise ValueError(f"normalisation std {std:g} of channel {channel} is below {MIN_STD:g}: the normalised "
+                                 "features would overflow")
         return spec
 
 
