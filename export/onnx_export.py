@@ -2,6 +2,7 @@
 
     neurit-export CHECKPOINT --out BUNDLE_DIR [--int8] [--ir-version N] [--data DIR]
     neurit-export --rescore BUNDLE_DIR --data DIR [--covariance-from SPLIT_DIR ...]
+    neurit-export --add-probe BUNDLE_DIR --data DIR
 
 Writes ``model.onnx`` (one file, weights inside, metadata in the model) with inputs
 ``imu`` (1, L, C) and ``state`` and outputs ``velocity`` (1, L, 2) and ``next_state``
@@ -20,7 +21,10 @@ bundle is scored on its validation and test splits through the runtime and the o
 evaluation path (``edge.offline.evaluation``), and the metrics recorded, with the covariance model
 fitted on the validation split and its calibration on every split (``export.covariance``);
 ``--rescore`` does only that, for a bundle made before the evaluation changed
-(``model.onnx`` is untouched).
+(``model.onnx`` is untouched; a bundle sealed before probes gets one from its graph).
+The manifest's ``probe`` (``edge.inference.bundle``) holds the first three verification
+windows and what the bundle's own graph computes for them, which every start checks;
+``--add-probe`` seals one into a bundle made before probes, from its own graph.
 """
 from __future__ import annotations
 
@@ -39,7 +43,8 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from edge.inference.bundle import BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, NEXT, STAGE_NAMES, BundleError, load_bundle, sha256_file, write_manifest
+from edge.inference.bundle import (BUNDLE_FORMAT, MANIFEST_FILE, MODEL_FILE, NEXT, STAGE_NAMES, Bundle, BundleError, Probe, load_bundle, sha256_file,
+                                  write_manifest)
 from edge.offline.evaluation import evaluate_dataset
 from edge.tracking.features import FeatureSpec, sample_features
 from edge.inference.runtime import VelocityModel, session_options
@@ -55,6 +60,7 @@ log = logging.getLogger("neurit-export")
 EVALUATED_SPLITS = ("val", "test-seen", "test-unseen")
 FP32_TOLERANCE = 1e-4
 MIN_VERIFY_WINDOWS = 30
+PROBE_WINDOWS = 3  # from the initial state: the state's update is proven too
 OPSET = 17
 
 
@@ -341,6 +347,8 @@ def export_bundle(checkpoint: Path, out: Path, int8: bool = False, ir_version: i
                 verification["stages_int8_max_abs_diff_vs_fp32"] = float(np.max(np.abs(staged - fp32_out)))
             manifest["model"]["precision"] = "int8-dynamic"
         manifest["verification"] = verification
+        probe = windows[:PROBE_WINDOWS]
+        manifest["probe"] = Probe(probe, stream_onnx(finals[MODEL_FILE], probe, state_shape)).to_dict()
         proto = onnx.load(str(finals[MODEL_FILE]))
         manifest["model"]["ir_version"] = proto.ir_version
         manifest["model"]["opset"] = max(o.version for o in proto.opset_import if o.domain in ("", "ai.onnx"))
@@ -429,15 +437,38 @@ def score_bundle(bundle_dir: Path, data: Path, covariance_from: list[Path] | Non
     return report
 
 
-def rescore(bundle_dir: Path, data: Path, covariance_from: list[Path] | None = None) -> dict:
-    """Replace a bundle's manifest metrics and covariance with a fresh evaluation; the model is not touched."""
+def graph_probe(bundle: Bundle, data: Path) -> dict:
+    """The probe of a bundle sealed before probes: the first windows of ``data``'s first
+    validation (or test, or training) recording and what the bundle's own graph gives."""
+    windows = verification_windows(find_verify_recording(data, {}), bundle.features, PROBE_WINDOWS)
+    model = VelocityModel(bundle)
+    return Probe(windows, np.stack([model.step(w) for w in windows])).to_dict()
+
+
+def add_probe(bundle_dir: Path, data: Path) -> None:
+    """Seal a probe into a bundle that has none, nothing else changed."""
+    bundle = load_bundle(bundle_dir)
+    if bundle.probe is not None:
+        raise ExportError(f"{bundle_dir} already carries a probe")
+    manifest = json.loads((bundle_dir / MANIFEST_FILE).read_text())
+    manifest["probe"] = graph_probe(bundle, data)
+    write_manifest(bundle_dir, manifest)
     load_bundle(bundle_dir)
+    log.info("%s: probe of %d windows sealed", bundle_dir, PROBE_WINDOWS)
+
+
+def rescore(bundle_dir: Path, data: Path, covariance_from: list[Path] | None = None) -> dict:
+    """Replace a bundle's manifest metrics and covariance with a fresh evaluation; the model
+    is not touched. A bundle sealed before probes existed gets one, from its own graph."""
+    bundle = load_bundle(bundle_dir)
     report = score_bundle(bundle_dir, data, covariance_from)
     if not report:
         raise ExportError(f"{data} holds none of the splits {', '.join(EVALUATED_SPLITS)}")
     manifest_path = bundle_dir / MANIFEST_FILE
     manifest = json.loads(manifest_path.read_text())
     manifest.update(report)
+    if bundle.probe is None:
+        manifest["probe"] = graph_probe(bundle, data)
     manifest["metrics_scored"] = {"utc": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "data": str(data)}
     write_manifest(bundle_dir, manifest)
     return report
@@ -448,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("checkpoint", type=Path, nargs="?")
     parser.add_argument("--out", type=Path)
     parser.add_argument("--rescore", type=Path, metavar="BUNDLE_DIR", help="only score an existing bundle on --data")
+    parser.add_argument("--add-probe", type=Path, metavar="BUNDLE_DIR",
+                        help="only seal a probe (windows of --data and what the bundle's graph gives) into a bundle without one")
     parser.add_argument("--int8", action="store_true", help="dynamic int8 quantisation of the weights")
     parser.add_argument("--ir-version", type=int, help="lower the ONNX IR version for older onnxruntime builds")
     parser.add_argument("--data", type=Path, help="dataset root (default: the one the checkpoint was trained on)")
@@ -462,6 +495,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="also write the checkpoint's weights, without optimiser state, for neurit-train --init")
     args = parser.parse_args(argv)
     setup_logging()
+    if args.add_probe:
+        if args.checkpoint or args.out or args.rescore or not args.data:
+            parser.error("--add-probe BUNDLE_DIR takes --data DIR and nothing else")
+        return exit_status(lambda: add_probe(args.add_probe, args.data), {ExportError: 2, BundleError: 2}, log)
     if args.rescore:
         if args.checkpoint or args.out or not args.data:
             parser.error("--rescore BUNDLE_DIR takes --data DIR and no checkpoint or --out")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import synthetic_recording
-from edge.inference.bundle import write_manifest
+from edge.inference.bundle import load_bundle, write_manifest
 from firmware_io.recording import write_recording
 
 pytestmark = pytest.mark.e2e
@@ -193,3 +193,78 @@ def test_a_bad_import_is_refused(tmp_path, case, message):
                        + ("0.0,a,b,c,d,e,f\n" if case == "strings" else "".join(f"{i / 200},0,0,0,0,0,9.8\n" for i in range(400))))
     rate = ["--rate", "1e7"] if case == "rate" else []
     refused(["dataset_import.importers", "--format", "generic", str(src), "--out", str(tmp_path / "seq"), *rate], tmp_path, message)
+
+
+def reseal_with_scaled_weights(bundle: Path, factor: float) -> None:
+    """Every graph of the bundle with its float weights scaled, the manifest's checksums
+    recomputed: same inputs and outputs, another network."""
+    import onnx
+    from onnx import numpy_helper
+
+    from edge.inference.bundle import sha256_file
+
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    for path in bundle.glob("*.onnx"):
+        graph = onnx.load(str(path))
+        for tensor in graph.graph.initializer:
+            array = numpy_helper.to_array(tensor)
+            if array.dtype == np.float32 and array.size > 1:
+                tensor.CopyFrom(numpy_helper.from_array(array * np.float32(factor), tensor.name))
+        onnx.save(graph, str(path))
+    manifest["model"]["sha256"] = sha256_file(bundle / "model.onnx")
+    for stage in manifest.get("stages", {}).values():
+        stage["sha256"] = sha256_file(bundle / stage["file"])
+    write_manifest(bundle, manifest)
+
+
+def test_a_graph_swapped_in_under_the_manifest_is_refused(tmp_path, tiny_bundle, serial_pty):
+    bundle = tmp_path / "bundle"
+    shutil.copytree(tiny_bundle, bundle)
+    assert json.loads((bundle / "manifest.json").read_text())["probe"]["windows_shape"][0] == 3
+    reseal_with_scaled_weights(bundle, 1.5)
+    for command in ("check", "run"):
+        refused(["edge.cli", command, "--bundle", str(bundle), "--port", serial_pty], tmp_path,
+                "the model does not compute what the sealed graph did over the manifest's probe")
+
+
+def test_a_bundle_without_a_probe_warns_and_rescoring_gives_it_one(tmp_path, tiny_bundle, tiny_dataset, serial_pty):
+    from export.onnx_export import rescore
+
+    bundle = tmp_path / "bundle"
+    shutil.copytree(tiny_bundle, bundle)
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    sealed = manifest.pop("probe")
+    write_manifest(bundle, manifest)
+    check = ["edge.cli", "check", "--bundle", str(bundle), "--port", serial_pty]
+    result = subprocess.run([sys.executable, "-m", *check], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert result.returncode == 0 and "carries no probe" in result.stderr, result.stderr
+    rescore(bundle, tiny_dataset)
+    probe = load_bundle(bundle).probe
+    np.testing.assert_allclose(probe.velocity, load_bundle(tiny_bundle).probe.velocity, atol=1e-5)  # the same graph and windows
+    assert sealed["windows"] == json.loads((bundle / "manifest.json").read_text())["probe"]["windows"]
+    result = subprocess.run([sys.executable, "-m", *check], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert result.returncode == 0 and "probe" not in result.stderr, result.stderr
+
+
+@pytest.mark.parametrize("case,message", [
+    ("encoding", "probe must be float32-le-base64 windows"), ("not base64", "must be base64 text"),
+    ("short", "probe holds 10 window values"), ("NaN", "probe holds a value that is not a finite number")])
+def test_a_bad_probe_is_refused(tmp_path, tiny_bundle, serial_pty, case, message):
+    import base64
+
+    bundle = tmp_path / "bundle"
+    shutil.copytree(tiny_bundle, bundle)
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    probe = manifest["probe"]
+    if case == "encoding":
+        probe["encoding"] = "float64"
+    elif case == "not base64":
+        probe["velocity"] = "not base64!"
+    elif case == "short":
+        probe["windows"] = base64.b64encode(np.zeros(10, "<f4").tobytes()).decode()
+    else:
+        velocity = np.frombuffer(base64.b64decode(probe["velocity"]), "<f4").copy()
+        velocity[5] = np.nan
+        probe["velocity"] = base64.b64encode(velocity.tobytes()).decode()
+    write_manifest(bundle, manifest)
+    refused(["edge.cli", "check", "--bundle", str(bundle), "--port", serial_pty], tmp_path, message)

@@ -14,7 +14,7 @@ from concurrent.futures import Executor
 from typing import Protocol
 
 from edge.inference import BACKENDS
-from edge.inference.bundle import Bundle
+from edge.inference.bundle import Bundle, prove
 from edge.tracking.pipeline import StepModel
 from edge.inference.runtime import GpuUnavailable, VelocityModel
 from edge.inference.tensorrt_backend import TensorRTModel
@@ -36,8 +36,16 @@ class Model(StepModel, Protocol):
 
 def open_model(bundle: Bundle, backend: str = "onnxruntime", mode: str = "cpu", threads: int = 1, precision: str = "fp32",
                allow_cpu_fallback: bool = False, trt_cache_dir: str | None = None, state_worker: Executor | None = None) -> Model:
-    """``state_worker``: the single-thread executor the caller steps the model on, where a
+    """The bundle's model on ``backend``, proven over the bundle's probe (``prove``).
+    ``state_worker``: the single-thread executor the caller steps the model on, where a
     staged bundle's state stage then runs too (TensorRT queues it on its CUDA stream)."""
+    model = _open(bundle, backend, mode, threads, precision, allow_cpu_fallback, trt_cache_dir, state_worker)
+    prove(model, bundle)
+    return model
+
+
+def _open(bundle: Bundle, backend: str, mode: str, threads: int, precision: str, allow_cpu_fallback: bool,
+          trt_cache_dir: str | None, state_worker: Executor | None) -> Model:
     if backend not in BACKENDS:
         raise ValueError(f"backend {backend!r}: expected one of {', '.join(BACKENDS)}")
     if backend == "onnxruntime":

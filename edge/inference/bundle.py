@@ -7,6 +7,11 @@ data and seed, and the validation and test metrics. ``load_bundle`` refuses a bu
 whose files, checksum or declarations do not hold together; ``VelocityModel`` then
 checks the ONNX graph itself against the manifest.
 
+The manifest's ``probe`` holds a few consecutive feature windows of a real recording and
+the velocity the bundle's own graph computed for them from the initial state when it was
+sealed; every model opened on the bundle is stepped over them first (``prove``), so a
+graph swapped in under the manifest, its checksums recomputed, is refused before it tracks.
+
 A bundle scored on a dataset also carries a covariance model for its poses (manifest
 ``covariance``, ``edge.tracking.uncertainty``), fitted on its validation split, with its
 calibration; ``Bundle.covariance`` is None for a bundle without one.
@@ -26,10 +31,14 @@ earlier two-stage form (no ``state_keys``; the velocity stage took the state) ru
 """
 from __future__ import annotations
 
+import base64
+import binascii
 import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 # hashlib loads OpenSSL's libcrypto, megabytes of the daemon's resident memory, for the
 # checksums read once at start. CPython's own SHA-256 is enough here; its
@@ -50,6 +59,10 @@ MODEL_FILE = "model.onnx"
 MANIFEST_FILE = "manifest.json"
 STAGE_NAMES = ("state_keys", "velocity", "state")
 NEXT = "next_"  # a carried tensor X comes out of the state stage as next_X
+# How far a model's velocity over the probe may be from the sealed one: fp16 and int8
+# differ by millimetres per second, another network by tenths of a metre per second.
+PROOF_RMS_MPS = 0.05
+PROBE_ENCODING = "float32-le-base64"
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +86,20 @@ class Stage:
     path: Path
     inputs: dict[str, tuple[int, ...]]
     outputs: dict[str, tuple[int, ...]]
+
+
+@dataclass(frozen=True)
+class Probe:
+    """Windows from the initial state and the velocity the sealed graph gave for them."""
+
+    windows: np.ndarray  # (K, L, C) float32, consecutive
+    velocity: np.ndarray  # (K, L, 2) m/s
+
+    def to_dict(self) -> dict:
+        """Little-endian float32, base64: exact, and a tenth of the size of the numbers in JSON."""
+        return {"encoding": PROBE_ENCODING, "windows_shape": list(self.windows.shape),
+                "windows": base64.b64encode(self.windows.astype("<f4").tobytes()).decode(),
+                "velocity": base64.b64encode(self.velocity.astype("<f4").tobytes()).decode()}
 
 
 @dataclass(frozen=True)
@@ -100,6 +127,7 @@ class Bundle:
     states: tuple[StatePair, ...]
     staged: StagedStep | None = None
     covariance: CovarianceModel | None = None
+    probe: Probe | None = None
 
     @property
     def files(self) -> tuple[str, ...]:
@@ -240,7 +268,47 @@ def load_bundle(path: Path | str) -> Bundle:
         covariance = CovarianceModel.from_dict(manifest["covariance"]) if "covariance" in manifest else None
     except CovarianceError as exc:
         raise BundleError(f"{manifest_path}: {exc}") from None
-    return Bundle(path, manifest, features, inputs, outputs, tuple(states), staged, covariance)
+    probe = _probe(manifest["probe"], features, manifest_path) if "probe" in manifest else None
+    return Bundle(path, manifest, features, inputs, outputs, tuple(states), staged, covariance, probe)
+
+
+def _probe(value, features: FeatureSpec, manifest_path: Path) -> Probe:
+    table = _table(value, "probe")
+    shape = _shape(table.get("windows_shape"), "probe.windows_shape")
+    if table.get("encoding") != PROBE_ENCODING or len(shape) != 3 or shape[1:] != (features.window, features.num_channels):
+        raise BundleError(f"{manifest_path}: probe must be {PROBE_ENCODING} windows of ({features.window}, "
+                          f"{features.num_channels}), not {table.get('encoding')!r} of {shape}")
+    try:
+        windows = np.frombuffer(base64.b64decode(table["windows"], validate=True), dtype="<f4").astype(np.float32)
+        velocity = np.frombuffer(base64.b64decode(table["velocity"], validate=True), dtype="<f4").astype(np.float32)
+    except (KeyError, TypeError, ValueError, binascii.Error):
+        raise BundleError(f"{manifest_path}: probe windows and velocity must be base64 text") from None
+    if windows.size != np.prod(shape) or velocity.size != shape[0] * features.window * 2:
+        raise BundleError(f"{manifest_path}: probe holds {windows.size} window values and {velocity.size} velocities for "
+                          f"windows of shape {shape}")
+    windows, velocity = windows.reshape(shape), velocity.reshape(shape[0], features.window, 2)
+    if not (np.isfinite(windows).all() and np.isfinite(velocity).all()):
+        raise BundleError(f"{manifest_path}: probe holds a value that is not a finite number")
+    return Probe(windows, velocity)
+
+
+def prove(model, bundle: Bundle) -> None:
+    """Step ``model`` (any backend's, with ``step`` and ``reset``) over the bundle's probe from
+    the initial state, and leave it reset: BundleError if it does not compute what the
+    sealed graph did."""
+    if bundle.probe is None:
+        log.warning("%s carries no probe: its graph cannot be proven to be the one sealed; re-export it with "
+                    "neurit-export to have it proven at every start", bundle.path)
+        return
+    model.reset()
+    try:
+        got = np.stack([model.step(window) for window in bundle.probe.windows])
+    finally:
+        model.reset()
+    rms = float(np.sqrt(np.mean((got.astype(np.float64) - bundle.probe.velocity) ** 2)))
+    if not rms <= PROOF_RMS_MPS:
+        raise BundleError(f"{bundle.path}: the model does not compute what the sealed graph did over the manifest's probe "
+                          f"(velocity differs by {rms:.3g} m/s RMS, over {PROOF_RMS_MPS}): a different graph under this manifest")
 
 
 def _check_file_sha256(path: Path, name: object, declared: object) -> None:
