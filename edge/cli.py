@@ -65,11 +65,12 @@ def daemon_config(args: argparse.Namespace, port_may_be_missing: bool = False) -
 
 def cmd_run(args: argparse.Namespace) -> int:
     from edge.service.daemon import EXIT_CONFIG, Daemon
+    from edge.service.process import ResourceLimit
     from edge.inference.runtime import GpuUnavailable
 
     try:
         daemon = Daemon(daemon_config(args, port_may_be_missing=True))
-    except (ConfigError, BundleError, GpuUnavailable) as exc:
+    except (ConfigError, BundleError, GpuUnavailable, ResourceLimit) as exc:
         log.error("%s", exc)
         return EXIT_CONFIG
     daemon.install_signal_handlers()
@@ -80,11 +81,12 @@ def cmd_check(args: argparse.Namespace) -> int:
     """Would ``run`` start here? Everything it does before opening the port and Zenoh: the
     config, the paths, the bundle, and the model session proven by a first step."""
     from edge.service.daemon import EXIT_CONFIG, Daemon
+    from edge.service.process import ResourceLimit
     from edge.inference.runtime import GpuUnavailable
 
     try:
         daemon = Daemon(daemon_config(args))
-    except (ConfigError, BundleError, GpuUnavailable) as exc:
+    except (ConfigError, BundleError, GpuUnavailable, ResourceLimit) as exc:
         log.error("%s", exc)
         return EXIT_CONFIG
     bundle, model = daemon.bundle, daemon.model

@@ -53,7 +53,7 @@ def publish_robot(session: zenoh.Session, rounds: int) -> None:
         pubs["status"].put(encode(status_message("r1", Status(
             uptime_s=float(seq), mode="cpu", providers=["CPUExecutionProvider"], bundle="b", sample_rate_hz=200.0, windows=seq,
             serial={}, decoder={}, pipeline={}, cpu_ms_per_window={}, latency_ms={}, odometry={}, power={"source": "unavailable"},
-            memory={}, records={}))))
+            memory={}, records={}, open_files={}))))
         time.sleep(0.2)
 
 

@@ -28,7 +28,7 @@ def status() -> Status:
     section = {"p50": 1.0}
     return Status(uptime_s=3.5, mode="cpu", providers=["CPUExecutionProvider"], bundle="models/default", sample_rate_hz=200.0,
                   windows=3, serial=section, decoder=section, pipeline=section, cpu_ms_per_window=section, latency_ms=section,
-                  odometry=section, power={"source": "unavailable"}, memory=section, records=section)
+                  odometry=section, power={"source": "unavailable"}, memory=section, records=section, open_files={"open": 30, "limit": 1024})
 
 
 def test_the_builders_fill_exactly_the_declared_fields():

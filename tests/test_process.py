@@ -87,3 +87,35 @@ def test_the_heap_account_tells_memory_in_use_from_memory_kept_free():
     assert freed["heap_free_mb"] - start["heap_free_mb"] > 40  # the rest free between them, still resident
     assert freed["rss_mb"] > start["rss_mb"] + 40
     assert held["python_blocks"] > start["python_blocks"]  # 5000 bytearray objects, a list
+
+
+def test_open_files_are_counted_against_the_limit():
+    from edge.service.process import open_files
+
+    before = open_files()
+    extra = [open(__file__) for _ in range(5)]
+    try:
+        assert open_files()["open"] == before["open"] + 5
+    finally:
+        for f in extra:
+            f.close()
+    assert before["limit"] == -1 or before["limit"] >= before["open"]
+
+
+@pytest.mark.parametrize("limit,ok", [("16", False), ("64:4096", True)])
+def test_the_daemon_starts_only_with_room_for_its_descriptors(tmp_path, tiny_bundle, serial_pty, limit, ok):
+    """Zenoh aborts the process when a descriptor is refused: a hard limit below the daemon's
+    need is one line and exit 2; a low soft limit under a higher hard one is raised."""
+    probe = ("import resource, sys; from edge.service.process import ensure_open_files; "
+             "print(ensure_open_files(), resource.getrlimit(resource.RLIMIT_NOFILE)[0])")
+    shown = subprocess.run(["prlimit", f"--nofile={limit}", sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    check = subprocess.run(["prlimit", f"--nofile={limit}", sys.executable, "-m", "edge.cli", "check", "--bundle", str(tiny_bundle),
+                            "--port", serial_pty], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    if ok:
+        assert shown.stdout.split() == ["256", "256"], shown.stderr
+        assert check.returncode == 0, check.stderr
+    else:
+        assert check.returncode == 2 and "Traceback" not in check.stderr
+        errors = [line for line in check.stderr.splitlines() if "ERROR" in line]
+        assert errors == [e for e in errors if "open files: this process may open only 16 (RLIMIT_NOFILE); the daemon needs 256" in e]
+        assert len(errors) == 1, check.stderr

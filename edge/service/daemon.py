@@ -33,7 +33,7 @@ from edge.inference.bundle import load_bundle
 from edge.service.cadence import DecodeBatch, StatusCadence
 from edge.service.config import ConfigError, EdgeConfig
 from edge.service.power import PowerSource, open_power
-from edge.service.process import memory_mb, return_freed_memory, share_one_malloc_arena
+from edge.service.process import ResourceLimit, ensure_open_files, memory_mb, open_files, return_freed_memory, share_one_malloc_arena
 from edge.service.records import Records, RetentionPolicy
 from edge.service.sdnotify import Notifier
 from edge.service.tracking_loop import TrackingLoop
@@ -58,6 +58,7 @@ BATCH_S = 0.5
 # times slower (cold caches, low clocks), so the loop wakes only for work: bytes, a finished
 # step, a query, a signal, a status.
 IDLE_WAKE_S = 1.0
+OPEN_FILES_WARN = 0.9  # of the limit, in use
 
 
 def retention_policy(config: EdgeConfig) -> RetentionPolicy:
@@ -71,6 +72,8 @@ class Daemon:
         self.config = config
         self.stop = threading.Event()
         share_one_malloc_arena()
+        ensure_open_files()
+        self._files_crowded = False
         self.bundle = load_bundle(config.model.bundle)
         m = config.model
         # The model steps on this thread, both stages of a staged bundle: meanwhile the loop
@@ -233,6 +236,16 @@ class Daemon:
             log.warning("device configuration failed, streaming as it is: %s", exc)
             return b""
 
+    def _open_files(self) -> dict[str, int]:
+        """The descriptors in use, with a warning each time they pass 90 % of the limit."""
+        files = open_files()
+        crowded = files["limit"] > 0 and files["open"] >= OPEN_FILES_WARN * files["limit"]
+        if crowded and not self._files_crowded:
+            log.warning("open files: %d of the limit of %d are in use; at the limit Zenoh, the port and the records fail",
+                        files["open"], files["limit"])
+        self._files_crowded = crowded
+        return files
+
     @staticmethod
     def _restarter(configurator: DeviceConfigurator):
         """Switch a silent device's output back on (a power cycle with a saved disabled
@@ -258,5 +271,6 @@ class Daemon:
             power=power.read() or {"source": "pending"},
             memory=memory_mb(),
             records=records.stats(),
+            open_files=self._open_files(),
             mcap=None if mcap is None else mcap.stats(),
         )

@@ -1,5 +1,5 @@
-"""What this process is and costs: the CPU it runs on, its resident memory, its age, and
-how its allocator holds memory."""
+"""What this process is and costs: the CPU it runs on, its resident memory, its age, how
+its allocator holds memory, and the file descriptors it may open."""
 from __future__ import annotations
 
 import ctypes
@@ -11,6 +11,36 @@ import sys
 from pathlib import Path
 
 _PAGE_BYTES = os.sysconf("SC_PAGE_SIZE")
+# The daemon holds about 30 descriptors (the port, Zenoh's sockets and pipes, onnxruntime,
+# the records); Zenoh aborts the process when it cannot get one, so start only with room.
+MIN_OPEN_FILES = 256
+
+
+class ResourceLimit(RuntimeError):
+    """A limit of this process too low for the daemon to run; the message names it and the fix."""
+
+
+def ensure_open_files(minimum: int = MIN_OPEN_FILES) -> int:
+    """Raise the soft limit on open files to ``minimum`` where the hard limit allows it (what
+    a service may do for itself); ResourceLimit where it does not. Returns the soft limit."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft == resource.RLIM_INFINITY or soft >= minimum:
+        return soft
+    if hard != resource.RLIM_INFINITY and hard < minimum:
+        raise ResourceLimit(f"open files: this process may open only {hard} (RLIMIT_NOFILE); the daemon needs {minimum} "
+                            "(systemd: LimitNOFILE=, a shell: ulimit -n)")
+    resource.setrlimit(resource.RLIMIT_NOFILE, (minimum, hard))
+    return minimum
+
+
+def open_files() -> dict[str, int]:
+    """Descriptors open now and the soft limit on them."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    try:
+        count = len(os.listdir("/proc/self/fd")) - 1  # less the one listing the directory
+    except OSError:
+        count = -1
+    return {"open": count, "limit": -1 if soft == resource.RLIM_INFINITY else int(soft)}
 
 
 def cpu_name() -> str:
