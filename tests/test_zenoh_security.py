@@ -111,7 +111,11 @@ def test_behind_mutual_tls_only_a_client_with_the_fleets_certificate_receives_po
     assert stranger == [] and without_certificate == [] and plain_tcp == []
 
 
-def test_with_the_acl_example_no_peer_puts_poses_through_the_daemon(tmp_path, tiny_bundle, tiny_dataset):
+@pytest.mark.parametrize("mode", ["client", "peer"])
+def test_with_the_acl_example_no_peer_puts_poses_through_the_daemon(tmp_path, tiny_bundle, tiny_dataset, mode):
+    """In client mode everything goes through the daemon, which drops the forger's puts; in
+    peer mode the example's gossip is off, so the daemon never introduces the forger and the
+    watcher to each other and they do not link past its access control."""
     from firmware_io.recording import list_sequences
 
     port = free_port()
@@ -121,9 +125,9 @@ def test_with_the_acl_example_no_peer_puts_poses_through_the_daemon(tmp_path, ti
                       {"listen": [endpoint], "config_file": str(DEPLOY / "acl.json5")}) as harness:
         daemon = harness.processes["daemon"]
         wait_for(lambda: daemon.poll() is not None or listening(port), 60, "the daemon's endpoint")
-        with zenoh.open(zenoh_config("client", [], [endpoint], False)) as forger:
+        with zenoh.open(zenoh_config(mode, [], [endpoint], False)) as forger:
             fake = forger.declare_publisher("neurit/r1/pose")
-            with zenoh.open(zenoh_config("client", [], [endpoint], False)) as watcher:
+            with zenoh.open(zenoh_config(mode, [], [endpoint], False)) as watcher:
                 sub = watcher.declare_subscriber("neurit/r1/pose", lambda s: received.append(json.loads(s.payload.to_bytes())))
                 # The daemon's poses reach the watcher: the route a forged pose would take is up.
                 wait_for(lambda: received, 60, "the daemon's first pose at the watcher")
