@@ -206,6 +206,15 @@ class ReaderStats:
     stalled: bool = False
 
 
+class StreamBoundary(bytes):
+    """The type of ``STREAM_RESTARTED``: empty bytes, known by identity."""
+
+
+# Handed over by ``SerialReader`` between the last bytes before a reconnect and the first
+# after: what follows may come from another device at the same path.
+STREAM_RESTARTED = StreamBoundary()
+
+
 class SerialReader:
     """Reads a ``SerialLink`` on its own thread into a bounded queue, so that a model step
     never leaves the kernel's small buffer to overflow.
@@ -224,7 +233,10 @@ class SerialReader:
     The consumer calls ``frames_seen()`` whenever frames decode. Connected but without
     frames for ``stall_s``, the stream counts as stalled: the reader warns and calls
     ``restart(link)`` (every ``stall_s`` until frames come), which re-enables the device
-    and returns the bytes that came with its reply. Only this thread touches the link.
+    and returns the bytes that came with its reply. After the port is reopened the reader
+    hands over ``STREAM_RESTARTED`` ahead of the new bytes, then calls ``reopened(link)`` (the
+    daemon configures the device again, as at start) and hands over the bytes of its reply.
+    Only this thread touches the link.
 
     Time is ``clock()`` (monotonic seconds) and naps are ``link.stop.wait``: a link that
     models a port in simulated time drives every decision above without real time passing.
@@ -233,7 +245,7 @@ class SerialReader:
     def __init__(self, link: SerialLink, max_queued_bytes: int = 8 << 20, stall_s: float = 1.0,
                  restart: Callable[[SerialLink], bytes] | None = None, hold_s: float = 0.1,
                  bytes_per_s: float | None = None, early_s: float = 0.001,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, reopened: Callable[[SerialLink], bytes] | None = None) -> None:
         self.link = link
         self.clock = clock
         self.max_queued_bytes = max_queued_bytes
@@ -243,6 +255,8 @@ class SerialReader:
         self.wanted_bytes = 1
         self.stall_s = stall_s
         self.restart = restart
+        self.reopened = reopened
+        self._reconnects = link.reconnects
         self.stats = ReaderStats()
         self._chunks: queue.SimpleQueue[tuple[bytes, float]] = queue.SimpleQueue()
         self._lock = threading.Lock()
@@ -303,6 +317,13 @@ class SerialReader:
                     self.link.stop.wait(min(nap_s, TTY_BUFFER_BYTES / 2 / rate.nap_bps))
             chunk = self.link.read(TTY_BUFFER_BYTES)
             now = self.clock()
+            if self.link.reconnects != self._reconnects:  # what was held came before: it went when the port dropped
+                self._reconnects = self.link.reconnects
+                if held:
+                    self._put(bytes(held), now)
+                    held.clear()
+                self._chunks.put((STREAM_RESTARTED, now))
+                chunk += self._on_reopen()
             backlog = len(chunk) >= TTY_BUFFER_BYTES - 1  # N_TTY keeps a byte of its 4 KB free
             if rate:
                 rate.add(len(chunk), now, more_waiting=backlog)
@@ -325,6 +346,15 @@ class SerialReader:
                 self._on_stall(quiet_s)
         if held:  # stopping: nothing read is left behind
             self._put(bytes(held), self.clock())
+
+    def _on_reopen(self) -> bytes:
+        if self.reopened is None:
+            return b""
+        try:
+            return self.reopened(self.link)
+        except (RuntimeError, OSError) as exc:  # no answer, or the port went again: stream as it is
+            log.warning("serial %s reopened, but configuring it failed: %s", self.link.path, exc)
+            return b""
 
     def _on_stall(self, quiet_s: float) -> None:
         if not self.stats.stalled:

@@ -48,7 +48,7 @@ class SimulatedStop:
 
 
 class SimulatedPort:
-    """What ``SerialReader`` needs of a ``SerialLink``: ``read``, ``stop``, ``connected``, ``path``.
+    """What ``SerialReader`` needs of a ``SerialLink``: ``read``, ``stop``, ``connected``, ``path``, ``reconnects``.
 
     Frame ``k`` (``frames[k]``, bytes) arrives at ``arrivals_s[k]``. Once the last has
     arrived and been read, and ``quiet_s`` passed, the port sets ``stop``. ``on_data`` is
@@ -57,6 +57,7 @@ class SimulatedPort:
 
     path = "simulated"
     connected = True
+    reconnects = 0
 
     def __init__(self, frames: list[bytes], arrivals_s: np.ndarray, capacity_bytes: int = 12_000,
                  read_timeout_s: float = 0.05, read_cost_s: float = 20e-6,

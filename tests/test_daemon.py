@@ -400,3 +400,35 @@ def test_the_daemon_sends_statuses_at_its_configured_interval(tmp_path, tiny_bun
     gaps_s = np.diff(uptime_s)
     assert statuses[-1]["windows"] > statuses[0]["windows"]
     assert 0.2 <= gaps_s.mean() <= 0.5 and (gaps_s > 0).all()
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("configure", [False, True])
+def test_another_device_after_a_reconnect_is_checked_as_at_start(tmp_path, tiny_bundle, tiny_dataset, configure):
+    """The device at the port is replaced by one streaming at 100 Hz: without serial.configure
+    the daemon refuses it with the line it gives at start (exit 3); with it, the daemon sets the
+    new device's rate, as at start, and tracks on."""
+    recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
+    harness = Harness(tmp_path, robot_id="r8")
+    harness.write_config(tiny_bundle, zenoh={"status_interval_s": 0.25}, serial={"configure": configure})
+    with harness:
+        first = harness.start_emulator(recording_dir, "--speed", "2")
+        daemon = harness.start_daemon()
+        statuses_until(harness.endpoint, lambda got: got[-1]["windows"] >= 2, 60)
+        stop_process(first)
+        harness.wait(lambda: not harness.link.exists(), 10, "the first device gone")
+        harness.start_emulator(recording_dir, "--speed", "2", "--rate", "100")
+        if configure:
+            statuses = statuses_until(harness.endpoint, lambda got: got[-1]["serial"]["reconnects"] >= 1
+                                      and got[-1]["windows"] >= 4, 60)
+            before = statuses[-1]["windows"]
+            statuses = statuses_until(harness.endpoint, lambda got: got[-1]["windows"] >= before + 2, 60)
+            assert daemon.poll() is None and statuses[-1]["pipeline"]["state_resets"] >= 1
+        else:
+            harness.wait(lambda: daemon.poll() is not None, 60, "the daemon to refuse the new device")
+    log_text = (tmp_path / "daemon.log").read_text()
+    if configure:
+        assert "the IMU streams at" not in log_text
+    else:
+        assert daemon.returncode == 3, log_text
+        assert "stream does not match the bundle: the IMU streams at 100 Hz but the bundle expects 200 Hz" in log_text

@@ -41,7 +41,7 @@ from edge.tracking.highrate import HighRateOdometry
 from edge.tracking.pipeline import StreamMismatch, Tracker, WindowResult
 from edge.transport.publish import Publisher, RobotIdTaken, Status, ZenohConfigError, zenoh_config
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
-from firmware_io.link import SerialLink, SerialReader, check_baud
+from firmware_io.link import STREAM_RESTARTED, SerialLink, SerialReader, check_baud
 from firmware_io.protocol import IMUSOL_FRAME_LEN
 
 if TYPE_CHECKING:  # the ros2 extra
@@ -113,7 +113,8 @@ class Daemon:
         configurator = DeviceConfigurator(link)
         batch_s = min(BATCH_S, cfg.serial.stall_s / 2)
         reader = SerialReader(link, stall_s=cfg.serial.stall_s, restart=self._restarter(configurator) if cfg.serial.restart_stalled else None,
-                              hold_s=batch_s, bytes_per_s=IMUSOL_FRAME_LEN * self.bundle.rate_hz)
+                              hold_s=batch_s, bytes_per_s=IMUSOL_FRAME_LEN * self.bundle.rate_hz,
+                              reopened=(lambda _link: configurator.configure(rate_hz=cfg.serial.rate_hz)) if cfg.serial.configure else None)
         self._wake = reader.wake
         # The loop sleeps in the reader's queue; a finished step or a pose query wakes it there.
         tracker = Tracker(self.model, fill_max_s=cfg.pipeline.fill_max_s, mount_quat_bs=cfg.imu_mount.quat_bs,
@@ -155,9 +156,12 @@ class Daemon:
                 if chunk:
                     records.raw(chunk)
                     batch.add(chunk, arrived_s)
+                restarted = chunk is STREAM_RESTARTED  # the port came back: perhaps another device
                 finished: list[WindowResult] = []  # windows come out here, or later from poll
-                if batch.due(time.monotonic(), loop.samples_due()):
+                if restarted or batch.due(time.monotonic(), loop.samples_due()):
                     finished = loop.decode(batch.take(time.monotonic()), batch.arrived_s)
+                if restarted:
+                    finished += loop.stream_restarted()
                 finished += loop.poll()
                 now = time.monotonic()
                 status_due = cadence.due(now, with_window=bool(finished))

@@ -130,6 +130,13 @@ class TrackingLoop:
         """The windows a stepping model finished since."""
         return self.tracker.poll()
 
+    def stream_restarted(self) -> list[WindowResult]:
+        """The port was reopened: the windows the samples before it complete, then the stream
+        checked again as at the start (``Tracker.recheck``), since another device may answer."""
+        finished = self.feed.push_held()
+        self.tracker.recheck("reconnect")
+        return finished
+
     def push_held(self) -> list[WindowResult]:
         """The samples held back for a whole window pushed in now (before a status reads the
         Tracker's counters); the windows they completed."""

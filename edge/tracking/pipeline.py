@@ -213,6 +213,12 @@ class Tracker:
         log.info("stream reset (%s): dropped %d samples of the partial window", reason, dropped)
         return dropped
 
+    def recheck(self, reason: str) -> None:
+        """The stream starts afresh, perhaps from another device at the same path (after a
+        reconnect): reset, and check the next samples against the bundle as at the start."""
+        self.reset(reason)
+        self._check_pending = []
+
     def samples_to_window(self) -> int:
         """How many more samples the next window (or the stream check) waits for."""
         if self._check_pending is not None:
