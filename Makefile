@@ -90,7 +90,8 @@ bench-real: setup
 	$(PY) -m benchmarks.real_accuracy --morpinet $(MORPINET) --budget-min $(REAL_BUDGET) --bundles models/default-6axis
 
 # The variables travel in the environment, never through a shell: a quote, a space or a
-# semicolon in BOARD, SSH_OPTS or PREFIX is data that deploy/ship.py checks, not a command.
+# semicolon in BOARD, SSH_OPTS or PREFIX is data that deploy/ship.py checks, not a command,
+# and ssh options that run a local command (ProxyCommand, LocalCommand, ...) are refused.
 # Every fault alone and together, disconnects, a silent device, a full disk (a tmpfs when
 # run as root), an 8-hour soak at full speed and 1,000,000 decoder inputs: about 40 minutes.
 bench-faults: setup

@@ -133,6 +133,26 @@ def stage(staging: Path, bundle_dir: Path, config: Path) -> dict:
     return info
 
 
+# ssh options that make ssh itself run a command here, not on the board (lower case).
+LOCAL_COMMAND_OPTIONS = ("proxycommand", "localcommand", "permitlocalcommand", "knownhostscommand", "match")
+
+
+def local_command_options(options: list[str]) -> list[str]:
+    """The ``-o`` options among ``options`` (ssh's arguments) that run a local command."""
+    found = []
+    for i, option in enumerate(options):
+        if option == "-o" and i + 1 < len(options):
+            value = options[i + 1]
+        elif option.startswith("-o") and option != "-o":
+            value = option[2:]
+        else:
+            continue
+        key = re.split(r"[\s=]", value.strip(), maxsplit=1)[0]
+        if key.lower() in LOCAL_COMMAND_OPTIONS:
+            found.append(key)
+    return found
+
+
 class Board:
     def __init__(self, host: str, port: int, ssh_opts: str, prefix: str) -> None:
         if not host:
@@ -147,6 +167,9 @@ class Board:
             options = shlex.split(ssh_opts)
         except ValueError as exc:
             raise DeployInputError(f"SSH_OPTS {ssh_opts!r}: {exc}") from None
+        if runs := local_command_options(options):
+            raise DeployInputError(f"SSH_OPTS: {', '.join(runs)} would run a command on this machine; use -J for a jump host "
+                                   "or put it in your ssh config")
         self.host = host
         self.ssh = ["ssh", "-p", str(port), *options]
         self.prefix = prefix

@@ -172,8 +172,14 @@ def cmd_profile(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
-    from edge.transport.publish import ZenohConfigError
+    from edge.transport.publish import ZenohConfigError, endpoint_problem
     from edge.transport.watch import watch
+
+    for flag, endpoints in (("--listen", args.listen or []), ("--connect", args.connect or [])):
+        for endpoint in endpoints:
+            if problem := endpoint_problem(endpoint, listen=flag == "--listen"):
+                log.error("%s: %s", flag, problem)
+                return 2
 
     stop = threading.Event()
     for signum in (signal.SIGTERM, signal.SIGINT):

@@ -7,7 +7,9 @@ bytes; every kind of trouble is counted in ``DecoderStats``.
 
 Time: a 0x91 frame carries the device system time (u32 ms since power-up), unwrapped
 across its 49.7-day wrap into ``t_s``. Legacy frames carry no time and take the host
-receive time. With a configured rate, gaps in device time count as dropped samples.
+receive time. With a configured rate, gaps in device time count as dropped samples, except
+a step forward longer than the host clock says could have passed since the bytes before
+it arrived (plus a second): the device's clock jumped, nothing was lost (``time_jumps``).
 
 A CRC-valid frame gives a sample only when its packets are ones this decoder knows and
 carry the accelerometer and gyroscope; other frames (another HiPNUC product's 0x81, 0x83
@@ -15,6 +17,7 @@ or 0x92, a truncated 0x91) are skipped and counted in ``frames_rejected``.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -35,6 +38,7 @@ from firmware_io.protocol import (
 from firmware_io.schema import SAMPLE_DTYPE, empty_samples
 
 _WRAP_MS = 1 << 32
+JUMP_SLACK_S = 1.0  # of device time beyond the host's, before a step counts as a clock jump
 _SYNC_LE = int.from_bytes(SYNC, "little")
 MIN_RUN_FRAMES = 16
 
@@ -57,6 +61,7 @@ class DecoderStats:
     dropped_samples: int = 0
     time_wraps: int = 0
     time_resets: int = 0
+    time_jumps: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
@@ -69,6 +74,7 @@ class DeviceClock:
         self.rate_hz = rate_hz
         self._last_raw_ms: int | None = None
         self._last_ms = 0
+        self._last_host_s = math.nan
 
     def assign(self, samples: np.ndarray, time_ms: np.ndarray, host_t_s: float, stats: DecoderStats) -> None:
         """Fill ``t_s`` and ``host_t_s``; ``time_ms`` is -1 for frames without device time."""
@@ -101,8 +107,13 @@ class DeviceClock:
             samples["t_s"] = unwrapped_ms / 1000.0
         else:
             samples["t_s"][timed] = unwrapped_ms / 1000.0
+        host_elapsed_s, self._last_host_s = host_t_s - self._last_host_s, host_t_s
         if self.rate_hz and steps.max() * self.rate_hz >= 1500.0:  # a step of 1.5 periods or more
             missing = np.rint(steps * self.rate_hz / 1000.0).astype(np.int64) - 1
+            jumps = steps > (host_elapsed_s + JUMP_SLACK_S) * 1000.0  # False where host time is unknown (NaN)
+            if jumps.any():
+                stats.time_jumps += int(jumps.sum())
+                missing[jumps] = 0
             stats.dropped_samples += int(missing[missing > 0].sum())
 
 

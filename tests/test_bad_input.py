@@ -33,6 +33,8 @@ CONFIGS = [
     ("[serial]\nbaud = 9223372036854775807\n", "serial.baud must be between"),
     ('[zenoh]\nlisten = ["nonsense"]\n', "zenoh.listen: 'nonsense' is not a Zenoh endpoint"),
     ('[zenoh]\nconnect = ["tcp/127.0.0.1:99999"]\n', "port from 1 to 65535"),
+    ('[zenoh]\nconnect = ["tcp/127.0.0.1:0"]\n', "zenoh.connect: 'tcp/127.0.0.1:0': the address must be host:port with a port from 1"),
+    ('[zenoh]\nlisten = ["tcp/127.0.0.1:65536"]\n', "zenoh.listen: 'tcp/127.0.0.1:65536': the address must be host:port with a port from 0"),
     ('[zenoh]\nlisten = ["carrier-pigeon/x:1"]\n', "unknown protocol"),
     ("[zenoh]\nstatus_interval_s = -1\n", "zenoh.status_interval_s must be between"),
     ("[zenoh]\nstatus_interval_s = nan\n", "zenoh.status_interval_s must be a finite number"),
@@ -268,3 +270,17 @@ def test_a_bad_probe_is_refused(tmp_path, tiny_bundle, serial_pty, case, message
         probe["velocity"] = base64.b64encode(velocity.tobytes()).decode()
     write_manifest(bundle, manifest)
     refused(["edge.cli", "check", "--bundle", str(bundle), "--port", serial_pty], tmp_path, message)
+
+
+def test_an_ephemeral_listen_port_is_taken_everywhere_and_refused_to_connect_to(tmp_path, tiny_bundle, serial_pty):
+    """Zenoh listens on a port the system picks for port 0: check, run and watch all take it;
+    nothing can connect to port 0, so all refuse it there."""
+    (tmp_path / "edge.toml").write_text('[zenoh]\nlisten = ["tcp/127.0.0.1:0"]\n')
+    ok = subprocess.run([sys.executable, "-m", "edge.cli", "check", "--config", "edge.toml", "--bundle", str(tiny_bundle),
+                         "--port", serial_pty], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert ok.returncode == 0, ok.stderr
+    watched = subprocess.run([sys.executable, "-m", "edge.cli", "watch", "--listen", "tcp/127.0.0.1:0", "--no-multicast",
+                              "--duration", "0.5"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert watched.returncode == 0, watched.stderr
+    refused(["edge.cli", "watch", "--connect", "tcp/127.0.0.1:0", "--no-multicast", "--duration", "0.5"], tmp_path,
+            "--connect: 'tcp/127.0.0.1:0': the address must be host:port with a port from 1 to 65535")

@@ -119,6 +119,20 @@ def test_time_unwraps_across_the_u32_wrap_and_counts_drops():
     assert decoder.stats.dropped_samples == 2
 
 
+def test_a_forward_clock_jump_is_not_counted_as_lost_samples():
+    """An hour forward in device time between two reads a tenth of a second apart is the
+    clock jumping (720,000 samples could not have been sent); a gap the host time allows
+    is loss."""
+    decoder = StreamDecoder(rate_hz=200)
+    decoder.feed(frames(20, start_ms=1000), host_t_s=10.0)
+    decoder.feed(frames(20, start_ms=1000 + 3_600_000), host_t_s=10.1)
+    assert decoder.stats.time_jumps == 1 and decoder.stats.dropped_samples == 0
+    decoder.feed(frames(20, start_ms=1000 + 3_600_000 + 100 + 500), host_t_s=10.7)  # 0.5 s of frames missing
+    assert decoder.stats.time_jumps == 1 and decoder.stats.dropped_samples == 100
+    _, offline = decode_capture(frames(3, start_ms=0) + frames(3, start_ms=3_600_000), rate_hz=200)
+    assert offline.time_jumps == 0 and offline.dropped_samples > 0  # no host time: every gap is loss
+
+
 def test_device_reset_is_reported():
     data = frames(3, start_ms=100_000) + frames(3, start_ms=0)
     samples, stats = decode_capture(data, rate_hz=200)

@@ -171,6 +171,10 @@ def test_make_passes_hostile_variables_as_data_not_commands(tmp_path):
         (["BOARD=u@h", "PREFIX=/opt/my neurit"], "PREFIX '/opt/my neurit' must be an absolute path"),
         (["BOARD=u@h", f"PREFIX=/opt/`touch {pwned}`"], "must be an absolute path"),
         (["BOARD=u@h", "SSH_PORT=22;id"], "SSH_PORT '22;id' is not a port"),
+        (["BOARD=u@h", f"SSH_OPTS=-oProxyCommand=touch {pwned}"], "SSH_OPTS: ProxyCommand would run a command on this machine"),
+        (["BOARD=u@h", f"SSH_OPTS=-o 'LocalCommand touch {pwned}' -o PermitLocalCommand=yes"],
+         "LocalCommand, PermitLocalCommand would run a command"),
+        (["BOARD=u@h", f"SSH_OPTS=-o 'Match exec \"touch {pwned}\"'"], "Match would run a command"),
     ]
     profile_cases = [
         (["BOARD=u@h", f"MODE=cpu; touch {pwned}"], "MODE 'cpu; touch"),

@@ -318,7 +318,7 @@ def check_zenoh(z: ZenohConfig) -> None:
     """Endpoints Zenoh can use, and a config file Zenoh reads, merged as ``run`` merges it."""
     for key in ("listen", "connect"):
         for endpoint in getattr(z, key):
-            if problem := endpoint_problem(endpoint):
+            if problem := endpoint_problem(endpoint, listen=key == "listen"):
                 raise ConfigError(f"zenoh.{key}: {problem}")
     try:
         zenoh_config(z.mode, z.listen, z.connect, z.multicast_scouting, z.config_file, z.shared_memory)

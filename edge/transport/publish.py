@@ -143,8 +143,9 @@ _HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 _OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
 
 
-def endpoint_problem(endpoint: str) -> str | None:
-    """Why Zenoh could not use ``endpoint``, or None."""
+def endpoint_problem(endpoint: str, listen: bool = False) -> str | None:
+    """Why Zenoh could not use ``endpoint``, or None; to ``listen`` on, port 0 (one the
+    system picks, as Zenoh allows) too."""
     try:
         zenoh.Config().insert_json5("listen/endpoints", json.dumps([endpoint]))
     except zenoh.ZError:
@@ -156,8 +157,9 @@ def endpoint_problem(endpoint: str) -> str | None:
     if protocol not in _HOST_PORT_PROTOCOLS:
         return f"{endpoint!r}: unknown protocol {protocol!r} (one of {', '.join(_HOST_PORT_PROTOCOLS + _OTHER_PROTOCOLS)})"
     host, sep, port = address.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        return f"{endpoint!r}: the address must be host:port with a port from 1 to 65535"
+    lowest = 0 if listen else 1
+    if not sep or not host or not port.isdigit() or not lowest <= int(port) < 65536:
+        return f"{endpoint!r}: the address must be host:port with a port from {lowest} to 65535"
     return None
 
 
