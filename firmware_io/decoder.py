@@ -289,24 +289,22 @@ def _crc_matches(raw: np.ndarray, starts: np.ndarray, payload_len: int, block: i
 def _non_overlapping(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Mask of frames a left-to-right scan keeps: a frame inside a kept one is skipped.
 
-    Overlaps between CRC-valid frames are rare (a sync pattern inside a payload that
-    also passes the CRC), so only those neighbourhoods are walked in Python.
+    A frame that starts at or after every earlier frame's end is kept whatever came before;
+    only the others, rare (a sync pattern inside a payload that also passes the CRC, or whole
+    frames nested in a longer one), are walked in Python, each against the end of the last
+    frame kept before it.
     """
     keep = np.ones(starts.size, dtype=bool)
-    clash = np.flatnonzero(starts[1:] < ends[:-1])
-    if clash.size == 0:
-        return keep
-    involved = np.union1d(clash, clash + 1)
+    overlapped = np.zeros(starts.size, dtype=bool)
+    overlapped[1:] = starts[1:] < np.maximum.accumulate(ends)[:-1]
     last_end = -1
-    previous = -2
-    for i in involved:
-        if i != previous + 1:
-            last_end = -1  # the frame before i does not reach into i
+    for i in np.flatnonzero(overlapped):
+        if not overlapped[i - 1]:  # frame i - 1 starts after everything before it: kept
+            last_end = ends[i - 1]
         if starts[i] < last_end:
             keep[i] = False
         else:
             last_end = ends[i]
-        previous = i
     return keep
 
 

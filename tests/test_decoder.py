@@ -188,3 +188,44 @@ def test_streams_of_mostly_0x91_frames_decode_as_the_bulk_decoder_does(kinds, cu
     assert_same_samples(bulk, streamed)
     assert_same_stats(bulk_stats, stream_stats)
     assert stream_stats.frames == sum(k != "crc" for k in kinds)
+
+
+def nested(inner: bytes, junk: bytes = b"\x00") -> bytes:
+    """A CRC-valid frame whose payload is ``junk`` and then ``inner``, whole frames included."""
+    return encode_frame(junk + inner)
+
+
+def test_frames_nested_in_a_valid_frame_are_part_of_it_for_both_decoders():
+    """The issue's case: a valid outer frame holding a junk byte and two whole 0x91 frames. The
+    scan takes the outer frame (its payload is no known packet) and skips what is inside."""
+    data = nested(frames(1, start_ms=1000) + frames(1, start_ms=1010))
+    assert len(data) == 171
+    bulk, bulk_stats = decode_capture(data)
+    streamed, stream_stats = stream_decode(data, [])
+    assert len(bulk) == len(streamed) == 0
+    assert bulk_stats.frames == stream_stats.frames == 1 and bulk_stats.bytes_skipped == stream_stats.bytes_skipped == 0
+    assert_same_stats(bulk_stats, stream_stats)
+    three = decode_capture(nested(frames(3, start_ms=1000)) + frames(2, start_ms=2000))
+    assert len(three[0]) == 2 and three[1].frames == 3 and three[1].bytes_skipped == 0
+
+
+pieces = st.one_of(
+    st.integers(1, 4).map(lambda n: frames(n, start_ms=5000)),
+    st.tuples(st.integers(1, 4), st.binary(max_size=3)).map(lambda a: nested(frames(a[0], start_ms=7000), a[1])),
+    st.tuples(st.integers(1, 2), st.integers(1, 2)).map(lambda a: nested(nested(frames(a[0], start_ms=9000)) * a[1])),
+    st.binary(max_size=20),
+    st.integers(1, 81).map(lambda k: frames(1, start_ms=100)[:k]),  # a frame cut short
+)
+
+
+@settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(pieces, min_size=1, max_size=12), st.lists(st.integers(0, 3000), max_size=20))
+def test_nested_and_torn_frames_decode_alike_in_bulk_and_in_a_stream(parts, cuts):
+    data = b"".join(parts)
+    bulk, bulk_stats = decode_capture(data)
+    streamed, stream_stats = stream_decode(data, cuts)
+    assert_same_samples(bulk, streamed)
+    assert_same_stats(bulk_stats, stream_stats)
+    for stats in (bulk_stats, stream_stats):
+        assert all(value >= 0 for value in stats.as_dict().values()), stats
+        assert stats.bytes_skipped <= len(data)
