@@ -62,6 +62,18 @@ def test_replay_writes_an_mcap_that_ros2_tools_read(tiny_bundle, replay_mcap, tm
     assert again.returncode == 2 and "never written over" in again.stderr
 
 
+def test_the_schemas_carry_jazzys_default_values(replay_mcap):
+    from mcap.reader import make_reader
+
+    _, mcap = replay_mcap
+    with open(mcap, "rb") as f:
+        schemas = {s.name: s.data.decode() for s in make_reader(f).get_summary().schemas.values()}
+    for name in ("nav_msgs/msg/Odometry", "tf2_msgs/msg/TFMessage", "sensor_msgs/msg/Imu"):
+        quaternion = schemas[name].split("MSG: geometry_msgs/Quaternion\n", 1)[1].split("\n=", 1)[0]
+        assert quaternion.strip().split("\n") == ["float64 x 0", "float64 y 0", "float64 z 0", "float64 w 1"], name
+    assert "float64 x 0" not in schemas["nav_msgs/msg/Odometry"].split("MSG: geometry_msgs/Point\n", 1)[1].split("\n=", 1)[0]
+
+
 def test_segments_rotate_by_size_each_readable_and_the_oldest_go(tiny_bundle, tiny_dataset, tmp_path):
     from edge.transport.mcap_record import McapRecorder
 

@@ -119,10 +119,25 @@ def prepare_serialisers(covariance: CovarianceModel) -> None:
     serialize(diagnostics_message({}, 0, "neurit_edge"), DIAGNOSTICS)
 
 
+# Jazzy's default field values in the types written here; rosbags' store keeps none, so its
+# .msg text would say "float64 w" where Jazzy's geometry_msgs/Quaternion says "float64 w 1".
+JAZZY_DEFAULTS = {"geometry_msgs/Quaternion": {"x": "0", "y": "0", "z": "0", "w": "1"}}
+
+
 def message_definition(ros_type: str) -> str:
-    """The type's ``.msg`` text with its dependencies, as rosbag2 and MCAP's ``ros2msg`` schemas hold it."""
+    """The type's ``.msg`` text with its dependencies, as rosbag2 and MCAP's ``ros2msg``
+    schemas hold it, Jazzy's default values included."""
     text, _ = TYPESTORE.generate_msgdef(ros_type, ros_version=2)
-    return text
+    lines, section = [], ros_type.replace("/msg/", "/")
+    for line in text.split("\n"):
+        if line.startswith("MSG: "):
+            section = line[len("MSG: "):]
+        parts = line.split()
+        defaults = JAZZY_DEFAULTS.get(section, {})
+        if len(parts) == 2 and parts[1] in defaults:
+            line = f"{line} {defaults[parts[1]]}"
+        lines.append(line)
+    return "\n".join(lines)
 
 
 def _stamp(time_ns: int):
