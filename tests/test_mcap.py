@@ -74,6 +74,24 @@ def test_the_schemas_carry_jazzys_default_values(replay_mcap):
     assert "float64 x 0" not in schemas["nav_msgs/msg/Odometry"].split("MSG: geometry_msgs/Point\n", 1)[1].split("\n=", 1)[0]
 
 
+def test_channels_say_what_qos_their_publishers_offered(replay_mcap):
+    """rosbag2 writes each channel's offered_qos_profiles, and ros2 bag play reads them: Jazzy's
+    form (metadata version 9, policies by name), the depth each live publisher offers."""
+    import yaml
+    from mcap.reader import make_reader
+
+    _, mcap = replay_mcap
+    with open(mcap, "rb") as f:
+        channels = {c.topic: c.metadata for c in make_reader(f).get_summary().channels.values()}
+    depth = {"/odom": 10, "/tf": 100, "/imu/data": 10, "/diagnostics": 10}
+    infinite = {"sec": 9223372036, "nsec": 854775807}
+    for topic, metadata in channels.items():
+        (profile,) = yaml.safe_load(metadata["offered_qos_profiles"])
+        assert profile == {"history": "keep_last", "depth": depth[topic], "reliability": "reliable", "durability": "volatile",
+                           "deadline": infinite, "lifespan": infinite, "liveliness": "automatic",
+                           "liveliness_lease_duration": infinite, "avoid_ros_namespace_conventions": False}, topic
+
+
 def test_segments_rotate_by_size_each_readable_and_the_oldest_go(tiny_bundle, tiny_dataset, tmp_path):
     from edge.transport.mcap_record import McapRecorder
 

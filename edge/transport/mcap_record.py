@@ -31,7 +31,8 @@ from mcap.writer import CompressionType, Writer
 
 from edge.tracking.highrate import OdometryState
 from edge.transport.ros2 import (DIAGNOSTICS, IMU, ODOMETRY, TF_MESSAGE, OdometrySink, diagnostics_message, imu_message,
-                                 message_definition, odometry_message, prepare_serialisers, serialize, tf_message)
+                                 message_definition, odometry_message, offered_qos_profiles, prepare_serialisers, serialize,
+                                 tf_message)
 from edge.transport.publish import Status
 from edge.transport.ros_names import Ros2Config, fully_qualified
 from edge.tracking.uncertainty import CovarianceModel
@@ -110,7 +111,8 @@ class McapRecorder(OdometrySink):
     def _channel(self, ros_type: str) -> int:
         if ros_type not in self._channels:
             schema = self._writer.register_schema(ros_type, SchemaEncoding.ROS2, message_definition(ros_type).encode())
-            self._channels[ros_type] = self._writer.register_channel(self._topics[ros_type], MessageEncoding.CDR, schema)
+            self._channels[ros_type] = self._writer.register_channel(self._topics[ros_type], MessageEncoding.CDR, schema,
+                                                                     {"offered_qos_profiles": offered_qos_profiles(ros_type)})
         return self._channels[ros_type]
 
     def _open(self, path: Path) -> None:

@@ -63,6 +63,10 @@ GID_BYTES = 16
 
 # rmw_qos_*_policy_e values
 RELIABLE, VOLATILE, KEEP_LAST = 1, 2, 1
+# What every publisher here offers: reliable, volatile, keep-last this deep, no deadline,
+# lifespan or lease; the live bridge's liveliness tokens and MCAP's channel metadata say the same.
+PUBLISHED_DEPTH = {ODOMETRY: 10, TF_MESSAGE: 100, IMU: 10, DIAGNOSTICS: 10}
+_INFINITE = {"sec": 9223372036, "nsec": 854775807}  # RMW_DURATION_INFINITE
 
 # The CH110's class (HiPNUC datasheet, dynamic accuracy): roll and pitch 0.8 deg, heading
 # 2 deg with the magnetometer; without one the heading drifts without bound.
@@ -88,6 +92,15 @@ def topic_key(domain_id: int, topic: str, ros_type: str) -> str:
 
 def qos_key(depth: int, reliability: int = RELIABLE, durability: int = VOLATILE, history: int = KEEP_LAST) -> str:
     return f"{reliability}:{durability}:{history},{depth}:,:,:,,"
+
+
+def offered_qos_profiles(ros_type: str) -> str:
+    """The ``offered_qos_profiles`` rosbag2 (Jazzy, metadata version 9) writes for a topic, as
+    YAML: one publisher's profile, its policies by name."""
+    duration = f"\n    sec: {_INFINITE['sec']}\n    nsec: {_INFINITE['nsec']}"
+    return (f"- history: keep_last\n  depth: {PUBLISHED_DEPTH[ros_type]}\n  reliability: reliable\n  durability: volatile\n"
+            f"  deadline:{duration}\n  lifespan:{duration}\n  liveliness: automatic\n  liveliness_lease_duration:{duration}\n"
+            "  avoid_ros_namespace_conventions: false\n")
 
 
 def node_token(domain_id: int, zid: str, node_id: int, namespace: str, node: str) -> str:
@@ -280,9 +293,10 @@ class Ros2Bridge(OdometrySink):
         zid = str(session.info.zid())
         self.node_token_key = node_token(config.domain_id, zid, 0, config.namespace, config.node)
         self._node_token = session.liveliness().declare_token(self.node_token_key)
-        self.odometry_publisher = _RosPublisher(session, config, zid, 1, config.odom_topic, ODOMETRY, depth=10)
-        self.tf_publisher = _RosPublisher(session, config, zid, 2, config.tf_topic, TF_MESSAGE, depth=100) if config.tf else None
-        self.imu_publisher = _RosPublisher(session, config, zid, 3, config.imu_topic, IMU, depth=10) if config.imu else None
+        self.odometry_publisher = _RosPublisher(session, config, zid, 1, config.odom_topic, ODOMETRY, PUBLISHED_DEPTH[ODOMETRY])
+        self.tf_publisher = (_RosPublisher(session, config, zid, 2, config.tf_topic, TF_MESSAGE, PUBLISHED_DEPTH[TF_MESSAGE])
+                             if config.tf else None)
+        self.imu_publisher = _RosPublisher(session, config, zid, 3, config.imu_topic, IMU, PUBLISHED_DEPTH[IMU]) if config.imu else None
         self.publishers = [p for p in (self.odometry_publisher, self.tf_publisher, self.imu_publisher) if p is not None]
 
     def odometry_state(self, state: OdometryState, stamp_ns: int) -> None:
