@@ -42,13 +42,20 @@ def test_replay_writes_an_mcap_that_ros2_tools_read(tiny_bundle, replay_mcap, tm
     samples = wire_samples(read_recording(sequence))
     windows = track_windows(VelocityModel(load_bundle(tiny_bundle)), samples)
     assert len(recorded["/imu/data"]) == len(samples)
-    assert len(recorded["/odom"]) == len(recorded["/tf"]) == len(recorded["/diagnostics"]) == len(windows)
+    assert len(recorded["/diagnostics"]) == len(windows)
+    # odometry and tf at the live daemon's 50 Hz, every fourth sample's time, stamped with the device clock
+    assert len(recorded["/odom"]) == len(recorded["/tf"]) == pytest.approx(len(samples) / 4, abs=2)
     assert {m[1] for m in recorded["/odom"]} == {"nav_msgs/msg/Odometry"}
-    for (log_time, _, odom), window in zip(recorded["/odom"], windows):
-        assert log_time == int(window.t_s[-1] * 1e9)  # replay stamps with the device clock
-        assert odom.header.stamp.sec + odom.header.stamp.nanosec * 1e-9 == pytest.approx(window.t_s[-1], abs=1e-6)
-        assert (odom.pose.pose.position.x, odom.pose.pose.position.y) == pytest.approx(tuple(window.pos_m[-1]), abs=1e-9)
+    odom_s = np.array([m[0] for m in recorded["/odom"]]) / 1e9
+    np.testing.assert_allclose(np.diff(odom_s), 0.02, atol=1e-6)
+    assert np.isin(np.round(odom_s, 6), np.round(samples["t_s"], 6)).all()
+    for log_time, _, odom in recorded["/odom"]:
+        assert odom.header.stamp.sec + odom.header.stamp.nanosec * 1e-9 == pytest.approx(log_time / 1e9, abs=1e-6)
         assert odom.pose.covariance[0] > 0
+    # near each window's end the odometry is about where the window put the robot (the correction fades in)
+    nearest = [recorded["/odom"][int(np.argmin(np.abs(odom_s - w.t_s[-1])))][2] for w in windows]
+    gaps = [np.hypot(o.pose.pose.position.x - w.pos_m[-1][0], o.pose.pose.position.y - w.pos_m[-1][1]) for o, w in zip(nearest, windows)]
+    assert np.median(gaps) < 0.2
     for kind in ("/imu/data", "/odom", "/tf"):
         times = [m[0] for m in recorded[kind]]
         assert times == sorted(times)

@@ -40,27 +40,37 @@ def replay(model: StepModel, recording: Recording, name: str, alignment: str = "
 def write_mcap(path: Path, samples: np.ndarray, windows: list[WindowResult], covariance: CovarianceModel | None,
                magnetometer: bool) -> None:
     """The replay as the daemon would have recorded it, stamped with the device clock: every
-    sample, each window's odometry and tf, and a status per window."""
+    sample, the odometry and tf at the live daemon's ``odometry.rate_hz`` (each window's last
+    pose where that is 0), and a status per window."""
     from edge.service.config import EdgeConfig
+    from edge.tracking.highrate import HighRateOdometry, highrate_track
     from edge.transport.mcap_record import McapRecorder  # the ros2 extra
 
     if covariance is None:
         raise ValueError("--mcap records odometry with a covariance, and this bundle has none "
                          "(neurit-export --rescore BUNDLE --data DIR fits it)")
     config = EdgeConfig()
+    rate_hz, sample_rate_hz = config.odometry.rate_hz, 1.0 / float(np.median(np.diff(samples["t_s"])))
+    poses = (highrate_track(HighRateOdometry(rate_hz, round(sample_rate_hz), config.odometry.blend_s, config.imu_mount.quat_bs),
+                            samples, windows) if 0 < rate_hz <= sample_rate_hz else [])
     recorder = McapRecorder(path, config.ros2, covariance, magnetometer, max_bytes=int(config.records.max_mb * 2**20),
-                            keep=config.records.keep)
+                            keep=config.records.keep, window_odometry=not poses)
     stamps = (samples["t_s"] * 1e9).astype(np.int64)
-    done = 0
+    done = shown = 0
     for window in windows:
         until = int(np.searchsorted(samples["t_s"], window.t_s[-1], side="right"))
         recorder.imu(samples[done:until], stamps[done:until])
         done = until
+        while shown < len(poses) and poses[shown].t_s <= window.t_s[-1]:
+            recorder.odometry(poses[shown], int(poses[shown].t_s * 1e9))
+            shown += 1
         stamp = int(window.t_s[-1] * 1e9)
         recorder.window(window, stamp)
         recorder.diagnostics({"windows": window.seq + 1, "flags": ",".join(window.flags) or "-",
                          "model_ms": round(window.model_ms, 3), "preprocess_ms": round(window.preprocess_ms, 3)}, stamp)
     recorder.imu(samples[done:], stamps[done:])
+    for pose in poses[shown:]:
+        recorder.odometry(pose, int(pose.t_s * 1e9))
     recorder.close()
     if recorder.failed:
         raise OSError(f"{path}: {recorder.failed}")
