@@ -28,7 +28,7 @@ def status() -> Status:
     section = {"p50": 1.0}
     return Status(uptime_s=3.5, mode="cpu", providers=["CPUExecutionProvider"], bundle="models/default", sample_rate_hz=200.0,
                   windows=3, serial=section, decoder=section, pipeline=section, cpu_ms_per_window=section, latency_ms=section,
-                  odometry=section, power={"source": "unavailable"}, memory=section, records=section, open_files={"open": 30, "limit": 1024})
+                  odometry=section, power={"source": "unavailable"}, memory=section, records=section)
 
 
 def test_the_builders_fill_exactly_the_declared_fields():
@@ -53,6 +53,8 @@ def test_a_status_reads_back_as_it_was_built_and_its_optional_sections_only_when
     with_mcap = dataclasses.replace(sent, mcap={"files": [], "messages": 0, "failed": None})
     received = status_message("r1", with_mcap)
     assert received["mcap"]["messages"] == 0 and message_problem(received) is None
+    with_files = status_message("r1", dataclasses.replace(sent, open_files={"open": 30, "limit": 256}))
+    assert with_files["open_files"] == {"open": 30, "limit": 256} and message_problem(with_files) is None
     assert message_problem(status_message("r1", dataclasses.replace(sent, providers="CPU"))) == \
         f"{STATUS_SCHEMA}: field 'providers' missing or malformed"
 

@@ -259,8 +259,10 @@ class Status:
     power: dict  # source, and total_mw / rails_mw where a sensor reads
     memory: dict  # rss_mb, peak_rss_mb and the parts of the heap
     records: dict  # dir, bytes_written, records_dropped, write_errors, rotations, last_error, streams
-    open_files: dict  # open, limit (the soft RLIMIT_NOFILE; -1 for none)
     mcap: dict | None = None  # files, messages, failed; only with records.mcap
+    # open, limit (the soft RLIMIT_NOFILE; -1 for none); optional, so that a status from a
+    # daemon before it still reads as neurit.status/1
+    open_files: dict | None = None
 
     @classmethod
     def from_message(cls, message: dict) -> "Status":
