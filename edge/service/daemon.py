@@ -33,7 +33,7 @@ from edge.inference.bundle import load_bundle
 from edge.service.cadence import DecodeBatch, StatusCadence
 from edge.service.config import ConfigError, EdgeConfig
 from edge.service.power import PowerSource, open_power
-from edge.service.process import ResourceLimit, ensure_open_files, memory_mb, open_files, return_freed_memory, share_one_malloc_arena
+from edge.service.process import ensure_open_files, memory_mb, open_files, return_freed_memory, share_one_malloc_arena
 from edge.service.records import Records, RetentionPolicy
 from edge.service.sdnotify import Notifier
 from edge.service.tracking_loop import TrackingLoop
