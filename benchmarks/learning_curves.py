@@ -64,6 +64,16 @@ def run_directory(cache: Path, system: System, data_fp: str, code_fp: str, budge
     return cache / f"{system.name}-{cache_key(system, data_fp, code_fp, budget_min, seed)}-rounds"
 
 
+def finished(run_dir: Path, budget_min: float) -> bool:
+    """Whether the run there trained its whole budget. (A budget of a few seconds can end in
+    fewer than ten rounds, when one step outlasts several tenths of it.)"""
+    try:
+        last = json.loads((run_dir / "log.jsonl").read_text().splitlines()[-1])
+    except (OSError, IndexError, ValueError):
+        return False
+    return last["train_seconds"] >= budget_min * 60.0 and (run_dir / "best.pt").is_file()
+
+
 def train_and_score(system: System, data: Path, directory: Path, budget_min: float, seed: int, rounds: tuple[int, ...]) -> dict:
     """In a worker: the run (unless a finished one is there), then each kept round scored
     on the unseen split; the scores are written beside the run and returned."""
@@ -74,7 +84,7 @@ def train_and_score(system: System, data: Path, directory: Path, budget_min: flo
 
     run_dir = directory / "run"
     scores_path = directory / "scores.json"
-    if not (run_dir / "log.jsonl").is_file() or len((run_dir / "log.jsonl").read_text().splitlines()) < max(rounds):
+    if not finished(run_dir, budget_min):
         if run_dir.exists():  # an interrupted earlier attempt
             for path in run_dir.iterdir():
                 path.unlink()

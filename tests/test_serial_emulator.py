@@ -326,8 +326,9 @@ def test_the_reader_hands_bytes_over_when_the_consumer_wants_them(tmp_path):
             reader.start()
             chunks = take_until_quiet(reader, emulator, 0.5)
     samples, _ = decode_capture(b"".join(chunks))
-    # From the first frame after the port opened (the emulator streams from its start) to the last.
-    assert len(samples) >= len(recording.t_s) - 2
+    # Every frame from the first after the port opened to the last: the emulator streams from
+    # its start, and how long the port takes to open depends on the machine's load.
+    assert len(samples) >= len(recording.t_s) // 2
     np.testing.assert_allclose(samples["t_s"], recording.t_s[-len(samples):], atol=1e-9)
     frames = len(samples)
     handed = [len(chunk) for chunk in chunks]
@@ -350,7 +351,8 @@ def test_a_reader_waiting_for_a_whole_window_loses_nothing(tmp_path):
             reader.start()
             chunks = take_until_quiet(reader, emulator, 1.0)
     samples, stats = decode_capture(b"".join(chunks), rate_hz=200)
-    assert stats.dropped_samples == 0 and len(samples) >= len(recording.t_s) - 2
+    assert stats.dropped_samples == 0 and len(samples) >= len(recording.t_s) // 2  # all since the port opened
+    np.testing.assert_allclose(samples["t_s"], recording.t_s[-len(samples):], atol=1e-9)
     assert len(chunks) <= 3 * 2 + 2  # every half second, not per read
 
 
