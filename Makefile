@@ -28,7 +28,7 @@ WINDOWS ?= 300
 PACED_WINDOWS ?= 20
 PROFILE_OUT ?=
 
-# make bench-accuracy: every system trained for BENCH_BUDGET CPU-minutes (about 3.5 hours on 2 cores)
+# make bench-accuracy: every system trained for BENCH_BUDGET CPU-minutes (about 4 hours on 2 cores)
 BENCH_BUDGET ?= 20
 
 # make bench-real: a MoRPINet checkout (git clone https://github.com/ansfl/MoRPINet); every

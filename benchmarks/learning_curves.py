@@ -11,10 +11,12 @@ own validation (``export.evaluate.validate``: the daemon's pipeline, plain integ
 anchored at the start), in the same worker, one core each. Cost is what a board pays: the
 best round's bundle (``neurit-export``) stepped on one thread after every training ended.
 
-A curve's last points say whether the budget was enough. Where the last two rounds scored
-still differ by more than the noise of their mean, a fit of ``a + b t^-c`` over the
-scored rounds gives the minutes at which the curve comes within 5 % of its asymptote ``a``:
-beyond the budget that figure is an extrapolation, and labelled so.
+A curve's last points say whether the budget was enough: one run's weights swing from
+round to round, so a curve whose best scored round is not its last has stopped gaining as
+far as the run shows. Where the last round is the best by more than the noise of its mean,
+a fit of ``a + b t^-c`` over the scored rounds gives the minutes at which the curve comes
+within 5 % of its asymptote ``a``: beyond the budget that figure is an extrapolation, and
+labelled so.
 
 ``--out`` gets ``learning_curves.json`` (every point with its interval), ``learning_curves.md``
 and ``learning_curves.png``; trained runs stay in ``--cache``, reused for the same data,
@@ -113,20 +115,29 @@ def saturating(t: np.ndarray, a: float, b: float, c: float) -> np.ndarray:
 
 
 def convergence(points: list[dict], budget_min: float) -> dict:
-    """Whether the curve still falls at its end, and if so when a fit says it flattens."""
-    last, before = points[-1], points[-2] if len(points) > 1 else None
-    last_interval = mean_interval(list(last["per_sequence"].values()))
+    """Whether the curve still falls at its end, and if so when a fit says it flattens. One
+    run's weights swing from round to round, so a curve whose best round is not its last has
+    stopped gaining (as far as this run shows), and no fit is made of one that is not falling."""
+    means = [p["ate"]["mean"] for p in points]
+    best = int(np.argmin(means))
+    if best < len(points) - 1:
+        return {"still_falling": False, "minutes": points[best]["train_minutes"],
+                "how": f"measured: best at {points[best]['train_minutes']:.0f} min, no later round better"}
+    last_interval = mean_interval(list(points[-1]["per_sequence"].values()))
     noise = last_interval["high"] - last_interval["mean"] if last_interval["high"] is not None else 0.0
-    if before is None or before["ate"]["mean"] - last["ate"]["mean"] <= noise:
-        return {"still_falling": False, "minutes": last["train_minutes"], "how": "measured: the last two scored rounds agree within the noise"}
+    if len(points) < 2 or means[-2] - means[-1] <= noise:
+        return {"still_falling": False, "minutes": points[-1]["train_minutes"],
+                "how": "measured: the last two scored rounds agree within the noise"}
     t = np.array([p["train_minutes"] for p in points])
-    y = np.array([p["ate"]["mean"] for p in points])
+    y = np.array(means)
     try:
         (a, b, c), _ = curve_fit(saturating, t, y, p0=(y.min() * 0.8, (y.max() - y.min()) * t.min() ** 0.5 + 1e-3, 0.5),
                                  bounds=([0.0, 0.0, 0.05], [np.inf, np.inf, 4.0]), maxfev=20000)
     except (RuntimeError, ValueError):
-        return {"still_falling": True, "minutes": None, "how": "still falling at the end of the budget; no fit of a + b t^-c"}
-    minutes = float((b / (CONVERGED_WITHIN * a)) ** (1.0 / c)) if a > 0 else float("inf")
+        a = 0.0
+    if not a > 0.05 * y.min():
+        return {"still_falling": True, "minutes": None, "how": "still falling at the end of the budget; no fit of a + b t^-c holds"}
+    minutes = float((b / (CONVERGED_WITHIN * a)) ** (1.0 / c))
     label = "measured" if minutes <= budget_min else "extrapolated"
     return {"still_falling": True, "minutes": minutes, "asymptote_m": float(a), "fit": {"a": float(a), "b": float(b), "c": float(c)},
             "how": f"{label}: a + b t^-c fitted over {len(points)} rounds reaches within {100 * CONVERGED_WITHIN:.0f} % of a = {a:.2f} m"}
@@ -164,7 +175,7 @@ def markdown(result: dict) -> str:
              "ATE in m (mean over sequences, 95 % interval), plain integration, anchored; each system's weights at the "
              "given validation round of one training run (one thread, process CPU time, seed 0); the minutes are its "
              "training CPU-minutes at that round. Step: the best round's bundle on one thread.", "",
-             "| system | params | budget min | step ms | " + " | ".join(f"round {r}" for r in rounds) + " | converged |",
+             "| system | params | budget min | step ms | " + " | ".join(f"round {r}" for r in rounds) + " | at the end |",
              "|---|---|---|---|" + "---|" * len(rounds) + "---|"]
     for row in rows.values():
         if "error" in row:
@@ -177,8 +188,7 @@ def markdown(result: dict) -> str:
             cells.append(f"{p['ate']['mean']:.2f} [{p['ate']['low']:.2f}, {p['ate']['high']:.2f}] at {p['train_minutes']:.1f} min"
                          if p else "")
         c = row["convergence"]
-        cells.append(("no, " if c["still_falling"] else "yes, ") + (f"{c['minutes']:.0f} min " if c["minutes"] is not None else "")
-                     + f"({c['how']})")
+        cells.append(("falling: " if c["still_falling"] else "flat: ") + c["how"])
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Figure: [learning_curves.png](learning_curves.png)", ""]
     return "\n".join(lines)
