@@ -123,8 +123,8 @@ def convergence(points: list[dict], budget_min: float) -> dict:
     if best < len(points) - 1:
         return {"still_falling": False, "minutes": points[best]["train_minutes"],
                 "how": f"measured: best at {points[best]['train_minutes']:.0f} min, no later round better"}
-    last_interval = mean_interval(list(points[-1]["per_sequence"].values()))
-    noise = last_interval["high"] - last_interval["mean"] if last_interval["high"] is not None else 0.0
+    last = points[-1]["ate"]
+    noise = last["high"] - last["mean"] if last["high"] is not None else 0.0
     if len(points) < 2 or means[-2] - means[-1] <= noise:
         return {"still_falling": False, "minutes": points[-1]["train_minutes"],
                 "how": "measured: the last two scored rounds agree within the noise"}

@@ -16,9 +16,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from edge.offline.evaluation import DatasetResult, evaluate_recording, mean_metrics
+from edge.offline.evaluation import DatasetResult, evaluate_recording, mean_metrics, track_windows
 from edge.tracking.features import FeatureSpec
-from firmware_io.recording import Recording
+from firmware_io.recording import Recording, wire_samples
 
 VALIDATION_BATCH = 32  # streams stepped together
 
@@ -118,18 +118,18 @@ def validate(model: nn.Module, spec: FeatureSpec, recordings: Mapping[str, Recor
     """The network in eval mode over whole recordings, the state carried across each and
     reset where the pipeline resets it; the recordings stepped ``batch`` at a time."""
     recorders = {name: WindowRecorder(spec) for name in recordings}
-    for name, recording in recordings.items():
-        evaluate_recording(recorders[name], recording, name)
-    streams = [(name, stream) for name, recorder in recorders.items() for stream in recorder.streams if stream]
+    for name, recording in recordings.items():  # the windows only: the zero velocities need no scoring
+        track_windows(recorders[name], wire_samples(recording))
+    streams = {name: [stream for stream in recorder.streams if stream] for name, recorder in recorders.items()}
     was_training = model.training
     model.eval()
     try:
-        velocities = step_streams(model, [stream for _, stream in streams], device, batch)
+        velocities = iter(step_streams(model, [stream for own in streams.values() for stream in own], device, batch))
     finally:
         model.train(was_training)
     results = []
     for name, recording in recordings.items():
-        windows = [w for (owner, stream) in streams if owner == name for w in stream]
-        replayed = [v for (owner, _), vs in zip(streams, velocities) if owner == name for v in vs]
-        results.append(evaluate_recording(VelocityReplay(spec, windows, replayed), recording, name))
+        replayed = [next(velocities) for _ in streams[name]]
+        replay = VelocityReplay(spec, [w for stream in streams[name] for w in stream], [v for vs in replayed for v in vs])
+        results.append(evaluate_recording(replay, recording, name))
     return DatasetResult("anchor", mean_metrics(results), results)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.offline.evaluation import SequenceResult, evaluate_trajectory, track_windows, trajectory_from_windows
+from edge.tracking.features import FeatureSpec
 from edge.tracking.pipeline import StepModel, WindowResult
 from edge.service.records import tum_lines
 from edge.tracking.trajectory import Trajectory
@@ -30,7 +31,7 @@ def replay(model: StepModel, recording: Recording, name: str, alignment: str = "
     samples = wire_samples(recording)
     windows = track_windows(model, samples, direction=direction, covariance=covariance)
     if mcap is not None:
-        write_mcap(mcap, samples, windows, covariance, model.features.magnetometer)
+        write_mcap(mcap, samples, windows, covariance, model.features)
     trajectory = trajectory_from_windows(windows)
     if recording.groundtruth is None or len(trajectory) < 2:
         return trajectory, None
@@ -38,7 +39,7 @@ def replay(model: StepModel, recording: Recording, name: str, alignment: str = "
 
 
 def write_mcap(path: Path, samples: np.ndarray, windows: list[WindowResult], covariance: CovarianceModel | None,
-               magnetometer: bool) -> None:
+               features: FeatureSpec) -> None:
     """The replay as the daemon would have recorded it, stamped with the device clock: every
     sample, the odometry and tf at the live daemon's ``odometry.rate_hz`` (each window's last
     pose where that is 0), and a status per window."""
@@ -50,10 +51,10 @@ def write_mcap(path: Path, samples: np.ndarray, windows: list[WindowResult], cov
         raise ValueError("--mcap records odometry with a covariance, and this bundle has none "
                          "(neurit-export --rescore BUNDLE --data DIR fits it)")
     config = EdgeConfig()
-    rate_hz, sample_rate_hz = config.odometry.rate_hz, 1.0 / float(np.median(np.diff(samples["t_s"])))
-    poses = (highrate_track(HighRateOdometry(rate_hz, round(sample_rate_hz), config.odometry.blend_s, config.imu_mount.quat_bs),
-                            samples, windows) if 0 < rate_hz <= sample_rate_hz else [])
-    recorder = McapRecorder(path, config.ros2, covariance, magnetometer, max_bytes=int(config.records.max_mb * 2**20),
+    rate_hz = config.odometry.rate_hz
+    poses = (highrate_track(HighRateOdometry(rate_hz, features.rate_hz, config.odometry.blend_s, config.imu_mount.quat_bs),
+                            samples, windows) if 0 < rate_hz <= features.rate_hz else [])
+    recorder = McapRecorder(path, config.ros2, covariance, features.magnetometer, max_bytes=int(config.records.max_mb * 2**20),
                             keep=config.records.keep, window_odometry=not poses)
     stamps = (samples["t_s"] * 1e9).astype(np.int64)
     done = shown = 0
