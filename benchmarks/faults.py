@@ -9,21 +9,29 @@ run, overruns, records dropped, and whether every line of every record file pars
 
     python -m benchmarks.faults [--duration 120] [--soak-hours 8] [--soak-speed 20] [--fuzz 1000000] [--only CASE]
 
+Every case compares the bytes the emulator could not write (its pty full, as a UART whose
+reader fell behind loses them) with the daemon's ``decoder.lost_bytes`` at its stop; the
+``lost-8x-2hogs`` case streams at 8x beside two CPU hogs so that the reader does fall behind.
+
 The soak streams at ``--soak-speed`` times real time: as fast as this machine's daemon
 keeps up with (a faster device overruns the bounded serial queue by design, as a UART
 whose reader falls behind loses bytes). ``--only`` reruns some cases and keeps the other
-results of the file; every case carries its own date.
+results of the file; every case carries its own date and CPU (the file's ``machine`` is
+the last run's).
 
 Goals (issue 11): 0 crashes and 0 unparsable lines in every case; poses keep flowing with
 the disk full; a silent device streaming again within 3 s; first pose at most 1.5 s after
-a device returns; no overrun at 10x; RSS growth under 2 MB over the soak.
+a device returns; no overrun at 10x; RSS growth under 2 MB over the soak. Issue 30: every
+lost byte counted (the emulator's = the daemon's, within one frame) beside two hogs at 8x.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import logging
+import os
 import re
+import signal
 import subprocess
 import sys
 import tempfile
@@ -34,11 +42,13 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.report import RESULTS_DIR, write_result
+from edge.service.process import cpu_name
 from edge.offline.demo import summarise
 from edge.offline.harness import Harness
-from edge.service.records import TRACK_DTYPE, stream_files
+from benchmarks.suite_under_load import start_hogs, stop_hogs
+from edge.service.records import TRACK_DTYPE, read_json_lines, stream_files
 from firmware_io.decoder import StreamDecoder, decode_capture
-from firmware_io.protocol import encode_imusol_frames
+from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
 from firmware_io.recording import read_recording
 from firmware_io.schema import empty_samples
 from firmware_io.logs import setup_logging
@@ -56,6 +66,8 @@ class Case:
     full_disk: bool = False
     repeat: int = 1
     fault_end_s: float | None = None  # device time a disconnect or mute ends, for recovery
+    hogs: int = 0  # busy loops beside the daemon, one per core
+    pause_s: float = 0.0  # the daemon stopped (SIGSTOP) this long a third of the way in, as a starved host does
 
 
 def cases(duration_s: float) -> list[Case]:
@@ -73,6 +85,8 @@ def cases(duration_s: float) -> list[Case]:
         Case("disconnect-60s", f"disconnect={mid}:60", speed="2", fault_end_s=mid + 60),
         Case("silent-device", f"mute={mid}", speed="1"),
         Case("full-disk", full_disk=True),
+        Case("lost-8x-2hogs", speed="8", hogs=2, repeat=30),  # an hour of device time in 7.5 minutes
+        Case("lost-8x-2hogs-paused", speed="8", hogs=2, pause_s=2.0),
     ]
 
 
@@ -125,6 +139,7 @@ def rss_kb(pid: int) -> int | None:
 
 def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
     rss: list[tuple[float, int]] = []
+    hogs = start_hogs(case.hogs, limit_s=3600 * 12)
     with Harness(work, robot_id="bench") as harness:
         log_dir = harness.log_dir
         disk = FullDisk(log_dir) if case.full_disk else None
@@ -137,7 +152,14 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
         harness.start_watcher(*(["--tracks"] if case.repeat == 1 else []))  # a soak's tracks would be hundreds of MB
         daemon = harness.start_daemon(preexec_fn=disk.preexec() if disk else None)
         next_rss = time.monotonic()
+        # A third of the way in, after the daemon's start (a few seconds before the device streams).
+        pause_at = started + 5.0 + duration_of(recording, case) / float(case.speed) / 3 if case.pause_s else None
         while emulator.poll() is None and daemon.poll() is None:
+            if pause_at is not None and time.monotonic() >= pause_at:
+                os.kill(daemon.pid, signal.SIGSTOP)
+                time.sleep(case.pause_s)
+                os.kill(daemon.pid, signal.SIGCONT)
+                pause_at = None
             if time.monotonic() >= next_rss:
                 if (kb := rss_kb(daemon.pid)) is not None:
                     rss.append((time.monotonic() - started, kb))
@@ -149,13 +171,14 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
         time.sleep(0.5)
         harness.stop("watcher")
         messages = harness.messages()
+    stop_hogs(hogs)
     wall_s = time.monotonic() - started
     summary = summarise(recording, work, messages) if case.repeat == 1 else {}
     statuses = [m for m in messages if m.get("schema", "").startswith("neurit.status/")]
     poses = sorted((m for m in messages if m.get("schema", "").startswith("neurit.pose/")), key=lambda m: m["seq"])
     last = statuses[-1] if statuses else {}
     streamed = read_recording(recording)
-    duration_s = len(streamed) / streamed.rate_hz * case.repeat  # one window per second streamed
+    duration_s = duration_of(recording, case)  # one window per second streamed
     result = {
         "case": case.name, "faults": case.faults or "none", "speed": case.speed, "wall_s": round(wall_s, 1),
         "crashed": crashed, "daemon_exit": daemon_rc,
@@ -173,6 +196,7 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
     result["device_overrun_bytes"] = int(done.group(1)) if done else None
     # Over a few ms, the emulator was starved and caught up in a burst: the host's overrun, not the reader's.
     result["device_overrun_frames_late_ms"] = float(done.group(2)) if done else None
+    result |= lost_bytes(case, log_dir, result["device_overrun_bytes"])
     if disk:
         result["full_disk"] = disk.how
         disk.close()
@@ -203,6 +227,24 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
         if len(settled) > 1:
             result["model_p99_ms_first_last"] = [settled[0]["latency_ms"]["model"]["p99"], settled[-1]["latency_ms"]["model"]["p99"]]
             result["e2e_p99_ms_first_last"] = [settled[0]["latency_ms"]["end_to_end"]["p99"], settled[-1]["latency_ms"]["end_to_end"]["p99"]]
+    return result
+
+
+def duration_of(recording: Path, case: Case) -> float:
+    """Device seconds the case streams."""
+    streamed = read_recording(recording)
+    return len(streamed) / streamed.rate_hz * case.repeat
+
+
+def lost_bytes(case: Case, log_dir: Path, device_overrun_bytes: int | None) -> dict:
+    """The daemon's count of lost bytes at its stop against the emulator's, where the emulator
+    loses nothing else (its ``drop`` fault and disconnects lose frames it does not count as bytes)."""
+    stops = [r for r in read_json_lines(log_dir, "telemetry") if r.get("event") == "stop"]
+    counted = stops[-1]["decoder"].get("lost_bytes") if stops else None
+    result = {"lost_bytes": counted, "hogs": case.hogs}
+    if device_overrun_bytes is not None and counted is not None and not re.search(r"drop=|disconnect=", case.faults):
+        result["lost_bytes_missed"] = device_overrun_bytes - counted
+        result["lost_bytes_within_a_frame"] = abs(device_overrun_bytes - counted) <= IMUSOL_FRAME_LEN
     return result
 
 
@@ -269,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
             chosen.append(Case("soak", speed=args.soak_speed, repeat=max(1, round(args.soak_hours * 3600 / args.duration))))
         for case in chosen:
             log.info("case %s (%s, speed %s)", case.name, case.faults or "no faults", case.speed)
-            result = {"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())} | run_case(case, recording, args.bundle.resolve(), root / case.name)
+            result = {"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "cpu": cpu_name()} | run_case(case, recording, args.bundle.resolve(), root / case.name)
             log.info("%s", json.dumps(result))
             results.append(result)
     fuzz = fuzz_decoder(args.fuzz) if args.fuzz else None

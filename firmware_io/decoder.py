@@ -8,8 +8,16 @@ bytes; every kind of trouble is counted in ``DecoderStats``.
 Time: a 0x91 frame carries the device system time (u32 ms since power-up), unwrapped
 across its 49.7-day wrap into ``t_s``. Legacy frames carry no time and take the host
 receive time. With a configured rate, gaps in device time count as dropped samples, except
-a step forward longer than the host clock says could have passed since the bytes before
-it arrived (plus a second): the device's clock jumped, nothing was lost (``time_jumps``).
+a step forward of more than a minute and longer than the host clock says could have passed
+since the bytes before it arrived (plus a second): the device's clock jumped, nothing was
+lost (``time_jumps``). The minute covers frames that waited in the kernel's buffer, so
+that the host saw little time pass between them and the first frames after a loss; and
+device time may run faster than the host's (an emulator at 8x), so host time is scaled by
+how fast device time has run so far, never by less than 1.
+Each gap also counts the bytes lost with it (``lost_bytes``): its missing frames' bytes
+less the bytes skipped just before the frame after it (the head of a frame whose tail was
+lost arrives, fails its CRC and is skipped). A device, a pty or a reader that drops the
+rest of a write loses exactly that many.
 
 A CRC-valid frame gives a sample only when its packets are ones this decoder knows and
 carry the accelerometer and gyroscope; other frames (another HiPNUC product's 0x81, 0x83
@@ -39,6 +47,7 @@ from firmware_io.schema import SAMPLE_DTYPE, empty_samples
 
 _WRAP_MS = 1 << 32
 JUMP_SLACK_S = 1.0  # of device time beyond the host's, before a step counts as a clock jump
+JUMP_MIN_S = 60.0  # of device time: a shorter step is always loss
 _SYNC_LE = int.from_bytes(SYNC, "little")
 MIN_RUN_FRAMES = 16
 
@@ -59,6 +68,7 @@ class DecoderStats:
     truncated_packets: int = 0
     frames_rejected: int = 0
     dropped_samples: int = 0
+    lost_bytes: int = 0
     time_wraps: int = 0
     time_resets: int = 0
     time_jumps: int = 0
@@ -75,9 +85,14 @@ class DeviceClock:
         self._last_raw_ms: int | None = None
         self._last_ms = 0
         self._last_host_s = math.nan
+        self._first_host_s = math.nan
+        self._device_elapsed_ms = 0  # since the first frame, clock jumps left out
 
-    def assign(self, samples: np.ndarray, time_ms: np.ndarray, host_t_s: float, stats: DecoderStats) -> None:
-        """Fill ``t_s`` and ``host_t_s``; ``time_ms`` is -1 for frames without device time."""
+    def assign(self, samples: np.ndarray, time_ms: np.ndarray, host_t_s: float, stats: DecoderStats,
+               frame_bytes: np.ndarray | None = None, skipped_before: np.ndarray | None = None) -> None:
+        """Fill ``t_s`` and ``host_t_s``; ``time_ms`` is -1 for frames without device time.
+        ``frame_bytes`` and ``skipped_before`` (per sample: its frame's length and the bytes
+        skipped since the frame before) let a gap count its lost bytes."""
         samples["host_t_s"] = host_t_s
         if not len(time_ms):
             return
@@ -102,19 +117,37 @@ class DeviceClock:
             stats.time_resets += int((steps < 0).sum())
         unwrapped_ms = np.cumsum(steps)
         unwrapped_ms += self._last_ms
+        forward_ms = int(unwrapped_ms[-1]) - self._last_ms
         self._last_raw_ms, self._last_ms = int(raw[-1]), int(unwrapped_ms[-1])
         if every_timed:
             samples["t_s"] = unwrapped_ms / 1000.0
         else:
             samples["t_s"][timed] = unwrapped_ms / 1000.0
         host_elapsed_s, self._last_host_s = host_t_s - self._last_host_s, host_t_s
+        if math.isnan(self._first_host_s):
+            self._first_host_s = host_t_s
         if self.rate_hz and steps.max() * self.rate_hz >= 1500.0:  # a step of 1.5 periods or more
             missing = np.rint(steps * self.rate_hz / 1000.0).astype(np.int64) - 1
-            jumps = steps > (host_elapsed_s + JUMP_SLACK_S) * 1000.0  # False where host time is unknown (NaN)
+            allowed_ms = (host_elapsed_s + JUMP_SLACK_S) * 1000.0 * self.device_speed(host_t_s)
+            jumps = (steps > allowed_ms) & (steps > JUMP_MIN_S * 1000.0)  # False where host time is unknown (NaN)
             if jumps.any():
                 stats.time_jumps += int(jumps.sum())
+                forward_ms -= int(steps[jumps].sum())
                 missing[jumps] = 0
-            stats.dropped_samples += int(missing[missing > 0].sum())
+            gaps = missing > 0
+            stats.dropped_samples += int(missing[gaps].sum())
+            if frame_bytes is not None and skipped_before is not None and gaps.any():
+                if not every_timed:
+                    frame_bytes, skipped_before = frame_bytes[timed], skipped_before[timed]
+                lost = missing[gaps] * frame_bytes[gaps] - skipped_before[gaps]
+                stats.lost_bytes += int(lost[lost > 0].sum())
+        self._device_elapsed_ms += forward_ms
+
+    def device_speed(self, host_t_s: float) -> float:
+        """Device seconds per host second since the first frame (at least 1; over at least
+        a host second, so that frames queued before the first read do not inflate it)."""
+        host_s = max(host_t_s - self._first_host_s, 1.0)
+        return max(self._device_elapsed_ms / 1000.0 / host_s, 1.0)
 
 
 class StreamDecoder:
@@ -125,7 +158,7 @@ class StreamDecoder:
         self.clock = DeviceClock(rate_hz)
         self._buffer = bytearray()
         self._counts = PayloadCounts()
-        self._skipped_since_frame = False
+        self._skipped_run = 0  # bytes skipped since the last good frame
 
     def feed(self, chunk: bytes, host_t_s: float = float("nan")) -> np.ndarray:
         """Decode what ``chunk`` completes; an unfinished frame waits for the next chunk."""
@@ -140,10 +173,12 @@ class StreamDecoder:
     def _drain(self, host_t_s: float, final: bool) -> np.ndarray:
         buf = self._buffer
         run = imusol_run(buf)
-        if len(run) and self._skipped_since_frame:
+        run_skipped = self._skipped_run if len(run) else 0
+        if run_skipped:
             self.stats.resyncs += 1
-            self._skipped_since_frame = False
+            self._skipped_run = 0
         payloads: list[bytes] = []
+        payload_skipped: list[int] = []
         pos = len(run) * IMUSOL_FRAME_LEN
         while True:
             start = buf.find(SYNC, pos)
@@ -180,35 +215,44 @@ class StreamDecoder:
                 pos += 1
                 continue
             payloads.append(payload)
-            if self._skipped_since_frame:
+            payload_skipped.append(self._skipped_run)
+            if self._skipped_run:
                 self.stats.resyncs += 1
-                self._skipped_since_frame = False
+                self._skipped_run = 0
             pos = end
         del buf[:pos]
-        return self._samples(run, payloads, host_t_s)
+        return self._samples(run, run_skipped, payloads, payload_skipped, host_t_s)
 
     def _skip(self, n: int) -> None:
         if n > 0:
             self.stats.bytes_skipped += n
-            self._skipped_since_frame = True
+            self._skipped_run += n
 
-    def _samples(self, run: np.ndarray, payloads: list[bytes], host_t_s: float) -> np.ndarray:
-        """The samples of a run of 0x91 frames (``imusol_run``) and of the payloads after it."""
+    def _samples(self, run: np.ndarray, run_skipped: int, payloads: list[bytes], payload_skipped: list[int],
+                 host_t_s: float) -> np.ndarray:
+        """The samples of a run of 0x91 frames (``imusol_run``) and of the payloads after it,
+        with the bytes skipped before the run and before each payload."""
         self.stats.frames += len(run) + len(payloads)
-        blocks = []  # (samples, device time in ms), in stream order
+        blocks = []  # (samples, device time in ms, frame bytes, bytes skipped before), in stream order
         if len(run):
             samples = empty_samples(len(run))
-            blocks.append((samples, decode_imusol_rows(run[:, HEADER_LEN:], samples, slice(None))))
+            skipped = np.zeros(len(run), dtype=np.int64)
+            skipped[0] = run_skipped
+            blocks.append((samples, decode_imusol_rows(run[:, HEADER_LEN:], samples, slice(None)),
+                           np.full(len(run), IMUSOL_FRAME_LEN, dtype=np.int64), skipped))
         if payloads:
             samples, time_ms, usable = decode_payloads(payloads, self._counts)
             self.stats.unknown_tags = self._counts.unknown_tags
             self.stats.truncated_packets = self._counts.truncated_packets
             self.stats.frames_rejected = self._counts.frames_rejected
-            blocks.append((samples, time_ms) if usable.all() else (samples[usable], time_ms[usable]))
+            frame_bytes = np.array([HEADER_LEN + len(p) for p in payloads], dtype=np.int64)
+            skipped = np.array(payload_skipped, dtype=np.int64)
+            block = (samples, time_ms, frame_bytes, skipped)
+            blocks.append(block if usable.all() else tuple(part[usable] for part in block))
         if not blocks:
             return np.zeros(0, dtype=SAMPLE_DTYPE)
-        samples, time_ms = blocks[0] if len(blocks) == 1 else (np.concatenate([b[0] for b in blocks]), np.concatenate([b[1] for b in blocks]))
-        self.clock.assign(samples, time_ms, host_t_s, self.stats)
+        samples, time_ms, frame_bytes, skipped = blocks[0] if len(blocks) == 1 else (np.concatenate(parts) for parts in zip(*blocks))
+        self.clock.assign(samples, time_ms, host_t_s, self.stats, frame_bytes, skipped)
         return samples
 
 
@@ -267,8 +311,9 @@ def decode_capture(data: bytes, rate_hz: float | None = None) -> tuple[np.ndarra
     stats.bytes_skipped = int(n - (ends - starts).sum())
     stats.resyncs = int((starts > np.concatenate([[0], ends[:-1]])).sum())
 
-    samples, time_ms = _decode_accepted(raw, starts, lengths, stats)
-    DeviceClock(rate_hz).assign(samples, time_ms, float("nan"), stats)
+    skipped_before = starts - np.concatenate([[0], ends[:-1]])
+    samples, time_ms, usable = _decode_accepted(raw, starts, lengths, stats)
+    DeviceClock(rate_hz).assign(samples, time_ms, float("nan"), stats, (HEADER_LEN + lengths)[usable], skipped_before[usable])
     return samples, stats
 
 
@@ -334,4 +379,4 @@ def _decode_accepted(raw: np.ndarray, starts: np.ndarray, lengths: np.ndarray, s
         stats.unknown_tags += counts.unknown_tags
         stats.truncated_packets += counts.truncated_packets
         stats.frames_rejected += counts.frames_rejected
-    return samples[usable], time_ms[usable]
+    return samples[usable], time_ms[usable], usable

@@ -19,8 +19,8 @@ def frames(n: int, start_ms: int = 0, step_ms: int = 5, seed: int = 0) -> bytes:
     return encode_imusol_frames(samples, start_ms + step_ms * np.arange(n))
 
 
-def stream_decode(data: bytes, cuts: list[int]) -> tuple[np.ndarray, object]:
-    decoder = StreamDecoder()
+def stream_decode(data: bytes, cuts: list[int], rate_hz: float | None = None) -> tuple[np.ndarray, object]:
+    decoder = StreamDecoder(rate_hz)
     parts, last = [], 0
     for cut in sorted(set(c for c in cuts if 0 < c < len(data))) + [len(data)]:
         parts.append(decoder.feed(data[last:cut]))
@@ -117,6 +117,41 @@ def test_time_unwraps_across_the_u32_wrap_and_counts_drops():
     assert t_ms[-1] == start + 45
     assert decoder.stats.time_wraps == 1
     assert decoder.stats.dropped_samples == 2
+
+
+@settings(max_examples=200, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.integers(1, 12), st.integers(0, 12 * 82)), min_size=1, max_size=25),
+       st.lists(st.integers(0, 30000), max_size=20))
+def test_bytes_lost_from_the_ends_of_writes_are_counted_exactly(writes, cuts):
+    """A device (or a pty) that drops the rest of a write when its buffer is full: frames go
+    out in writes of whole frames, each losing a tail of any length. Both decoders count
+    every lost byte as lost, no more, whatever the reads' boundaries. The first and the last
+    frame arrive: a loss has to have frames on both sides to show as a gap in device time."""
+    n = sum(count for count, _ in writes) + 2
+    clean = frames(n, start_ms=1000)
+    kept, lost, frames_lost, pos = [clean[:82]], 0, 0, 82
+    for count, tail in writes:
+        write = clean[pos : pos + 82 * count]
+        tail = min(tail, len(write))
+        kept.append(write[: len(write) - tail])
+        lost, frames_lost = lost + tail, frames_lost - (-tail // 82)
+        pos += len(write)
+    data = b"".join(kept) + clean[pos:]
+    _, bulk_stats = decode_capture(data, rate_hz=200)
+    _, stream_stats = stream_decode(data, cuts, rate_hz=200)
+    assert bulk_stats.lost_bytes == stream_stats.lost_bytes == lost
+    assert bulk_stats.dropped_samples == stream_stats.dropped_samples == frames_lost
+
+
+def test_stray_bytes_between_whole_frames_are_not_loss():
+    """Stray bytes without a gap in device time lose nothing; next to a gap they are taken for
+    the head of a torn frame, so the count is short by at most their number."""
+    data = frames(5, start_ms=1000) + b"\x01\x02\x03" + frames(5, start_ms=1025)
+    _, stats = decode_capture(data, rate_hz=200)
+    assert stats.bytes_skipped == 3 and stats.dropped_samples == 0 and stats.lost_bytes == 0
+    data = frames(5, start_ms=1000) + b"\x07" * 90 + frames(3, start_ms=1040)
+    _, stats = decode_capture(data, rate_hz=200)
+    assert stats.dropped_samples == 3 and stats.lost_bytes == 3 * 82 - 90
 
 
 def test_a_forward_clock_jump_is_not_counted_as_lost_samples():

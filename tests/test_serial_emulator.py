@@ -231,6 +231,27 @@ def test_the_emulator_says_whether_bytes_it_lost_were_late_already(tmp_path, sta
     assert starved_s <= emulator.stats.overrun_late_s_max <= starved_s + 2 * clock.tick_s
 
 
+def test_every_byte_the_pty_could_not_take_is_counted_as_lost_by_the_decoder(tmp_path):
+    """A reader that stops reading for a second: the pty fills and the emulator, like a UART,
+    loses what it cannot write. The decoder, seeing only what arrived, counts the same bytes
+    lost (its gaps in device time, less the heads of torn frames that arrived)."""
+    recording = synthetic_recording(seconds=6)
+    link_path = str(tmp_path / "ch110")
+    decoder = StreamDecoder(rate_hz=200)
+    with Running(Ch110Emulator(recording, link_path, speed=3.0)) as emulator:
+        with SerialLink(link_path) as link:
+            parts = [decoder.feed(link.read(), time.monotonic())]
+            while emulator.stats.frames_sent < 300:
+                parts.append(decoder.feed(link.read(), time.monotonic()))
+            time.sleep(1.0)  # 600 frames fall due meanwhile; the pty holds a few dozen
+            parts.append(read_all(link, emulator, decoder))
+    assert emulator.stats.overrun_bytes > 100 * IMUSOL_FRAME_LEN
+    assert decoder.stats.lost_bytes == emulator.stats.overrun_bytes
+    samples = np.concatenate(parts)
+    first = int(round(samples["t_s"][0] * 200))  # frames before the reader opened the port are no loss
+    assert len(samples) + decoder.stats.dropped_samples == len(recording) - first
+
+
 @pytest.mark.e2e
 def test_the_emulate_cli_reports_how_late_the_bytes_it_lost_were(tmp_path):
     """A real emulator process stopped (SIGSTOP) for at least 0.3 s says it lost frames due

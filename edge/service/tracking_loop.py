@@ -167,7 +167,8 @@ class TrackingLoop:
         return {
             "windows": self.windows,
             "decoder": {"frames": d.frames, "crc_errors": d.crc_errors, "resyncs": d.resyncs, "bytes_skipped": d.bytes_skipped,
-                        "bad_lengths": d.bad_lengths, "dropped_samples": d.dropped_samples, "frames_rejected": d.frames_rejected},
+                        "bad_lengths": d.bad_lengths, "dropped_samples": d.dropped_samples, "lost_bytes": d.lost_bytes,
+                        "frames_rejected": d.frames_rejected},
             "pipeline": {"gaps_filled": p.gaps_filled, "samples_filled": p.samples_filled, "state_resets": p.state_resets,
                          "partial_dropped": p.partial_dropped, "invalid_dropped": p.invalid_dropped, "nonfinite_steps": p.nonfinite_steps},
             "cpu_ms_per_window": self.cpu.summary(self.windows),

@@ -251,7 +251,7 @@ class Status:
     sample_rate_hz: float
     windows: int
     serial: dict  # port, connected, reconnects, disconnects, the reader's counters
-    decoder: dict  # frames, crc_errors, resyncs, bytes_skipped, bad_lengths, dropped_samples, frames_rejected
+    decoder: dict  # frames, crc_errors, resyncs, bytes_skipped, bad_lengths, dropped_samples, lost_bytes, frames_rejected
     pipeline: dict  # gaps_filled, samples_filled, state_resets, partial_dropped, invalid_dropped, nonfinite_steps
     cpu_ms_per_window: dict  # process, model, pipeline
     latency_ms: dict  # model, end_to_end, odometry, odometry_from_stamp: p50, p99, max each

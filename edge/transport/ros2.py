@@ -188,7 +188,7 @@ def diagnostics_message(status: dict, time_ns: int, node: str):
     troubled = pipeline.get("state_resets", 0) or decoder.get("dropped_samples", 0)
     level = 1 if troubled else 0  # DiagnosticStatus.WARN, .OK (a byte)
     summary = (f"{status.get('windows', 0)} windows, {pipeline.get('state_resets', 0)} state resets, "
-               f"{decoder.get('dropped_samples', 0)} samples dropped")
+               f"{decoder.get('dropped_samples', 0)} samples ({decoder.get('lost_bytes', 0)} bytes) lost")
     values = [_T["diagnostic_msgs/msg/KeyValue"](key=k, value=v) for k, v in _flatten(status)]
     entry = _T["diagnostic_msgs/msg/DiagnosticStatus"](level=level, name=node, message=summary, hardware_id="ch110", values=values)
     return _T[DIAGNOSTICS](header=_header(time_ns, ""), status=[entry])

@@ -37,7 +37,7 @@ def describe(message: dict) -> str:
         watts = f"{power['total_mw'] / 1000:.2f}W ({power['source']})" if "total_mw" in power else power.get("source", "?")
         model, e2e = lat.get("model", {}), lat.get("end_to_end", {})
         return (f"status {message['robot']} up={status.uptime_s:.0f}s mode={status.mode} windows={status.windows} "
-                f"crc={dec.get('crc_errors')} resyncs={dec.get('resyncs')} dropped={dec.get('dropped_samples')} "
+                f"crc={dec.get('crc_errors')} resyncs={dec.get('resyncs')} dropped={dec.get('dropped_samples')} lost={dec.get('lost_bytes')}B "
                 f"resets={status.pipeline.get('state_resets')} "
                 f"model p50/p99={model.get('p50')}/{model.get('p99')}ms e2e p50/p99={e2e.get('p50')}/{e2e.get('p99')}ms power={watts}")
     return json.dumps(message)
