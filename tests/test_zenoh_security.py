@@ -30,8 +30,8 @@ def make_ca(directory: Path, name: str) -> None:
             "-keyout", f"{name}.key", "-out", f"{name}.pem", cwd=directory)
 
 
-def make_cert(directory: Path, name: str, ca: str, host: str = "localhost") -> None:
-    openssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={host}", "-keyout", f"{name}.key", "-out", f"{name}.csr",
+def make_cert(directory: Path, name: str, ca: str, host: str = "localhost", common_name: str | None = None) -> None:
+    openssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={common_name or host}", "-keyout", f"{name}.key", "-out", f"{name}.csr",
             "-addext", f"subjectAltName=DNS:{host}", cwd=directory)
     (directory / f"{name}.ext").write_text(f"subjectAltName=DNS:{host}\n")
     openssl("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial", "-days", "2",
@@ -47,14 +47,24 @@ def pki(tmp_path_factory) -> Path:
     make_cert(directory, "client", "ca")
     make_ca(directory, "other-ca")
     make_cert(directory, "stranger", "other-ca")
+    for robot in ("r1", "r2"):  # the fleet example's: CN = robot id, subjectAltName = the host
+        make_cert(directory, robot, "ca", common_name=robot)
+    make_cert(directory, "operator", "ca", common_name="operator")
     return directory
 
 
-def shipped_mtls(pki: Path, out: Path, cert: str, ca: str = "ca") -> Path:
-    """deploy/zenoh/mtls.json5 with this test's certificate paths."""
-    text = (DEPLOY / "mtls.json5").read_text()
+def shipped_mtls(pki: Path, out: Path, cert: str, ca: str = "ca", example: str = "mtls.json5") -> Path:
+    """deploy/zenoh/mtls.json5 (or another example) with this test's certificate paths."""
+    text = (DEPLOY / example).read_text()
     text = text.replace("/etc/neurit/tls/ca.pem", str(pki / f"{ca}.pem"))
     text = text.replace("/etc/neurit/tls/daemon.pem", str(pki / f"{cert}.pem")).replace("/etc/neurit/tls/daemon.key", str(pki / f"{cert}.key"))
+    out.write_text(text)
+    return out
+
+
+def shipped_fleet(pki: Path, out: Path, cert: str) -> Path:
+    """deploy/zenoh/fleet.json5 with this test's certificates, its robot1 and robot2 as r1 and r2."""
+    text = shipped_mtls(pki, out, cert, example="fleet.json5").read_text().replace("robot1", "r1").replace("robot2", "r2")
     out.write_text(text)
     return out
 
@@ -136,5 +146,51 @@ def test_with_the_acl_example_no_peer_puts_poses_through_the_daemon(tmp_path, ti
                                      "x": 99.0, "y": 99.0, "heading": 0.0, "speed": 0.0, "flags": []}))
                 forged_at = len(received)
                 wait_for(lambda: len(received) >= forged_at + 2, 60, "the daemon's poses after the forged ones")
+                sub.undeclare()
+    assert not [m for m in received if m.get("source") == "forger"]
+
+
+@pytest.mark.parametrize("route", ["through-the-daemon", "direct-link"])
+def test_with_the_fleet_example_a_robots_certificate_puts_only_under_its_own_id(tmp_path, pki, tiny_bundle, tiny_dataset, route):
+    """Robot r2's certificate, valid in the fleet, cannot forge r1's poses: through the daemon
+    (both clients), and linked straight to a listening peer-mode watcher, where only the
+    watcher's own copy of the example stands between them. What the forger may send arrives
+    on the same route (straight: its poses under its own id; through the daemon, which relays
+    no robot's poses but its own: ROS 2 traffic), so the forged poses had a working route."""
+    from firmware_io.recording import list_sequences
+
+    port, watcher_port = free_port(), free_port()
+    endpoint, watcher_endpoint = f"tls/localhost:{port}", f"tls/localhost:{watcher_port}"
+    through = route == "through-the-daemon"
+    control_key = "0/chatter" if through else "neurit/r2/pose"
+    received: list[dict] = []
+    controls: list[bytes] = []
+    with start_daemon(tmp_path, tiny_bundle, list_sequences(tiny_dataset, "test-unseen")[0],
+                      {"listen": [endpoint], "config_file": str(shipped_fleet(pki, tmp_path / "d.json5", "r1"))}) as harness:
+        daemon = harness.processes["daemon"]
+        wait_for(lambda: daemon.poll() is not None or listening(port), 60, "the daemon's TLS endpoint")
+        assert daemon.poll() is None, (tmp_path / "daemon.log").read_text()
+        operator = str(shipped_fleet(pki, tmp_path / "w.json5", "operator"))
+        forger_config = str(shipped_fleet(pki, tmp_path / "f.json5", "r2"))
+        watcher_config = (zenoh_config("client", [], [endpoint], False, operator) if through
+                          else zenoh_config("peer", [watcher_endpoint], [endpoint], False, operator))
+        with zenoh.open(watcher_config) as watcher:
+            subs = [watcher.declare_subscriber("neurit/r1/pose", lambda s: received.append(json.loads(s.payload.to_bytes()))),
+                    watcher.declare_subscriber(control_key, lambda s: controls.append(s.payload.to_bytes()))]
+            wait_for(lambda: received, 60, "the daemon's first pose at the watcher")
+            forger_session = zenoh_config("client", [], [endpoint], False, forger_config) if through else \
+                zenoh_config("peer", [], [watcher_endpoint], False, forger_config)
+            with zenoh.open(forger_session) as forger:
+                forged, control = forger.declare_publisher("neurit/r1/pose"), forger.declare_publisher(control_key)
+                time.sleep(1.0)  # the watcher's subscriptions reach the forger
+                for seq in range(20):
+                    forged.put(encode({"schema": POSE_SCHEMA, "robot": "r1", "source": "forger", "seq": 10_000 + seq, "t": 0.0,
+                                       "x": 99.0, "y": 99.0, "heading": 0.0, "speed": 0.0, "flags": []}))
+                    control.put(b"sent by the forger")
+                    time.sleep(0.02)
+                wait_for(lambda: len(controls) >= 20, 30, f"what the forger may send, on {control_key}")
+                daemon_poses = len(received)
+                wait_for(lambda: len(received) >= daemon_poses + 2, 60, "the daemon's poses after the forged ones")
+            for sub in subs:
                 sub.undeclare()
     assert not [m for m in received if m.get("source") == "forger"]
