@@ -202,8 +202,12 @@ def cmd_watch(args: argparse.Namespace) -> int:
         except RuntimeError as exc:
             log.error("--foxglove: cannot serve on %s:%d: %s", args.foxglove_host, args.port, exc)
             return 2
+    mode = args.zenoh_mode or ("peer" if args.listen else "client")
+    if mode == "client" and args.listen:
+        log.error("--listen: a Zenoh client cannot listen; use --zenoh-mode peer, or --connect to the daemon")
+        return 2
     try:
-        return watch(args.robot, args.zenoh_mode, args.listen or [], args.connect or [], not args.no_multicast,
+        return watch(args.robot, mode, args.listen or [], args.connect or [], not args.no_multicast,
                      args.duration, args.json, args.tracks, stop, config_file=args.zenoh_config or "", view=view)
     except (zenoh.ZError, ZenohConfigError) as exc:
         log.error("zenoh: %s", str(exc).splitlines()[0][:300])
@@ -280,7 +284,9 @@ def build_parser() -> argparse.ArgumentParser:
     watch.add_argument("--robot", help="robot id (default: all)")
     watch.add_argument("--listen", action="append")
     watch.add_argument("--connect", action="append")
-    watch.add_argument("--zenoh-mode", choices=CHOICES[("zenoh", "mode")], default=default_of("zenoh", "mode"))
+    watch.add_argument("--zenoh-mode", choices=CHOICES[("zenoh", "mode")],
+                       help="client (the default: everything comes through the daemon or router it connects to, "
+                            "past their access control), or peer (the default with --listen, which a client cannot)")
     watch.add_argument("--no-multicast", action="store_true")
     watch.add_argument("--zenoh-config", help="a Zenoh JSON5 config (TLS certificates, credentials); the flags go on top")
     watch.add_argument("--duration", type=float, help="stop after this many seconds")

@@ -18,6 +18,7 @@ from typing import IO, TypeVar
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+import zenoh  # noqa: E402
 import pytest  # noqa: E402
 
 from edge.offline.harness import free_port  # noqa: E402,F401 (the tests' free ports)
@@ -179,3 +180,32 @@ def record_from_emulator(sequence: Path, link: Path, capture: Path, record_s: fl
         _, err = emulate.communicate(timeout=30)
     assert emulate.returncode == 0, err
     return err
+
+
+class Claimant:
+    """A session that claims a robot id as a daemon does: the liveliness token and a
+    ``neurit.claim/1`` answer naming ``source``, from a thread of its own."""
+
+    def __init__(self, session: zenoh.Session, robot: str, source: str) -> None:
+        from edge.transport.publish import claim_message, encode
+
+        self.token = session.liveliness().declare_token(f"neurit/{robot}/alive")
+        self.queryable = session.declare_queryable(f"neurit/{robot}/alive", handler=zenoh.handlers.FifoChannel(16))
+        self.answer, self.key = encode(claim_message(robot, source)), f"neurit/{robot}/alive"
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._answer, daemon=True)
+        self.thread.start()
+
+    def _answer(self) -> None:
+        while not self.stop.is_set():
+            if (query := self.queryable.try_recv()) is None:
+                time.sleep(0.01)
+                continue
+            with query:
+                query.reply(self.key, self.answer)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+        self.queryable.undeclare()
+        self.token.undeclare()

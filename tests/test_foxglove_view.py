@@ -13,7 +13,7 @@ import time
 import pytest
 import zenoh
 
-from conftest import free_port, wait_matched
+from conftest import Claimant, free_port, wait_matched
 from edge.transport.publish import (ODOM_SCHEMA, POSE_SCHEMA, STATUS_SCHEMA, TRACK_SCHEMA, Status, encode, status_message,
                                     zenoh_config)
 
@@ -37,24 +37,27 @@ def decoder(channel: dict):
 
 
 def publish_robot(session: zenoh.Session, rounds: int) -> None:
-    """``rounds`` windows of a robot, 0.2 s apart: a track, a pose, ten odometry poses and a status each."""
+    """``rounds`` windows of a robot claiming its id as a daemon does, 0.2 s apart: a track, a pose, ten
+    odometry poses and a status each."""
+    claimant = Claimant(session, "r1", "aaaa")
     pubs = {leaf: session.declare_publisher(f"neurit/r1/{leaf}") for leaf in ("pose", "track", "odom", "status")}
     for publisher in pubs.values():
         wait_matched(publisher)
     for seq in range(rounds):
         t = 10.0 + seq
-        pubs["track"].put(encode({"schema": TRACK_SCHEMA, "robot": "r1", "seq": seq, "t": [t - 0.1 * i for i in range(20, 0, -1)],
+        pubs["track"].put(encode({"schema": TRACK_SCHEMA, "robot": "r1", "source": "aaaa", "seq": seq, "t": [t - 0.1 * i for i in range(20, 0, -1)],
                                   "x": [0.1 * seq] * 20, "y": [2.0] * 20, "heading": [0.5] * 20, "flags": []}))
-        pubs["pose"].put(encode({"schema": POSE_SCHEMA, "robot": "r1", "seq": seq, "t": t, "x": 0.1 * seq, "y": 2.0, "heading": 0.5,
+        pubs["pose"].put(encode({"schema": POSE_SCHEMA, "robot": "r1", "source": "aaaa", "seq": seq, "t": t, "x": 0.1 * seq, "y": 2.0, "heading": 0.5,
                                  "course": 0.5, "speed": 0.4, "flags": []}))
         for k in range(10):
-            pubs["odom"].put(encode({"schema": ODOM_SCHEMA, "robot": "r1", "t": t + 0.02 * k, "x": 0.1 * seq + 0.002 * k, "y": 2.0,
+            pubs["odom"].put(encode({"schema": ODOM_SCHEMA, "robot": "r1", "source": "aaaa", "t": t + 0.02 * k, "x": 0.1 * seq + 0.002 * k, "y": 2.0,
                                      "heading": 0.5, "forward": 0.4, "lateral": 0.01, "yaw_rate": 0.2, "correction": 0.0}))
         pubs["status"].put(encode(status_message("r1", Status(
             uptime_s=float(seq), mode="cpu", providers=["CPUExecutionProvider"], bundle="b", sample_rate_hz=200.0, windows=seq,
             serial={}, decoder={}, pipeline={}, cpu_ms_per_window={}, latency_ms={}, odometry={}, power={"source": "unavailable"},
-            memory={}, records={}, open_files={}))))
+            memory={}, records={}, open_files={}), "aaaa")))
         time.sleep(0.2)
+    claimant.close()
 
 
 def test_foxglove_clients_see_the_robot(tmp_path):

@@ -180,7 +180,7 @@ class Daemon:
                     log.error("no window for %.0f s: watchdog pings stopped, so that systemd restarts the daemon",
                               cfg.pipeline.window_timeout_s)
                 if status_due:
-                    loop.status(self._status(loop, link, reader, power, records, mcap))
+                    loop.status(self._status(loop, link, reader, power, records, mcap, publisher))
                     cadence.sent(now)
         except StreamMismatch as exc:
             log.error("stream does not match the bundle: %s", exc)
@@ -260,7 +260,7 @@ class Daemon:
         return restart
 
     def _status(self, loop: TrackingLoop, link: SerialLink, reader: SerialReader, power: PowerSource, records: Records,
-                mcap: McapRecorder | None) -> Status:
+                mcap: McapRecorder | None, publisher: Publisher) -> Status:
         return Status(
             uptime_s=round(time.monotonic() - self.started, 3),
             mode=self.model.mode,
@@ -276,5 +276,6 @@ class Daemon:
             memory=memory_mb(),
             records=records.stats(),
             open_files=self._open_files(),
+            robot_id=publisher.robot_id_status(),
             mcap=None if mcap is None else mcap.stats(),
         )

@@ -32,6 +32,7 @@ import math
 import queue
 import re
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -263,6 +264,7 @@ class Status:
     # open, limit (the soft RLIMIT_NOFILE; -1 for none); optional, so that a status from a
     # daemon before it still reads as neurit.status/1
     open_files: dict | None = None
+    robot_id: dict | None = None  # id, also_claimed_by (other sessions claiming it), checks; optional likewise
 
     @classmethod
     def from_message(cls, message: dict) -> "Status":
@@ -299,6 +301,18 @@ def status_message(robot_id: str, status: Status, source: str | None = None) -> 
             **status.sections()}
 
 
+def claim_source(payload: bytes, robot_id: str) -> str | None:
+    """The session a ``neurit.claim/1`` answer names as holding ``robot_id``, or None where
+    the payload is no such claim."""
+    try:
+        message = decode_message(payload)
+    except ValueError:
+        return None
+    if message_problem(message) is None and message["schema"] == CLAIM_SCHEMA and message["robot"] == robot_id:
+        return message["source"]
+    return None
+
+
 def message_problem(message) -> str | None:
     """Why a received message is not a valid ``neurit.*`` message of the current versions, or None."""
     if not isinstance(message, dict):
@@ -315,6 +329,8 @@ def message_problem(message) -> str | None:
 
 
 MAX_WAITING_QUERIES = 64  # pose queries held for the daemon's loop; beyond, a peer's flood is dropped
+ID_RECHECK_S = 5.0  # how often a running daemon asks again who claims its robot id
+ID_RETRY_S = 0.1  # between the start's questions while routes come up
 
 
 class Publisher(Sink):
@@ -322,16 +338,18 @@ class Publisher(Sink):
     sink it puts each window's pose and track, each pose between windows and each status.
 
     It refuses a robot id another daemon claims: two daemons under one id would interleave
-    their poses. A claim is the liveliness token ``neurit/<id>/alive`` itself (a wildcard
-    token such as ``neurit/*/alive`` names no robot) together with an answer to a query on
-    that key from a session other than this one: what every daemon's loop gives, and a
-    peer that only declares a token does not. (Without access control a peer can still
-    answer as a daemon would; the ACL that ties certificates to robot ids stops that.
-    Sessions not connected yet cannot be seen; ``watch`` reports those as a conflict.)
+    their poses. A claim is an answer to a query on ``neurit/<id>/alive`` naming the id and
+    a session other than this one: what every daemon gives (it also holds the liveliness
+    token there), and a peer that only declares a token, a wildcard such as
+    ``neurit/*/alive`` or the exact one, does not. (Without access control a peer can still
+    answer as a daemon would; the ACL that ties certificates to robot ids stops that.)
+    Sessions that connect later, or that a network partition hid at start, are found while
+    running: every ``id_recheck_s`` the claims are asked again, and other claimants are
+    logged and reported in ``robot_id_status()`` (status's ``robot_id``), by both daemons.
     """
 
     def __init__(self, robot_id: str, config: zenoh.Config, id_check_s: float = 1.0,
-                 on_query: Callable[[], None] | None = None) -> None:
+                 on_query: Callable[[], None] | None = None, id_recheck_s: float = ID_RECHECK_S) -> None:
         """``on_query`` is called (on a Zenoh thread) when a query arrives, so that the
         daemon's loop wakes to answer it rather than polling for queries."""
         self.robot_id = robot_id
@@ -339,6 +357,8 @@ class Publisher(Sink):
         self.session = zenoh.open(config)
         # Which session sent a message: two daemons under one robot id show as a conflict.
         self.source = str(self.session.info.zid())
+        self.rivals: list[str] = []
+        self.id_checks = 0
         if id_check_s > 0:
             try:
                 self._check_robot_id(id_check_s)
@@ -364,30 +384,61 @@ class Publisher(Sink):
         self._queryables = [self.session.declare_queryable(key(robot_id, "pose"), self._on_query),
                             self.session.declare_queryable(key(robot_id, "alive"), self._on_claim_query)]
         self._token = self.session.liveliness().declare_token(key(robot_id, "alive"))
+        self._stopping = threading.Event()
+        self._rechecker = None
+        if id_recheck_s > 0:
+            self._rechecker = threading.Thread(target=self._recheck_robot_id, args=(id_recheck_s,), name="robot-id-recheck", daemon=True)
+            self._rechecker.start()
+
+    def _other_claimants(self, timeout_s: float) -> set[str]:
+        """The other sessions answering a claim on this robot id now."""
+        alive = key(self.robot_id, "alive")
+        answers = self.session.get(alive, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout_s)  # one per claimant
+        return {source for reply in answers
+                if reply.ok and str(reply.ok.key_expr) == alive
+                and (source := claim_source(reply.ok.payload.to_bytes(), self.robot_id)) not in (None, self.source)}
+
+    def _recheck_robot_id(self, interval_s: float) -> None:
+        while not self._stopping.wait(interval_s):
+            try:
+                rivals = sorted(self._other_claimants(min(interval_s, 2.0)))
+            except zenoh.ZError as exc:  # the session closing under it
+                log.debug("robot id recheck: %s", exc)
+                continue
+            self.id_checks += 1
+            if rivals != self.rivals:
+                if rivals:
+                    log.warning("zenoh.robot_id %r is claimed by another session too (%s): two daemons publish under "
+                                "neurit/%s/; give each robot its own id", self.robot_id, ", ".join(rivals)[:200], self.robot_id)
+                else:
+                    log.warning("zenoh.robot_id %r: no other session claims it any more", self.robot_id)
+            self.rivals = rivals
+
+    def robot_id_status(self) -> dict:
+        """Status's ``robot_id``: the id, the other sessions claiming it at the last check, and the checks made."""
+        return {"id": self.robot_id, "also_claimed_by": list(self.rivals), "checks": self.id_checks}
 
     def _check_robot_id(self, timeout_s: float) -> None:
-        alive = key(self.robot_id, "alive")
-        tokens = {str(r.ok.key_expr) for r in self.session.liveliness().get(alive, timeout=timeout_s) if r.ok}
-        if alive not in tokens:
-            if tokens:
-                log.warning("ignoring liveliness tokens %s: a wildcard names no robot", ", ".join(sorted(tokens))[:200])
-            return
-        claimants = set()
-        for reply in self.session.get(alive, timeout=timeout_s):
-            if not reply.ok or str(reply.ok.key_expr) != alive:
-                continue
-            try:
-                message = decode_message(reply.ok.payload.to_bytes())
-            except ValueError:
-                continue
-            if (message_problem(message) is None and message["schema"] == CLAIM_SCHEMA and message["robot"] == self.robot_id
-                    and message["source"] != self.source):
-                claimants.add(message["source"])
+        # The answers decide, not the token: through a peer that relays queries a daemon's
+        # token may not be seen at all, and a token alone (a wildcard) names no daemon. Just
+        # after connecting, a router or peer may not have told this session of the
+        # queryables behind it yet (the query then ends unanswered at once): connected to
+        # any, ask again until ``timeout_s`` has passed.
+        deadline = time.monotonic() + timeout_s
+        while not (claimants := self._other_claimants(timeout_s)) and time.monotonic() < deadline:
+            if not (list(self.session.info.routers_zid()) or list(self.session.info.peers_zid())):
+                break
+            time.sleep(ID_RETRY_S)
         if claimants:
             raise RobotIdTaken(f"zenoh.robot_id {self.robot_id!r} is taken: the daemon of session {min(claimants)} is alive "
                                f"under neurit/{self.robot_id}/; give each robot its own id")
-        log.warning("a liveliness token holds %s but nothing answers for it as a daemon does: not taken as a claim on "
-                    "robot id %r", alive, self.robot_id)
+        alive = key(self.robot_id, "alive")
+        tokens = {str(r.ok.key_expr) for r in self.session.liveliness().get(alive, timeout=timeout_s) if r.ok}
+        if alive in tokens:
+            log.warning("a liveliness token holds %s but nothing answers for it as a daemon does: not taken as a claim on "
+                        "robot id %r", alive, self.robot_id)
+        elif tokens:
+            log.warning("ignoring liveliness tokens %s: a wildcard names no robot", ", ".join(sorted(tokens))[:200])
 
     def answer_queries(self) -> None:
         """Reply to the pose queries waiting now, with the latest pose."""
@@ -427,6 +478,7 @@ class Publisher(Sink):
         self._status.put(encode(status_message(self.robot_id, status, self.source)))
 
     def close(self) -> None:
+        self._stopping.set()
         for entity in (self._token, *self._queryables, self._pose, self._track, self._status, self._odom):
             try:
                 entity.undeclare()
@@ -434,7 +486,9 @@ class Publisher(Sink):
                 log.debug("undeclare: %s", exc)
         self._claims.put(None)
         self._claimer.join(timeout=5.0)
-        self.session.close()
+        self.session.close()  # a recheck under way returns at once, with an error it ignores
+        if self._rechecker is not None:
+            self._rechecker.join(timeout=5.0)
 
     def __enter__(self) -> "Publisher":
         return self

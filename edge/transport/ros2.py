@@ -183,12 +183,15 @@ def _flatten(table: dict, prefix: str = "") -> list[tuple[str, str]]:
 
 def diagnostics_message(status: dict, time_ns: int, node: str):
     """The daemon's status as one ``diagnostic_msgs/DiagnosticStatus``: every field a key/value
-    (nested keys joined by dots); WARN once the model's state was reset or the stream dropped samples."""
+    (nested keys joined by dots); WARN once the model's state was reset, the stream dropped samples or
+    another session claims the robot id."""
     pipeline, decoder = status.get("pipeline", {}), status.get("decoder", {})
-    troubled = pipeline.get("state_resets", 0) or decoder.get("dropped_samples", 0)
+    rivals = (status.get("robot_id") or {}).get("also_claimed_by") or []
+    troubled = pipeline.get("state_resets", 0) or decoder.get("dropped_samples", 0) or rivals
     level = 1 if troubled else 0  # DiagnosticStatus.WARN, .OK (a byte)
     summary = (f"{status.get('windows', 0)} windows, {pipeline.get('state_resets', 0)} state resets, "
-               f"{decoder.get('dropped_samples', 0)} samples ({decoder.get('lost_bytes', 0)} bytes) lost")
+               f"{decoder.get('dropped_samples', 0)} samples ({decoder.get('lost_bytes', 0)} bytes) lost"
+               + (f"; robot id also claimed by {', '.join(rivals)}" if rivals else ""))
     values = [_T["diagnostic_msgs/msg/KeyValue"](key=k, value=v) for k, v in _flatten(status)]
     entry = _T["diagnostic_msgs/msg/DiagnosticStatus"](level=level, name=node, message=summary, hardware_id="ch110", values=values)
     return _T[DIAGNOSTICS](header=_header(time_ns, ""), status=[entry])

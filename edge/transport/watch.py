@@ -4,7 +4,9 @@ A subscriber needs only the message schema (``edge.transport.publish``): this im
 pipeline nor onnxruntime. Zenoh delivers into channels that the main thread polls, so no
 Python code runs on Zenoh's threads and SIGTERM is seen within one poll. Every message is
 checked against its schema; what fails is skipped and counted, never printed as a pose.
-Poses of one robot id from two Zenoh sessions at once are a conflict, reported on stderr.
+Only messages from the session that claims their robot id are shown
+(``edge.transport.attribution``); the others are hidden and counted, and two sessions
+claiming one id are a conflict, reported on stderr.
 """
 from __future__ import annotations
 
@@ -17,12 +19,13 @@ import time
 
 import zenoh
 
+from edge.transport.attribution import Attribution
 from edge.transport.publish import Status, decode_message, message_problem, zenoh_config
 
 log = logging.getLogger("neurit-edge")
 
 POLL_S = 0.02
-CONFLICT_WINDOW_S = 5.0
+CLIENT_RETRY_S = 0.5
 
 
 def describe(message: dict) -> str:
@@ -43,25 +46,22 @@ def describe(message: dict) -> str:
     return json.dumps(message)
 
 
-class SourceTracker:
-    """Which Zenoh sessions publish poses for each robot id, over the last few seconds."""
-
-    def __init__(self, window_s: float = CONFLICT_WINDOW_S) -> None:
-        self.window_s = window_s
-        self.seen: dict[str, dict[str, float]] = {}
-        self.conflicts = 0
-
-    def observe(self, robot: str, source: str, now_s: float) -> list[str] | None:
-        """The sources of ``robot`` when ``source`` makes it a new conflict, else None."""
-        sources = self.seen.setdefault(robot, {})
-        for old in [s for s, t in sources.items() if now_s - t > self.window_s]:
-            del sources[old]
-        new = source not in sources
-        sources[source] = now_s
-        if new and len(sources) > 1:
-            self.conflicts += 1
-            return sorted(sources)
-        return None
+def open_session(config: zenoh.Config, stop: threading.Event, deadline: float | None) -> zenoh.Session | None:
+    """A session, once it can open: a client fails at once while nothing it may connect to
+    answers (a watcher started before its daemon), so it tries every ``CLIENT_RETRY_S``;
+    None when stopped or out of time first."""
+    waiting = False
+    while True:
+        try:
+            return zenoh.open(config)
+        except zenoh.ZError as exc:
+            if "Unable to connect" not in str(exc):
+                raise
+            if not waiting:
+                log.info("waiting for a router or daemon to connect to (client mode): %s", str(exc).splitlines()[0][:200])
+                waiting = True
+        if stop.wait(CLIENT_RETRY_S) or (deadline is not None and time.monotonic() >= deadline):
+            return None
 
 
 def watch(robot: str | None, mode: str, listen: list[str], connect: list[str], multicast: bool,
@@ -72,14 +72,28 @@ def watch(robot: str | None, mode: str, listen: list[str], connect: list[str], m
     who = robot or "*"
     leaves = ["pose", "status"] + (["track"] if tracks or view is not None else []) + (["odom"] if view is not None else [])
     skipped = 0
-    sources = SourceTracker()
-    with zenoh.open(zenoh_config(mode, listen, connect, multicast, config_file)) as session:
+    deadline = time.monotonic() + duration_s if duration_s else None
+    session = open_session(zenoh_config(mode, listen, connect, multicast, config_file), stop, deadline)
+    if session is None:
+        return 0
+    with session:
+        attribution = Attribution(session)
         subscribers = [session.declare_subscriber(f"neurit/{who}/{leaf}", zenoh.handlers.FifoChannel(1024)) for leaf in leaves]
-        deadline = time.monotonic() + duration_s if duration_s else None
+
+        def show(message: dict) -> None:
+            if view is not None:
+                view.show(message)
+            if message["schema"].startswith("neurit.odom/") or (message["schema"].startswith("neurit.track/") and not tracks):
+                return  # for the view only: 50 lines a second would drown the text
+            out.write((json.dumps(message) if as_json else describe(message)) + "\n")
+
         try:
             while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
                 samples = [sample for sub in subscribers if (sample := sub.try_recv()) is not None]
                 if not samples:
+                    for message in attribution.poll(time.monotonic()):
+                        show(message)
+                    out.flush()
                     stop.wait(POLL_S)
                     continue
                 for sample in samples:
@@ -89,23 +103,21 @@ def watch(robot: str | None, mode: str, listen: list[str], connect: list[str], m
                         message, problem = None, str(exc).splitlines()[0][:200]
                     if problem is None:
                         problem = message_problem(message)
+                    if problem is None and message["robot"] != str(sample.key_expr).split("/")[1]:
+                        problem = f"robot {message['robot'][:40]!r} on {sample.key_expr}"
                     if problem is not None:
                         skipped += 1
                         log.debug("skipped a message on %s: %s", sample.key_expr, problem)
                         continue
-                    if message["schema"].startswith("neurit.pose/") and isinstance(message.get("source"), str):
-                        if (both := sources.observe(message["robot"], message["source"], time.monotonic())) is not None:
-                            log.warning("conflict: robot %s has poses from %d sources at once (%s): two daemons share the id, "
-                                        "or someone else publishes under it", message["robot"], len(both), ", ".join(both))
-                    if view is not None:
-                        view.show(message)
-                    if message["schema"].startswith("neurit.odom/") or (message["schema"].startswith("neurit.track/") and not tracks):
-                        continue  # for the view only: 50 lines a second would drown the text
-                    out.write((json.dumps(message) if as_json else describe(message)) + "\n")
+                    for shown in attribution.offer(message, time.monotonic()):
+                        show(shown)
                 out.flush()
         finally:
             for sub in subscribers:
                 sub.undeclare()
-    if skipped or sources.conflicts:
-        log.warning("skipped %d messages that were not valid neurit messages; %d robot id conflicts", skipped, sources.conflicts)
+    hidden = sum(attribution.hidden.values())
+    if skipped or hidden or attribution.conflicts:
+        log.warning("skipped %d messages that were not valid neurit messages; hid %d that no claim attributes%s; "
+                    "%d robot id conflicts", skipped, hidden,
+                    "".join(f", {n} for {robot}" for robot, n in sorted(attribution.hidden.items())[:10]), attribution.conflicts)
     return 0
