@@ -54,6 +54,29 @@ def test_poses_come_at_the_rate_and_follow_a_steady_drive():
     np.testing.assert_allclose(np.unwrap(heading), 0.3 * np.array([p.t_s for p in late]), atol=1e-4)
 
 
+def test_without_windows_propagation_goes_on_in_bounded_memory_and_a_late_window_rebases_as_ever():
+    """One window, then 40 s of samples without one (a stream that keeps resetting): the poses
+    go on along the last velocity, the samples kept to re-propagate stay within twice
+    ``KEEP_S``, and a window at the end re-bases the track exactly as with them all kept."""
+    from edge.tracking import highrate
+
+    samples = drive(42, yaw_rate_radps=0.1)
+    windows = Tracker(ScriptedModel(SPEC, nav_velocity(samples, [0.5] * 42))).push(samples)
+    kept_all = HighRateOdometry(50.0, RATE)
+    kept_all._keep = 10**9
+    bounded = HighRateOdometry(50.0, RATE)
+    tracks = []
+    for odometry in (kept_all, bounded):
+        poses = highrate_track(odometry, samples[: 41 * SPEC.window], windows[:1])
+        longest = len(odometry._since_t)
+        odometry.on_window(windows[40])  # ends 40 s later, within the last KEEP_S of samples
+        poses += odometry.push(samples[41 * SPEC.window :])
+        tracks.append((np.array([(p.t_s, p.state.x_m, p.state.y_m) for p in poses]), longest))
+    (full, full_longest), (folded, folded_longest) = tracks
+    assert full_longest > 40 * RATE - 1 and folded_longest <= 2 * highrate.KEEP_S * RATE
+    np.testing.assert_allclose(folded, full, atol=1e-9)
+
+
 def test_a_new_windows_correction_fades_in_without_a_jump():
     samples = drive(5)
     # the robot slows from 1.0 to 0.5 m/s in window 2: the propagation overshoots until window 2 arrives

@@ -15,6 +15,10 @@ at once (a jump) but faded out linearly over ``blend_s``: the emitted pose is th
 propagation plus what is left of the correction. ``largest_step_m`` is the largest change
 of the correction between two emitted poses.
 
+Without windows (a stream that keeps resetting, a stalled step), propagation goes on, and
+the samples kept to re-propagate are folded into the base once more than ``KEEP_S`` of
+them pile up: no window can end that far back, and memory stays bounded.
+
 Conventions as ``edge.tracking.trajectory``: navigation frame, metres, radians, device time in s;
 twist in the body frame (forward, lateral).
 """
@@ -31,6 +35,7 @@ from edge.tracking.uncertainty import Extent, extent_of_one
 from firmware_io.rotations import quat_rotate, rotate_planar, rotate_planar_one
 
 VELOCITY_AVERAGE_S = 0.1
+KEEP_S = 5.0  # of samples since the last window; the oldest half is folded into the base beyond twice that
 
 
 @dataclass(frozen=True)
@@ -65,6 +70,7 @@ class HighRateOdometry:
     def __init__(self, rate_hz: float, sample_rate_hz: float, blend_s: float = 0.5,
                  mount_quat_bs: np.ndarray = IDENTITY_QUAT) -> None:
         self.every = max(1, int(round(sample_rate_hz / rate_hz)))
+        self._keep = max(1, int(KEEP_S * sample_rate_hz))
         self.blend_s = blend_s
         self.mount_quat_bs = np.asarray(mount_quat_bs, dtype=np.float64)
         self._mounted = not np.array_equal(self.mount_quat_bs, IDENTITY_QUAT)
@@ -129,7 +135,17 @@ class HighRateOdometry:
             if self._count % self.every == 0:
                 poses.append(self._emit(arrival[k], gyro[k], x, y))
         self._pos = (x, y)
+        if len(self._since_t) > 2 * self._keep:
+            self._fold(len(self._since_t) - self._keep)
         return poses
+
+    def _fold(self, n: int) -> None:
+        """The oldest ``n`` samples since the base become the base: propagated once more, dropped."""
+        dt = np.diff(np.asarray([self._base_t] + self._since_t[:n]))
+        steps = np.sum(rotate_planar(self._vel_body, np.asarray(self._since_yaw[:n])) * dt[:, None], axis=0)
+        self._base_t = self._since_t[n - 1]
+        self._base_pos = (self._base_pos[0] + float(steps[0]), self._base_pos[1] + float(steps[1]))
+        del self._since_t[:n], self._since_yaw[:n]
 
     def on_window(self, result: WindowResult) -> None:
         """Re-base on the window's pose at its last sample; the correction fades from here."""

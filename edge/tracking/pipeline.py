@@ -197,8 +197,10 @@ class Tracker:
         self._filter = PlanarFilter(noise_for(covariance), self.spec.window) if direction == "fused" else None
         self._rest = RestDetector()
 
-    def reset(self, reason: str) -> int:
-        """Drop the partial window and start the stream afresh (the pose carries on)."""
+    def reset(self, reason: str, detail: str = "") -> int:
+        """Drop the partial window and start the stream afresh (the pose carries on).
+        ``reason`` is a kind, counted in ``resets_by_reason`` (a bounded set of keys); the log
+        says ``detail`` where given."""
         self._complete_in_flight()  # the state it leaves is the one reset
         dropped = self._windows.drop()
         self.stats.partial_dropped += dropped
@@ -210,7 +212,7 @@ class Tracker:
         self._flags.add("state_reset")
         self.stats.state_resets += 1
         self.stats.resets_by_reason[reason] = self.stats.resets_by_reason.get(reason, 0) + 1
-        log.info("stream reset (%s): dropped %d samples of the partial window", reason, dropped)
+        log.info("stream reset (%s): dropped %d samples of the partial window", detail or reason, dropped)
         return dropped
 
     def recheck(self, reason: str) -> None:
@@ -285,7 +287,10 @@ class Tracker:
                 yield _fill(prev, samples[i], missing, self.spec.rate_hz)
             else:
                 self.stats.last_gap_s = float(dt[i])
-                self.reset("time went backwards" if dt[i] < 0 else f"gap of {dt[i]:.3f} s")
+                if dt[i] < 0:
+                    self.reset("time went backwards")
+                else:
+                    self.reset("gap", f"gap of {dt[i]:.3f} s")
         self.stats.samples += len(samples)
         if len(samples):
             self._last = samples[-1].copy()
