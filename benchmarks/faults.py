@@ -22,7 +22,9 @@ the last run's).
 Goals (issue 11): 0 crashes and 0 unparsable lines in every case; poses keep flowing with
 the disk full; a silent device streaming again within 3 s; first pose at most 1.5 s after
 a device returns; no overrun at 10x; RSS growth under 2 MB over the soak. Issue 30: every
-lost byte counted (the emulator's = the daemon's, within one frame) beside two hogs at 8x.
+lost byte counted (the emulator's = the daemon's, within one frame) beside two hogs at 8x;
+at 20x beside a busy core the reader keeps up (no overrun) and a loop behind sheds its extras
+(``load``) rather than queueing seconds.
 """
 from __future__ import annotations
 
@@ -87,6 +89,7 @@ def cases(duration_s: float) -> list[Case]:
         Case("full-disk", full_disk=True),
         Case("lost-8x-2hogs", speed="8", hogs=2, repeat=30),  # an hour of device time in 7.5 minutes
         Case("lost-8x-2hogs-paused", speed="8", hogs=2, pause_s=2.0),
+        Case("20x-1hog", speed="20", hogs=1, repeat=10),  # the reader keeps up beside a busy core; behind, the loop sheds
     ]
 
 
@@ -185,6 +188,7 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
         "windows_published": last.get("windows"), "windows_possible": int(round(duration_s)),
         "poses_received": len(poses), "state_resets": last.get("pipeline", {}).get("state_resets"),
         "overrun_bytes": last.get("serial", {}).get("overrun_bytes"), "stalls": last.get("serial", {}).get("stalls"),
+        "load": last.get("load"), "max_queued_bytes": max((s.get("serial", {}).get("queued_bytes") or 0 for s in statuses), default=None),
         "records_dropped": last.get("records", {}).get("records_dropped"), "record_write_errors": last.get("records", {}).get("write_errors"),
         "unparsable_record_lines": unparsable_lines(log_dir),
         "records_mb": round(sum(p.stat().st_size for p in log_dir.iterdir() if p.is_file() and p.name != "filler") / 2**20, 2),

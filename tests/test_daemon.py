@@ -432,3 +432,54 @@ def test_another_device_after_a_reconnect_is_checked_as_at_start(tmp_path, tiny_
     else:
         assert daemon.returncode == 3, log_text
         assert "stream does not match the bundle: the IMU streams at 100 Hz but the bundle expects 200 Hz" in log_text
+
+
+def test_a_loop_behind_its_stream_sheds_the_extras_but_not_the_windows(tiny_bundle, caplog):
+    """Bytes that arrived 2 s before the loop decodes them: the 50 Hz odometry's poses and the
+    IMU samples are skipped (counted, logged), the windows go out; bytes on time again (within
+    0.1 s) end the episode."""
+    from conftest import synthetic_recording
+    from edge.offline.profile import FreeModel
+    from edge.service.tracking_loop import TrackingLoop
+    from edge.tracking.highrate import HighRateOdometry
+    from edge.tracking.pipeline import Tracker
+    from edge.transport.sink import Sink
+    from firmware_io.protocol import encode_imusol_frames
+    from firmware_io.recording import to_samples
+
+    class Counting(Sink):
+        def __init__(self) -> None:
+            self.counts = {"window": 0, "odometry": 0, "imu": 0}
+
+        def window(self, result, stamp_ns):
+            self.counts["window"] += 1
+
+        def odometry(self, pose, stamp_ns):
+            self.counts["odometry"] += 1
+
+        def imu(self, samples, stamps_ns):
+            self.counts["imu"] += 1
+
+    bundle = load_bundle(tiny_bundle)
+    recording = synthetic_recording(seconds=6.0, magnetometer=bundle.features.magnetometer)
+    data = encode_imusol_frames(to_samples(recording), np.rint(recording.t_s * 1000).astype(np.int64))
+    sink = Counting()
+    loop = TrackingLoop(Tracker(FreeModel(bundle.features)), [sink], odometry=HighRateOdometry(50, bundle.rate_hz))
+    seen = []
+    with caplog.at_level("WARNING", logger="neurit-edge"):
+        for second, late_s in enumerate([0.0, 0.0, 2.0, 2.0, 0.0, 0.0]):
+            for tenth in range(10):
+                frames = data[(second * 200 + tenth * 20) * 82 : (second * 200 + tenth * 20 + 20) * 82]
+                loop.emit(loop.decode(frames, time.monotonic() - late_s) + loop.poll())
+            seen.append(dict(sink.counts))
+    loop.finish()
+    odometry_per_second = np.diff([0] + [c["odometry"] for c in seen])
+    imu_per_second = np.diff([0] + [c["imu"] for c in seen])
+    assert list(odometry_per_second[[1, 4, 5]]) == [50, 50, 50] and list(odometry_per_second[[2, 3]]) == [0, 0]
+    assert list(imu_per_second) == [10, 10, 0, 0, 10, 10]
+    assert sink.counts["window"] == 6
+    load = loop.counters()["load"]
+    assert load == {"shedding": False, "episodes": 1, "odometry_shed": 100, "imu_batches_shed": 20, "lag_s_max": load["lag_s_max"]}
+    assert 2.0 <= load["lag_s_max"] < 3.0
+    warned = " ".join(r.getMessage() for r in caplog.records)
+    assert "behind the stream by 2.0 s" in warned and "caught up with the stream: 100 odometry poses and 20 IMU batches" in warned

@@ -8,6 +8,7 @@ and the signals. ``neurit-edge profile`` runs the same object on a recording's b
 """
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 
@@ -21,6 +22,8 @@ from edge.tracking.pipeline import Tracker, TrackerFeed, WindowResult, valid_sam
 from edge.transport.publish import Status
 from edge.transport.sink import Sink
 from firmware_io.decoder import StreamDecoder
+
+log = logging.getLogger("neurit-edge")
 
 
 class CpuPerWindow:
@@ -72,11 +75,42 @@ class LatencyWindow:
         return {"p50": round(float(p50), 3), "p99": round(float(p99), 3), "max": round(float(ordered[n - 1]), 3)}
 
 
+class LoadShedding:
+    """Whether the loop is behind the stream, by how old the bytes it decodes are: over
+    ``behind_s`` it sheds the extras (the 50 Hz odometry's poses and the IMU samples to
+    their sinks; windows, statuses and records go on) until it is back within ``caught_up_s``,
+    so that a backlog drains instead of growing into seconds of latency."""
+
+    def __init__(self, behind_s: float = 0.5, caught_up_s: float = 0.1) -> None:
+        self.behind_s, self.caught_up_s = behind_s, caught_up_s
+        self.shedding = False
+        self.episodes = 0
+        self.odometry_shed = 0
+        self.imu_batches_shed = 0
+        self.lag_s_max = 0.0
+
+    def observe(self, lag_s: float) -> bool:
+        """Whether to shed the extras of bytes that arrived ``lag_s`` ago."""
+        self.lag_s_max = max(self.lag_s_max, lag_s)
+        if not self.shedding and lag_s > self.behind_s:
+            self.shedding, self.episodes = True, self.episodes + 1
+            log.warning("behind the stream by %.1f s: the 50 Hz odometry and IMU samples are skipped until it catches up", lag_s)
+        elif self.shedding and lag_s < self.caught_up_s:
+            self.shedding = False
+            log.warning("caught up with the stream: %d odometry poses and %d IMU batches were skipped", self.odometry_shed,
+                        self.imu_batches_shed)
+        return self.shedding
+
+    def counters(self) -> dict:
+        return {"shedding": self.shedding, "episodes": self.episodes, "odometry_shed": self.odometry_shed,
+                "imu_batches_shed": self.imu_batches_shed, "lag_s_max": round(self.lag_s_max, 3)}
+
+
 class TrackingLoop:
     """Bytes in, every sink fed. ``sinks`` are closed in reverse order by ``close``;
     ``records`` (one of them, if any) also takes a telemetry line per window, with ``power``
     read into it; ``on_frames`` is called when a batch decoded frames (the serial reader's
-    stall detection)."""
+    stall detection). Behind the stream, it sheds the extras (``LoadShedding``)."""
 
     def __init__(self, tracker: Tracker, sinks: list[Sink], records: Records | None = None,
                  odometry: HighRateOdometry | None = None, power: PowerSource | None = None,
@@ -100,6 +134,7 @@ class TrackingLoop:
         self.odom_stamp_ms = LatencyWindow(size=30_000)
         self.windows = 0
         self.cpu = CpuPerWindow(tracker.model)
+        self.load = LoadShedding()
 
     def samples_due(self) -> int:
         """Samples until the next one that completes something: a window, or a pose due."""
@@ -117,10 +152,16 @@ class TrackingLoop:
         # what goes out at once; the Tracker drops and counts the rest
         usable = samples[valid_samples(samples, self.tracker.spec.magnetometer)]
         self.stamps.observe(usable["t_s"], usable["host_t_s"])
+        shed = self.load.observe(time.monotonic() - arrived_s)
         if self.odometry is not None:
             for pose in self.odometry.push(usable):
-                self._odometry(pose)
-        if len(usable) and self._imu_sinks:
+                if shed:
+                    self.load.odometry_shed += 1
+                else:
+                    self._odometry(pose)
+        if shed and len(usable) and self._imu_sinks:
+            self.load.imu_batches_shed += 1
+        elif len(usable) and self._imu_sinks:
             stamps = self.stamps.stamp_ns(usable["t_s"])
             for sink in self._imu_sinks:
                 sink.imu(usable, stamps)
@@ -171,6 +212,7 @@ class TrackingLoop:
                         "frames_rejected": d.frames_rejected},
             "pipeline": {"gaps_filled": p.gaps_filled, "samples_filled": p.samples_filled, "state_resets": p.state_resets,
                          "partial_dropped": p.partial_dropped, "invalid_dropped": p.invalid_dropped, "nonfinite_steps": p.nonfinite_steps},
+            "load": self.load.counters(),
             "cpu_ms_per_window": self.cpu.summary(self.windows),
             "latency_ms": {"model": self.model_ms.percentiles(), "end_to_end": self.e2e_ms.percentiles(),
                            "odometry": self.odom_ms.percentiles(), "odometry_from_stamp": self.odom_stamp_ms.percentiles()},

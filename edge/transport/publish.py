@@ -265,6 +265,7 @@ class Status:
     # daemon before it still reads as neurit.status/1
     open_files: dict | None = None
     robot_id: dict | None = None  # id, also_claimed_by (other sessions claiming it), checks; optional likewise
+    load: dict | None = None  # shedding, episodes, odometry_shed, imu_batches_shed, lag_s_max; optional likewise
 
     @classmethod
     def from_message(cls, message: dict) -> "Status":
