@@ -13,6 +13,7 @@ import pytest
 import zenoh
 
 from conftest import free_port, wait_for
+from deploy.certificates import make_ca, make_certificate
 from edge.offline.harness import Harness
 from edge.transport.publish import POSE_SCHEMA, encode, zenoh_config
 
@@ -21,35 +22,17 @@ pytestmark = pytest.mark.e2e
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 
 
-def openssl(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
-
-
-def make_ca(directory: Path, name: str) -> None:
-    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", f"/CN={name}",
-            "-keyout", f"{name}.key", "-out", f"{name}.pem", cwd=directory)
-
-
-def make_cert(directory: Path, name: str, ca: str, host: str = "localhost", common_name: str | None = None) -> None:
-    openssl("req", "-newkey", "rsa:2048", "-nodes", "-subj", f"/CN={common_name or host}", "-keyout", f"{name}.key", "-out", f"{name}.csr",
-            "-addext", f"subjectAltName=DNS:{host}", cwd=directory)
-    (directory / f"{name}.ext").write_text(f"subjectAltName=DNS:{host}\n")
-    openssl("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial", "-days", "2",
-            "-extfile", f"{name}.ext", "-out", f"{name}.pem", cwd=directory)
-
-
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory) -> Path:
     """The fleet's CA with a daemon and a client certificate, and a stranger's CA and certificate."""
     directory = tmp_path_factory.mktemp("pki")
     make_ca(directory, "ca")
-    make_cert(directory, "daemon", "ca")
-    make_cert(directory, "client", "ca")
-    make_ca(directory, "other-ca")
-    make_cert(directory, "stranger", "other-ca")
-    for robot in ("r1", "r2"):  # the fleet example's: CN = robot id, subjectAltName = the host
-        make_cert(directory, robot, "ca", common_name=robot)
-    make_cert(directory, "operator", "ca", common_name="operator")
+    make_certificate(directory, "daemon", "localhost", "localhost")
+    make_certificate(directory, "client", "localhost", "localhost")
+    make_ca(directory, "other-ca", common_name="stranger-ca")
+    make_certificate(directory, "stranger", "localhost", "localhost", ca="other-ca")
+    for name in ("r1", "r2", "operator"):  # the fleet example's: CN = robot id (or the client's name), subjectAltName = the host
+        make_certificate(directory, name, name, "localhost")
     return directory
 
 
@@ -194,3 +177,25 @@ def test_with_the_fleet_example_a_robots_certificate_puts_only_under_its_own_id(
             for sub in subs:
                 sub.undeclare()
     assert not [m for m in received if m.get("source") == "forger"]
+
+
+def test_the_certificates_tool_makes_a_fleet_whose_names_are_the_robot_ids(tmp_path):
+    """``python -m deploy.certificates`` makes the CA once and a certificate per robot (CN = its
+    id) and client, keys private; a second run keeps the CA; bad names are one-line errors."""
+    import sys
+
+    run = [sys.executable, "-m", "deploy.certificates", "--out", str(tmp_path)]
+    done = subprocess.run(run + ["--robot", "robot1=localhost", "--client", "operator"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    ca = (tmp_path / "ca.pem").read_bytes()
+    subject = subprocess.run(["openssl", "x509", "-in", str(tmp_path / "robot1.pem"), "-noout", "-subject", "-ext", "subjectAltName"],
+                             capture_output=True, text=True, check=True).stdout
+    assert "CN=robot1" in subject.replace(" ", "") and "DNS:localhost" in subject
+    verified = subprocess.run(["openssl", "verify", "-CAfile", str(tmp_path / "ca.pem"), str(tmp_path / "operator.pem")],
+                              capture_output=True, text=True)
+    assert verified.returncode == 0, verified.stderr
+    assert all((tmp_path / f"{n}.key").stat().st_mode & 0o077 == 0 for n in ("ca", "robot1", "operator"))
+    again = subprocess.run(run + ["--robot", "robot2"], capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0 and (tmp_path / "ca.pem").read_bytes() == ca
+    bad = subprocess.run(run + ["--robot", "../x"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "expected NAME or NAME=HOST" in bad.stderr and "Traceback" not in bad.stderr
