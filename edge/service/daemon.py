@@ -58,6 +58,10 @@ BATCH_S = 0.5
 # times slower (cold caches, low clocks), so the loop wakes only for work: bytes, a finished
 # step, a query, a signal, a status.
 IDLE_WAKE_S = 1.0
+# The serial reader's queue, in seconds of the nominal stream (2 MB at 200 Hz): a loop behind
+# sheds its extras to catch up (TrackingLoop's LoadShedding), and poses minutes late are of
+# no use to a robot, while each queued megabyte stays in the heap, fragmented, once drained.
+QUEUE_S = 120.0
 OPEN_FILES_WARN = 0.9  # of the limit, in use
 
 
@@ -112,8 +116,9 @@ class Daemon:
         link = SerialLink(cfg.serial.port, baud=cfg.serial.baud, stop=self.stop)
         configurator = DeviceConfigurator(link)
         batch_s = min(BATCH_S, cfg.serial.stall_s / 2)
+        bytes_per_s = IMUSOL_FRAME_LEN * self.bundle.rate_hz
         reader = SerialReader(link, stall_s=cfg.serial.stall_s, restart=self._restarter(configurator) if cfg.serial.restart_stalled else None,
-                              hold_s=batch_s, bytes_per_s=IMUSOL_FRAME_LEN * self.bundle.rate_hz,
+                              hold_s=batch_s, bytes_per_s=bytes_per_s, max_queued_bytes=int(QUEUE_S * bytes_per_s),
                               reopened=(lambda _link: configurator.configure(rate_hz=cfg.serial.rate_hz)) if cfg.serial.configure else None)
         self._wake = reader.wake
         # The loop sleeps in the reader's queue; a finished step or a pose query wakes it there.
