@@ -262,3 +262,17 @@ def test_watch_is_a_client_by_default_and_waits_for_the_daemon_it_connects_to():
     refused = subprocess.run([sys.executable, "-m", "edge.cli", "watch", "--zenoh-mode", "client", "--listen", endpoint],
                              capture_output=True, text=True, timeout=60)
     assert refused.returncode == 2 and "a Zenoh client cannot listen" in refused.stderr and "Traceback" not in refused.stderr
+
+
+def test_a_flood_of_invented_robot_ids_is_hidden_beyond_the_ids_a_watcher_asks_about():
+    """Each new robot id costs a question and a queue; past MAX_ROBOTS of them, messages for
+    yet another id are hidden at once, so a flood of ids cannot grow the watcher without bound."""
+    from edge.transport.attribution import MAX_ROBOTS, Attribution
+
+    with zenoh.open(zenoh_config("peer", [], [], False)) as session:
+        attribution = Attribution(session)
+        for k in range(MAX_ROBOTS + 50):
+            assert attribution.offer(pose(f"r{k}", 1, "forger"), time.monotonic()) == []
+        assert len(attribution._asked_at) == MAX_ROBOTS  # no question about the last 50
+        wait_for(lambda: (attribution.poll(time.monotonic()), sum(attribution.hidden.values()) == MAX_ROBOTS + 50)[1], 30,
+                 "the unanswered questions to hide the rest")

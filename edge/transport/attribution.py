@@ -31,6 +31,7 @@ log = logging.getLogger("neurit-edge")
 CLAIM_QUERY_S = 2.0
 RECHECK_S = 2.0
 MAX_WAITING = 256  # messages per robot held for a claim's answer; beyond, hidden
+MAX_ROBOTS = 256  # robot ids asked about; messages for more (a flood of invented ids) are hidden
 
 
 class Attribution:
@@ -57,6 +58,9 @@ class Attribution:
         robot, source = message["robot"], message.get("source")
         if isinstance(source, str) and source in self.claimants.get(robot, ()):
             return shown + [message]
+        if robot not in self._asked_at and len(self._asked_at) >= MAX_ROBOTS:
+            self._hide(message)
+            return shown
         waiting = self._waiting.setdefault(robot, [])
         if len(waiting) < MAX_WAITING:
             waiting.append((now_s, message))
@@ -110,7 +114,8 @@ class Attribution:
             self.conflicts += 1
             log.warning("conflict: robot %s is claimed by %d sessions at once (%s): two daemons share the id, "
                         "or someone else answers for it", robot, len(claimants), ", ".join(sorted(claimants)))
-        elif not claimants:
+        elif not claimants and (robot, "") not in self._warned and len(self._warned) < 100:
+            self._warned.add((robot, ""))
             log.warning("no daemon claims robot id %s: its messages are hidden", robot)
 
     def _hide(self, message: dict) -> None:
