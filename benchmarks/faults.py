@@ -21,7 +21,7 @@ the last run's).
 
 Goals (issue 11): 0 crashes and 0 unparsable lines in every case; poses keep flowing with
 the disk full; a silent device streaming again within 3 s; first pose at most 1.5 s after
-a device returns; no overrun at 10x; RSS growth under 2 MB over the soak. Issue 30: every
+a device returns; no overrun at 10x; RSS growth under 2 MB over the soak (issue 30: also over 2 hours beside a busy core). Issue 30: every
 lost byte counted (the emulator's = the daemon's, within one frame) beside two hogs at 8x;
 at 20x beside a busy core the reader keeps up (no overrun) and a loop behind sheds its extras
 (``load``) rather than queueing seconds.
@@ -90,6 +90,7 @@ def cases(duration_s: float) -> list[Case]:
         Case("lost-8x-2hogs", speed="8", hogs=2, repeat=30),  # an hour of device time in 7.5 minutes
         Case("lost-8x-2hogs-paused", speed="8", hogs=2, pause_s=2.0),
         Case("20x-1hog", speed="20", hogs=1, repeat=10),  # the reader keeps up beside a busy core; behind, the loop sheds
+        Case("soak-2h-1hog", speed="20", hogs=1, repeat=round(2 * 3600 / duration_s)),  # memory beside a busy core
     ]
 
 
