@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from firmware_io.device_class import ACC_NOISE_DENSITY_UG_RTHZ, GYRO_NOISE_DENSITY_DPS_RTHZ
 from firmware_io.rotations import quat_conjugate, quat_from_euler, quat_multiply, quat_rotate
 from firmware_io.schema import STANDARD_GRAVITY_MPS2
 from sim.body import BodyKinematics
@@ -24,13 +25,13 @@ from sim.noise import gauss_markov
 @dataclass(frozen=True)
 class ImuSpec:
     rate_hz: float = 200.0
-    acc_noise_density_ug_rthz: float = 100.0
+    acc_noise_density_ug_rthz: float = ACC_NOISE_DENSITY_UG_RTHZ
     acc_turn_on_bias_mg: float = 5.0  # 1-sigma per axis, per power-up
     acc_bias_instability_mg: float = 0.1  # Gauss-Markov sigma
     acc_bias_correlation_s: float = 300.0
     acc_scale_error_pct: float = 0.3  # 1-sigma per axis
     acc_misalignment_deg: float = 0.05
-    gyro_noise_density_dps_rthz: float = 0.008
+    gyro_noise_density_dps_rthz: float = GYRO_NOISE_DENSITY_DPS_RTHZ
     gyro_turn_on_bias_dps: float = 0.02
     gyro_bias_instability_dph: float = 10.0
     gyro_bias_correlation_s: float = 100.0

@@ -165,7 +165,13 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
         assert sample["header"]["frame_id"] == "imu_link"
         q = sample["orientation"]
         assert math.isclose(math.sqrt(q["w"] ** 2 + q["x"] ** 2 + q["y"] ** 2 + q["z"] ** 2), 1.0, abs_tol=1e-5)
-        assert sample["orientation_covariance"][0] > 0 and sample["angular_velocity_covariance"] == [0.0] * 9
+        assert sample["orientation_covariance"][0] > 0
+        # the device class's white noise at 200 Hz, not zeros ("known exactly"): 0.008 deg/s/rtHz, 100 ug/rtHz
+        gyro_var, acc_var = np.diag(np.reshape(sample["angular_velocity_covariance"], (3, 3))), \
+            np.diag(np.reshape(sample["linear_acceleration_covariance"], (3, 3)))
+        np.testing.assert_allclose(gyro_var, math.radians(0.008) ** 2 * 100, rtol=1e-9)
+        np.testing.assert_allclose(acc_var, (100e-6 * 9.80665) ** 2 * 100, rtol=1e-9)
+        assert np.count_nonzero(sample["angular_velocity_covariance"]) == np.count_nonzero(sample["linear_acceleration_covariance"]) == 3
 
     # The same run recorded as MCAP, finished cleanly at SIGTERM: what went out is what was recorded.
     from test_mcap import read_mcap

@@ -48,8 +48,9 @@ class McapRecorder(OdometrySink):
     files; ``window_odometry`` as ``Ros2Bridge``'s."""
 
     def __init__(self, path: Path, names: Ros2Config, covariance: CovarianceModel, magnetometer: bool,
-                 max_bytes: int, keep: int, window_odometry: bool = True) -> None:
+                 max_bytes: int, keep: int, window_odometry: bool = True, rate_hz: float = 200.0) -> None:
         self.path = Path(path)
+        self.rate_hz = rate_hz  # the device's, for the IMU messages' noise
         self.window_odometry = window_odometry
         self.names, self.covariance, self.magnetometer = names, covariance, magnetometer
         self.max_bytes, self.keep = max_bytes, keep  # per segment, and how many segments stay
@@ -70,7 +71,7 @@ class McapRecorder(OdometrySink):
 
     def imu(self, samples: np.ndarray, stamps_ns: np.ndarray) -> None:
         for sample, stamp in zip(samples, stamps_ns):
-            self._add(IMU, imu_message(sample, int(stamp), self.names.imu_frame, self.magnetometer), int(stamp))
+            self._add(IMU, imu_message(sample, int(stamp), self.names.imu_frame, self.magnetometer, self.rate_hz), int(stamp))
 
     def odometry_state(self, state: OdometryState, stamp_ns: int) -> None:
         n = self.names

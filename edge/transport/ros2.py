@@ -32,15 +32,17 @@ IMU's angular rate turned into the body frame. Covariances come from the bundle'
 model (``edge.tracking.uncertainty``); what the odometry does not estimate (z, roll, pitch and their
 rates) has variance ``UNOBSERVED_VARIANCE``. The IMU message is the device's own: its frame,
 its orientation (``orientation_covariance`` from the device class, ``-1`` in element 0 when
-the stream has no orientation), rates and specific force in SI units (REP 145), and
-covariance zeros ("unknown", the message's convention) for rates and accelerations.
+the stream has no orientation), rates and specific force in SI units (REP 145), their
+covariances the device class's white noise at the sample rate (``firmware_io.device_class``).
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import math
 import struct
+
 import numpy as np
 import zenoh
 from rosbags.typesys import Stores, get_typestore
@@ -50,6 +52,7 @@ from edge.tracking.pipeline import WindowResult
 from edge.transport.ros_names import Ros2Config, fully_qualified, mangle
 from edge.transport.sink import Sink
 from edge.tracking.uncertainty import CovarianceModel
+from firmware_io.device_class import ORIENTATION_STD_RAD, acc_variance_m2ps4, gyro_variance_rad2ps2
 
 log = logging.getLogger(__name__)
 
@@ -68,10 +71,6 @@ RELIABLE, VOLATILE, KEEP_LAST = 1, 2, 1
 PUBLISHED_DEPTH = {ODOMETRY: 10, TF_MESSAGE: 100, IMU: 10, DIAGNOSTICS: 10}
 _INFINITE = {"sec": 9223372036, "nsec": 854775807}  # RMW_DURATION_INFINITE
 
-# The CH110's class (HiPNUC datasheet, dynamic accuracy): roll and pitch 0.8 deg, heading
-# 2 deg with the magnetometer; without one the heading drifts without bound.
-ORIENTATION_STD_RAD = {"roll": math.radians(0.8), "pitch": math.radians(0.8), "yaw_9axis": math.radians(2.0),
-                       "yaw_6axis": math.radians(30.0)}
 
 _T = TYPESTORE.types
 
@@ -222,8 +221,9 @@ def tf_message(state: OdometryState, time_ns: int, odom_frame: str, base_frame: 
     return _T[TF_MESSAGE](transforms=[stamped])
 
 
-def imu_message(sample: np.void, time_ns: int, frame_id: str, magnetometer: bool):
-    """One sample of the device as ``sensor_msgs/msg/Imu`` in its own frame (REP 145)."""
+def imu_message(sample: np.void, time_ns: int, frame_id: str, magnetometer: bool, rate_hz: float = 200.0):
+    """One sample of the device as ``sensor_msgs/msg/Imu`` in its own frame (REP 145), the
+    rates' and specific force's covariances those of the device class at ``rate_hz``."""
     q = np.asarray(sample["quat_wxyz"], dtype=np.float64)
     if np.isfinite(q).all():
         yaw_std = ORIENTATION_STD_RAD["yaw_9axis" if magnetometer else "yaw_6axis"]
@@ -234,8 +234,14 @@ def imu_message(sample: np.void, time_ns: int, frame_id: str, magnetometer: bool
         orientation_cov = np.zeros(9)
         orientation_cov[0] = -1.0
     return _T[IMU](header=_header(time_ns, frame_id), orientation=orientation, orientation_covariance=orientation_cov,
-                   angular_velocity=_vector(sample["gyro_radps"]), angular_velocity_covariance=np.zeros(9),
-                   linear_acceleration=_vector(sample["acc_mps2"]), linear_acceleration_covariance=np.zeros(9))
+                   angular_velocity=_vector(sample["gyro_radps"]), angular_velocity_covariance=_imu_noise(rate_hz)[0],
+                   linear_acceleration=_vector(sample["acc_mps2"]), linear_acceleration_covariance=_imu_noise(rate_hz)[1])
+
+
+@functools.lru_cache(maxsize=8)
+def _imu_noise(rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """The gyroscope's and accelerometer's covariance matrices (row-major 9) at ``rate_hz``."""
+    return (np.diag([gyro_variance_rad2ps2(rate_hz)] * 3).reshape(9), np.diag([acc_variance_m2ps4(rate_hz)] * 3).reshape(9))
 
 
 class _RosPublisher:
@@ -285,10 +291,11 @@ class Ros2Bridge(OdometrySink):
     """The daemon's poses (and, if asked, its IMU samples) as a ROS 2 node on a Zenoh session."""
 
     def __init__(self, session: zenoh.Session, config: Ros2Config, covariance: CovarianceModel, magnetometer: bool = True,
-                 window_odometry: bool = True) -> None:
+                 window_odometry: bool = True, rate_hz: float = 200.0) -> None:
         """``window_odometry``: each window's last pose as odometry; off where high-rate
-        odometry publishes the poses between windows instead."""
+        odometry publishes the poses between windows instead. ``rate_hz``: the device's."""
         self.config = config
+        self.rate_hz = rate_hz
         self.window_odometry = window_odometry
         self.covariance = covariance
         self.magnetometer = magnetometer
@@ -312,7 +319,7 @@ class Ros2Bridge(OdometrySink):
         if self.imu_publisher is None:
             return
         for sample, stamp in zip(samples, stamps_ns):
-            self.imu_publisher.put(imu_message(sample, int(stamp), self.config.imu_frame, self.magnetometer), int(stamp))
+            self.imu_publisher.put(imu_message(sample, int(stamp), self.config.imu_frame, self.magnetometer, self.rate_hz), int(stamp))
 
     def close(self) -> None:
         for publisher in self.publishers:
