@@ -20,13 +20,14 @@ lost arrives, fails its CRC and is skipped). A device, a pty or a reader that dr
 rest of a write loses exactly that many.
 
 A CRC-valid frame gives a sample only when its packets are ones this decoder knows and
-carry the accelerometer and gyroscope; other frames (another HiPNUC product's 0x81, 0x83
-or 0x92, a truncated 0x91) are skipped and counted in ``frames_rejected``.
+carry the accelerometer and gyroscope (0x91, HI81's IMU fields, the legacy packets);
+other frames (HI83 or HI92, a truncated 0x91) are skipped and counted in
+``frames_rejected``, and by their first tag in ``rejected_tags``.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -72,8 +73,9 @@ class DecoderStats:
     time_wraps: int = 0
     time_resets: int = 0
     time_jumps: int = 0
+    rejected_tags: dict[int, int] = field(default_factory=dict)  # a rejected frame's first tag -> frames
 
-    def as_dict(self) -> dict[str, int]:
+    def as_dict(self) -> dict[str, int | dict[int, int]]:
         return asdict(self)
 
 
@@ -245,6 +247,7 @@ class StreamDecoder:
             self.stats.unknown_tags = self._counts.unknown_tags
             self.stats.truncated_packets = self._counts.truncated_packets
             self.stats.frames_rejected = self._counts.frames_rejected
+            self.stats.rejected_tags = dict(self._counts.rejected_tags)
             frame_bytes = np.array([HEADER_LEN + len(p) for p in payloads], dtype=np.int64)
             skipped = np.array(payload_skipped, dtype=np.int64)
             block = (samples, time_ms, frame_bytes, skipped)
@@ -379,4 +382,5 @@ def _decode_accepted(raw: np.ndarray, starts: np.ndarray, lengths: np.ndarray, s
         stats.unknown_tags += counts.unknown_tags
         stats.truncated_packets += counts.truncated_packets
         stats.frames_rejected += counts.frames_rejected
+        stats.rejected_tags = dict(counts.rejected_tags)
     return samples[usable], time_ms[usable], usable

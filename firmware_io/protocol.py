@@ -12,7 +12,7 @@ from __future__ import annotations
 import binascii
 import math
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -42,6 +42,40 @@ assert IMUSOL_DTYPE.itemsize == 76
 IMUSOL_FRAME_LEN = HEADER_LEN + IMUSOL_DTYPE.itemsize  # 82 bytes on the wire
 
 _DEG = math.pi / 180.0
+
+# HI81, the INS packet of HiPNUC's newer firmware, fixed point (HiPNUC's decoder, hipnuc_dec.h):
+# a CH110 set to it (AT+SETPTL) sends it in place of 0x91. Only the IMU fields are read.
+TAG_HI81 = 0x81
+HI81_DTYPE = np.dtype(
+    [
+        ("tag", "u1"),
+        ("status", "<u2"),
+        ("ins_status", "u1"),
+        ("gps_week", "<u2"),
+        ("gps_tow_ms", "<u4"),  # GPS time of week; 0 without a fix
+        ("reserved", "<u2"),
+        ("gyro", "<i2", (3,)),  # x 0.001 rad/s
+        ("acc", "<i2", (3,)),  # x 0.0048828 m/s^2
+        ("mag", "<i2", (3,)),  # x 0.030517 uT
+        ("pressure", "<i2"),  # Pa - 100000
+        ("odometer", "<i2"),
+        ("temperature_c", "i1"),
+        ("utc", "u1", (5,)),
+        ("utc_ms", "<u2"),
+        ("rpy", "<i2", (2,)),
+        ("yaw", "<u2"),
+        ("quat", "<i2", (4,)),  # x 0.0001, w x y z
+        ("rest", "u1", (48,)),  # position, GNSS quality, velocity, ENU acceleration
+    ]
+)
+assert HI81_DTYPE.itemsize == 104
+_HI81_SCALE = {"gyro": 0.001, "acc": 0.0048828, "mag": 0.030517, "quat": 1e-4}
+PACKET_NAMES = {0x81: "HI81", 0x83: "HI83", 0x92: "HI92", 0x91: "HI91"}
+
+
+def packet_name(tag: int) -> str:
+    """HiPNUC's name of a packet tag (``HI83``), else the tag (``0x7f``)."""
+    return PACKET_NAMES.get(tag, f"0x{tag:02x}")
 
 # Legacy packets: tag -> (bytes after the tag, struct format, sample field, scale to SI).
 # 0xD0 and 0xD9 carry pitch, roll, yaw; the schema stores roll, pitch, yaw.
@@ -124,11 +158,13 @@ def encode_frame(payload: bytes) -> bytes:
 class PayloadCounts:
     """What the packet parser had to step over inside CRC-valid payloads: tags it does
     not know, packets cut short, and whole frames that gave no sample (``frames_rejected``:
-    another HiPNUC packet such as 0x81, 0x83 or 0x92, or no accelerometer and gyroscope)."""
+    another HiPNUC packet such as 0x83 or 0x92, or no accelerometer and gyroscope), by the
+    frame's first tag."""
 
     unknown_tags: int = 0
     truncated_packets: int = 0
     frames_rejected: int = 0
+    rejected_tags: dict[int, int] = field(default_factory=dict)  # first tag of each rejected frame -> frames
 
 
 def decode_payloads(payloads: list[bytes], counts: PayloadCounts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -157,6 +193,8 @@ def decode_payloads(payloads: list[bytes], counts: PayloadCounts) -> tuple[np.nd
     for i in np.flatnonzero(~imusol_only):
         time_ms[i] = _decode_mixed_payload(payloads[i], samples[i], counts)
         usable[i] = bool(np.isfinite(samples[i]["acc_mps2"]).all() and np.isfinite(samples[i]["gyro_radps"]).all())
+        if not usable[i] and payloads[i]:
+            counts.rejected_tags[payloads[i][0]] = counts.rejected_tags.get(payloads[i][0], 0) + 1
     counts.frames_rejected += int((~usable).sum())
     return samples, time_ms, usable
 
@@ -202,6 +240,13 @@ def _decode_mixed_payload(payload: bytes, sample: np.void, counts: PayloadCounts
                     sample[name] = one[0][name]
             pos += IMUSOL_DTYPE.itemsize
             continue
+        if tag == TAG_HI81:
+            if pos + HI81_DTYPE.itemsize > len(payload):
+                counts.truncated_packets += 1
+                break
+            time_ms = _fill_from_hi81(np.frombuffer(payload, HI81_DTYPE, count=1, offset=pos)[0], sample)
+            pos += HI81_DTYPE.itemsize
+            continue
         spec = _LEGACY_PACKETS.get(tag)
         if spec is None:
             counts.unknown_tags += 1
@@ -217,6 +262,22 @@ def _decode_mixed_payload(payload: bytes, sample: np.void, counts: PayloadCounts
         sample[field] = values[0] if len(values) == 1 else values
         pos += 1 + size
     return time_ms
+
+
+def _fill_from_hi81(packet: np.void, sample: np.void) -> int:
+    """An HI81 packet's IMU fields into ``sample`` (the Euler angles from its quaternion, as
+    0x91's convention has them); returns its GPS time of week in ms, or -1 without a fix."""
+    sample["status"] = packet["status"]
+    sample["temperature_c"] = packet["temperature_c"]
+    sample["pressure_pa"] = float(packet["pressure"]) + 100_000.0
+    sample["gyro_radps"] = packet["gyro"] * _HI81_SCALE["gyro"]
+    sample["acc_mps2"] = packet["acc"] * _HI81_SCALE["acc"]
+    sample["mag_uT"] = packet["mag"] * _HI81_SCALE["mag"]
+    quat = packet["quat"] * _HI81_SCALE["quat"]
+    sample["quat_wxyz"] = quat
+    sample["euler_rad"] = quat_to_euler(quat.astype(np.float64))
+    tow = int(packet["gps_tow_ms"])
+    return tow if tow else -1
 
 
 def encode_imusol_frames(

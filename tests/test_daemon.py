@@ -483,3 +483,23 @@ def test_a_loop_behind_its_stream_sheds_the_extras_but_not_the_windows(tiny_bund
     assert 2.0 <= load["lag_s_max"] < 3.0
     warned = " ".join(r.getMessage() for r in caplog.records)
     assert "behind the stream by 2.0 s" in warned and "caught up with the stream: 100 odometry poses and 20 IMU batches" in warned
+
+
+def test_frames_of_a_packet_the_decoder_does_not_read_are_named_once_with_the_fix(tiny_bundle, caplog):
+    """A device set to HI83 (or any packet without what tracking reads): status counts its
+    frames by packet name, and the log says once which packet it is and the command that
+    sets 0x91."""
+    from edge.offline.profile import FreeModel
+    from edge.service.tracking_loop import TrackingLoop
+    from edge.tracking.pipeline import Tracker
+    from firmware_io.protocol import encode_frame
+
+    loop = TrackingLoop(Tracker(FreeModel(load_bundle(tiny_bundle).features)), [])
+    hi83 = encode_frame(bytes([0x83]) + bytes(range(60)))
+    with caplog.at_level("WARNING", logger="neurit-edge"):
+        for _ in range(3):
+            loop.decode(hi83 * 5, time.monotonic())
+    assert loop.counters()["decoder"]["rejected_packets"] == {"HI83": 15}
+    named = [r.getMessage() for r in caplog.records if "carry no sample" in r.getMessage()]
+    assert named == ["the device sends HI83 frames (tag 0x83), which carry no sample this decoder reads: set it to 0x91 "
+                     "with `neurit-ch110 configure --port PORT --packets 91` (AT+SETPTL=91)"]

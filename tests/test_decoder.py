@@ -35,7 +35,8 @@ def assert_same_samples(a: np.ndarray, b: np.ndarray) -> None:
         np.testing.assert_array_equal(a[field], b[field])
 
 
-COMPARED = ("frames", "bytes_skipped", "crc_errors", "bad_lengths", "resyncs", "unknown_tags", "truncated_packets", "frames_rejected")
+COMPARED = ("frames", "bytes_skipped", "crc_errors", "bad_lengths", "resyncs", "unknown_tags", "truncated_packets", "frames_rejected",
+            "rejected_tags")
 
 
 def assert_same_stats(a, b) -> None:
@@ -262,5 +263,5 @@ def test_nested_and_torn_frames_decode_alike_in_bulk_and_in_a_stream(parts, cuts
     assert_same_samples(bulk, streamed)
     assert_same_stats(bulk_stats, stream_stats)
     for stats in (bulk_stats, stream_stats):
-        assert all(value >= 0 for value in stats.as_dict().values()), stats
+        assert all(value >= 0 for value in stats.as_dict().values() if isinstance(value, int)), stats
         assert stats.bytes_skipped <= len(data)

@@ -100,19 +100,35 @@ VECTOR_HI81 = bytes.fromhex(
 )
 
 
-@pytest.mark.parametrize("name,frame", [
-    ("HiPNUC's HI81 test vector", VECTOR_HI81),
-    ("an 0x83 packet", encode_frame(bytes([0x83]) + bytes(range(60)))),
-    ("an 0x92 packet", encode_frame(bytes([0x92]) + bytes(range(40)))),
-    ("a short 0x91 payload", encode_frame(VECTOR_91[6:50])),
+@pytest.mark.parametrize("name,frame,tag", [
+    ("an 0x83 packet", encode_frame(bytes([0x83]) + bytes(range(60))), 0x83),
+    ("an 0x92 packet", encode_frame(bytes([0x92]) + bytes(range(40))), 0x92),
+    ("a short 0x91 payload", encode_frame(VECTOR_91[6:50]), 0x91),
+    ("a short HI81 payload", encode_frame(VECTOR_HI81[6:80]), 0x81),
 ])
-def test_frames_of_other_packets_give_no_sample_in_either_decoder(name, frame):
+def test_frames_of_other_packets_give_no_sample_in_either_decoder(name, frame, tag):
     good = VECTOR_91
     data = good + frame + good
     for samples, stats in (decode_capture(data), stream(data)):
         assert stats.frames == 3, name
-        assert len(samples) == 2 and stats.frames_rejected == 1, name
+        assert len(samples) == 2 and stats.frames_rejected == 1 and stats.rejected_tags == {tag: 1}, name
         np.testing.assert_array_equal(samples["t_s"], [samples["t_s"][0]] * 2)
+
+
+def test_hiPNUCs_hi81_vector_decodes_to_its_imu_fields_in_both_decoders():
+    """HI81 (fixed point) as HiPNUC's decoder lays it out: rates x 0.001 rad/s, specific force
+    x 0.0048828 m/s^2, field x 0.030517 uT, quaternion x 1e-4; time from the GPS time of week."""
+    for samples, stats in (decode_capture(VECTOR_HI81), stream(VECTOR_HI81)):
+        assert len(samples) == 1 and stats.frames_rejected == 0 and stats.rejected_tags == {}
+        sample = samples[0]
+        np.testing.assert_allclose(sample["gyro_radps"], [0.131, 0.060, 0.310], rtol=1e-6)
+        np.testing.assert_allclose(sample["acc_mps2"], np.array([-1137, 1256, 1073]) * 0.0048828, rtol=1e-6)
+        np.testing.assert_allclose(sample["mag_uT"], np.array([636, -1614, -321]) * 0.030517, rtol=1e-6)
+        np.testing.assert_allclose(sample["quat_wxyz"], [0.8224, 0.4155, 0.1049, -0.3739], rtol=1e-6)
+        assert np.linalg.norm(sample["acc_mps2"]) == pytest.approx(9.79, abs=0.01)  # gravity, at rest
+        assert sample["temperature_c"] == 36 and sample["pressure_pa"] == pytest.approx(131072.0)
+        assert sample["t_s"] == pytest.approx(37668.931)
+        np.testing.assert_allclose(sample["euler_rad"], quat_to_euler(sample["quat_wxyz"].astype(np.float64)), atol=1e-6)
 
 
 def stream(data: bytes):

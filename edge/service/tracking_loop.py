@@ -16,12 +16,13 @@ import numpy as np
 
 from edge.service.power import PowerSource, Unavailable
 from edge.service.records import Records
-from edge.service.stamps import SampleStamps
+from edge.transport.stamps import SampleStamps
 from edge.tracking.highrate import HighRateOdometry, HighRatePose
 from edge.tracking.pipeline import Tracker, TrackerFeed, WindowResult, valid_samples
 from edge.transport.publish import Status
 from edge.transport.sink import Sink
 from firmware_io.decoder import StreamDecoder
+from firmware_io.protocol import packet_name
 
 log = logging.getLogger("neurit-edge")
 
@@ -135,6 +136,7 @@ class TrackingLoop:
         self.windows = 0
         self.cpu = CpuPerWindow(tracker.model)
         self.load = LoadShedding()
+        self._named_tags: set[int] = set()
 
     def samples_due(self) -> int:
         """Samples until the next one that completes something: a window, or a pose due."""
@@ -145,10 +147,12 @@ class TrackingLoop:
     def decode(self, data: bytes, arrived_s: float) -> list[WindowResult]:
         """Decode a batch; its samples out to the sinks and the odometry's poses with them;
         the windows it completed (a stepping model's come later, from ``poll``)."""
-        frames = self.decoder.stats.frames
+        frames, rejected = self.decoder.stats.frames, self.decoder.stats.frames_rejected
         samples = self.decoder.feed(data, arrived_s)
         if self.decoder.stats.frames > frames and self.on_frames is not None:
             self.on_frames()
+        if self.decoder.stats.frames_rejected > rejected:
+            self._name_rejected_packets()
         # what goes out at once; the Tracker drops and counts the rest
         usable = samples[valid_samples(samples, self.tracker.spec.magnetometer)]
         self.stamps.observe(usable["t_s"], usable["host_t_s"])
@@ -209,7 +213,8 @@ class TrackingLoop:
             "windows": self.windows,
             "decoder": {"frames": d.frames, "crc_errors": d.crc_errors, "resyncs": d.resyncs, "bytes_skipped": d.bytes_skipped,
                         "bad_lengths": d.bad_lengths, "dropped_samples": d.dropped_samples, "lost_bytes": d.lost_bytes,
-                        "frames_rejected": d.frames_rejected},
+                        "frames_rejected": d.frames_rejected,
+                        "rejected_packets": {packet_name(tag): n for tag, n in sorted(d.rejected_tags.items())}},
             "pipeline": {"gaps_filled": p.gaps_filled, "samples_filled": p.samples_filled, "state_resets": p.state_resets,
                          "partial_dropped": p.partial_dropped, "invalid_dropped": p.invalid_dropped, "nonfinite_steps": p.nonfinite_steps},
             "load": self.load.counters(),
@@ -217,6 +222,13 @@ class TrackingLoop:
             "latency_ms": {"model": self.model_ms.percentiles(), "end_to_end": self.e2e_ms.percentiles(),
                            "odometry": self.odom_ms.percentiles(), "odometry_from_stamp": self.odom_stamp_ms.percentiles()},
         }
+
+    def _name_rejected_packets(self) -> None:
+        """Once per packet: a device sending what gives no sample is named, with the fix."""
+        for tag in self.decoder.stats.rejected_tags.keys() - self._named_tags:
+            self._named_tags.add(tag)
+            log.warning("the device sends %s frames (tag 0x%02x), which carry no sample this decoder reads: set it to "
+                        "0x91 with `neurit-ch110 configure --port PORT --packets 91` (AT+SETPTL=91)", packet_name(tag), tag)
 
     def _odometry(self, pose: HighRatePose) -> None:
         """A pose between windows, out as soon as its sample is in; the latency is from its
