@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import logging
 import os
@@ -110,6 +111,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.mcap and Path(args.mcap).exists():
         log.error("%s exists; choose another --mcap (a recording is never written over)", args.mcap)
         return 2
+    mcap_start_ns = None
+    if args.mcap_start:
+        try:
+            start = datetime.datetime.fromisoformat(args.mcap_start)
+        except ValueError:
+            log.error("--mcap-start %r: not an ISO 8601 time (e.g. 2026-12-21T09:00:00Z)", args.mcap_start[:60])
+            return 2
+        if start.tzinfo is None:
+            log.error("--mcap-start %r: give the time zone (Z or +01:00)", args.mcap_start[:60])
+            return 2
+        mcap_start_ns = round(start.timestamp() * 1e9)
     try:
         bundle = load_bundle(args.bundle)
         model = open_model(bundle, backend=args.backend, mode=args.mode, precision=args.precision)
@@ -120,7 +132,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     name = Path(args.recording).name
     try:
         trajectory, result = replay(model, recording, name, args.align, Path(args.mcap) if args.mcap else None, bundle.covariance,
-                                    args.direction)
+                                    args.direction, mcap_start_ns)
     except (StreamMismatch, EvaluationError, ValueError, OSError) as exc:
         log.error("%s: %s", args.recording, exc)
         return 2
@@ -198,7 +210,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
             log.error("--foxglove needs the view extra: pip install 'neurit-edge[view]'")
             return 2
         try:
-            view = FoxgloveView(args.foxglove_host, args.port)
+            view = FoxgloveView(args.foxglove_host, args.port, one_robot=args.robot is not None)
         except RuntimeError as exc:
             log.error("--foxglove: cannot serve on %s:%d: %s", args.foxglove_host, args.port, exc)
             return 2
@@ -248,6 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--precision", choices=CHOICES[("model", "precision")], default=default_of("model", "precision"))
     replay.add_argument("--overwrite", action="store_true")
     replay.add_argument("--mcap", help="also record the samples, odometry, tf and status as MCAP (ROS 2 messages) here")
+    replay.add_argument("--mcap-start", help="the wall-clock time (ISO 8601 with a zone) of the recording's first sample in the "
+                                              "MCAP; default: now, unless the recording is timed by the UNIX epoch already")
     replay.add_argument("--align", choices=("anchor", "se2"), default="anchor",
                         help="anchor: ground truth from the same start (default); se2: also fit rotation and shift")
     replay.add_argument("--direction", choices=CHOICES[("pipeline", "direction")], default=default_of("pipeline", "direction"),

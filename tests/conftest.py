@@ -145,6 +145,9 @@ def tiny_bundle(tiny_run, tiny_dataset, tmp_path_factory):
     return out
 
 
+MCAP_START, MCAP_START_NS = "2026-12-21T09:00:00Z", 1_797_843_600 * 10**9  # the replay's first sample, on the wall clock
+
+
 @pytest.fixture(scope="session")
 def replay_mcap(tiny_bundle, tiny_dataset, tmp_path_factory) -> tuple[Path, Path]:
     """``neurit-edge replay --mcap`` of the first test-unseen recording, as a user runs it:
@@ -154,7 +157,8 @@ def replay_mcap(tiny_bundle, tiny_dataset, tmp_path_factory) -> tuple[Path, Path
     sequence = list_sequences(tiny_dataset, "test-unseen")[0]
     work = tmp_path_factory.mktemp("replay-mcap")
     done = subprocess.run([sys.executable, "-m", "edge.cli", "replay", "--bundle", str(tiny_bundle), "--recording", str(sequence),
-                           "--out", str(work / "out"), "--mcap", str(work / "replay.mcap")], capture_output=True, text=True, timeout=300)
+                           "--out", str(work / "out"), "--mcap", str(work / "replay.mcap"), "--mcap-start", MCAP_START],
+                          capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     return sequence, work / "replay.mcap"
 

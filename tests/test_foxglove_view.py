@@ -44,7 +44,7 @@ def publish_robot(session: zenoh.Session, rounds: int) -> None:
     for publisher in pubs.values():
         wait_matched(publisher)
     for seq in range(rounds):
-        t = 10.0 + seq
+        t = 10.0 + 0.2 * seq  # the device clock runs at the wall clock's pace, as a real one does
         pubs["track"].put(encode({"schema": TRACK_SCHEMA, "robot": "r1", "source": "aaaa", "seq": seq, "t": [t - 0.1 * i for i in range(20, 0, -1)],
                                   "x": [0.1 * seq] * 20, "y": [2.0] * 20, "heading": [0.5] * 20, "flags": []}))
         pubs["pose"].put(encode({"schema": POSE_SCHEMA, "robot": "r1", "source": "aaaa", "seq": seq, "t": t, "x": 0.1 * seq, "y": 2.0, "heading": 0.5,
@@ -111,15 +111,34 @@ def test_foxglove_clients_see_the_robot(tmp_path):
     assert set(received) == set(by_topic)
 
     pose = decoder(by_topic["/neurit/r1/pose"]).FromString(received["/neurit/r1/pose"][-1][1])
-    assert pose.frame_id == "r1/odom" and pose.pose.position.y == pytest.approx(2.0)
+    # one robot watched: the ROS 2 bridge's frame names
+    assert pose.frame_id == "odom" and pose.pose.position.y == pytest.approx(2.0)
     assert pose.pose.orientation.z == pytest.approx(0.247404, abs=1e-6)  # sin(0.25): yaw 0.5 rad
     odom = decoder(by_topic["/neurit/r1/odom"]).FromString(received["/neurit/r1/odom"][-1][1])
-    assert odom.body_frame_id == "r1/base_link" and odom.linear_velocity.x == pytest.approx(0.4) and odom.angular_velocity.z == pytest.approx(0.2)
+    assert odom.body_frame_id == "base_link" and odom.linear_velocity.x == pytest.approx(0.4) and odom.angular_velocity.z == pytest.approx(0.2)
     assert len(received["/neurit/r1/odom"]) >= 5 * len(received["/neurit/r1/pose"])
     trajectories = [decoder(by_topic["/neurit/r1/trajectory"]).FromString(p) for _, p in received["/neurit/r1/trajectory"]]
     assert len(trajectories[-1].poses) > len(trajectories[0].poses)  # the trajectory so far grows
     tf = decoder(by_topic["/tf"]).FromString(received["/tf"][-1][1])
-    assert tf.transforms[0].parent_frame_id == "r1/odom" and tf.transforms[0].child_frame_id == "r1/base_link"
+    assert tf.transforms[0].parent_frame_id == "odom" and tf.transforms[0].child_frame_id == "base_link"
+    # one clock: every stream's log times are wall-clock, within a minute of now (the device clock says 10-13 s)
+    now_ns = time.time_ns()
+    for topic in ("/neurit/r1/pose", "/neurit/r1/odom", "/tf", "/neurit/r1/trajectory", "/neurit/r1/status"):
+        assert all(abs(log_time - now_ns) < 60e9 for log_time, _ in received[topic]), topic
+    assert abs(pose.timestamp.seconds * 10**9 + pose.timestamp.nanos - received["/neurit/r1/pose"][-1][0]) < 1e6
+    odom_times = [t for t, _ in received["/neurit/r1/odom"]]
+    assert odom_times == sorted(odom_times)
     status = json.loads(received["/neurit/r1/status"][-1][1])
     assert status["schema"] == STATUS_SCHEMA and status["robot"] == "r1"
     assert watcher.returncode == 0
+
+
+def test_frames_are_the_ros_bridges_for_one_robot_and_prefixed_for_all():
+    from edge.transport.foxglove_view import FoxgloveView
+
+    for one_robot, expected in ((True, ("odom", "base_link")), (False, ("r7/odom", "r7/base_link"))):
+        view = FoxgloveView("127.0.0.1", 0, one_robot=one_robot)
+        try:
+            assert view.frames("r7") == expected
+        finally:
+            view.close()

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import MCAP_START_NS
 from edge.inference.bundle import load_bundle
 from edge.service.config import Ros2Config
 from edge.offline.evaluation import track_windows
@@ -43,14 +44,16 @@ def test_replay_writes_an_mcap_that_ros2_tools_read(tiny_bundle, replay_mcap, tm
     windows = track_windows(VelocityModel(load_bundle(tiny_bundle)), samples)
     assert len(recorded["/imu/data"]) == len(samples)
     assert len(recorded["/diagnostics"]) == len(windows)
-    # odometry and tf at the live daemon's 50 Hz, every fourth sample's time, stamped with the device clock
+    # odometry and tf at the live daemon's 50 Hz, every fourth sample's time, stamped on the wall clock with the
+    # first sample at --mcap-start (the recording's device clock starts near 0, not in 1970)
     assert len(recorded["/odom"]) == len(recorded["/tf"]) == pytest.approx(len(samples) / 4, abs=2)
     assert {m[1] for m in recorded["/odom"]} == {"nav_msgs/msg/Odometry"}
-    odom_s = np.array([m[0] for m in recorded["/odom"]]) / 1e9
+    assert recorded["/imu/data"][0][0] == MCAP_START_NS
+    odom_s = (np.array([m[0] for m in recorded["/odom"]]) - MCAP_START_NS + round(float(samples["t_s"][0]) * 1e9)) / 1e9
     np.testing.assert_allclose(np.diff(odom_s), 0.02, atol=1e-6)
     assert np.isin(np.round(odom_s, 6), np.round(samples["t_s"], 6)).all()
     for log_time, _, odom in recorded["/odom"]:
-        assert odom.header.stamp.sec + odom.header.stamp.nanosec * 1e-9 == pytest.approx(log_time / 1e9, abs=1e-6)
+        assert odom.header.stamp.sec * 10**9 + odom.header.stamp.nanosec == log_time
         assert odom.pose.covariance[0] > 0
     # near each window's end the odometry is about where the window put the robot (the correction fades in)
     nearest = [recorded["/odom"][int(np.argmin(np.abs(odom_s - w.t_s[-1])))][2] for w in windows]
@@ -148,3 +151,18 @@ def test_with_high_rate_odometry_the_poses_between_windows_are_the_odometry(tiny
     assert len(odometry) == (len(windows) if window_odometry else 0) + 10
     by_stamp = {log_time: odom.pose.pose.position.x for log_time, _, odom in odometry}
     assert by_stamp[int(poses[9].t_s * 1e9)] == pytest.approx(poses[9].state.x_m, abs=1e-9)
+
+
+def test_a_replays_stamps_are_wall_clock_the_recordings_own_where_it_has_one(tiny_bundle, tmp_path):
+    """Device times near 0 are moved to --mcap-start; times already past 2001 (a recording
+    imported from a ROS bag, timed by the epoch) are kept; a start without a zone, or no
+    time at all, is a one-line error."""
+    from edge.offline.replay import wall_offset_ns
+
+    assert wall_offset_ns(12.5, MCAP_START_NS) == MCAP_START_NS - 12_500_000_000
+    assert wall_offset_ns(1_766_000_000.25, MCAP_START_NS) == 0
+    for start, message in (("2026-12-21T09:00:00", "give the time zone"), ("yesterday", "not an ISO 8601 time")):
+        done = subprocess.run([sys.executable, "-m", "edge.cli", "replay", "--bundle", str(tiny_bundle), "--recording", "x",
+                               "--out", str(tmp_path / "out"), "--mcap", str(tmp_path / "r.mcap"), "--mcap-start", start],
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge.service.stamps import SampleStamps
+from edge.transport.stamps import SampleStamps
 
 
 def test_batched_samples_get_distinct_stamps_from_the_least_delayed_arrival():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,15 +24,28 @@ from firmware_io.recording import Recording, wire_samples
 log = logging.getLogger(__name__)
 
 
+EPOCH_S = 1e9  # device times past this (2001-09-09 on) are the UNIX epoch's: the recording's own wall clock
+
+
+def wall_offset_ns(t0_s: float, start_ns: int) -> int:
+    """What makes device times wall-clock in a replay's MCAP: nothing where the recording is
+    timed by the epoch already (an import of a ROS bag), else the offset that puts its first
+    sample at ``start_ns``."""
+    return 0 if t0_s >= EPOCH_S else start_ns - round(t0_s * 1e9)
+
+
 def replay(model: StepModel, recording: Recording, name: str, alignment: str = "anchor", mcap: Path | None = None,
-           covariance: CovarianceModel | None = None, direction: str = "model") -> tuple[Trajectory, SequenceResult | None]:
+           covariance: CovarianceModel | None = None, direction: str = "model",
+           mcap_start_ns: int | None = None) -> tuple[Trajectory, SequenceResult | None]:
     """The estimated trajectory, and its evaluation where the recording has ground truth;
-    with ``mcap``, the samples and windows also recorded there (``edge.transport.mcap_record``);
-    ``direction`` as the daemon's ``pipeline.direction``."""
+    with ``mcap``, the samples and windows also recorded there (``edge.transport.mcap_record``),
+    its first sample stamped ``mcap_start_ns`` (default: now) unless the recording is timed by
+    the epoch; ``direction`` as the daemon's ``pipeline.direction``."""
     samples = wire_samples(recording)
     windows = track_windows(model, samples, direction=direction, covariance=covariance)
     if mcap is not None:
-        write_mcap(mcap, samples, windows, covariance, model.features)
+        start_ns = time.time_ns() if mcap_start_ns is None else mcap_start_ns
+        write_mcap(mcap, samples, windows, covariance, model.features, wall_offset_ns(float(samples["t_s"][0]), start_ns))
     trajectory = trajectory_from_windows(windows)
     if recording.groundtruth is None or len(trajectory) < 2:
         return trajectory, None
@@ -39,10 +53,11 @@ def replay(model: StepModel, recording: Recording, name: str, alignment: str = "
 
 
 def write_mcap(path: Path, samples: np.ndarray, windows: list[WindowResult], covariance: CovarianceModel | None,
-               features: FeatureSpec) -> None:
-    """The replay as the daemon would have recorded it, stamped with the device clock: every
-    sample, the odometry and tf at the live daemon's ``odometry.rate_hz`` (each window's last
-    pose where that is 0), and a status per window."""
+               features: FeatureSpec, offset_ns: int = 0) -> None:
+    """The replay as the daemon would have recorded it, stamped with the device clock plus
+    ``offset_ns`` (``wall_offset_ns``): every sample, the odometry and tf at the live
+    daemon's ``odometry.rate_hz`` (each window's last pose where that is 0), and a status per
+    window."""
     from edge.service.config import EdgeConfig
     from edge.tracking.highrate import HighRateOdometry, highrate_track
     from edge.transport.mcap_record import McapRecorder  # the ros2 extra
@@ -55,23 +70,23 @@ def write_mcap(path: Path, samples: np.ndarray, windows: list[WindowResult], cov
     poses = (highrate_track(HighRateOdometry(rate_hz, features.rate_hz, config.odometry.blend_s, config.imu_mount.quat_bs),
                             samples, windows) if 0 < rate_hz <= features.rate_hz else [])
     recorder = McapRecorder(path, config.ros2, covariance, features.magnetometer, max_bytes=int(config.records.max_mb * 2**20),
-                            keep=config.records.keep, window_odometry=not poses)
-    stamps = (samples["t_s"] * 1e9).astype(np.int64)
+                            keep=config.records.keep, window_odometry=not poses, rate_hz=features.rate_hz)
+    stamps = np.round(samples["t_s"] * 1e9).astype(np.int64) + offset_ns
     done = shown = 0
     for window in windows:
         until = int(np.searchsorted(samples["t_s"], window.t_s[-1], side="right"))
         recorder.imu(samples[done:until], stamps[done:until])
         done = until
         while shown < len(poses) and poses[shown].t_s <= window.t_s[-1]:
-            recorder.odometry(poses[shown], int(poses[shown].t_s * 1e9))
+            recorder.odometry(poses[shown], round(poses[shown].t_s * 1e9) + offset_ns)
             shown += 1
-        stamp = int(window.t_s[-1] * 1e9)
+        stamp = round(window.t_s[-1] * 1e9) + offset_ns
         recorder.window(window, stamp)
         recorder.diagnostics({"windows": window.seq + 1, "flags": ",".join(window.flags) or "-",
                          "model_ms": round(window.model_ms, 3), "preprocess_ms": round(window.preprocess_ms, 3)}, stamp)
     recorder.imu(samples[done:], stamps[done:])
     for pose in poses[shown:]:
-        recorder.odometry(pose, int(pose.t_s * 1e9))
+        recorder.odometry(pose, round(pose.t_s * 1e9) + offset_ns)
     recorder.close()
     if recorder.failed:
         raise OSError(f"{path}: {recorder.failed}")

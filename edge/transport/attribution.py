@@ -50,14 +50,15 @@ class Attribution:
         self._answers: queue.SimpleQueue[tuple[str, str | None]] = queue.SimpleQueue()  # (robot, source); None: done
         self._warned: set[tuple[str, str]] = set()
 
-    def offer(self, message: dict, now_s: float) -> list[dict]:
-        """The messages to show now: ``message`` if its session claims its robot, and any
-        held ones the claims answered since. A message from a session not known to claim the
-        robot waits for the next question (asked at once, or ``recheck_s`` after the last)."""
+    def offer(self, message: dict, now_s: float) -> list[tuple[float, dict]]:
+        """The messages to show now, each with when it arrived: ``message`` (arrived
+        ``now_s``) if its session claims its robot, and any held ones the claims answered
+        since. A message from a session not known to claim the robot waits for the next
+        question (asked at once, or ``recheck_s`` after the last)."""
         shown = self.poll(now_s)
         robot, source = message["robot"], message.get("source")
         if isinstance(source, str) and source in self.claimants.get(robot, ()):
-            return shown + [message]
+            return shown + [(now_s, message)]
         if robot not in self._asked_at and len(self._asked_at) >= MAX_ROBOTS:
             self._hide(message)
             return shown
@@ -68,13 +69,13 @@ class Attribution:
         self._hide(message)
         return shown
 
-    def poll(self, now_s: float) -> list[dict]:
-        """The held messages that answered claims now attribute; asks again where messages
-        wait and the last question is ``recheck_s`` old."""
+    def poll(self, now_s: float) -> list[tuple[float, dict]]:
+        """The held messages that answered claims now attribute, with when each arrived; asks
+        again where messages wait and the last question is ``recheck_s`` old."""
         for robot, waiting in self._waiting.items():
             if waiting and robot not in self._asking and now_s - self._asked_at.get(robot, -1e9) >= self.recheck_s:
                 self._ask(robot, now_s)
-        shown: list[dict] = []
+        shown: list[tuple[float, dict]] = []
         while not self._answers.empty():
             robot, source = self._answers.get_nowait()
             if source is not None:
@@ -84,7 +85,7 @@ class Attribution:
             later = []  # came after the question: the next one decides
             for arrived, message in self._waiting.pop(robot, []):
                 if message.get("source") in self.claimants[robot]:
-                    shown.append(message)
+                    shown.append((arrived, message))
                 elif arrived > self._asked_at[robot]:
                     later.append((arrived, message))
                 else:

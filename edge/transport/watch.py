@@ -80,9 +80,9 @@ def watch(robot: str | None, mode: str, listen: list[str], connect: list[str], m
         attribution = Attribution(session)
         subscribers = [session.declare_subscriber(f"neurit/{who}/{leaf}", zenoh.handlers.FifoChannel(1024)) for leaf in leaves]
 
-        def show(message: dict) -> None:
+        def show(arrived_s: float, message: dict) -> None:
             if view is not None:
-                view.show(message)
+                view.show(message, arrived_s)
             if message["schema"].startswith("neurit.odom/") or (message["schema"].startswith("neurit.track/") and not tracks):
                 return  # for the view only: 50 lines a second would drown the text
             out.write((json.dumps(message) if as_json else describe(message)) + "\n")
@@ -91,8 +91,8 @@ def watch(robot: str | None, mode: str, listen: list[str], connect: list[str], m
             while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
                 samples = [sample for sub in subscribers if (sample := sub.try_recv()) is not None]
                 if not samples:
-                    for message in attribution.poll(time.monotonic()):
-                        show(message)
+                    for arrived_s, message in attribution.poll(time.monotonic()):
+                        show(arrived_s, message)
                     out.flush()
                     stop.wait(POLL_S)
                     continue
@@ -109,8 +109,8 @@ def watch(robot: str | None, mode: str, listen: list[str], connect: list[str], m
                         skipped += 1
                         log.debug("skipped a message on %s: %s", sample.key_expr, problem)
                         continue
-                    for shown in attribution.offer(message, time.monotonic()):
-                        show(shown)
+                    for arrived_s, shown in attribution.offer(message, time.monotonic()):
+                        show(arrived_s, shown)
                 out.flush()
         finally:
             for sub in subscribers:
