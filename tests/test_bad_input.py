@@ -113,6 +113,12 @@ def broken_manifest(manifest: dict, case: str):
         manifest["channels"] = list(reversed(manifest["channels"]))
     elif case == "a random initial state":
         manifest["state"][0]["initial"] = "random"
+    elif case == "magnetometer as an object":  # found by benchmarks/input_fuzz.py, as the next two
+        manifest["features"]["magnetometer"] = {"k": True}
+    elif case == "a window as text":
+        manifest["features"]["window"] = "200"
+    elif case == "an int8 input":
+        manifest["inputs"]["imu"]["dtype"] = "int8"
     return manifest
 
 
@@ -125,6 +131,8 @@ BUNDLES = [
     ("a window of 10**12", "window 1000000000000 is not features.window 200"),
     ("a rate of NaN", "rate_hz nan is not features.rate_hz 200.0"), ("other channels", "top-level channels disagree with features.channels"),
     ("a random initial state", "state[0].initial 'random': this runtime starts every state at zeros"),
+    ("magnetometer as an object", "magnetometer \"{'k': True}\" is not of type bool"),
+    ("a window as text", "window '200' is not of type int"), ("an int8 input", "dtype 'int8', this runtime feeds and reads float32"),
 ]
 
 

@@ -44,7 +44,8 @@ def test_only_the_claiming_sessions_poses_are_shown_and_two_claimants_are_a_conf
                         json.dumps({"schema": POSE_SCHEMA, "robot": "r1", "seq": "one"}).encode(),
                         b"[" * 100000 + b"]" * 100000,  # Python's parser would recurse out of its stack
                         b'{"schema":"neurit.pose/2","pad":"' + b"x" * 300000 + b'"}',  # over the message limit
-                        encode(pose("r9", 5, "bbbb"))):  # another robot's pose on r1's key
+                        encode(pose("r9", 5, "bbbb")),  # another robot's pose on r1's key
+                        b'{"schema":["neurit.pose/2"],"robot":"r1"}'):  # a schema no dict can look up (found by benchmarks/input_fuzz.py)
             hostile.put(payload)
         hostile.put(encode(pose("r1", 1, "aaaa")))
         hostile.put(encode({k: v for k, v in pose("r1", 2, "aaaa").items() if k != "source"}))
@@ -66,7 +67,7 @@ def test_only_the_claiming_sessions_poses_are_shown_and_two_claimants_are_a_conf
     assert watcher.returncode == 0, err
     shown = [json.loads(line) for line in printed.join()]
     assert sorted((m["seq"], m["source"]) for m in shown) == [(3, "bbbb"), (4, "bbbb"), (7, "cccc")]
-    assert "skipped 7 messages" in err and "hid 2 that no claim attributes, 2 for r1" in err and "Traceback" not in err
+    assert "skipped 8 messages" in err and "hid 2 that no claim attributes, 2 for r1" in err and "Traceback" not in err
     assert "hiding messages for robot r1 from session aaaa, which holds no claim on it (claimed by bbbb" in err
     assert "conflict: robot r1 is claimed by 2 sessions at once (bbbb, cccc)" in err and "1 robot id conflicts" in err
 

@@ -195,7 +195,14 @@ def _shape(value, where: str) -> tuple[int, ...]:
 
 
 def _shapes(value, where: str) -> dict[str, tuple[int, ...]]:
-    return {str(name): _shape(_table(spec, f"{where}.{name}").get("shape"), f"{where}.{name}") for name, spec in _table(value, where).items()}
+    """Each tensor's shape; its ``dtype``, where declared, must be the float32 the runtime feeds and reads."""
+    shapes = {}
+    for name, spec in _table(value, where).items():
+        spec = _table(spec, f"{where}.{name}")
+        if spec.get("dtype", "float32") != "float32":
+            raise BundleError(f"manifest {where}.{name}: dtype {str(spec['dtype'])[:40]!r}, this runtime feeds and reads float32")
+        shapes[str(name)] = _shape(spec.get("shape"), f"{where}.{name}")
+    return shapes
 
 
 def _read_manifest(manifest_path: Path) -> dict:

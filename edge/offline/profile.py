@@ -160,7 +160,7 @@ def time_pipeline(spec: FeatureSpec, data: bytes, batched: bool) -> dict:
     """The daemon's loop (``TrackingLoop``) from bytes to published and recorded poses, with a
     free model: fed the bytes that complete the next window at a time, or a frame at a time."""
     with tempfile.TemporaryDirectory(prefix="neurit-profile-") as log_dir:
-        publisher = Publisher("profile", zenoh_config("peer", ["tcp/127.0.0.1:0"], [], False), id_check_s=0.1)
+        publisher = Publisher("profile", zenoh_config("peer", ["tcp/127.0.0.1:0"], [], False), id_check_s=0.1, id_recheck_s=0)
         # The daemon's retention, without its free-space floor: a full /tmp must not silence the records timed here.
         records = Records(Path(log_dir), dataclasses.replace(retention_policy(EdgeConfig()), min_free_bytes=0),
                           robot_id="profile", source=publisher.source)

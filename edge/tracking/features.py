@@ -95,6 +95,11 @@ class FeatureSpec:
     def from_dict(cls, d: dict) -> "FeatureSpec":
         if d.get("version") != FEATURE_VERSION:
             raise ValueError(f"feature spec version {d.get('version')!r}; this runtime computes version {FEATURE_VERSION}")
+        for name, kinds in (("rate_hz", (int, float)), ("window", (int,)), ("magnetometer", (bool,)),
+                            ("magnetometer_input", (str,)), ("frame", (str,))):
+            value = d.get(name, "" if name in ("magnetometer_input", "frame") else None)
+            if not isinstance(value, kinds) or (bool not in kinds and isinstance(value, bool)):
+                raise ValueError(f"{name} {str(value)[:40]!r} is not of type {' or '.join(k.__name__ for k in kinds)}")
         spec = cls(
             rate_hz=float(d["rate_hz"]),
             window=int(d["window"]),

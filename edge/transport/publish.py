@@ -318,7 +318,8 @@ def message_problem(message) -> str | None:
     """Why a received message is not a valid ``neurit.*`` message of the current versions, or None."""
     if not isinstance(message, dict):
         return f"not a JSON object but {type(message).__name__}"
-    fields = FIELDS.get(message.get("schema"))
+    schema = message.get("schema")
+    fields = FIELDS.get(schema) if isinstance(schema, str) else None  # a list or an object as the schema: unhashable
     if fields is None:
         return f"unknown schema {str(message.get('schema'))[:40]!r}"
     for name, kind in fields.items():
