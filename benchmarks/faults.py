@@ -143,6 +143,8 @@ def rss_kb(pid: int) -> int | None:
 
 def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
     rss: list[tuple[float, int]] = []
+    streamed = read_recording(recording)
+    duration_s = len(streamed) / streamed.rate_hz * case.repeat  # device seconds streamed: one window each
     hogs = start_hogs(case.hogs, limit_s=3600 * 12)
     with Harness(work, robot_id="bench") as harness:
         log_dir = harness.log_dir
@@ -157,7 +159,7 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
         daemon = harness.start_daemon(preexec_fn=disk.preexec() if disk else None)
         next_rss = time.monotonic()
         # A third of the way in, after the daemon's start (a few seconds before the device streams).
-        pause_at = started + 5.0 + duration_of(recording, case) / float(case.speed) / 3 if case.pause_s else None
+        pause_at = started + 5.0 + duration_s / float(case.speed) / 3 if case.pause_s else None
         while emulator.poll() is None and daemon.poll() is None:
             if pause_at is not None and time.monotonic() >= pause_at:
                 os.kill(daemon.pid, signal.SIGSTOP)
@@ -181,8 +183,6 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
     statuses = [m for m in messages if m.get("schema", "").startswith("neurit.status/")]
     poses = sorted((m for m in messages if m.get("schema", "").startswith("neurit.pose/")), key=lambda m: m["seq"])
     last = statuses[-1] if statuses else {}
-    streamed = read_recording(recording)
-    duration_s = duration_of(recording, case)  # one window per second streamed
     result = {
         "case": case.name, "faults": case.faults or "none", "speed": case.speed, "wall_s": round(wall_s, 1),
         "crashed": crashed, "daemon_exit": daemon_rc,
@@ -233,12 +233,6 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
             result["model_p99_ms_first_last"] = [settled[0]["latency_ms"]["model"]["p99"], settled[-1]["latency_ms"]["model"]["p99"]]
             result["e2e_p99_ms_first_last"] = [settled[0]["latency_ms"]["end_to_end"]["p99"], settled[-1]["latency_ms"]["end_to_end"]["p99"]]
     return result
-
-
-def duration_of(recording: Path, case: Case) -> float:
-    """Device seconds the case streams."""
-    streamed = read_recording(recording)
-    return len(streamed) / streamed.rate_hz * case.repeat
 
 
 def lost_bytes(case: Case, log_dir: Path, device_overrun_bytes: int | None) -> dict:

@@ -241,7 +241,7 @@ class StreamDecoder:
             skipped = np.zeros(len(run), dtype=np.int64)
             skipped[0] = run_skipped
             blocks.append((samples, decode_imusol_rows(run[:, HEADER_LEN:], samples, slice(None)),
-                           np.full(len(run), IMUSOL_FRAME_LEN, dtype=np.int64), skipped))
+                           np.broadcast_to(np.int64(IMUSOL_FRAME_LEN), (len(run),)), skipped))  # a view: no allocation per batch
         if payloads:
             samples, time_ms, usable = decode_payloads(payloads, self._counts)
             self.stats.unknown_tags = self._counts.unknown_tags

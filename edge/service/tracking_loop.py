@@ -163,12 +163,13 @@ class TrackingLoop:
                     self.load.odometry_shed += 1
                 else:
                     self._odometry(pose)
-        if shed and len(usable) and self._imu_sinks:
-            self.load.imu_batches_shed += 1
-        elif len(usable) and self._imu_sinks:
-            stamps = self.stamps.stamp_ns(usable["t_s"])
-            for sink in self._imu_sinks:
-                sink.imu(usable, stamps)
+        if len(usable) and self._imu_sinks:
+            if shed:
+                self.load.imu_batches_shed += 1
+            else:
+                stamps = self.stamps.stamp_ns(usable["t_s"])
+                for sink in self._imu_sinks:
+                    sink.imu(usable, stamps)
         return self.feed.add(samples)
 
     def poll(self) -> list[WindowResult]:
