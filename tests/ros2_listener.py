@@ -2,7 +2,9 @@
 data sample under a domain decoded with mcap_ros2's CDR reader (not the rosbags serialiser
 the daemon uses), its attachment read with Zenoh's own deserialiser, the ``@ros2_lv``
 liveliness tokens, and the daemon's own JSON messages (poses, odometry, status) for comparison. Prints one JSON object
-once ODOMETRY messages have come on an odometry topic, or after TIMEOUT_S (default 120) with what came.
+once ODOMETRY messages have come on an odometry topic, or after TIMEOUT_S (default 120) with what came. Then, as a
+late-joining transient-local subscription of rmw_zenoh does (an advanced subscriber asking for the history of
+publishers it detects), it asks for what transient-local publishers kept: ``late`` in the output.
 
     python ros2_listener.py ENDPOINT DOMAIN ODOMETRY [TIMEOUT_S]
 """
@@ -41,7 +43,7 @@ def main() -> None:
     decoders, received, poses = {}, [], []
     odometry, enough = [0], threading.Event()
 
-    def on_sample(sample: zenoh.Sample) -> None:
+    def decoded(sample: zenoh.Sample) -> dict:
         key = str(sample.key_expr)
         dds_type, type_hash = key.split("/")[-2:]
         package, kind, _, name = dds_type.split("::")
@@ -52,10 +54,13 @@ def main() -> None:
         attachment = sample.attachment.to_bytes() if sample.attachment is not None else b""
         seq, stamp_ns, gid = zenoh.ext.z_deserialize(tuple[zenoh.ext.Int64, zenoh.ext.Int64, list[zenoh.ext.UInt8]],
                                                      zenoh.ZBytes(attachment))
-        received.append({"key": key, "type": ros_type, "hash": type_hash, "attachment_bytes": len(attachment),
-                         "seq": seq, "stamp_ns": stamp_ns, "gid": bytes(gid).hex(), "received_ns": time.time_ns(),
-                         "message": plain(decoders[ros_type](sample.payload.to_bytes()))})
-        if ros_type == "nav_msgs/msg/Odometry":
+        return {"key": key, "type": ros_type, "hash": type_hash, "attachment_bytes": len(attachment),
+                "seq": seq, "stamp_ns": stamp_ns, "gid": bytes(gid).hex(), "received_ns": time.time_ns(),
+                "message": plain(decoders[ros_type](sample.payload.to_bytes()))}
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        received.append(decoded(sample))
+        if received[-1]["type"] == "nav_msgs/msg/Odometry":
             odometry[0] += 1
             if odometry[0] >= wanted:
                 enough.set()
@@ -65,9 +70,28 @@ def main() -> None:
         own = session.declare_subscriber("neurit/*/*", lambda s: poses.append(json.loads(s.payload.to_bytes())))
         enough.wait(timeout_s)
         tokens = sorted(str(r.ok.key_expr) for r in session.liveliness().get(f"@ros2_lv/{domain}/**", timeout=3.0) if r.ok)
+        late: list[dict] = []
+        histories = [zenoh.ext.declare_advanced_subscriber(
+            session, key, lambda s: late.append(decoded(s)), subscriber_detection=True,
+            history=zenoh.ext.HistoryConfig(detect_late_publishers=True), recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
+            for key in transient_local_keys(tokens, domain)]
+        time.sleep(2.0)
+        for history in histories:
+            history.undeclare()
         data.undeclare()
         own.undeclare()
-    print(json.dumps({"messages": received, "tokens": tokens, "poses": poses}))
+    print(json.dumps({"messages": received, "tokens": tokens, "poses": poses, "late": late}))
+
+
+def transient_local_keys(tokens: list[str], domain: int) -> list[str]:
+    """The data keys of the publishers whose tokens offer transient-local durability."""
+    keys = []
+    for token in tokens:
+        parts = token.split("/")
+        if len(parts) == 13 and parts[5] == "MP" and parts[12].split(":")[1] == "1":
+            topic, dds_type, type_hash = parts[9:12]
+            keys.append(f"{domain}/{topic.replace('%', '/').strip('/')}/{dds_type}/{type_hash}")
+    return keys
 
 
 if __name__ == "__main__":

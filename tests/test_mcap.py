@@ -39,7 +39,7 @@ def test_replay_writes_an_mcap_that_ros2_tools_read(tiny_bundle, replay_mcap, tm
     sequence, mcap = replay_mcap
     recorded = read_mcap(mcap)
     assert recorded.pop("profile") == "ros2"
-    assert set(recorded) == {"/imu/data", "/odom", "/tf", "/diagnostics"}
+    assert set(recorded) == {"/imu/data", "/odom", "/tf", "/tf_static", "/diagnostics"}
     samples = wire_samples(read_recording(sequence))
     windows = track_windows(VelocityModel(load_bundle(tiny_bundle)), samples)
     assert len(recorded["/imu/data"]) == len(samples)
@@ -93,11 +93,13 @@ def test_channels_say_what_qos_their_publishers_offered(replay_mcap):
     _, mcap = replay_mcap
     with open(mcap, "rb") as f:
         channels = {c.topic: c.metadata for c in make_reader(f).get_summary().channels.values()}
-    depth = {"/odom": 10, "/tf": 100, "/imu/data": 10, "/diagnostics": 10}
+    depth = {"/odom": 10, "/tf": 100, "/tf_static": 1, "/imu/data": 10, "/diagnostics": 10}
     infinite = {"sec": 9223372036, "nsec": 854775807}
+    assert set(channels) == set(depth)
     for topic, metadata in channels.items():
         (profile,) = yaml.safe_load(metadata["offered_qos_profiles"])
-        assert profile == {"history": "keep_last", "depth": depth[topic], "reliability": "reliable", "durability": "volatile",
+        durability = "transient_local" if topic == "/tf_static" else "volatile"
+        assert profile == {"history": "keep_last", "depth": depth[topic], "reliability": "reliable", "durability": durability,
                            "deadline": infinite, "lifespan": infinite, "liveliness": "automatic",
                            "liveliness_lease_duration": infinite, "avoid_ros_namespace_conventions": False}, topic
 
@@ -121,7 +123,11 @@ def test_segments_rotate_by_size_each_readable_and_the_oldest_go(tiny_bundle, ti
     counts = []
     for f in recorder.files:
         assert f.stat().st_size <= 100_000 + 16 * 1024  # the limit, and room for the summary
-        counts.append(len(read_mcap(f)["/imu/data"]))
+        recorded = read_mcap(f)
+        counts.append(len(recorded["/imu/data"]))
+        # each segment plays alone: the mount on /tf_static comes first, once
+        ((static_time, _, static),) = recorded["/tf_static"]
+        assert static_time == recorded["/imu/data"][0][0] and static.transforms[0].child_frame_id == "imu_link"
     assert sum(counts) < len(samples) and counts[-1] > 0
     last = read_mcap(recorder.files[-1])["/imu/data"]
     assert last[-1][0] == stamps[-1]  # the newest sample is in the newest segment

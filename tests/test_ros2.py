@@ -54,7 +54,8 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
     harness = Harness(tmp_path, robot_id="r1")
     endpoint = harness.endpoint
     harness.write_config(tiny_bundle, ros2={"enabled": True, "domain_id": DOMAIN, "namespace": "/robot1", "imu": True},
-                         records={"mcap": str(tmp_path / "run.mcap")})
+                         records={"mcap": str(tmp_path / "run.mcap")}, imu_mount={"yaw_deg": 90.0, "x_m": 0.12, "z_m": 0.05},
+                         odometry={"initial_position_std_m": 0.3})
     recording = list_sequences(tiny_dataset, "test-unseen")[0]
     with harness:
         harness.start_emulator(recording, "--speed", "2", timeout_s=60)
@@ -71,17 +72,17 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
                 listener.kill()
                 listener.wait()
     seen = json.loads(out)
-    messages, tokens, own = seen["messages"], seen["tokens"], seen["poses"]
+    messages, tokens, own, late = seen["messages"], seen["tokens"], seen["poses"], seen["late"]
     poses = [m for m in own if m["schema"].startswith("neurit.pose/")]
     odom_json: dict[tuple, list[dict]] = {}
     for m in own:
         if m["schema"] == "neurit.odom/1":
             odom_json.setdefault((m["x"], m["y"]), []).append(m)
 
-    # The graph: one node, three publishers, under the daemon's Zenoh session id.
+    # The graph: one node, four publishers, under the daemon's Zenoh session id.
     zid = poses[0]["source"]
     node = f"@ros2_lv/{DOMAIN}/{zid}/0/0/NN/%/%robot1/neurit_edge"
-    assert node in tokens and len(tokens) == 4
+    assert node in tokens and len(tokens) == 5
     publishers = {}
     for token in tokens:
         if token == node:
@@ -93,9 +94,21 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
         "/robot1/odom": ("nav_msgs::msg::dds_::Odometry_", HASHES["nav_msgs::msg::dds_::Odometry_"]),
         "/tf": ("tf2_msgs::msg::dds_::TFMessage_", HASHES["tf2_msgs::msg::dds_::TFMessage_"]),
         "/robot1/imu/data": ("sensor_msgs::msg::dds_::Imu_", HASHES["sensor_msgs::msg::dds_::Imu_"]),
+        "/tf_static": ("tf2_msgs::msg::dds_::TFMessage_", HASHES["tf2_msgs::msg::dds_::TFMessage_"]),
     }
     assert publishers["/robot1/odom"][2] == {"reliability": "1", "durability": "2", "history": "1", "depth": "10"}
     assert publishers["/tf"][2]["depth"] == "100"
+    assert publishers["/tf_static"][2] == {"reliability": "1", "durability": "1", "history": "1", "depth": "1"}  # transient local
+
+    # /tf_static: the mount, base_link -> imu_link, published once at start and handed to a subscriber that joins late.
+    tf_static_key = f"{DOMAIN}/tf_static/tf2_msgs::msg::dds_::TFMessage_/{HASHES['tf2_msgs::msg::dds_::TFMessage_']}"
+    (kept,) = [m for m in late if m["key"] == tf_static_key]
+    (mount,) = kept["message"]["transforms"]
+    assert mount["header"]["frame_id"] == "base_link" and mount["child_frame_id"] == "imu_link"
+    assert mount["transform"]["translation"] == pytest.approx({"x": 0.12, "y": 0.0, "z": 0.05})
+    assert mount["transform"]["rotation"] == pytest.approx({"x": 0.0, "y": 0.0, "z": math.sin(math.pi / 4), "w": math.cos(math.pi / 4)})
+    assert abs(kept["stamp_ns"] - time.time_ns()) < 300e9 and kept["attachment_bytes"] == 33
+    assert [m["key"] for m in messages].count(tf_static_key) <= 1  # once (the listener may have come after it)
 
     by_key: dict[str, list[dict]] = {}
     for message in messages:
@@ -103,7 +116,7 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
     odom_key = f"{DOMAIN}/robot1/odom/nav_msgs::msg::dds_::Odometry_/{HASHES['nav_msgs::msg::dds_::Odometry_']}"
     tf_key = f"{DOMAIN}/tf/tf2_msgs::msg::dds_::TFMessage_/{HASHES['tf2_msgs::msg::dds_::TFMessage_']}"
     imu_key = f"{DOMAIN}/robot1/imu/data/sensor_msgs::msg::dds_::Imu_/{HASHES['sensor_msgs::msg::dds_::Imu_']}"
-    assert set(by_key) == {odom_key, tf_key, imu_key}
+    assert set(by_key) - {tf_static_key} == {odom_key, tf_key, imu_key}
     odometry, tf, imu = by_key[odom_key], by_key[tf_key], by_key[imu_key]
     # Each pose goes out as odometry, then tf: the listener's first and last may catch only one of the two.
     both = {m["stamp_ns"] for m in odometry} & {m["stamp_ns"] for m in tf}
@@ -141,6 +154,7 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
         cov = np.array(odom["pose"]["covariance"]).reshape(6, 6)
         assert np.count_nonzero(cov - np.diag(np.diag(cov))) == 0
         assert cov[0, 0] == cov[1, 1] > 0 and cov[2, 2] == cov[3, 3] == cov[4, 4] == 1e6 and cov[5, 5] > 0
+        assert cov[0, 0] >= 0.3**2 and cov[5, 5] >= math.radians(1.0) ** 2  # from the configured start's uncertainty
         variances.append(cov[0, 0])
         twist_cov = np.diag(np.array(odom["twist"]["covariance"]).reshape(6, 6))
         assert twist_cov[0] > 0 and twist_cov[1] > 0 and twist_cov[5] > 0
@@ -177,7 +191,10 @@ def test_the_daemon_is_a_ros2_node_publishing_odometry_tf_and_imu(tiny_bundle, t
     from test_mcap import read_mcap
 
     recorded = read_mcap(tmp_path / "run.mcap")
-    assert set(recorded) - {"profile"} == {"/robot1/odom", "/tf", "/robot1/imu/data", "/diagnostics"}
+    assert set(recorded) - {"profile"} == {"/robot1/odom", "/tf", "/tf_static", "/robot1/imu/data", "/diagnostics"}
+    ((first_time, _, static),) = recorded["/tf_static"]
+    assert first_time == min(m[0] for topic, stream in recorded.items() if topic != "profile" for m in stream)
+    assert static.transforms[0].child_frame_id == "imu_link" and static.transforms[0].transform.translation.x == pytest.approx(0.12)
     published = {m["stamp_ns"]: m["message"]["pose"]["pose"]["position"] for m in odometry}
     matched = 0
     for log_time, _, odom in recorded["/robot1/odom"]:

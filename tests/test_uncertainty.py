@@ -123,3 +123,18 @@ def test_the_calibration_benchmark_scores_the_shipped_covariance_as_the_manifest
         assert (spread["standard_error_of_mean"] is None) == (len(sequences) < 2)
     goal = result["goal"]
     assert result["goal_met"] == all(abs(result["position"][k] - goal[k]) <= 0.05 for k in goal)
+
+
+def test_the_pose_covariance_starts_at_the_configured_uncertainty_of_the_start():
+    """The model is fitted on tracks aligned at their start (its floor near 0); the daemon's and
+    replay's odometry add what the configuration says of the start, and grow as the model does."""
+    from edge.service.config import OdometryConfig
+
+    fitted = CovarianceModel(**{**TRUE.__dict__, "position_floor_m2": 1e-12, "heading_floor_rad2": 0.0})
+    started = OdometryConfig(initial_position_std_m=0.2, initial_yaw_std_deg=3.0).pose_covariance(fitted)
+    at_start, later = np.zeros(3), np.array([60.0, 25.0, 4.0])
+    assert float(started.position_variance_m2(at_start)) == pytest.approx(0.04)
+    assert float(started.heading_variance_rad2(at_start)) == pytest.approx(np.radians(3.0) ** 2)
+    grown = started.position_variance_m2(later) - started.position_variance_m2(at_start)
+    assert float(grown) == pytest.approx(float(fitted.position_variance_m2(later) - fitted.position_variance_m2(at_start)))
+    assert OdometryConfig(initial_position_std_m=0.0, initial_yaw_std_deg=0.0).pose_covariance(fitted) == fitted

@@ -69,8 +69,9 @@ def write_mcap(path: Path, samples: np.ndarray, windows: list[WindowResult], cov
     rate_hz = config.odometry.rate_hz
     poses = (highrate_track(HighRateOdometry(rate_hz, features.rate_hz, config.odometry.blend_s, config.imu_mount.quat_bs),
                             samples, windows) if 0 < rate_hz <= features.rate_hz else [])
-    recorder = McapRecorder(path, config.ros2, covariance, features.magnetometer, max_bytes=int(config.records.max_mb * 2**20),
-                            keep=config.records.keep, window_odometry=not poses, rate_hz=features.rate_hz)
+    recorder = McapRecorder(path, config.ros2, config.odometry.pose_covariance(covariance), features.magnetometer,
+                            max_bytes=int(config.records.max_mb * 2**20), keep=config.records.keep,
+                            window_odometry=not poses, rate_hz=features.rate_hz, mount=config.imu_mount.mount)
     stamps = np.round(samples["t_s"] * 1e9).astype(np.int64) + offset_ns
     done = shown = 0
     for window in windows:

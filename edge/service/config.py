@@ -29,8 +29,9 @@ import zenoh
 
 from edge.inference import BACKENDS, MODES, PRECISIONS
 from edge.transport.publish import ZenohConfigError, endpoint_problem, zenoh_config, zenoh_problem
-from edge.transport.ros_names import Ros2Config, fully_qualified
+from edge.transport.ros_names import ImuMount, Ros2Config, fully_qualified
 from edge.tracking.trajectory import DIRECTIONS
+from edge.tracking.uncertainty import CovarianceModel
 from firmware_io.bounded import BoundsError, loads_toml
 from firmware_io.rotations import quat_from_euler
 
@@ -90,21 +91,37 @@ class OdometryConfig:
 
     rate_hz: float = setting(50.0, "0: a pose per window only; at most the sample rate", bounds=(0.0, 1000.0))
     blend_s: float = setting(0.5, "a window's correction fades in over this", bounds=(0.0, 10.0))
+    initial_position_std_m: float = setting(0.05, "how well the start position is known, 1 sigma per axis: the pose "
+                                            "covariance of ROS 2 and MCAP odometry starts at its square", bounds=(0.0, 1000.0))
+    initial_yaw_std_deg: float = setting(1.0, "how well the start heading is known, 1 sigma", bounds=(0.0, 180.0))
+
+    def pose_covariance(self, model: CovarianceModel) -> CovarianceModel:
+        """The bundle's covariance model with the start's uncertainty added to its floors."""
+        return model.starting_at(self.initial_position_std_m**2, math.radians(self.initial_yaw_std_deg) ** 2)
 
 
 @dataclass
 class ImuMountConfig:
-    """The IMU's orientation on the body (base_link), as a URDF joint's rpy."""
+    """The IMU's pose on the body (base_link), as a URDF joint's rpy and xyz."""
 
     roll_deg: float = setting(0.0, "about the body's x axis", bounds=(-180.0, 180.0))
     pitch_deg: float = setting(0.0, "about its y axis", bounds=(-90.0, 90.0))
     yaw_deg: float = setting(0.0, "about its z axis, e.g. 90 for a board whose x axis points to the robot's left",
                              bounds=(-180.0, 180.0))
+    x_m: float = setting(0.0, "the IMU's position in base_link, forward: published on /tf_static only (the "
+                         "tracking is planar and rigid, so the lever arm does not enter it)", bounds=(-100.0, 100.0))
+    y_m: float = setting(0.0, "... to the left", bounds=(-100.0, 100.0))
+    z_m: float = setting(0.0, "... up", bounds=(-100.0, 100.0))
 
     @property
     def quat_bs(self) -> np.ndarray:
         """The mounting as a quaternion sensor -> body."""
         return quat_from_euler(*np.radians([self.roll_deg, self.pitch_deg, self.yaw_deg]))
+
+    @property
+    def mount(self) -> ImuMount:
+        """The mounting as /tf_static publishes it."""
+        return ImuMount((self.x_m, self.y_m, self.z_m), tuple(float(v) for v in self.quat_bs))
 
 
 @dataclass
@@ -208,7 +225,7 @@ _ROS_FRAME = (re.compile(r"[A-Za-z0-9_][A-Za-z0-9_/.-]{0,127}"), "a frame id: le
 _ROS_NAMES = {
     "namespace": (re.compile(rf"(/{ROS_TOKEN})*"), 'empty or absolute, e.g. "/robot1"'),
     "node": (re.compile(ROS_TOKEN), "letters, digits and _, not starting with a digit"),
-    "odom_topic": _ROS_TOPIC, "tf_topic": _ROS_TOPIC, "imu_topic": _ROS_TOPIC,
+    "odom_topic": _ROS_TOPIC, "tf_topic": _ROS_TOPIC, "tf_static_topic": _ROS_TOPIC, "imu_topic": _ROS_TOPIC,
     "odom_frame": _ROS_FRAME, "base_frame": _ROS_FRAME, "imu_frame": _ROS_FRAME,
 }
 
@@ -334,7 +351,7 @@ def check_ros2(r: Ros2Config, mcap: str = "") -> None:
         return
     if importlib.util.find_spec("rosbags") is None or importlib.util.find_spec("mcap") is None:
         raise ConfigError("ros2.enabled and records.mcap need the ros2 extra: pip install 'neurit-edge[ros2]'")
-    topics = [r.odom_topic] + ([r.tf_topic] if r.tf else []) + ([r.imu_topic] if r.imu else [])
+    topics = [r.odom_topic] + ([r.tf_topic, r.tf_static_topic] if r.tf else []) + ([r.imu_topic] if r.imu else [])
     resolved = [fully_qualified(r.namespace, t) for t in topics]
     if len(set(resolved)) != len(resolved):
         raise ConfigError(f"ros2: the topics {', '.join(topics)} must be distinct")

@@ -211,8 +211,9 @@ class Daemon:
             return []
         from edge.transport.ros2 import Ros2Bridge  # the ros2 extra, loaded only when asked for
 
-        bridge = Ros2Bridge(publisher.session, self.config.ros2, self.bundle.covariance, self.bundle.features.magnetometer,
-                            window_odometry=self.odometry is None, rate_hz=self.bundle.rate_hz)
+        c = self.config
+        bridge = Ros2Bridge(publisher.session, c.ros2, c.odometry.pose_covariance(self.bundle.covariance), self.bundle.features.magnetometer,
+                            window_odometry=self.odometry is None, rate_hz=self.bundle.rate_hz, mount=c.imu_mount.mount)
         log.info("ROS 2 (rmw_zenoh, domain %d): node %s publishing %s", self.config.ros2.domain_id, bridge.node_token_key,
                  ", ".join(p.topic for p in bridge.publishers))
         return [bridge]
@@ -233,9 +234,10 @@ class Daemon:
         from edge.transport.mcap_record import McapRecorder  # the ros2 extra, loaded only when asked for
 
         r = self.config.records
-        return McapRecorder(Path(r.mcap), self.config.ros2, self.bundle.covariance, self.bundle.features.magnetometer,
+        c = self.config
+        return McapRecorder(Path(r.mcap), c.ros2, c.odometry.pose_covariance(self.bundle.covariance), self.bundle.features.magnetometer,
                             max_bytes=int(r.max_mb * 2**20), keep=r.keep, window_odometry=self.odometry is None,
-                            rate_hz=self.bundle.rate_hz)
+                            rate_hz=self.bundle.rate_hz, mount=c.imu_mount.mount)
 
     def _configure_device(self, link: SerialLink, configurator: DeviceConfigurator) -> bytes:
         """Set the device's rate; returns the stream's first bytes, read with the last reply."""

@@ -30,7 +30,7 @@ planar Gaussian; those shares are reported as well.) Heading: the share of error
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -114,6 +114,12 @@ class CovarianceModel:
 
     def heading_variance_rad2(self, extent: np.ndarray) -> np.ndarray:
         return self.heading_floor_rad2 + self.heading_per_s_rad2 * extent[..., 0] + self.heading_per_rad_rad2 * extent[..., 2]
+
+    def starting_at(self, position_m2: float, heading_rad2: float) -> "CovarianceModel":
+        """The model for a track whose start is known to these variances: the model is fitted on
+        tracks aligned at their start, so the start's own uncertainty adds to the floors."""
+        return replace(self, position_floor_m2=self.position_floor_m2 + position_m2,
+                       heading_floor_rad2=self.heading_floor_rad2 + heading_rad2)
 
     def to_dict(self) -> dict:
         return {"schema": COVARIANCE_SCHEMA, **asdict(self)}

@@ -8,6 +8,8 @@ FILE`` and Foxglove open a file directly. Topics are the ROS 2 ones the daemon p
 - ``/imu/data`` (``sensor_msgs/msg/Imu``): every raw sample;
 - ``/odom`` (``nav_msgs/msg/Odometry``) and ``/tf`` (``tf2_msgs/msg/TFMessage``): what the
   daemon publishes, the high-rate poses (``odometry.rate_hz``) or else a pose per window;
+- ``/tf_static``: ``base_link`` -> ``imu_link`` (``[imu_mount]``) at the start of every segment,
+  stamped as its first message, so that each file plays alone;
 - ``/diagnostics`` (``diagnostic_msgs/msg/DiagnosticArray``): the daemon's status.
 
 Times: the daemon stamps with the wall clock (a sample's arrival), replay with the device
@@ -30,11 +32,10 @@ from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from edge.tracking.highrate import OdometryState
-from edge.transport.ros2 import (DIAGNOSTICS, IMU, ODOMETRY, TF_MESSAGE, OdometrySink, diagnostics_message, imu_message,
-                                 message_definition, odometry_message, offered_qos_profiles, prepare_serialisers, serialize,
-                                 tf_message)
+from edge.transport.ros2 import (OFFERS, OdometrySink, diagnostics_message, imu_message, message_definition, mount_message,
+                                 odometry_message, offered_qos_profiles, prepare_serialisers, serialize, tf_message)
 from edge.transport.publish import Status
-from edge.transport.ros_names import Ros2Config, fully_qualified
+from edge.transport.ros_names import ImuMount, Ros2Config, fully_qualified
 from edge.tracking.uncertainty import CovarianceModel
 
 log = logging.getLogger(__name__)
@@ -48,19 +49,22 @@ class McapRecorder(OdometrySink):
     files; ``window_odometry`` as ``Ros2Bridge``'s."""
 
     def __init__(self, path: Path, names: Ros2Config, covariance: CovarianceModel, magnetometer: bool,
-                 max_bytes: int, keep: int, window_odometry: bool = True, rate_hz: float = 200.0) -> None:
+                 max_bytes: int, keep: int, window_odometry: bool = True, rate_hz: float = 200.0,
+                 mount: ImuMount = ImuMount()) -> None:
         self.path = Path(path)
         self.rate_hz = rate_hz  # the device's, for the IMU messages' noise
         self.window_odometry = window_odometry
-        self.names, self.covariance, self.magnetometer = names, covariance, magnetometer
+        self.names, self.covariance, self.magnetometer, self.mount = names, covariance, magnetometer, mount
         self.max_bytes, self.keep = max_bytes, keep  # per segment, and how many segments stay
         self.files: list[Path] = []
         self.messages = 0
         self.failed: str | None = None
-        self._topics = {ODOMETRY: fully_qualified(names.namespace, names.odom_topic),
-                        TF_MESSAGE: fully_qualified(names.namespace, names.tf_topic),
-                        IMU: fully_qualified(names.namespace, names.imu_topic),
-                        DIAGNOSTICS: DIAGNOSTICS_TOPIC}
+        self._topics = {"odom": fully_qualified(names.namespace, names.odom_topic),
+                        "tf": fully_qualified(names.namespace, names.tf_topic),
+                        "tf_static": fully_qualified(names.namespace, names.tf_static_topic),
+                        "imu": fully_qualified(names.namespace, names.imu_topic),
+                        "diagnostics": DIAGNOSTICS_TOPIC}
+        self._mount_due = False  # the segment's first message brings /tf_static before it
         self._writer: Writer | None = None
         self._stream = None
         self._channels: dict[str, int] = {}
@@ -71,19 +75,19 @@ class McapRecorder(OdometrySink):
 
     def imu(self, samples: np.ndarray, stamps_ns: np.ndarray) -> None:
         for sample, stamp in zip(samples, stamps_ns):
-            self._add(IMU, imu_message(sample, int(stamp), self.names.imu_frame, self.magnetometer, self.rate_hz), int(stamp))
+            self._add("imu", imu_message(sample, int(stamp), self.names.imu_frame, self.magnetometer, self.rate_hz), int(stamp))
 
     def odometry_state(self, state: OdometryState, stamp_ns: int) -> None:
         n = self.names
-        self._add(ODOMETRY, odometry_message(state, stamp_ns, n.odom_frame, n.base_frame, self.covariance), stamp_ns)
-        self._add(TF_MESSAGE, tf_message(state, stamp_ns, n.odom_frame, n.base_frame), stamp_ns)
+        self._add("odom", odometry_message(state, stamp_ns, n.odom_frame, n.base_frame, self.covariance), stamp_ns)
+        self._add("tf", tf_message(state, stamp_ns, n.odom_frame, n.base_frame), stamp_ns)
 
     def status(self, status: Status, stamp_ns: int) -> None:
         self.diagnostics(status.sections(), stamp_ns)
 
     def diagnostics(self, table: dict, stamp_ns: int) -> None:
         """``table`` (nested sections of values) on /diagnostics, one key per value."""
-        self._add(DIAGNOSTICS, diagnostics_message(table, stamp_ns, self.names.node), stamp_ns)
+        self._add("diagnostics", diagnostics_message(table, stamp_ns, self.names.node), stamp_ns)
 
     def stats(self) -> dict:
         """The recording's part of the daemon's status."""
@@ -92,29 +96,42 @@ class McapRecorder(OdometrySink):
     def close(self) -> None:
         self._finish()
 
-    def _add(self, ros_type: str, message, time_ns: int) -> None:
+    def _add(self, stream: str, message, time_ns: int) -> None:
+        """``message`` on ``stream`` (a key of ``OFFERS``) at ``time_ns``."""
         if self._writer is None:
             return
-        data = serialize(message, ros_type)
+        data = serialize(message, OFFERS[stream].ros_type)
         try:
             # The writer holds the open chunk in memory: count it, uncompressed, as written.
             if self._stream.tell() != self._flushed_at:
                 self._flushed_at, self._chunk_bytes = self._stream.tell(), 0
             if self._flushed_at + self._chunk_bytes + len(data) > self.max_bytes and self._chunk_bytes:
                 self._rotate()
-            self._chunk_bytes += len(data)
-            sequence = self._sequence[ros_type] = self._sequence.get(ros_type, 0) + 1
-            self._writer.add_message(self._channel(ros_type), log_time=time_ns, data=data, publish_time=time_ns, sequence=sequence)
-            self.messages += 1
+                if self._writer is None:
+                    return
+            if self._mount_due:
+                self._mount_due = False
+                mount = mount_message(self.mount, time_ns, self.names.base_frame, self.names.imu_frame)
+                self._write("tf_static", serialize(mount, OFFERS["tf_static"].ros_type), time_ns)
+            self._write(stream, data, time_ns)
         except OSError as exc:
             self._fail(exc)
 
-    def _channel(self, ros_type: str) -> int:
-        if ros_type not in self._channels:
-            schema = self._writer.register_schema(ros_type, SchemaEncoding.ROS2, message_definition(ros_type).encode())
-            self._channels[ros_type] = self._writer.register_channel(self._topics[ros_type], MessageEncoding.CDR, schema,
-                                                                     {"offered_qos_profiles": offered_qos_profiles(ros_type)})
-        return self._channels[ros_type]
+    def _write(self, stream: str, data: bytes, time_ns: int) -> None:
+        self._chunk_bytes += len(data)
+        sequence = self._sequence[stream] = self._sequence.get(stream, 0) + 1
+        self._writer.add_message(self._channel(stream), log_time=time_ns, data=data, publish_time=time_ns, sequence=sequence)
+        self.messages += 1
+
+    def _channel(self, stream: str) -> int:
+        if stream not in self._channels:
+            ros_type = OFFERS[stream].ros_type
+            if ros_type not in self._schemas:
+                self._schemas[ros_type] = self._writer.register_schema(ros_type, SchemaEncoding.ROS2,
+                                                                       message_definition(ros_type).encode())
+            self._channels[stream] = self._writer.register_channel(self._topics[stream], MessageEncoding.CDR, self._schemas[ros_type],
+                                                                   {"offered_qos_profiles": offered_qos_profiles(OFFERS[stream])})
+        return self._channels[stream]
 
     def _open(self, path: Path) -> None:
         try:
@@ -126,7 +143,8 @@ class McapRecorder(OdometrySink):
         except OSError as exc:
             self._fail(exc)
             return
-        self._channels = {}
+        self._channels, self._schemas = {}, {}
+        self._mount_due = self.names.tf
         self.files.append(path)
         log.info("recording MCAP to %s", path)
 

@@ -2,7 +2,8 @@
 
 With ``[ros2] enabled``, the daemon's Zenoh session also appears to a ROS 2 graph as one
 node publishing ``nav_msgs/msg/Odometry`` (``odom`` -> ``base_link``), the same transform
-on ``/tf`` (``tf2_msgs/msg/TFMessage``) and, optionally, the raw ``sensor_msgs/msg/Imu``.
+on ``/tf`` (``tf2_msgs/msg/TFMessage``), the IMU's mount (``base_link`` -> ``imu_link``) once
+on ``/tf_static`` and, optionally, the raw ``sensor_msgs/msg/Imu``.
 What rmw_zenoh specifies (``ros2/rmw_zenoh`` ``docs/design.md``), and what this module does:
 
 - Data key expression: ``<domain_id>/<fully qualified topic, no leading slash>/<DDS type
@@ -12,6 +13,9 @@ What rmw_zenoh specifies (``ros2/rmw_zenoh`` ``docs/design.md``), and what this 
   ns since the UNIX epoch (int64 LE), the GID's length (one byte, 16) and the 16-byte GID.
   rmw_zenoh derives its GIDs from an XXH3 hash of the entity's token; any 16 bytes unique to
   the publisher serve, and ours are the first 16 bytes of the token's SHA-256.
+- Transient-local durability (``/tf_static``): what rmw_zenoh's publisher declares for it, a
+  Zenoh advanced publisher with a cache of ``depth`` samples, publisher detection and
+  sporadic heartbeats every 0.5 s; a late subscriber's history query gets the cached sample.
 - Liveliness tokens, under the hermetic prefix ``@ros2_lv``, that put the node and its
   publishers in ``ros2 node list`` and ``ros2 topic list``:
   ``@ros2_lv/<domain>/<zid>/<node id>/<node id>/NN/<enclave>/<namespace>/<node>`` and
@@ -42,14 +46,18 @@ import hashlib
 import logging
 import math
 import struct
+import time
+
+from dataclasses import dataclass
 
 import numpy as np
 import zenoh
+import zenoh.ext
 from rosbags.typesys import Stores, get_typestore
 
 from edge.tracking.highrate import HighRatePose, OdometryState
 from edge.tracking.pipeline import WindowResult
-from edge.transport.ros_names import Ros2Config, fully_qualified, mangle
+from edge.transport.ros_names import ImuMount, Ros2Config, fully_qualified, mangle
 from edge.transport.sink import Sink
 from edge.tracking.uncertainty import CovarianceModel
 from firmware_io.device_class import ORIENTATION_STD_RAD, acc_variance_m2ps4, gyro_variance_rad2ps2
@@ -65,10 +73,25 @@ UNOBSERVED_VARIANCE = 1e6
 GID_BYTES = 16
 
 # rmw_qos_*_policy_e values
-RELIABLE, VOLATILE, KEEP_LAST = 1, 2, 1
-# What every publisher here offers: reliable, volatile, keep-last this deep, no deadline,
-# lifespan or lease; the live bridge's liveliness tokens and MCAP's channel metadata say the same.
-PUBLISHED_DEPTH = {ODOMETRY: 10, TF_MESSAGE: 100, IMU: 10, DIAGNOSTICS: 10}
+RELIABLE, TRANSIENT_LOCAL, VOLATILE, KEEP_LAST = 1, 1, 2, 1
+DURABILITY_NAMES = {TRANSIENT_LOCAL: "transient_local", VOLATILE: "volatile"}
+HEARTBEAT_S = 0.5  # rmw_zenoh's sample-miss heartbeat for reliable transient-local publishers
+
+
+@dataclass(frozen=True)
+class Offer:
+    """What one publisher here offers: its type, reliable, keep-last ``depth`` deep, its
+    durability, no deadline, lifespan or lease. The live bridge's liveliness tokens and MCAP's
+    channel metadata say the same."""
+
+    ros_type: str
+    depth: int
+    durability: int = VOLATILE
+
+
+# Per stream: tf2's broadcasters offer depth 100 on /tf and depth 1, transient local, on /tf_static.
+OFFERS = {"odom": Offer(ODOMETRY, 10), "tf": Offer(TF_MESSAGE, 100), "tf_static": Offer(TF_MESSAGE, 1, TRANSIENT_LOCAL),
+          "imu": Offer(IMU, 10), "diagnostics": Offer(DIAGNOSTICS, 10)}
 _INFINITE = {"sec": 9223372036, "nsec": 854775807}  # RMW_DURATION_INFINITE
 
 
@@ -93,11 +116,12 @@ def qos_key(depth: int, reliability: int = RELIABLE, durability: int = VOLATILE,
     return f"{reliability}:{durability}:{history},{depth}:,:,:,,"
 
 
-def offered_qos_profiles(ros_type: str) -> str:
+def offered_qos_profiles(offer: Offer) -> str:
     """The ``offered_qos_profiles`` rosbag2 (Jazzy, metadata version 9) writes for a topic, as
     YAML: one publisher's profile, its policies by name."""
     duration = f"\n    sec: {_INFINITE['sec']}\n    nsec: {_INFINITE['nsec']}"
-    return (f"- history: keep_last\n  depth: {PUBLISHED_DEPTH[ros_type]}\n  reliability: reliable\n  durability: volatile\n"
+    return (f"- history: keep_last\n  depth: {offer.depth}\n  reliability: reliable\n"
+            f"  durability: {DURABILITY_NAMES[offer.durability]}\n"
             f"  deadline:{duration}\n  lifespan:{duration}\n  liveliness: automatic\n  liveliness_lease_duration:{duration}\n"
             "  avoid_ros_namespace_conventions: false\n")
 
@@ -107,9 +131,10 @@ def node_token(domain_id: int, zid: str, node_id: int, namespace: str, node: str
 
 
 def publisher_token(domain_id: int, zid: str, node_id: int, entity_id: int, namespace: str, node: str, topic: str,
-                    ros_type: str, depth: int) -> str:
+                    offer: Offer) -> str:
     return (f"{LIVELINESS_PREFIX}/{domain_id}/{zid}/{node_id}/{entity_id}/MP/%/{mangle(namespace)}/{node}/"
-            f"{mangle(topic)}/{dds_type_name(ros_type)}/{type_hash(ros_type)}/{qos_key(depth)}")
+            f"{mangle(topic)}/{dds_type_name(offer.ros_type)}/{type_hash(offer.ros_type)}/"
+            f"{qos_key(offer.depth, durability=offer.durability)}")
 
 
 def attachment(sequence: int, source_time_ns: int, gid: bytes) -> bytes:
@@ -127,6 +152,7 @@ def prepare_serialisers(covariance: CovarianceModel) -> None:
     sample = np.zeros((), dtype=[("quat_wxyz", "<f4", (4,)), ("gyro_radps", "<f4", (3,)), ("acc_mps2", "<f4", (3,))])
     serialize(odometry_message(state, 0, "odom", "base_link", covariance), ODOMETRY)
     serialize(tf_message(state, 0, "odom", "base_link"), TF_MESSAGE)
+    serialize(mount_message(ImuMount(), 0, "base_link", "imu_link"), TF_MESSAGE)
     serialize(imu_message(sample, 0, "imu_link", True), IMU)
     serialize(diagnostics_message({}, 0, "neurit_edge"), DIAGNOSTICS)
 
@@ -221,6 +247,16 @@ def tf_message(state: OdometryState, time_ns: int, odom_frame: str, base_frame: 
     return _T[TF_MESSAGE](transforms=[stamped])
 
 
+def mount_message(mount: ImuMount, time_ns: int, base_frame: str, imu_frame: str):
+    """``base_link`` -> ``imu_link``, /tf_static's one transform."""
+    w, x, y, z = (float(v) for v in mount.quat_wxyz)
+    transform = _T["geometry_msgs/msg/Transform"](translation=_vector(mount.translation_m),
+                                                  rotation=_T["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w))
+    stamped = _T["geometry_msgs/msg/TransformStamped"](header=_header(time_ns, base_frame), child_frame_id=imu_frame,
+                                                       transform=transform)
+    return _T[TF_MESSAGE](transforms=[stamped])
+
+
 def imu_message(sample: np.void, time_ns: int, frame_id: str, magnetometer: bool, rate_hz: float = 200.0):
     """One sample of the device as ``sensor_msgs/msg/Imu`` in its own frame (REP 145), the
     rates' and specific force's covariances those of the device class at ``rate_hz``."""
@@ -247,14 +283,18 @@ def _imu_noise(rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
 class _RosPublisher:
     """One rmw_zenoh publisher: its key, its liveliness token, its sequence and GID."""
 
-    def __init__(self, session: zenoh.Session, names: Ros2Config, zid: str, entity_id: int, topic: str, ros_type: str,
-                 depth: int) -> None:
-        self.ros_type = ros_type
+    def __init__(self, session: zenoh.Session, names: Ros2Config, zid: str, entity_id: int, topic: str, offer: Offer) -> None:
+        self.ros_type = offer.ros_type
         self.topic = fully_qualified(names.namespace, topic)
-        self.key = topic_key(names.domain_id, self.topic, ros_type)
-        self.token_key = publisher_token(names.domain_id, zid, 0, entity_id, names.namespace, names.node, self.topic, ros_type, depth)
+        self.key = topic_key(names.domain_id, self.topic, offer.ros_type)
+        self.token_key = publisher_token(names.domain_id, zid, 0, entity_id, names.namespace, names.node, self.topic, offer)
         self.gid = hashlib.sha256(self.token_key.encode()).digest()[:GID_BYTES]
-        self._publisher = session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.DROP)
+        if offer.durability == TRANSIENT_LOCAL:
+            self._publisher = zenoh.ext.declare_advanced_publisher(
+                session, self.key, congestion_control=zenoh.CongestionControl.DROP, cache=zenoh.ext.CacheConfig(offer.depth),
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=HEARTBEAT_S), publisher_detection=True)
+        else:
+            self._publisher = session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.DROP)
         self._token = session.liveliness().declare_token(self.token_key)
         self._sequence = 0
 
@@ -291,9 +331,10 @@ class Ros2Bridge(OdometrySink):
     """The daemon's poses (and, if asked, its IMU samples) as a ROS 2 node on a Zenoh session."""
 
     def __init__(self, session: zenoh.Session, config: Ros2Config, covariance: CovarianceModel, magnetometer: bool = True,
-                 window_odometry: bool = True, rate_hz: float = 200.0) -> None:
+                 window_odometry: bool = True, rate_hz: float = 200.0, mount: ImuMount = ImuMount()) -> None:
         """``window_odometry``: each window's last pose as odometry; off where high-rate
-        odometry publishes the poses between windows instead. ``rate_hz``: the device's."""
+        odometry publishes the poses between windows instead. ``rate_hz``: the device's.
+        ``mount`` goes out on /tf_static where ``config.tf`` is on, stamped now."""
         self.config = config
         self.rate_hz = rate_hz
         self.window_odometry = window_odometry
@@ -303,11 +344,16 @@ class Ros2Bridge(OdometrySink):
         zid = str(session.info.zid())
         self.node_token_key = node_token(config.domain_id, zid, 0, config.namespace, config.node)
         self._node_token = session.liveliness().declare_token(self.node_token_key)
-        self.odometry_publisher = _RosPublisher(session, config, zid, 1, config.odom_topic, ODOMETRY, PUBLISHED_DEPTH[ODOMETRY])
-        self.tf_publisher = (_RosPublisher(session, config, zid, 2, config.tf_topic, TF_MESSAGE, PUBLISHED_DEPTH[TF_MESSAGE])
-                             if config.tf else None)
-        self.imu_publisher = _RosPublisher(session, config, zid, 3, config.imu_topic, IMU, PUBLISHED_DEPTH[IMU]) if config.imu else None
-        self.publishers = [p for p in (self.odometry_publisher, self.tf_publisher, self.imu_publisher) if p is not None]
+        self.odometry_publisher = _RosPublisher(session, config, zid, 1, config.odom_topic, OFFERS["odom"])
+        self.tf_publisher = _RosPublisher(session, config, zid, 2, config.tf_topic, OFFERS["tf"]) if config.tf else None
+        self.imu_publisher = _RosPublisher(session, config, zid, 3, config.imu_topic, OFFERS["imu"]) if config.imu else None
+        self.tf_static_publisher = (_RosPublisher(session, config, zid, 4, config.tf_static_topic, OFFERS["tf_static"])
+                                    if config.tf else None)
+        self.publishers = [p for p in (self.odometry_publisher, self.tf_publisher, self.imu_publisher, self.tf_static_publisher)
+                           if p is not None]
+        if self.tf_static_publisher is not None:
+            now_ns = time.time_ns()
+            self.tf_static_publisher.put(mount_message(mount, now_ns, config.base_frame, config.imu_frame), now_ns)
 
     def odometry_state(self, state: OdometryState, stamp_ns: int) -> None:
         c = self.config

@@ -25,11 +25,20 @@ class Ros2Config:
     odom_topic: str = _key("odom", "nav_msgs/msg/Odometry; relative names resolve in the namespace")
     tf: bool = _key(True, "also the odom -> base_link transform ...")
     tf_topic: str = _key("/tf", "... on this topic (tf2_msgs/msg/TFMessage)")
+    tf_static_topic: str = _key("/tf_static", "... and base_link -> imu_link ([imu_mount]) on this one, transient local")
     imu: bool = _key(False, "also every raw sample as sensor_msgs/msg/Imu ...")
     imu_topic: str = _key("imu/data", "... on this topic")
     odom_frame: str = _key("odom", "the odometry's frame")
     base_frame: str = _key("base_link", "the body's frame")
     imu_frame: str = _key("imu_link", "the IMU's frame")
+
+
+@dataclass(frozen=True)
+class ImuMount:
+    """Where the IMU sits on the body: ``imu_link`` in ``base_link``, as a URDF joint."""
+
+    translation_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    quat_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)  # sensor -> body
 
 
 def fully_qualified(namespace: str, name: str) -> str:
