@@ -24,7 +24,6 @@ from google.protobuf import descriptor_pool, message_factory  # noqa: E402
 
 pytestmark = pytest.mark.e2e
 
-SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 
 
 def decoder(channel: dict):
@@ -60,7 +59,12 @@ def publish_robot(session: zenoh.Session, rounds: int) -> None:
     claimant.close()
 
 
-def test_foxglove_clients_see_the_robot(tmp_path):
+# What clients old and new offer: Foxglove apps before the SDK know the protocol's old name only.
+OFFERS = {"old": ["foxglove.websocket.v1"], "new": ["foxglove.sdk.v1"], "both": ["foxglove.sdk.v1", "foxglove.websocket.v1"]}
+
+
+@pytest.mark.parametrize("offer", ["old", "both"])
+def test_foxglove_clients_see_the_robot(tmp_path, offer):
     endpoint, port = f"tcp/127.0.0.1:{free_port()}", free_port()
     watcher = subprocess.Popen([sys.executable, "-m", "edge.cli", "watch", "--listen", endpoint, "--no-multicast", "--robot", "r1",
                                 "--foxglove", "--port", str(port)],
@@ -70,11 +74,12 @@ def test_foxglove_clients_see_the_robot(tmp_path):
         deadline = time.monotonic() + 60
         while True:
             try:
-                client = websockets_sync.connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=2)
+                client = websockets_sync.connect(f"ws://127.0.0.1:{port}", subprotocols=OFFERS[offer], open_timeout=2)
                 break
             except OSError:
                 assert time.monotonic() < deadline, "the Foxglove server never came up"
                 time.sleep(0.2)
+        assert client.subprotocol == OFFERS[offer][0]
         with client, zenoh.open(zenoh_config("peer", [], [endpoint], False)) as session:
             publisher = threading.Thread(target=publish_robot, args=(session, 15))
             publisher.start()
@@ -142,3 +147,23 @@ def test_frames_are_the_ros_bridges_for_one_robot_and_prefixed_for_all():
             assert view.frames("r7") == expected
         finally:
             view.close()
+
+
+def test_every_name_of_the_protocol_connects_and_an_unknown_one_is_refused():
+    """Old clients (foxglove.websocket.v1 only), new ones (foxglove.sdk.v1) and those offering
+    both get the server's first message; a client offering neither is refused at the handshake,
+    as the SDK's own server refuses one."""
+    from websockets.exceptions import InvalidHandshake
+
+    from edge.transport.foxglove_view import FoxgloveView
+
+    view = FoxgloveView("127.0.0.1", 0, one_robot=True)
+    try:
+        for offer in OFFERS.values():
+            with websockets_sync.connect(f"ws://127.0.0.1:{view.port}", subprotocols=offer, open_timeout=5) as client:
+                info = json.loads(client.recv(timeout=5))
+                assert client.subprotocol == offer[0] and info["op"] == "serverInfo" and info["name"] == "neurit-edge"
+        with pytest.raises(InvalidHandshake):
+            websockets_sync.connect(f"ws://127.0.0.1:{view.port}", subprotocols=["foxglove.other.v9"], open_timeout=5)
+    finally:
+        view.close()

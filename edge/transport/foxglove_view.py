@@ -2,7 +2,9 @@
 
 ``watch`` hands every valid message it receives to ``FoxgloveView.show``, which logs it on
 the server (``foxglove-sdk``, the ``view`` extra) so that Foxglove, opened on
-``ws://HOST:PORT``, shows the robot move. Per robot id ``R``, channels appear with its first
+``ws://HOST:PORT``, shows the robot move. Clients offering the protocol's old name
+(``foxglove.websocket.v1``) or the SDK's (``foxglove.sdk.v1``) both connect
+(``edge.transport.foxglove_protocols``). Per robot id ``R``, channels appear with its first
 message:
 
 - ``/neurit/R/pose`` (``foxglove.PoseInFrame``): the pose per window;
@@ -34,6 +36,7 @@ import numpy as np
 from foxglove.messages import (FrameTransform, FrameTransforms, Odometry, Pose, PoseInFrame, PosesInFrame, Quaternion, Timestamp,
                                Vector3)
 
+from edge.transport.foxglove_protocols import SubprotocolFront
 from edge.transport.stamps import SampleStamps
 from edge.transport.ros_names import Ros2Config
 
@@ -54,8 +57,10 @@ def _pose(x: float, y: float, yaw: float):
 class FoxgloveView:
     def __init__(self, host: str = "127.0.0.1", port: int = 8765, one_robot: bool = False) -> None:
         """``one_robot``: the watcher follows one robot, whose frames are then named as in ROS 2."""
-        self.server = foxglove.start_server(name="neurit-edge", host=host, port=port)
-        self.port = self.server.port
+        # The SDK's server on loopback; clients come in through the front, under either protocol name.
+        self.server = foxglove.start_server(name="neurit-edge", host="127.0.0.1", port=0)
+        self.front = SubprotocolFront(host, port, self.server.port)
+        self.port = self.front.port
         self.one_robot = one_robot
         names = Ros2Config()
         self._odom_frame, self._base_frame = names.odom_frame, names.base_frame
@@ -92,6 +97,7 @@ class FoxgloveView:
             self._channel(f"/neurit/{robot}/status", None).log(message, log_time=time.time_ns())
 
     def close(self) -> None:
+        self.front.close()
         self.server.stop()
 
     def _channel(self, topic: str, kind: str | None):
