@@ -80,10 +80,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_check(args: argparse.Namespace) -> int:
     """Would ``run`` start here? Everything it does before opening the port and Zenoh: the
-    config, the paths, the bundle, and the model session proven by a first step."""
-    from edge.service.daemon import EXIT_CONFIG, Daemon
+    config, the paths, the bundle, and the model session proven by a first step; with
+    ``--device``, also the device: set up as run sets it up, and its stream heard and checked
+    against the bundle as run checks it."""
+    from edge.service.daemon import EXIT_CONFIG, EXIT_STREAM, Daemon
     from edge.service.process import ResourceLimit
     from edge.inference.runtime import GpuUnavailable
+    from edge.tracking.pipeline import StreamMismatch, check_stream
 
     try:
         daemon = Daemon(daemon_config(args))
@@ -91,8 +94,25 @@ def cmd_check(args: argparse.Namespace) -> int:
         log.error("%s", exc)
         return EXIT_CONFIG
     bundle, model = daemon.bundle, daemon.model
-    sys.stdout.write(json.dumps({"ok": True, "version": version(), "bundle": str(bundle.path), "sha256": bundle.manifest["model"]["sha256"],
-                                 "mode": model.mode, "providers": model.providers, "port": daemon.config.serial.port}) + "\n")
+    report = {"ok": True, "version": version(), "bundle": str(bundle.path), "sha256": bundle.manifest["model"]["sha256"],
+              "mode": model.mode, "providers": model.providers, "port": daemon.config.serial.port}
+    if args.device:
+        try:
+            probe = daemon.probe_device()
+        except OSError as exc:
+            log.error("serial.port: %s", str(exc).splitlines()[0][:300])
+            return EXIT_STREAM
+        problem = probe.problem()
+        if problem is None:
+            try:
+                check_stream(probe.samples_heard, bundle.features)
+            except StreamMismatch as exc:
+                problem = f"stream does not match the bundle: {exc}"
+        if problem is not None:
+            log.error("%s", problem)
+            return EXIT_STREAM
+        report["device"] = probe.as_dict()
+    sys.stdout.write(json.dumps(report) + "\n")
     return 0
 
 
@@ -248,6 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
         command.add_argument("--log-dir")
         command.add_argument("--mode", choices=CHOICES[("model", "mode")])
         command.add_argument("--mcap", help="also record the raw IMU, odometry, tf and status as MCAP here (records.mcap)")
+    check.add_argument("--device", action="store_true",
+                       help="also open the port, set the device up as run does (serial.configure), and check 2 s of its stream")
     run.set_defaults(func=cmd_run)
     check.set_defaults(func=cmd_check)
 

@@ -43,7 +43,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     try:
         emulator = Ch110Emulator(
             recording, args.link, rate_hz=args.rate, speed=speed, faults=faults, firmware=args.firmware,
-            start_disabled=args.start_disabled, repeat=args.repeat,
+            start_disabled=args.start_disabled, repeat=args.repeat, packet=args.packet,
         )
     except (ValueError, FileExistsError) as exc:
         log.error("%s", exc)
@@ -136,6 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     pace.add_argument("--max-speed", action="store_true", help="as fast as the reader takes the frames")
     emulate.add_argument("--faults", help="e.g. garbage=0.01,crc=0.005,drop=0.01,stall=20:1.5,disconnect=40:2,seed=7")
     emulate.add_argument("--firmware", choices=("log", "at"), default="log", help="command set to answer")
+    emulate.add_argument("--packet", choices=("91", "83"), default="91",
+                         help="packet it sends (83: HI83, AT firmware only; AT+SETPTL=91 sets 0x91)")
     emulate.add_argument("--start-disabled", action="store_true", help="send nothing until a host enables the stream")
     emulate.add_argument("--repeat", type=int, default=1, help="stream the recording this many times back to back (soaks)")
     emulate.set_defaults(func=cmd_emulate)

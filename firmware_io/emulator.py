@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
+from firmware_io.protocol import HI83_FRAME_LEN, IMUSOL_FRAME_LEN, encode_hi83_frames, encode_imusol_frames
 from firmware_io.recording import Recording, to_samples
 
 log = logging.getLogger(__name__)
@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 BLOCK_FRAMES = 32
 READER_SETTLE_S = 0.1
 DRAINED_QUIET_S = 0.15
+# The packets it can send (AT+SETPTL=<key>): encoder and frame length.
+PACKETS = {"91": (encode_imusol_frames, IMUSOL_FRAME_LEN), "83": (encode_hi83_frames, HI83_FRAME_LEN)}
 
 
 class FaultSpecError(ValueError):
@@ -158,11 +160,14 @@ class Ch110Emulator:
         start_disabled: bool = False,
         repeat: int = 1,
         clock: Callable[[], float] = time.monotonic,
+        packet: str = "91",
     ) -> None:
         """``clock`` (monotonic seconds) paces the stream: a test's own clock can show what a
         starved emulator does without starving one."""
         if firmware not in ("log", "at"):
             raise ValueError(f"firmware {firmware!r}: expected log or at")
+        if packet not in PACKETS or (packet != "91" and firmware != "at"):
+            raise ValueError(f"packet {packet!r}: expected 91, or 83 with the AT firmware (the only one that sets packets)")
         if speed is not None and speed <= 0:
             raise ValueError(f"speed {speed}: must be positive")
         if repeat < 1:
@@ -176,6 +181,7 @@ class Ch110Emulator:
         self.speed = speed
         self.faults = faults
         self.firmware = firmware
+        self.packet = packet  # what it sends: AT+SETPTL changes it
         # By default the device clock reads the recording's own times.
         self.time_offset_ms = int(round(recording.t_s[0] * 1000)) if time_offset_ms is None else int(time_offset_ms)
         self.stats = EmulatorStats()
@@ -303,16 +309,17 @@ class Ch110Emulator:
             return b"", next_t_s
         index = np.clip(np.searchsorted(self._rec_t_s, np.mod(t_s, self._pass_s) - 0.5 / self.rate_hz), 0, len(self._rec_t_s) - 1)
         time_ms = self.time_offset_ms + np.rint(t_s * 1000.0).astype(np.int64)
-        frames = bytearray(encode_imusol_frames(self._samples[index], time_ms))
+        encode, frame_len = PACKETS[self.packet]
+        frames = bytearray(encode(self._samples[index], time_ms))
         out = bytearray()
         for k in range(t_s.size):
-            frame = frames[k * IMUSOL_FRAME_LEN : (k + 1) * IMUSOL_FRAME_LEN]
+            frame = frames[k * frame_len : (k + 1) * frame_len]
             if self._rng.random() < self.faults.garbage:
                 junk = self._rng.integers(0, 256, int(self._rng.integers(1, 40)), dtype=np.uint8).tobytes()
                 self.stats.garbage_bytes += len(junk)
                 out += junk
             if self._rng.random() < self.faults.crc:
-                frame[int(self._rng.integers(6, IMUSOL_FRAME_LEN))] ^= 0xFF
+                frame[int(self._rng.integers(6, frame_len))] ^= 0xFF
                 self.stats.frames_corrupted += 1
             out += frame
         self.stats.frames_sent += int(t_s.size)
@@ -408,8 +415,8 @@ class Ch110Emulator:
                     self.rate_hz, self._pending_rate_hz = self._pending_rate_hz, None
             elif key == "INFO":
                 return "CH110 emulator (AT firmware)\r\nOK"
-            elif key == "SETPTL" and value == "91":
-                pass
+            elif key == "SETPTL" and value in PACKETS:
+                self.packet = value
             elif key in ("BAUD", "MODE") and value.isdigit():
                 pass
             else:

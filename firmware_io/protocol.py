@@ -77,6 +77,38 @@ def packet_name(tag: int) -> str:
     """HiPNUC's name of a packet tag (``HI83``), else the tag (``0x7f``)."""
     return PACKET_NAMES.get(tag, f"0x{tag:02x}")
 
+
+def unread_packets(tags, port: str = "PORT") -> str:
+    """What to tell the user of a device sending packets that give no sample: their names,
+    and the one command that sets it to 0x91."""
+    names = ", ".join(f"{packet_name(t)} (tag 0x{t:02x})" for t in sorted(tags))
+    return (f"the device sends {names} frames, which carry no sample this decoder reads: set it to 0x91 with "
+            f"`neurit-ch110 configure --port {port} --packets 91` (AT+SETPTL=91)")
+
+
+# HI83, the bitmap packet of HiPNUC's 2024 firmware (hipnuc_dec.c): tag, status u16, INS status
+# u8, a u32 bitmap of the fields that follow, in bit order. The decoder reads none of it (the
+# units of its IMU fields differ between HiPNUC's SDK versions: g and deg/s in one, SI in
+# another), so a device sending it is told how to set 0x91; the emulator sends it, to show that.
+TAG_HI83 = 0x83
+HI83_IMU_BITMAP = 0b111111  # acc (g), gyro (deg/s), mag (uT), rpy (deg), quat (wxyz), system time (us, u64)
+HI83_DTYPE = np.dtype(
+    [
+        ("tag", "u1"),
+        ("status", "<u2"),
+        ("ins_status", "u1"),
+        ("bitmap", "<u4"),
+        ("acc_g", "<f4", (3,)),
+        ("gyro_dps", "<f4", (3,)),
+        ("mag_uT", "<f4", (3,)),
+        ("rpy_deg", "<f4", (3,)),
+        ("quat_wxyz", "<f4", (4,)),
+        ("system_time_us", "<u8"),
+    ]
+)
+assert HI83_DTYPE.itemsize == 80
+HI83_FRAME_LEN = HEADER_LEN + HI83_DTYPE.itemsize
+
 # Legacy packets: tag -> (bytes after the tag, struct format, sample field, scale to SI).
 # 0xD0 and 0xD9 carry pitch, roll, yaw; the schema stores roll, pitch, yaw.
 _LEGACY_PACKETS: dict[int, tuple[int, str, str, tuple[float, ...]]] = {
@@ -278,6 +310,23 @@ def _fill_from_hi81(packet: np.void, sample: np.void) -> int:
     sample["euler_rad"] = quat_to_euler(quat.astype(np.float64))
     tow = int(packet["gps_tow_ms"])
     return tow if tow else -1
+
+
+def encode_hi83_frames(samples: np.ndarray, time_ms: np.ndarray) -> bytes:
+    """Samples as consecutive HI83 frames with the IMU fields (``HI83_IMU_BITMAP``), as a
+    device set to AT+SETPTL=83 sends them."""
+    n = len(samples)
+    packets = np.zeros(n, dtype=HI83_DTYPE)
+    packets["tag"] = TAG_HI83
+    packets["status"] = samples["status"]
+    packets["bitmap"] = HI83_IMU_BITMAP
+    packets["acc_g"] = samples["acc_mps2"] / STANDARD_GRAVITY_MPS2
+    packets["gyro_dps"] = samples["gyro_radps"] / _DEG
+    packets["mag_uT"] = samples["mag_uT"]
+    packets["rpy_deg"] = np.where(np.isfinite(samples["euler_rad"]), samples["euler_rad"], quat_to_euler(samples["quat_wxyz"])) / _DEG
+    packets["quat_wxyz"] = samples["quat_wxyz"]
+    packets["system_time_us"] = np.asarray(time_ms, dtype=np.int64) * 1000
+    return b"".join(encode_frame(packet.tobytes()) for packet in packets)
 
 
 def encode_imusol_frames(

@@ -305,6 +305,40 @@ def test_check_says_whether_run_would_start(tmp_path, tiny_bundle, serial_pty):
     assert missing.returncode == 2 and "serial.port" in missing.stderr and not missing.stdout
 
 
+@pytest.mark.e2e
+def test_check_hears_the_device_names_its_packet_and_the_fix_that_then_works(tmp_path, tiny_bundle, tiny_dataset):
+    """An AT-firmware CH110 set to HI83: ``check --device`` exits 3 naming the packet and the
+    command; that command, run as the line says, sets 0x91, and check then reports the device's
+    samples and rate. A device at 100 Hz fails as run fails, with run's line; without --device
+    the port is not opened at all."""
+    recording_dir = list_sequences(tiny_dataset, "test-unseen")[0]
+    harness = Harness(tmp_path, robot_id="r8")
+    config = harness.write_config(tiny_bundle)
+    check = python("edge.cli", "check", "--config", str(config), "--device")
+    with harness:
+        emulator = harness.start_emulator(recording_dir, "--firmware", "at", "--packet", "83", "--speed", "1")
+        refused = subprocess.run(check, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert refused.returncode == 3 and not refused.stdout, refused.stderr
+        line = refused.stderr.strip().splitlines()[-1]
+        assert line.endswith(f"serial {harness.link}: the device sends HI83 (tag 0x83) frames, which carry no sample this "
+                             f"decoder reads: set it to 0x91 with `neurit-ch110 configure --port {harness.link} --packets 91` "
+                             "(AT+SETPTL=91)"), line
+        fix = re.search(r"`neurit-ch110 (configure [^`]+)`", line).group(1).split()
+        assert subprocess.run(python("firmware_io.cli", *fix), capture_output=True, timeout=60).returncode == 0
+        heard = subprocess.run(check, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert heard.returncode == 0, heard.stderr
+        device = json.loads(heard.stdout)["device"]
+        assert device["samples"] >= 300 and device["rejected_packets"] == {} and device["rate_hz"] == pytest.approx(200, rel=0.01)
+        stop_process(emulator)
+        harness.wait(lambda: not harness.link.exists(), 10, "the first device gone")
+        harness.start_emulator(recording_dir, "--rate", "100")
+        slow = subprocess.run(check, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert slow.returncode == 3 and "stream does not match the bundle: the IMU streams at 100 Hz but the bundle " \
+            "expects 200 Hz" in slow.stderr
+        without = subprocess.run(check[:-1], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert without.returncode == 0 and "device" not in json.loads(without.stdout)
+
+
 def daemon_with_emulator(tmp_path, tiny_bundle, recording_dir, faults: str, config: dict | None = None, speed: str = "2",
                          env_extra: dict | None = None) -> Harness:
     """An emulated CH110 with ``faults`` and a daemon reading it (``config``: tables added to
@@ -501,5 +535,5 @@ def test_frames_of_a_packet_the_decoder_does_not_read_are_named_once_with_the_fi
             loop.decode(hi83 * 5, time.monotonic())
     assert loop.counters()["decoder"]["rejected_packets"] == {"HI83": 15}
     named = [r.getMessage() for r in caplog.records if "carry no sample" in r.getMessage()]
-    assert named == ["the device sends HI83 frames (tag 0x83), which carry no sample this decoder reads: set it to 0x91 "
+    assert named == ["the device sends HI83 (tag 0x83) frames, which carry no sample this decoder reads: set it to 0x91 "
                      "with `neurit-ch110 configure --port PORT --packets 91` (AT+SETPTL=91)"]

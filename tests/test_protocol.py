@@ -179,3 +179,28 @@ def test_encode_frame_refuses_impossible_payloads():
         encode_frame(b"")
     with pytest.raises(ValueError, match="payload length"):
         encode_frame(bytes(507))
+
+
+def test_hi83_frames_follow_the_vendors_bitmap_layout_and_give_no_sample():
+    """What the emulator sends as HI83: the tag, status, INS status, a bitmap, then each field
+    the bitmap names in bit order (HiPNUC's hipnuc_dec.c), read here with struct. The decoder
+    counts such frames as rejected HI83, never as samples."""
+    from firmware_io.protocol import HI83_FRAME_LEN, encode_hi83_frames
+
+    samples = empty_samples(3)
+    samples["acc_mps2"] = [[0.0, 0.0, STANDARD_GRAVITY_MPS2]] * 3
+    samples["gyro_radps"] = [[0.0, 0.0, np.pi]] * 3
+    samples["mag_uT"] = [[20.0, -5.0, 40.0]] * 3
+    samples["quat_wxyz"] = [1.0, 0.0, 0.0, 0.0]
+    data = encode_hi83_frames(samples, np.array([1000, 1005, 1010]))
+    assert len(data) == 3 * HI83_FRAME_LEN
+    payload = data[6:HI83_FRAME_LEN]
+    tag, _status, _ins, bitmap = struct.unpack_from("<BHBI", payload, 0)
+    assert tag == 0x83 and bitmap == 0b111111  # acc, gyro, mag, rpy, quat, system time
+    fields = struct.unpack_from("<3f3f3f3f4fQ", payload, 8)
+    assert fields[0:3] == pytest.approx((0.0, 0.0, 1.0))  # g
+    assert fields[3:6] == pytest.approx((0.0, 0.0, 180.0))  # deg/s
+    assert fields[6:9] == pytest.approx((20.0, -5.0, 40.0))  # uT
+    assert fields[12:16] == pytest.approx((1.0, 0.0, 0.0, 0.0)) and fields[16] == 1_000_000  # us
+    decoded, stats = decode_capture(data)
+    assert len(decoded) == 0 and stats.frames == 3 and stats.rejected_tags == {0x83: 3} and stats.crc_errors == 0

@@ -43,6 +43,7 @@ from edge.transport.publish import Publisher, RobotIdTaken, Status, ZenohConfigE
 from firmware_io.device_config import DeviceConfigurator, DeviceNotAnswering
 from firmware_io.link import STREAM_RESTARTED, SerialLink, SerialReader, check_baud
 from firmware_io.protocol import IMUSOL_FRAME_LEN
+from firmware_io.probe import StreamProbe, probe_stream
 
 if TYPE_CHECKING:  # the ros2 extra
     from edge.transport.mcap_record import McapRecorder
@@ -63,6 +64,7 @@ IDLE_WAKE_S = 1.0
 # no use to a robot, while each queued megabyte stays in the heap, fragmented, once drained.
 QUEUE_S = 120.0
 OPEN_FILES_WARN = 0.9  # of the limit, in use
+PROBE_S = 2.0  # check --device listens this long: a few hundred frames, a rate to 1 %
 
 
 def retention_policy(config: EdgeConfig) -> RetentionPolicy:
@@ -238,6 +240,14 @@ class Daemon:
         return McapRecorder(Path(r.mcap), c.ros2, c.odometry.pose_covariance(self.bundle.covariance), self.bundle.features.magnetometer,
                             max_bytes=int(r.max_mb * 2**20), keep=r.keep, window_odometry=self.odometry is None,
                             rate_hz=self.bundle.rate_hz, mount=c.imu_mount.mount)
+
+    def probe_device(self, seconds: float = PROBE_S) -> StreamProbe:
+        """What ``run`` would hear on the port: the device set up as ``run`` sets it up
+        (``serial.configure``), then ``seconds`` of its stream. Raises OSError naming the port."""
+        with SerialLink(self.config.serial.port, baud=self.config.serial.baud, stop=self.stop) as link:
+            link.open()
+            first = self._configure_device(link, DeviceConfigurator(link)) if self.config.serial.configure else b""
+            return probe_stream(link, seconds, first)
 
     def _configure_device(self, link: SerialLink, configurator: DeviceConfigurator) -> bytes:
         """Set the device's rate; returns the stream's first bytes, read with the last reply."""

@@ -22,7 +22,7 @@ from edge.tracking.pipeline import Tracker, TrackerFeed, WindowResult, valid_sam
 from edge.transport.publish import Status
 from edge.transport.sink import Sink
 from firmware_io.decoder import StreamDecoder
-from firmware_io.protocol import packet_name
+from firmware_io.protocol import packet_name, unread_packets
 
 log = logging.getLogger("neurit-edge")
 
@@ -228,8 +228,7 @@ class TrackingLoop:
         """Once per packet: a device sending what gives no sample is named, with the fix."""
         for tag in self.decoder.stats.rejected_tags.keys() - self._named_tags:
             self._named_tags.add(tag)
-            log.warning("the device sends %s frames (tag 0x%02x), which carry no sample this decoder reads: set it to "
-                        "0x91 with `neurit-ch110 configure --port PORT --packets 91` (AT+SETPTL=91)", packet_name(tag), tag)
+            log.warning("%s", unread_packets([tag]))
 
     def _odometry(self, pose: HighRatePose) -> None:
         """A pose between windows, out as soon as its sample is in; the latency is from its
