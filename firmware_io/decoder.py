@@ -40,7 +40,7 @@ from firmware_io.protocol import (
     TAG_IMUSOL,
     PayloadCounts,
     crc16_words,
-    decode_imusol_rows,
+    decode_imusol_frames,
     decode_payloads,
     frame_crc,
 )
@@ -240,7 +240,7 @@ class StreamDecoder:
             samples = empty_samples(len(run))
             skipped = np.zeros(len(run), dtype=np.int64)
             skipped[0] = run_skipped
-            blocks.append((samples, decode_imusol_rows(run[:, HEADER_LEN:], samples, slice(None)),
+            blocks.append((samples, decode_imusol_frames(run, samples, slice(None)),
                            np.broadcast_to(np.int64(IMUSOL_FRAME_LEN), (len(run),)), skipped))  # a view: no allocation per batch
         if payloads:
             samples, time_ms, usable = decode_payloads(payloads, self._counts)
@@ -292,13 +292,13 @@ def decode_capture(data: bytes, rate_hz: float | None = None) -> tuple[np.ndarra
         stats.bytes_skipped = n
         return np.zeros(0, dtype=SAMPLE_DTYPE), stats
 
-    cand = np.flatnonzero((raw[:-1] == SYNC[0]) & (raw[1:] == SYNC[1]))
+    cand = _sync_positions(raw)
     cand = cand[cand + HEADER_LEN <= n]
     length = raw[cand + 2].astype(np.int64) | (raw[cand + 3].astype(np.int64) << 8)
     bad_length = (length == 0) | (length > MAX_PAYLOAD_LEN)
     complete = ~bad_length & (cand + HEADER_LEN + length <= n)
     crc_ok = np.zeros(cand.size, dtype=bool)
-    for frame_len in np.unique(length[complete]):
+    for frame_len in np.flatnonzero(np.bincount(length[complete], minlength=1)):  # the lengths seen, few
         group = np.flatnonzero(complete & (length == frame_len))
         crc_ok[group] = _crc_matches(raw, cand[group], int(frame_len))
 
@@ -320,17 +320,33 @@ def decode_capture(data: bytes, rate_hz: float | None = None) -> tuple[np.ndarra
     return samples, stats
 
 
-def _crc_matches(raw: np.ndarray, starts: np.ndarray, payload_len: int, block: int = 16384) -> np.ndarray:
+# Bulk work goes in blocks of frames that stay in the core's cache from one numpy pass to the
+# next (a few hundred kB each): over whole captures every pass would stream from memory.
+BLOCK_FRAMES = 8192
+SCAN_BYTES = 1 << 20
+
+
+def _sync_positions(raw: np.ndarray) -> np.ndarray:
+    """Every position of the sync pattern: its first byte everywhere, its second at those few
+    places only, a megabyte at a time."""
+    parts = []
+    for begin in range(0, raw.size - 1, SCAN_BYTES):
+        segment = raw[begin : begin + SCAN_BYTES + 1]
+        first = np.flatnonzero(segment[:-1] == SYNC[0])
+        parts.append(begin + first[segment[first + 1] == SYNC[1]])
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+
+def _crc_matches(raw: np.ndarray, starts: np.ndarray, payload_len: int) -> np.ndarray:
     """CRC check of the frames at ``starts``, in blocks that stay in cache while transposed."""
     windows = np.lib.stride_tricks.sliding_window_view(raw, HEADER_LEN + payload_len)
     even = HEADER_LEN + payload_len - payload_len % 2
     ok = np.empty(starts.size, dtype=bool)
-    for first in range(0, starts.size, block):
-        rows = windows[starts[first : first + block]]
-        words = rows[:, :even].view("<u2")  # header 0-1, 2-3, the CRC at 4-5, then the payload
-        covered = np.concatenate([words[:, :2], words[:, 3:]], axis=1).T.copy()
-        crc = crc16_words(covered, rows[:, -1] if payload_len % 2 else None)
-        ok[first : first + block] = crc == words[:, 2]
+    for first in range(0, starts.size, BLOCK_FRAMES):
+        rows = windows[starts[first : first + BLOCK_FRAMES]]
+        words = rows[:, :even].view("<u2").T.copy()  # header 0-1, 2-3, the CRC at 4-5, then the payload
+        crc = crc16_words(words, rows[:, -1] if payload_len % 2 else None, skip=2)
+        ok[first : first + BLOCK_FRAMES] = crc == words[2]
     return ok
 
 
@@ -369,10 +385,15 @@ def _decode_accepted(raw: np.ndarray, starts: np.ndarray, lengths: np.ndarray, s
     samples = empty_samples(starts.size)
     time_ms = np.full(starts.size, -1, dtype=np.int64)
     imusol = (lengths == IMUSOL_DTYPE.itemsize) & (raw[starts + HEADER_LEN] == TAG_IMUSOL)
-    if imusol.any():
-        fast = slice(None) if imusol.all() else np.flatnonzero(imusol)
-        windows = np.lib.stride_tricks.sliding_window_view(raw, HEADER_LEN + IMUSOL_DTYPE.itemsize)
-        time_ms[fast] = decode_imusol_rows(windows[starts[fast]][:, HEADER_LEN:], samples, fast)
+    if imusol.all() and starts.size:  # a capture of 0x91 frames: block by block, each in place
+        windows = np.lib.stride_tricks.sliding_window_view(raw, IMUSOL_FRAME_LEN)
+        for first in range(0, starts.size, BLOCK_FRAMES):
+            block = slice(first, first + BLOCK_FRAMES)
+            time_ms[block] = decode_imusol_frames(windows[starts[block]], samples[block], slice(None))
+    elif imusol.any():
+        fast = np.flatnonzero(imusol)
+        windows = np.lib.stride_tricks.sliding_window_view(raw, IMUSOL_FRAME_LEN)
+        time_ms[fast] = decode_imusol_frames(windows[starts[fast]], samples, fast)
     slow = np.flatnonzero(~imusol)
     usable = np.ones(starts.size, dtype=bool)
     if slow.size:

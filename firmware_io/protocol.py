@@ -40,6 +40,12 @@ IMUSOL_DTYPE = np.dtype(
 )
 assert IMUSOL_DTYPE.itemsize == 76
 IMUSOL_FRAME_LEN = HEADER_LEN + IMUSOL_DTYPE.itemsize  # 82 bytes on the wire
+# A whole 0x91 frame as a record: the packet's fields behind the header, so that rows of
+# frames read as packets in place, without a copy of their payloads.
+IMUSOL_FRAME_DTYPE = np.dtype({"names": list(IMUSOL_DTYPE.names),
+                               "formats": [IMUSOL_DTYPE.fields[name][0] for name in IMUSOL_DTYPE.names],
+                               "offsets": [HEADER_LEN + IMUSOL_DTYPE.fields[name][1] for name in IMUSOL_DTYPE.names],
+                               "itemsize": IMUSOL_FRAME_LEN})
 
 _DEG = math.pi / 180.0
 
@@ -153,12 +159,15 @@ def crc16(data: bytes) -> int:
     return binascii.crc_hqx(data, 0)
 
 
-def crc16_words(words_le: np.ndarray, tail: np.ndarray | None = None) -> np.ndarray:
+def crc16_words(words_le: np.ndarray, tail: np.ndarray | None = None, skip: int | None = None) -> np.ndarray:
     """CRC-16/XMODEM of rows given as (M, N) little-endian uint16 words, one column per
-    row (so each step reads contiguous memory), plus an optional odd last byte per row."""
+    row (so each step reads contiguous memory), plus an optional odd last byte per row;
+    ``skip``: a word left out (a frame's own CRC, between its header and its payload)."""
     swapped = np.zeros(words_le.shape[1], dtype=np.uint16)
     step = np.empty_like(swapped)
-    for word in words_le:
+    for k, word in enumerate(words_le):
+        if k == skip:
+            continue
         np.bitwise_xor(swapped, word, out=step)
         np.take(_CRC_TABLE16_SWAPPED, step, out=swapped)
     crc = swapped.byteswap()
@@ -231,22 +240,26 @@ def decode_payloads(payloads: list[bytes], counts: PayloadCounts) -> tuple[np.nd
     return samples, time_ms, usable
 
 
-def decode_imusol_rows(rows: np.ndarray, samples: np.ndarray, where) -> np.ndarray:
-    """Vectorised decode of (N, 76) uint8 rows that each hold exactly one 0x91 packet into
+def decode_imusol_frames(frames: np.ndarray, samples: np.ndarray, where) -> np.ndarray:
+    """Vectorised decode of (N, 82) uint8 rows that each hold one whole 0x91 frame into
     ``samples[where]``; returns the system times in ms."""
-    packets = np.ascontiguousarray(rows).view(IMUSOL_DTYPE).reshape(-1)
+    packets = np.ascontiguousarray(frames).view(IMUSOL_FRAME_DTYPE).reshape(-1)
     return _fill_from_imusol(samples, where, packets)
 
 
+_SCALED = (("acc_mps2", "acc_g", np.float32(STANDARD_GRAVITY_MPS2)), ("gyro_radps", "gyro_dps", np.float32(_DEG)),
+           ("euler_rad", "rpy_deg", np.float32(_DEG)))
+
+
 def _fill_from_imusol(samples: np.ndarray, idx: np.ndarray, packets: np.ndarray) -> np.ndarray:
-    samples["status"][idx] = packets["status"]
-    samples["temperature_c"][idx] = packets["temperature_c"]
-    samples["pressure_pa"][idx] = packets["pressure_pa"]
-    samples["acc_mps2"][idx] = packets["acc_g"] * np.float32(STANDARD_GRAVITY_MPS2)
-    samples["gyro_radps"][idx] = packets["gyro_dps"] * np.float32(_DEG)
-    samples["mag_uT"][idx] = packets["mag_uT"]
-    samples["euler_rad"][idx] = packets["rpy_deg"] * np.float32(_DEG)
-    samples["quat_wxyz"][idx] = packets["quat_wxyz"]
+    for field, packet_field in (("status", "status"), ("temperature_c", "temperature_c"), ("pressure_pa", "pressure_pa"),
+                                ("mag_uT", "mag_uT"), ("quat_wxyz", "quat_wxyz")):
+        samples[field][idx] = packets[packet_field]
+    for field, packet_field, scale in _SCALED:
+        if isinstance(idx, slice):  # straight into the samples: no temporary of a million rows
+            np.multiply(packets[packet_field], scale, out=samples[field][idx])
+        else:
+            samples[field][idx] = packets[packet_field] * scale
     return packets["time_ms"].astype(np.int64)
 
 
