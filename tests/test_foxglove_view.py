@@ -164,6 +164,7 @@ def test_every_name_of_the_protocol_connects_and_an_unknown_one_is_refused():
                 info = json.loads(client.recv(timeout=5))
                 assert client.subprotocol == offer[0] and info["op"] == "serverInfo" and info["name"] == "neurit-edge"
         with pytest.raises(InvalidHandshake):
-            websockets_sync.connect(f"ws://127.0.0.1:{view.port}", subprotocols=["foxglove.other.v9"], open_timeout=5)
+            with websockets_sync.connect(f"ws://127.0.0.1:{view.port}", subprotocols=["foxglove.other.v9"], open_timeout=5):
+                pass
     finally:
         view.close()

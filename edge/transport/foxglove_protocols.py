@@ -43,10 +43,11 @@ class SubprotocolFront:
             log.warning("Foxglove: the view's server did not take a client: %s", exc)
             client.close(1011, "the view's server is not answering")
             return
-        back = threading.Thread(target=_pipe, args=(upstream, client), name="foxglove-back", daemon=True)
-        back.start()
-        _pipe(client, upstream)
-        back.join(5)
+        with upstream:
+            back = threading.Thread(target=_pipe, args=(upstream, client), name="foxglove-back", daemon=True)
+            back.start()
+            _pipe(client, upstream)
+            back.join(5)
 
 
 def _pipe(source, sink) -> None:
