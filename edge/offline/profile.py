@@ -212,6 +212,9 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
     if paced_windows < 0:
         raise ProfileError("--paced-windows must not be negative")
     share_one_malloc_arena()  # as the daemon does, so the memory figure is the daemon's
+    # The interpreter's start and the imports, before the power sensor's standby reading,
+    # which the daemon does not do.
+    started_age_s = process_age_s()
     power = open_power(power_source)
     try:
         standby = []
@@ -222,7 +225,7 @@ def profile(bundle_path: Path, mode: str = "cpu", threads: int = 1, windows: int
             standby.append(power.read())
         standby = [r for r in standby if r and "total_mw" in r]
 
-        started_age_s, started = process_age_s(), time.perf_counter()
+        started = time.perf_counter()
         bundle = load_bundle(bundle_path)
         loaded_s = time.perf_counter() - started
         samples, source = source_samples(bundle, recording, windows + warmup + paced_windows)
