@@ -2,14 +2,21 @@
 
 Builds a capture of 0x91 frames with 1 % of frames preceded by garbage and 0.1 % with a
 corrupted CRC, then times ``decode_capture`` (vectorised) and ``StreamDecoder`` (the
-plain loop) on it in the same run, pinned to one core. Goal: >= 1,000,000 frames/s.
+plain loop) on it in the same run, pinned to one core, and the whole ``neurit-ch110 decode
+FILE`` process on the same capture written to a file (start, imports, reading, decoding,
+the summary, exit: what a user waits for). Goals: >= 1,000,000 frames/s (issue 2), >= 1.5 M
+frames/s in process (issue 32).
 """
 from __future__ import annotations
 
 import argparse
 import logging
 import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -80,6 +87,11 @@ def main(argv: list[str] | None = None) -> int:
         decoder.flush()
 
     loop_s = best_of(stream, max(1, args.repeats - 1))
+    with tempfile.TemporaryDirectory() as tmp:
+        capture = Path(tmp) / "capture.bin"
+        capture.write_bytes(data)
+        command = [sys.executable, "-m", "firmware_io.cli", "decode", str(capture), "--format", "summary"]
+        process_s = best_of(lambda: subprocess.run(command, check=True, capture_output=True), args.repeats)
     result = {
         "frames": stats.frames,
         "capture_bytes": len(data),
@@ -91,12 +103,16 @@ def main(argv: list[str] | None = None) -> int:
         "loop_s": round(loop_s, 4),
         "loop_frames_per_s": round(args.loop_frames / loop_s),
         "speedup": round((stats.frames / bulk_s) / (args.loop_frames / loop_s), 2),
+        "process_s": round(process_s, 4),
+        "process_frames_per_s": round(stats.frames / process_s),
         "goal_frames_per_s": 1_000_000,
+        "goal_in_process_frames_per_s": 1_500_000,
         "threads": "one core (sched_setaffinity)",
     }
     log.info(
-        "bulk: %d frames in %.3f s = %.2f M frames/s; stream loop: %.0f k frames/s; speed-up %.1fx",
-        stats.frames, bulk_s, result["bulk_frames_per_s"] / 1e6, result["loop_frames_per_s"] / 1e3, result["speedup"],
+        "bulk: %d frames in %.3f s = %.2f M frames/s; whole process %.3f s = %.2f M frames/s; stream loop: %.0f k frames/s; "
+        "speed-up %.1fx", stats.frames, bulk_s, result["bulk_frames_per_s"] / 1e6, process_s, result["process_frames_per_s"] / 1e6,
+        result["loop_frames_per_s"] / 1e3, result["speedup"],
     )
     if not args.no_save:
         log.info("wrote %s", write_result("decode_throughput", result))

@@ -50,7 +50,7 @@ from edge.offline.harness import Harness
 from benchmarks.suite_under_load import start_hogs, stop_hogs
 from edge.service.records import TRACK_DTYPE, read_json_lines, stream_files
 from firmware_io.decoder import StreamDecoder, decode_capture
-from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_imusol_frames
+from firmware_io.protocol import IMUSOL_FRAME_LEN, encode_frame, encode_imusol_frames
 from firmware_io.recording import read_recording
 from firmware_io.schema import empty_samples
 from firmware_io.logs import setup_logging
@@ -214,6 +214,10 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
                             "max": round(max(settled) / 1024, 1), "samples": len(settled),
                             "by_tenth_of_run": [round(kb / 1024, 2) for kb in tenths]}
         result["rss_growth_after_warmup_mb"] = round((settled[-1] - settled[0]) / 1024, 2)
+        # The daemon hands freed heap back once a minute, so RSS saw-tooths by a megabyte or two: growth is also
+        # the rise of its envelope, the largest reading of the last tenth against the first tenth's.
+        tenth = max(1, len(settled) // 10)
+        result["rss_envelope_growth_mb"] = round((max(settled[-tenth:]) - max(settled[:tenth])) / 1024, 2)
     # malloc's account over the same course: memory in use rising is a leak; the heap growing with it in use flat,
     # fragmentation. A status may come while a step's intermediates are held (+-1.5 MB), so each tenth gives its least
     # in use (and Python's blocks) and its largest heap.
@@ -227,6 +231,7 @@ def run_case(case: Case, recording: Path, bundle: Path, work: Path) -> dict:
                                           "least_python_blocks": [int(t[:, 2].min()) for t in tenths],
                                           "largest_rss_file_mb": [round(float(t[:, 3].max()), 1) for t in tenths]}
     if statuses:
+        result["malloc_trims"] = {"count": last.get("memory", {}).get("trims"), "longest_ms": last.get("memory", {}).get("trim_ms_max")}
         result["model_latency_ms"] = last.get("latency_ms", {}).get("model")
         settled = [s for s in statuses if s.get("windows", 0) >= 600]  # the rolling percentiles span 600 windows
         if len(settled) > 1:
@@ -261,32 +266,63 @@ def recovery(case: Case, poses: list[dict], daemon_log: Path, t0_s: float) -> di
 
 
 def fuzz_decoder(inputs: int, seed: int = 0) -> dict:
-    """Random inputs, and valid frames with random damage, through both decoders: nothing
-    may raise, and the bulk and stream decoders must agree frame for frame."""
+    """Random inputs through both decoders: nothing may raise, the bulk and stream decoders must
+    give the same samples and every counter alike, and no counter may go negative. Each input is
+    random bytes, damaged frames, or a mix of whole, torn and nested frames (a CRC-valid frame
+    holding frames, as issue 31 found) cut at random points for the stream."""
     rng = np.random.default_rng(seed)
     samples = empty_samples(8)
     for name in ("acc_mps2", "gyro_radps", "mag_uT"):
         samples[name] = rng.normal(size=(8, 3))
     samples["quat_wxyz"] = [1.0, 0.0, 0.0, 0.0]
-    frames = np.frombuffer(encode_imusol_frames(samples, np.arange(8) * 5), dtype=np.uint8)
+    frames = encode_imusol_frames(samples, np.arange(8) * 5)
+    compared = [name for name in samples.dtype.names if name != "host_t_s"]
+    kinds = {"random": 0, "damaged": 0, "mixed": 0}
     started = time.perf_counter()
-    disagreements = 0
+    disagreements, negative, first = 0, 0, None
     for i in range(inputs):
-        if i % 2:
-            data = rng.integers(0, 256, int(rng.integers(0, 200)), dtype=np.uint8)
-        else:
-            data = frames.copy()
-            flips = rng.integers(0, data.size, int(rng.integers(0, 4)))
-            data[flips] = rng.integers(0, 256, flips.size, dtype=np.uint8)
-            data = data[int(rng.integers(0, 40)):]
-        raw = data.tobytes()
+        kind = ("random", "damaged", "mixed")[i % 3]
+        kinds[kind] += 1
+        raw = fuzz_input(kind, frames, rng)
         bulk, bulk_stats = decode_capture(raw)
         decoder = StreamDecoder()
-        cut = int(rng.integers(0, len(raw) + 1))
-        streamed = np.concatenate([decoder.feed(raw[:cut]), decoder.feed(raw[cut:]), decoder.flush()])
-        if len(bulk) != len(streamed) or bulk_stats.frames != decoder.stats.frames:
+        cuts = np.sort(rng.integers(0, len(raw) + 1, int(rng.integers(0, 4))))
+        parts = [decoder.feed(raw[a:b]) for a, b in zip([0, *cuts], [*cuts, len(raw)])]
+        streamed = np.concatenate([*parts, decoder.flush()])
+        same = (bulk_stats.as_dict() == decoder.stats.as_dict() and len(bulk) == len(streamed)
+                and all(np.array_equal(bulk[name], streamed[name], equal_nan=True) for name in compared))
+        if not same:
             disagreements += 1
-    return {"inputs": inputs, "exceptions": 0, "disagreements": disagreements, "seconds": round(time.perf_counter() - started, 1)}
+            first = first or raw.hex()
+        counters = [*bulk_stats.as_dict().values(), *decoder.stats.as_dict().values()]
+        negative += any(isinstance(v, int) and v < 0 for v in counters)
+    return {"inputs": inputs, "by_kind": kinds, "exceptions": 0, "disagreements": disagreements,
+            "negative_counters": negative, "first_disagreement_hex": first, "compared": "samples and every counter",
+            "seconds": round(time.perf_counter() - started, 1), "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "cpu": cpu_name()}
+
+
+def fuzz_input(kind: str, frames: bytes, rng: np.random.Generator) -> bytes:
+    if kind == "random":
+        return rng.integers(0, 256, int(rng.integers(0, 200)), dtype=np.uint8).tobytes()
+    if kind == "damaged":
+        data = np.frombuffer(frames, dtype=np.uint8).copy()
+        flips = rng.integers(0, data.size, int(rng.integers(0, 4)))
+        data[flips] = rng.integers(0, 256, flips.size, dtype=np.uint8)
+        return data[int(rng.integers(0, 40)):].tobytes()
+    pieces = []
+    for _ in range(int(rng.integers(1, 6))):
+        whole = frames[:IMUSOL_FRAME_LEN * int(rng.integers(1, 4))]
+        choice = int(rng.integers(0, 4))
+        if choice == 0:
+            pieces.append(whole)
+        elif choice == 1:  # a CRC-valid frame holding junk and whole frames
+            pieces.append(encode_frame(rng.integers(0, 256, int(rng.integers(0, 3)), dtype=np.uint8).tobytes() + whole))
+        elif choice == 2:
+            pieces.append(whole[:int(rng.integers(1, len(whole)))])
+        else:
+            pieces.append(rng.integers(0, 256, int(rng.integers(0, 20)), dtype=np.uint8).tobytes())
+    return b"".join(pieces)
 
 
 def main(argv: list[str] | None = None) -> int:
