@@ -269,7 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
         command.add_argument("--mode", choices=CHOICES[("model", "mode")])
         command.add_argument("--mcap", help="also record the raw IMU, odometry, tf and status as MCAP here (records.mcap)")
     check.add_argument("--device", action="store_true",
-                       help="also open the port, set the device up as run does (serial.configure), and check 2 s of its stream")
+                       help="also open the port, set the device up as run does (serial.configure), and check 2 s of its "
+                            "stream (with the daemon stopped: one reader gets a port's bytes)")
     run.set_defaults(func=cmd_run)
     check.set_defaults(func=cmd_check)
 
