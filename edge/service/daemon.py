@@ -65,6 +65,11 @@ IDLE_WAKE_S = 1.0
 QUEUE_S = 120.0
 OPEN_FILES_WARN = 0.9  # of the limit, in use
 PROBE_S = 2.0  # check --device listens this long: a few hundred frames, a rate to 1 %
+# How often freed heap goes back to the system: the steps' and batches' buffers come and go in
+# the one malloc arena, and the free holes they leave stay resident (the heap grew 1.2 MB over
+# an 8-hour soak with its memory in use flat) until malloc_trim hands their pages back. A trim
+# takes a few ms with the arena locked, so it runs just after a window, with the step idle.
+TRIM_EVERY_S = 60.0
 
 
 def retention_policy(config: EdgeConfig) -> RetentionPolicy:
@@ -99,6 +104,7 @@ class Daemon:
             raise ConfigError(f"ros2.enabled / records.mcap: the bundle {config.model.bundle} has no covariance model for the "
                               "odometry; score it on a dataset (neurit-export --rescore BUNDLE --data DIR)")
         self.started = time.monotonic()
+        self._trims = (0, 0.0)  # malloc_trim calls, the longest in ms
         self.odometry = self._highrate()
         self._wake: Callable[[], None] | None = None  # wakes the loop's wait (the reader's queue)
 
@@ -156,6 +162,7 @@ class Daemon:
             cadence = StatusCadence(cfg.zenoh.status_interval_s, last_window)
             idle_wake_s = min(IDLE_WAKE_S, notifier.watchdog_interval_s / 2) if notifier.watchdog_interval_s else IDLE_WAKE_S
             watchdog_stopped = False
+            next_trim = last_window + TRIM_EVERY_S
             while not self.stop.is_set():
                 now = time.monotonic()
                 wait_s = min(cadence.wait_s(now), batch.wait_s(now), idle_wake_s)
@@ -177,6 +184,11 @@ class Daemon:
                 if finished:
                     loop.emit(finished)
                     last_window = time.monotonic()
+                    if last_window >= next_trim:
+                        trim_started = time.perf_counter()
+                        return_freed_memory()
+                        self._trims = (self._trims[0] + 1, max(self._trims[1], (time.perf_counter() - trim_started) * 1000.0))
+                        next_trim = last_window + TRIM_EVERY_S
                 reader.wanted_bytes = batch.bytes_wanted(loop.samples_due())
                 publisher.answer_queries()
                 if time.monotonic() - last_window < cfg.pipeline.window_timeout_s:
@@ -291,7 +303,7 @@ class Daemon:
             odometry={"rate_hz": self.config.odometry.rate_hz, "poses": loop.odom_ms.count,
                       "largest_correction_step_m": round(self.odometry.largest_step_m, 4) if self.odometry else None},
             power=power.read() or {"source": "pending"},
-            memory=memory_mb(),
+            memory=memory_mb() | {"trims": self._trims[0], "trim_ms_max": round(self._trims[1], 2)},
             records=records.stats(),
             open_files=self._open_files(),
             robot_id=publisher.robot_id_status(),
