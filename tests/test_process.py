@@ -119,3 +119,39 @@ def test_the_daemon_starts_only_with_room_for_its_descriptors(tmp_path, tiny_bun
         errors = [line for line in check.stderr.splitlines() if "ERROR" in line]
         assert errors == [e for e in errors if "open files: this process may open only 16 (RLIMIT_NOFILE); the daemon needs 256" in e]
         assert len(errors) == 1, check.stderr
+
+
+@pytest.mark.parametrize("failure", [MemoryError(), ImportError("/x/lib.so: failed to map segment from shared object", name="lib")])
+def test_out_of_memory_is_one_line_and_exit_2_in_every_command(failure, caplog):
+    """Out of memory at start or later (an allocation, a library the loader cannot map) is one
+    line naming it and the limits to raise, exit 2; any other ImportError stays a traceback."""
+    import argparse
+
+    from firmware_io.logs import run_command
+
+    def failing(_args):
+        raise failure
+
+    parser = argparse.ArgumentParser()
+    parser.set_defaults(func=failing)
+    with caplog.at_level("ERROR"):
+        assert run_command(parser, []) == 2
+    (line,) = [r.getMessage() for r in caplog.records]
+    assert line.startswith("out of memory: ") and "MemoryMax=" in line and "\n" not in line
+    parser.set_defaults(func=lambda _args: (_ for _ in ()).throw(ImportError("No module named 'x'")))
+    with pytest.raises(ImportError):
+        run_command(parser, [])
+
+
+def test_onnxruntime_out_of_memory_is_not_called_a_broken_bundle(tiny_bundle, monkeypatch):
+    import onnxruntime
+
+    from edge.inference.bundle import load_bundle
+    from edge.inference.runtime import VelocityModel
+
+    def out_of_memory(*_args, **_kwargs):
+        raise RuntimeError("[ONNXRuntimeError] : 1 : FAIL : Load model from state.onnx failed:std::bad_alloc")
+
+    monkeypatch.setattr(onnxruntime, "InferenceSession", out_of_memory)
+    with pytest.raises(MemoryError, match="bad_alloc"):
+        VelocityModel(load_bundle(tiny_bundle))

@@ -158,6 +158,8 @@ class VelocityModel:
         try:
             return ort.InferenceSession(str(path), options, providers=providers)
         except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
+            if "bad_alloc" in str(exc):  # not the bundle: the process is out of memory
+                raise MemoryError(f"onnxruntime loading {path.name}: std::bad_alloc") from exc
             if self.mode == "gpu" and not allow_cpu_fallback:
                 raise GpuUnavailable(f"GPU mode: the GPU providers failed to start ({exc})") from exc
             raise BundleError(f"{path}: onnxruntime cannot load it ({exc})") from exc
