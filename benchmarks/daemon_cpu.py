@@ -5,7 +5,8 @@ first window on, less the CPU of the model's session runs).
 
 Each configuration runs the daemon on an emulated CH110 for ``--seconds`` of a test
 recording in real time; they run one after the other, so compare them within one result.
-Goal (issue 12): the pipeline at most 2 ms of CPU per window.
+Goals: the pipeline at most 2 ms of CPU per window (issue 12); at most 5 ms with ROS 2, MCAP
+and the records on (issue 32, ``odometry_50hz_ros2_mcap``).
 
 Beside them, what this machine charges for the daemon's way of working (``wake_costs``):
 the CPU of a thread's timed wake and of a wake by another thread, and a 100-frame decode
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.live_daemon import live_statuses
+from benchmarks.live_daemon import IN_WORK, live_statuses
 from benchmarks.report import write_result
 from edge.tracking.highrate import HighRateOdometry
 from edge.tracking.pipeline import valid_samples
@@ -39,7 +40,10 @@ from firmware_io.logs import setup_logging
 log = logging.getLogger(__name__)
 
 PIPELINE_GOAL_MS = 2.0
+PIPELINE_WITH_OUTPUTS_GOAL_MS = 5.0  # issue 32, ROS 2 and MCAP on
 CONFIGS = {
+    # issue 32's goal: ROS 2, MCAP and the records (always on) at 1x, the pipeline <= 5 ms a window
+    "odometry_50hz_ros2_mcap": {"odometry": {"rate_hz": 50}, "ros2": {"enabled": True}, "records": {"mcap": f"{IN_WORK}/run.mcap"}},
     "odometry_50hz_ros2": {"odometry": {"rate_hz": 50}, "ros2": {"enabled": True}},
     "odometry_50hz": {"odometry": {"rate_hz": 50}},
     "window_poses_only": {"odometry": {"rate_hz": 0}},
@@ -113,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         cases[name] = {"config": CONFIGS[name], "windows": last["windows"], "cpu_ms_per_window": cpu,
                        "odometry_poses": last["odometry"]["poses"], "odometry_latency_ms": last["latency_ms"]["odometry"],
                        "window_latency_ms": last["latency_ms"]["end_to_end"], "memory_mb": last["memory"],
-                       "pipeline_goal_met": cpu["pipeline"] is not None and cpu["pipeline"] <= PIPELINE_GOAL_MS}
+                       "pipeline_goal_met": cpu["pipeline"] is not None and cpu["pipeline"] <= PIPELINE_GOAL_MS,
+                       "pipeline_with_outputs_goal_met": cpu["pipeline"] is not None and cpu["pipeline"] <= PIPELINE_WITH_OUTPUTS_GOAL_MS}
         log.info("%-20s CPU per window %6.1f ms: model %5.1f, pipeline %5.1f (goal %.0f: %s); %d windows, RSS %.0f MB",
                  name, cpu["process"], cpu["model"], cpu["pipeline"], PIPELINE_GOAL_MS,
                  "met" if cases[name]["pipeline_goal_met"] else "NOT met", last["windows"], last["memory"]["rss_mb"])

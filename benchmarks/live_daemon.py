@@ -13,12 +13,18 @@ from edge.offline.harness import Harness
 from edge.transport.publish import zenoh_config
 
 
+IN_WORK = "<work>"  # in a config value: the run's own temporary directory (an MCAP file there)
+
+
 def live_statuses(bundle_dir: Path, sequence: Path, seconds: float, config: dict[str, dict] | None = None) -> list[dict]:
     """Every status the daemon published over ``seconds`` of ``sequence`` streamed in real
-    time; ``config`` adds tables and keys to the daemon's configuration."""
+    time; ``config`` adds tables and keys to the daemon's configuration (``IN_WORK`` in a
+    string value stands for the run's temporary directory)."""
     statuses: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp, Harness(Path(tmp), robot_id="bench") as harness:
-        harness.write_config(bundle_dir, **(config or {}))
+        tables = {section: {key: value.replace(IN_WORK, tmp) if isinstance(value, str) else value for key, value in keys.items()}
+                  for section, keys in (config or {}).items()}
+        harness.write_config(bundle_dir, **tables)
         harness.start_emulator(sequence)
         harness.start_daemon()
         with zenoh.open(zenoh_config("peer", [], [harness.endpoint], False)) as session:
