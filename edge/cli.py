@@ -105,7 +105,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         problem = probe.problem()
         if problem is None:
             try:
-                check_stream(probe.samples_heard, bundle.features)
+                check_stream(probe.samples, bundle.features)
             except StreamMismatch as exc:
                 problem = f"stream does not match the bundle: {exc}"
         if problem is not None:

@@ -385,15 +385,15 @@ def _decode_accepted(raw: np.ndarray, starts: np.ndarray, lengths: np.ndarray, s
     samples = empty_samples(starts.size)
     time_ms = np.full(starts.size, -1, dtype=np.int64)
     imusol = (lengths == IMUSOL_DTYPE.itemsize) & (raw[starts + HEADER_LEN] == TAG_IMUSOL)
-    if imusol.all() and starts.size:  # a capture of 0x91 frames: block by block, each in place
+    if imusol.any():
         windows = np.lib.stride_tricks.sliding_window_view(raw, IMUSOL_FRAME_LEN)
-        for first in range(0, starts.size, BLOCK_FRAMES):
-            block = slice(first, first + BLOCK_FRAMES)
-            time_ms[block] = decode_imusol_frames(windows[starts[block]], samples[block], slice(None))
-    elif imusol.any():
-        fast = np.flatnonzero(imusol)
-        windows = np.lib.stride_tricks.sliding_window_view(raw, IMUSOL_FRAME_LEN)
-        time_ms[fast] = decode_imusol_frames(windows[starts[fast]], samples, fast)
+        if imusol.all():  # a capture of 0x91 frames: block by block, each in place
+            for first in range(0, starts.size, BLOCK_FRAMES):
+                block = slice(first, first + BLOCK_FRAMES)
+                time_ms[block] = decode_imusol_frames(windows[starts[block]], samples[block], slice(None))
+        else:
+            fast = np.flatnonzero(imusol)
+            time_ms[fast] = decode_imusol_frames(windows[starts[fast]], samples, fast)
     slow = np.flatnonzero(~imusol)
     usable = np.ones(starts.size, dtype=bool)
     if slow.size:

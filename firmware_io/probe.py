@@ -16,17 +16,20 @@ from firmware_io.protocol import packet_name, unread_packets
 class StreamProbe:
     port: str
     seconds: float
-    bytes_in: int = 0
-    frames: int = 0
-    samples: int = 0
-    rate_hz: float | None = None  # by the device's clock
-    rejected_packets: dict[str, int] = field(default_factory=dict)  # frames that gave no sample, by packet
-    rejected_tags: tuple[int, ...] = ()
-    samples_heard: np.ndarray | None = field(default=None, repr=False)  # for the checks run makes of its stream
+    bytes_in: int
+    frames: int
+    samples: np.ndarray = field(repr=False)  # what was heard, for the checks run makes of its stream
+    rejected_tags: dict[int, int] = field(default_factory=dict)  # frames that gave no sample, by first tag
+
+    @property
+    def rate_hz(self) -> float | None:
+        """The rate by the device's clock."""
+        t_s = self.samples["t_s"][np.isfinite(self.samples["t_s"])]
+        return (len(t_s) - 1) / float(t_s[-1] - t_s[0]) if len(t_s) > 2 and t_s[-1] > t_s[0] else None
 
     def problem(self) -> str | None:
         """Why ``run`` would not track from this stream, in one line naming the fix; None if it would."""
-        if self.samples:
+        if len(self.samples):
             return None
         where = f"serial {self.port}"
         if not self.bytes_in:
@@ -37,8 +40,10 @@ class StreamProbe:
         return f"{where}: {self.bytes_in} bytes in {self.seconds:g} s but no valid frame: check serial.baud against the device's"
 
     def as_dict(self) -> dict:
-        return {"port": self.port, "seconds": self.seconds, "bytes": self.bytes_in, "frames": self.frames, "samples": self.samples,
-                "rate_hz": None if self.rate_hz is None else round(self.rate_hz, 1), "rejected_packets": self.rejected_packets}
+        rate = self.rate_hz
+        return {"port": self.port, "seconds": self.seconds, "bytes": self.bytes_in, "frames": self.frames,
+                "samples": len(self.samples), "rate_hz": None if rate is None else round(rate, 1),
+                "rejected_packets": {packet_name(t): n for t, n in sorted(self.rejected_tags.items())}}
 
 
 def probe_stream(link: SerialLink, seconds: float = 2.0, first: bytes = b"") -> StreamProbe:
@@ -51,9 +56,5 @@ def probe_stream(link: SerialLink, seconds: float = 2.0, first: bytes = b"") -> 
         chunk = link.read()
         received += len(chunk)
         parts.append(decoder.feed(chunk))
-    samples = np.concatenate(parts)
-    t_s = samples["t_s"][np.isfinite(samples["t_s"])]
-    rate = (len(t_s) - 1) / float(t_s[-1] - t_s[0]) if len(t_s) > 2 and t_s[-1] > t_s[0] else None
-    tags = decoder.stats.rejected_tags
-    return StreamProbe(link.path, seconds, received, decoder.stats.frames, len(samples), rate,
-                       {packet_name(t): n for t, n in sorted(tags.items())}, tuple(sorted(tags)), samples)
+    return StreamProbe(link.path, seconds, received, decoder.stats.frames, np.concatenate(parts),
+                       dict(decoder.stats.rejected_tags))

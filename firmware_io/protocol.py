@@ -325,6 +325,11 @@ def _fill_from_hi81(packet: np.void, sample: np.void) -> int:
     return tow if tow else -1
 
 
+def _euler_rad(samples: np.ndarray) -> np.ndarray:
+    """Roll, pitch and yaw from ``euler_rad`` where finite, else from the quaternion (ZYX)."""
+    return np.where(np.isfinite(samples["euler_rad"]), samples["euler_rad"], quat_to_euler(samples["quat_wxyz"]))
+
+
 def encode_hi83_frames(samples: np.ndarray, time_ms: np.ndarray) -> bytes:
     """Samples as consecutive HI83 frames with the IMU fields (``HI83_IMU_BITMAP``), as a
     device set to AT+SETPTL=83 sends them."""
@@ -336,7 +341,7 @@ def encode_hi83_frames(samples: np.ndarray, time_ms: np.ndarray) -> bytes:
     packets["acc_g"] = samples["acc_mps2"] / STANDARD_GRAVITY_MPS2
     packets["gyro_dps"] = samples["gyro_radps"] / _DEG
     packets["mag_uT"] = samples["mag_uT"]
-    packets["rpy_deg"] = np.where(np.isfinite(samples["euler_rad"]), samples["euler_rad"], quat_to_euler(samples["quat_wxyz"])) / _DEG
+    packets["rpy_deg"] = _euler_rad(samples) / _DEG
     packets["quat_wxyz"] = samples["quat_wxyz"]
     packets["system_time_us"] = np.asarray(time_ms, dtype=np.int64) * 1000
     return b"".join(encode_frame(packet.tobytes()) for packet in packets)
@@ -365,10 +370,7 @@ def encode_imusol_frames(
     packets["acc_g"] = samples["acc_mps2"] / STANDARD_GRAVITY_MPS2
     packets["gyro_dps"] = samples["gyro_radps"] / _DEG
     packets["mag_uT"] = samples["mag_uT"]
-    euler = np.where(
-        np.isfinite(samples["euler_rad"]), samples["euler_rad"], quat_to_euler(samples["quat_wxyz"])
-    )
-    packets["rpy_deg"] = euler / _DEG
+    packets["rpy_deg"] = _euler_rad(samples) / _DEG
     packets["quat_wxyz"] = samples["quat_wxyz"]
 
     frames = np.zeros((n, IMUSOL_FRAME_LEN), dtype=np.uint8)
