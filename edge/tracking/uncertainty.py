@@ -108,12 +108,19 @@ class CovarianceModel:
 
     def position_variance_m2(self, extent: np.ndarray) -> np.ndarray:
         """Variance per horizontal axis (N,) at extents (N, 3)."""
-        elapsed, distance = extent[..., 0], extent[..., 1]
-        return (self.position_floor_m2 + self.position_per_m_m2 * distance + self.position_per_m2 * distance**2
-                + self.position_per_s_m2 * elapsed)
+        return self.position_variance_at(extent[..., 0], extent[..., 1])
 
     def heading_variance_rad2(self, extent: np.ndarray) -> np.ndarray:
-        return self.heading_floor_rad2 + self.heading_per_s_rad2 * extent[..., 0] + self.heading_per_rad_rad2 * extent[..., 2]
+        return self.heading_variance_at(extent[..., 0], extent[..., 2])
+
+    def position_variance_at(self, elapsed_s, distance_m):
+        """The same for one extent's elapsed time and distance, floats or arrays: a pose's
+        message takes floats, where numpy's per-call cost would be most of the work."""
+        return (self.position_floor_m2 + self.position_per_m_m2 * distance_m + self.position_per_m2 * distance_m**2
+                + self.position_per_s_m2 * elapsed_s)
+
+    def heading_variance_at(self, elapsed_s, turned_rad):
+        return self.heading_floor_rad2 + self.heading_per_s_rad2 * elapsed_s + self.heading_per_rad_rad2 * turned_rad
 
     def starting_at(self, position_m2: float, heading_rad2: float) -> "CovarianceModel":
         """The model for a track whose start is known to these variances: the model is fitted on

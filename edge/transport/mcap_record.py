@@ -32,8 +32,8 @@ from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from edge.tracking.highrate import OdometryState
-from edge.transport.ros2 import (OFFERS, OdometrySink, diagnostics_message, imu_message, message_definition, mount_message,
-                                 odometry_message, offered_qos_profiles, prepare_serialisers, serialize, tf_message)
+from edge.transport.ros2 import (OFFERS, ImuEncoder, OdometrySink, PoseEncoder, diagnostics_message, message_definition,
+                                 mount_message, offered_qos_profiles, prepare_serialisers, serialize)
 from edge.transport.publish import Status
 from edge.transport.ros_names import ImuMount, Ros2Config, fully_qualified
 from edge.tracking.uncertainty import CovarianceModel
@@ -52,9 +52,8 @@ class McapRecorder(OdometrySink):
                  max_bytes: int, keep: int, window_odometry: bool = True, rate_hz: float = 200.0,
                  mount: ImuMount = ImuMount()) -> None:
         self.path = Path(path)
-        self.rate_hz = rate_hz  # the device's, for the IMU messages' noise
         self.window_odometry = window_odometry
-        self.names, self.covariance, self.magnetometer, self.mount = names, covariance, magnetometer, mount
+        self.names, self.mount = names, mount
         self.max_bytes, self.keep = max_bytes, keep  # per segment, and how many segments stay
         self.files: list[Path] = []
         self.messages = 0
@@ -70,24 +69,25 @@ class McapRecorder(OdometrySink):
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
         self._segment = 0
-        prepare_serialisers(covariance)
+        prepare_serialisers()
+        self.poses = PoseEncoder(names.odom_frame, names.base_frame, covariance)
+        self.imu_encoder = ImuEncoder(names.imu_frame, magnetometer, rate_hz)  # rate_hz: the device's, for the noise
         self._open(self._next_free())
 
     def imu(self, samples: np.ndarray, stamps_ns: np.ndarray) -> None:
-        for sample, stamp in zip(samples, stamps_ns):
-            self._add("imu", imu_message(sample, int(stamp), self.names.imu_frame, self.magnetometer, self.rate_hz), int(stamp))
+        for cdr, stamp in zip(self.imu_encoder.encode(samples, stamps_ns), stamps_ns.tolist()):
+            self._add("imu", cdr, stamp)
 
     def odometry_state(self, state: OdometryState, stamp_ns: int) -> None:
-        n = self.names
-        self._add("odom", odometry_message(state, stamp_ns, n.odom_frame, n.base_frame, self.covariance), stamp_ns)
-        self._add("tf", tf_message(state, stamp_ns, n.odom_frame, n.base_frame), stamp_ns)
+        self._add("odom", self.poses.odometry(state, stamp_ns), stamp_ns)
+        self._add("tf", self.poses.tf(state, stamp_ns), stamp_ns)
 
     def status(self, status: Status, stamp_ns: int) -> None:
         self.diagnostics(status.sections(), stamp_ns)
 
     def diagnostics(self, table: dict, stamp_ns: int) -> None:
         """``table`` (nested sections of values) on /diagnostics, one key per value."""
-        self._add("diagnostics", diagnostics_message(table, stamp_ns, self.names.node), stamp_ns)
+        self._add("diagnostics", serialize(diagnostics_message(table, stamp_ns, self.names.node), OFFERS["diagnostics"].ros_type), stamp_ns)
 
     def stats(self) -> dict:
         """The recording's part of the daemon's status."""
@@ -96,11 +96,10 @@ class McapRecorder(OdometrySink):
     def close(self) -> None:
         self._finish()
 
-    def _add(self, stream: str, message, time_ns: int) -> None:
-        """``message`` on ``stream`` (a key of ``OFFERS``) at ``time_ns``."""
+    def _add(self, stream: str, data: bytes, time_ns: int) -> None:
+        """A message in CDR on ``stream`` (a key of ``OFFERS``) at ``time_ns``."""
         if self._writer is None:
             return
-        data = serialize(message, OFFERS[stream].ros_type)
         try:
             # The writer holds the open chunk in memory: count it, uncompressed, as written.
             if self._stream.tell() != self._flushed_at:

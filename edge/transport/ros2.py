@@ -60,6 +60,7 @@ from edge.tracking.pipeline import WindowResult
 from edge.transport.ros_names import ImuMount, Ros2Config, fully_qualified, mangle
 from edge.transport.sink import Sink
 from edge.tracking.uncertainty import CovarianceModel
+from edge.transport.cdr_layout import CdrLayout
 from firmware_io.device_class import ORIENTATION_STD_RAD, acc_variance_m2ps4, gyro_variance_rad2ps2
 
 log = logging.getLogger(__name__)
@@ -145,15 +146,10 @@ def serialize(message, ros_type: str) -> bytes:
     return bytes(TYPESTORE.serialize_cdr(message, ros_type))
 
 
-def prepare_serialisers(covariance: CovarianceModel) -> None:
-    """Serialise one message of each type: rosbags generates a type's serialiser at its first
-    use (~40 ms), which would otherwise delay the first poses the daemon publishes."""
-    state = OdometryState(0.0, 0.0, 0.0, (0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-    sample = np.zeros((), dtype=[("quat_wxyz", "<f4", (4,)), ("gyro_radps", "<f4", (3,)), ("acc_mps2", "<f4", (3,))])
-    serialize(odometry_message(state, 0, "odom", "base_link", covariance), ODOMETRY)
-    serialize(tf_message(state, 0, "odom", "base_link"), TF_MESSAGE)
-    serialize(mount_message(ImuMount(), 0, "base_link", "imu_link"), TF_MESSAGE)
-    serialize(imu_message(sample, 0, "imu_link", True), IMU)
+def prepare_serialisers() -> None:
+    """Serialise a diagnostics message: rosbags generates a type's serialiser at its first use
+    (~40 ms), which would otherwise delay the first status. The per-pose and per-sample types
+    are laid out once at start (``PoseEncoder``, ``ImuEncoder``), which does the same for them."""
     serialize(diagnostics_message({}, 0, "neurit_edge"), DIAGNOSTICS)
 
 
@@ -178,12 +174,12 @@ def message_definition(ros_type: str) -> str:
     return "\n".join(lines)
 
 
-def _stamp(time_ns: int):
-    return _T["builtin_interfaces/msg/Time"](sec=time_ns // 1_000_000_000, nanosec=time_ns % 1_000_000_000)
+def _header(sec: int, nanosec: int, frame_id: str):
+    return _T["std_msgs/msg/Header"](stamp=_T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=frame_id)
 
 
-def _header(time_ns: int, frame_id: str):
-    return _T["std_msgs/msg/Header"](stamp=_stamp(time_ns), frame_id=frame_id)
+def _header_at(time_ns: int, frame_id: str):
+    return _header(time_ns // 1_000_000_000, time_ns % 1_000_000_000, frame_id)
 
 
 def _vector(v) -> object:
@@ -219,19 +215,31 @@ def diagnostics_message(status: dict, time_ns: int, node: str):
                + (f"; robot id also claimed by {', '.join(rivals)}" if rivals else ""))
     values = [_T["diagnostic_msgs/msg/KeyValue"](key=k, value=v) for k, v in _flatten(status)]
     entry = _T["diagnostic_msgs/msg/DiagnosticStatus"](level=level, name=node, message=summary, hardware_id="ch110", values=values)
-    return _T[DIAGNOSTICS](header=_header(time_ns, ""), status=[entry])
+    return _T[DIAGNOSTICS](header=_header_at(time_ns, ""), status=[entry])
 
 
-def odometry_message(state: OdometryState, time_ns: int, odom_frame: str, base_frame: str, covariance: CovarianceModel):
-    extent = np.asarray(state.extent)
-    pos_var = float(covariance.position_variance_m2(extent))
-    yaw_var = float(covariance.heading_variance_rad2(extent))
-    pose = _T["geometry_msgs/msg/Pose"](position=_T["geometry_msgs/msg/Point"](x=state.x_m, y=state.y_m, z=0.0),
-                                        orientation=_yaw_quaternion(state.yaw_rad))
-    twist = _T["geometry_msgs/msg/Twist"](linear=_vector((*state.vel_body_mps, 0.0)), angular=_vector(state.gyro_body_radps))
+def odometry_numbers(state: OdometryState, time_ns: int, covariance: CovarianceModel) -> tuple:
+    """What varies in an odometry message, in ``ODOMETRY_KINDS``: the stamp, position, yaw
+    quaternion's z and w, the pose's variances, the twist."""
+    elapsed, distance, turned = state.extent
+    pos_var = float(covariance.position_variance_at(elapsed, distance))
+    yaw_var = float(covariance.heading_variance_at(elapsed, turned))
+    half = state.yaw_rad / 2
+    return (time_ns // 1_000_000_000, time_ns % 1_000_000_000, state.x_m, state.y_m, math.sin(half), math.cos(half),
+            pos_var, yaw_var, *state.vel_body_mps, *state.gyro_body_radps)
+
+
+ODOMETRY_KINDS = "iI" + "d" * 11
+
+
+def _odometry(numbers: tuple, odom_frame: str, base_frame: str, covariance: CovarianceModel):
+    sec, nanosec, x, y, qz, qw, pos_var, yaw_var, forward, lateral, wx, wy, wz = numbers
+    pose = _T["geometry_msgs/msg/Pose"](position=_T["geometry_msgs/msg/Point"](x=x, y=y, z=0.0),
+                                        orientation=_T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=qz, w=qw))
+    twist = _T["geometry_msgs/msg/Twist"](linear=_vector((forward, lateral, 0.0)), angular=_vector((wx, wy, wz)))
     u = UNOBSERVED_VARIANCE
     return _T[ODOMETRY](
-        header=_header(time_ns, odom_frame),
+        header=_header(sec, nanosec, odom_frame),
         child_frame_id=base_frame,
         pose=_T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=_diagonal([pos_var, pos_var, u, u, u, yaw_var])),
         twist=_T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=_diagonal([
@@ -239,12 +247,30 @@ def odometry_message(state: OdometryState, time_ns: int, odom_frame: str, base_f
     )
 
 
-def tf_message(state: OdometryState, time_ns: int, odom_frame: str, base_frame: str):
-    transform = _T["geometry_msgs/msg/Transform"](translation=_vector((state.x_m, state.y_m, 0.0)),
-                                                  rotation=_yaw_quaternion(state.yaw_rad))
-    stamped = _T["geometry_msgs/msg/TransformStamped"](header=_header(time_ns, odom_frame), child_frame_id=base_frame,
+def odometry_message(state: OdometryState, time_ns: int, odom_frame: str, base_frame: str, covariance: CovarianceModel):
+    return _odometry(odometry_numbers(state, time_ns, covariance), odom_frame, base_frame, covariance)
+
+
+def tf_numbers(state: OdometryState, time_ns: int) -> tuple:
+    """What varies in a /tf message, in ``TF_KINDS``: the stamp, translation, yaw quaternion's z and w."""
+    half = state.yaw_rad / 2
+    return time_ns // 1_000_000_000, time_ns % 1_000_000_000, state.x_m, state.y_m, math.sin(half), math.cos(half)
+
+
+TF_KINDS = "iI" + "d" * 4
+
+
+def _tf(numbers: tuple, odom_frame: str, base_frame: str):
+    sec, nanosec, x, y, qz, qw = numbers
+    transform = _T["geometry_msgs/msg/Transform"](translation=_vector((x, y, 0.0)),
+                                                  rotation=_T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=qz, w=qw))
+    stamped = _T["geometry_msgs/msg/TransformStamped"](header=_header(sec, nanosec, odom_frame), child_frame_id=base_frame,
                                                        transform=transform)
     return _T[TF_MESSAGE](transforms=[stamped])
+
+
+def tf_message(state: OdometryState, time_ns: int, odom_frame: str, base_frame: str):
+    return _tf(tf_numbers(state, time_ns), odom_frame, base_frame)
 
 
 def mount_message(mount: ImuMount, time_ns: int, base_frame: str, imu_frame: str):
@@ -252,7 +278,7 @@ def mount_message(mount: ImuMount, time_ns: int, base_frame: str, imu_frame: str
     w, x, y, z = (float(v) for v in mount.quat_wxyz)
     transform = _T["geometry_msgs/msg/Transform"](translation=_vector(mount.translation_m),
                                                   rotation=_T["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w))
-    stamped = _T["geometry_msgs/msg/TransformStamped"](header=_header(time_ns, base_frame), child_frame_id=imu_frame,
+    stamped = _T["geometry_msgs/msg/TransformStamped"](header=_header_at(time_ns, base_frame), child_frame_id=imu_frame,
                                                        transform=transform)
     return _T[TF_MESSAGE](transforms=[stamped])
 
@@ -260,18 +286,73 @@ def mount_message(mount: ImuMount, time_ns: int, base_frame: str, imu_frame: str
 def imu_message(sample: np.void, time_ns: int, frame_id: str, magnetometer: bool, rate_hz: float = 200.0):
     """One sample of the device as ``sensor_msgs/msg/Imu`` in its own frame (REP 145), the
     rates' and specific force's covariances those of the device class at ``rate_hz``."""
-    q = np.asarray(sample["quat_wxyz"], dtype=np.float64)
-    if np.isfinite(q).all():
+    w, x, y, z = (float(v) for v in sample["quat_wxyz"])
+    orientation = (x, y, z, w) if math.isfinite(w + x + y + z) else None
+    return _imu((time_ns // 1_000_000_000, time_ns % 1_000_000_000, *(orientation or ()), *(float(v) for v in sample["gyro_radps"]),
+                 *(float(v) for v in sample["acc_mps2"])), frame_id, magnetometer, rate_hz)
+
+
+IMU_KINDS = "iI" + "d" * 10  # the stamp, orientation x y z w, angular rate, specific force
+IMU_UNORIENTED_KINDS = "iI" + "d" * 6  # a stream without orientation: the stamp, rate and force
+
+
+def _imu(numbers: tuple, frame_id: str, magnetometer: bool, rate_hz: float):
+    """From ``IMU_KINDS`` numbers, or ``IMU_UNORIENTED_KINDS`` ones: orientation unknown,
+    ``-1`` in its covariance's element 0 (REP 145)."""
+    sec, nanosec, *rest = numbers
+    if len(rest) == 10:
+        x, y, z, w = rest[:4]
+        orientation = _T["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w)
         yaw_std = ORIENTATION_STD_RAD["yaw_9axis" if magnetometer else "yaw_6axis"]
-        orientation = _T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0])
         orientation_cov = np.diag([ORIENTATION_STD_RAD["roll"] ** 2, ORIENTATION_STD_RAD["pitch"] ** 2, yaw_std**2]).reshape(9)
     else:
         orientation = _T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
         orientation_cov = np.zeros(9)
         orientation_cov[0] = -1.0
-    return _T[IMU](header=_header(time_ns, frame_id), orientation=orientation, orientation_covariance=orientation_cov,
-                   angular_velocity=_vector(sample["gyro_radps"]), angular_velocity_covariance=_imu_noise(rate_hz)[0],
-                   linear_acceleration=_vector(sample["acc_mps2"]), linear_acceleration_covariance=_imu_noise(rate_hz)[1])
+    gyro_cov, acc_cov = _imu_noise(rate_hz)
+    return _T[IMU](header=_header(sec, nanosec, frame_id), orientation=orientation, orientation_covariance=orientation_cov,
+                   angular_velocity=_vector(rest[-6:-3]), angular_velocity_covariance=gyro_cov,
+                   linear_acceleration=_vector(rest[-3:]), linear_acceleration_covariance=acc_cov)
+
+
+class PoseEncoder:
+    """Odometry and /tf messages of one frame pair and covariance model, as CDR bytes from
+    pre-built layouts (``edge.transport.cdr_layout``): what ``serialize`` makes of
+    ``odometry_message`` and ``tf_message``, at a fraction of the cost."""
+
+    def __init__(self, odom_frame: str, base_frame: str, covariance: CovarianceModel) -> None:
+        self.covariance = covariance
+        self._odometry = CdrLayout(lambda *n: serialize(_odometry(n, odom_frame, base_frame, covariance), ODOMETRY), ODOMETRY_KINDS)
+        self._tf = CdrLayout(lambda *n: serialize(_tf(n, odom_frame, base_frame), TF_MESSAGE), TF_KINDS)
+
+    def odometry(self, state: OdometryState, time_ns: int) -> bytes:
+        return self._odometry.pack(odometry_numbers(state, time_ns, self.covariance))
+
+    def tf(self, state: OdometryState, time_ns: int) -> bytes:
+        return self._tf.pack(tf_numbers(state, time_ns))
+
+
+class ImuEncoder:
+    """``imu_message`` of every sample of a batch as CDR bytes, from pre-built layouts."""
+
+    def __init__(self, frame_id: str, magnetometer: bool, rate_hz: float) -> None:
+        def layout(kinds: str) -> CdrLayout:
+            return CdrLayout(lambda *n: serialize(_imu(n, frame_id, magnetometer, rate_hz), IMU), kinds)
+
+        self._oriented, self._unoriented = layout(IMU_KINDS), layout(IMU_UNORIENTED_KINDS)
+
+    def encode(self, samples: np.ndarray, stamps_ns: np.ndarray) -> list[bytes]:
+        """One message per sample (``firmware_io.schema``), stamped ``stamps_ns``."""
+        # a few column conversions for the batch, then Python floats: numpy's cost is per call
+        quats, gyros, accs = samples["quat_wxyz"].tolist(), samples["gyro_radps"].tolist(), samples["acc_mps2"].tolist()
+        messages = []
+        for (w, x, y, z), gyro, acc, stamp in zip(quats, gyros, accs, stamps_ns.tolist()):
+            sec, nanosec = divmod(stamp, 1_000_000_000)
+            if math.isfinite(w + x + y + z):
+                messages.append(self._oriented.pack((sec, nanosec, x, y, z, w, *gyro, *acc)))
+            else:
+                messages.append(self._unoriented.pack((sec, nanosec, *gyro, *acc)))
+        return messages
 
 
 @functools.lru_cache(maxsize=8)
@@ -298,9 +379,10 @@ class _RosPublisher:
         self._token = session.liveliness().declare_token(self.token_key)
         self._sequence = 0
 
-    def put(self, message, time_ns: int) -> None:
+    def put(self, cdr: bytes, time_ns: int) -> None:
+        """A message already in CDR, its source time ``time_ns``."""
         self._sequence += 1
-        self._publisher.put(serialize(message, self.ros_type), attachment=attachment(self._sequence, time_ns, self.gid))
+        self._publisher.put(cdr, attachment=attachment(self._sequence, time_ns, self.gid))
 
     def close(self) -> None:
         for entity in (self._token, self._publisher):
@@ -336,11 +418,10 @@ class Ros2Bridge(OdometrySink):
         odometry publishes the poses between windows instead. ``rate_hz``: the device's.
         ``mount`` goes out on /tf_static where ``config.tf`` is on, stamped now."""
         self.config = config
-        self.rate_hz = rate_hz
         self.window_odometry = window_odometry
-        self.covariance = covariance
-        self.magnetometer = magnetometer
-        prepare_serialisers(covariance)
+        prepare_serialisers()
+        self.poses = PoseEncoder(config.odom_frame, config.base_frame, covariance)
+        self.imu_encoder = ImuEncoder(config.imu_frame, magnetometer, rate_hz) if config.imu else None
         zid = str(session.info.zid())
         self.node_token_key = node_token(config.domain_id, zid, 0, config.namespace, config.node)
         self._node_token = session.liveliness().declare_token(self.node_token_key)
@@ -353,19 +434,18 @@ class Ros2Bridge(OdometrySink):
                            if p is not None]
         if self.tf_static_publisher is not None:
             now_ns = time.time_ns()
-            self.tf_static_publisher.put(mount_message(mount, now_ns, config.base_frame, config.imu_frame), now_ns)
+            self.tf_static_publisher.put(serialize(mount_message(mount, now_ns, config.base_frame, config.imu_frame), TF_MESSAGE), now_ns)
 
     def odometry_state(self, state: OdometryState, stamp_ns: int) -> None:
-        c = self.config
-        self.odometry_publisher.put(odometry_message(state, stamp_ns, c.odom_frame, c.base_frame, self.covariance), stamp_ns)
+        self.odometry_publisher.put(self.poses.odometry(state, stamp_ns), stamp_ns)
         if self.tf_publisher is not None:
-            self.tf_publisher.put(tf_message(state, stamp_ns, c.odom_frame, c.base_frame), stamp_ns)
+            self.tf_publisher.put(self.poses.tf(state, stamp_ns), stamp_ns)
 
     def imu(self, samples: np.ndarray, stamps_ns: np.ndarray) -> None:
         if self.imu_publisher is None:
             return
-        for sample, stamp in zip(samples, stamps_ns):
-            self.imu_publisher.put(imu_message(sample, int(stamp), self.config.imu_frame, self.magnetometer, self.rate_hz), int(stamp))
+        for cdr, stamp in zip(self.imu_encoder.encode(samples, stamps_ns), stamps_ns.tolist()):
+            self.imu_publisher.put(cdr, stamp)
 
     def close(self) -> None:
         for publisher in self.publishers:
