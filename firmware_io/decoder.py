@@ -185,7 +185,7 @@ class StreamDecoder:
         while True:
             start = buf.find(SYNC, pos)
             if start < 0:
-                keep = 1 if (not final and buf.endswith(SYNC[:1])) else 0
+                keep = 1 if (not final and len(buf) > pos and buf.endswith(SYNC[:1])) else 0
                 self._skip(len(buf) - keep - pos)
                 pos = len(buf) - keep
                 break

@@ -265,3 +265,15 @@ def test_nested_and_torn_frames_decode_alike_in_bulk_and_in_a_stream(parts, cuts
     for stats in (bulk_stats, stream_stats):
         assert all(value >= 0 for value in stats.as_dict().values() if isinstance(value, int)), stats
         assert stats.bytes_skipped <= len(data)
+
+
+def test_a_frame_whose_last_byte_is_the_sync_byte_is_consumed_whole():
+    # The stream decoder kept a trailing 0x5A for the next read even when it closed a frame:
+    # one byte skipped and a resync counted at the next frame, that the bulk decoder never saw.
+    frame = encode_frame(bytes([0x91]) + bytes(74) + b"\x5a")
+    decoder = StreamDecoder()
+    streamed = np.concatenate([decoder.feed(frame), decoder.feed(frame), decoder.flush()])
+    bulk, bulk_stats = decode_capture(frame + frame)
+    assert len(streamed) == len(bulk) == 2
+    assert decoder.stats.bytes_skipped == bulk_stats.bytes_skipped == 0
+    assert decoder.stats.resyncs == bulk_stats.resyncs == 0
