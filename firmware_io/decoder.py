@@ -43,6 +43,9 @@ from firmware_io.protocol import (
     decode_imusol_frames,
     decode_payloads,
     frame_crc,
+    imusol_samples,
+    imusol_times_ms,
+    is_plain_imusol,
 )
 from firmware_io.schema import SAMPLE_DTYPE, empty_samples
 
@@ -51,6 +54,7 @@ JUMP_SLACK_S = 1.0  # of device time beyond the host's, before a step counts as 
 JUMP_MIN_S = 60.0  # of device time: a shorter step is always loss
 _SYNC_LE = int.from_bytes(SYNC, "little")
 MIN_RUN_FRAMES = 16
+_NO_RUN = np.zeros((0, IMUSOL_FRAME_LEN), dtype=np.uint8)
 
 
 @dataclass
@@ -125,9 +129,7 @@ class DeviceClock:
             samples["t_s"] = unwrapped_ms / 1000.0
         else:
             samples["t_s"][timed] = unwrapped_ms / 1000.0
-        host_elapsed_s, self._last_host_s = host_t_s - self._last_host_s, host_t_s
-        if math.isnan(self._first_host_s):
-            self._first_host_s = host_t_s
+        host_elapsed_s = self._note_host(host_t_s)
         if self.rate_hz and steps.max() * self.rate_hz >= 1500.0:  # a step of 1.5 periods or more
             missing = np.rint(steps * self.rate_hz / 1000.0).astype(np.int64) - 1
             allowed_ms = (host_elapsed_s + JUMP_SLACK_S) * 1000.0 * self.device_speed(host_t_s)
@@ -144,6 +146,32 @@ class DeviceClock:
                 lost = missing[gaps] * frame_bytes[gaps] - skipped_before[gaps]
                 stats.lost_bytes += int(lost[lost > 0].sum())
         self._device_elapsed_ms += forward_ms
+
+    def assign_steady(self, time_ms: list[int], host_t_s: float) -> list[float] | None:
+        """``t_s`` of frames that are all timed and step forward by less than 1.5 periods
+        (nothing wrapped, reset, lost or jumped): what ``assign`` would give them, in Python
+        floats for a live batch of a few. None, and nothing changed, for any other batch:
+        ``assign`` then takes it."""
+        last_raw, last_ms = (time_ms[0], time_ms[0]) if self._last_raw_ms is None else (self._last_raw_ms, self._last_ms)
+        previous, longest = last_raw, 0
+        for raw in time_ms:
+            if raw < previous:
+                return None
+            longest, previous = max(longest, raw - previous), raw
+        if self.rate_hz and longest * self.rate_hz >= 1500.0:
+            return None
+        forward_ms = time_ms[-1] - last_raw
+        self._last_raw_ms, self._last_ms = time_ms[-1], last_ms + forward_ms
+        self._note_host(host_t_s)
+        self._device_elapsed_ms += forward_ms
+        return [(last_ms - last_raw + raw) / 1000.0 for raw in time_ms]
+
+    def _note_host(self, host_t_s: float) -> float:
+        """The host time of a batch; returns how much passed since the one before (NaN at first)."""
+        host_elapsed_s, self._last_host_s = host_t_s - self._last_host_s, host_t_s
+        if math.isnan(self._first_host_s):
+            self._first_host_s = host_t_s
+        return host_elapsed_s
 
     def device_speed(self, host_t_s: float) -> float:
         """Device seconds per host second since the first frame (at least 1; over at least
@@ -235,6 +263,10 @@ class StreamDecoder:
         """The samples of a run of 0x91 frames (``imusol_run``) and of the payloads after it,
         with the bytes skipped before the run and before each payload."""
         self.stats.frames += len(run) + len(payloads)
+        if not len(run) and 0 < len(payloads) < MIN_RUN_FRAMES and all(is_plain_imusol(p) for p in payloads):
+            t_s = self.clock.assign_steady(imusol_times_ms(payloads), host_t_s)
+            if t_s is not None:
+                return imusol_samples(payloads, t_s, host_t_s)
         blocks = []  # (samples, device time in ms, frame bytes, bytes skipped before), in stream order
         if len(run):
             samples = empty_samples(len(run))
@@ -267,7 +299,7 @@ def imusol_run(buf: bytes | bytearray) -> np.ndarray:
     than ``MIN_RUN_FRAMES`` (the 50 Hz odometry's four) are left to the scan."""
     n = len(buf) // IMUSOL_FRAME_LEN
     if n < MIN_RUN_FRAMES or not buf.startswith(SYNC):
-        return np.zeros((0, IMUSOL_FRAME_LEN), dtype=np.uint8)
+        return _NO_RUN
     data = bytes(buf[: n * IMUSOL_FRAME_LEN])
     rows = np.frombuffer(data, dtype=np.uint8).reshape(n, IMUSOL_FRAME_LEN)
     header = rows[:, :HEADER_LEN].view("<u2")  # sync, payload length, CRC

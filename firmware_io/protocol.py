@@ -48,6 +48,8 @@ IMUSOL_FRAME_DTYPE = np.dtype({"names": list(IMUSOL_DTYPE.names),
                                "itemsize": IMUSOL_FRAME_LEN})
 
 _DEG = math.pi / 180.0
+# The scales of 0x91's g and degrees, in the precision the samples are computed in.
+STANDARD_GRAVITY_MPS2_F32, DEG_F32 = np.float32(STANDARD_GRAVITY_MPS2), np.float32(_DEG)
 
 # HI81, the INS packet of HiPNUC's newer firmware, fixed point (HiPNUC's decoder, hipnuc_dec.h):
 # a CH110 set to it (AT+SETPTL) sends it in place of 0x91. Only the IMU fields are read.
@@ -240,6 +242,53 @@ def decode_payloads(payloads: list[bytes], counts: PayloadCounts) -> tuple[np.nd
     return samples, time_ms, usable
 
 
+def is_plain_imusol(payload: bytes) -> bool:
+    """A payload that is exactly one 0x91 packet: what the live stream's frames are."""
+    return len(payload) == IMUSOL_DTYPE.itemsize and payload[0] == TAG_IMUSOL
+
+
+_IMUSOL_TIME = struct.Struct("<8xI")
+# From a 0x91 packet, what is converted: temperature (i1), time, acc and gyro, roll pitch yaw.
+_IMUSOL_CONVERTED = struct.Struct("<3xb4xI6f12x3f")
+_SAMPLE_HEAD = struct.Struct("<dd6f")  # t_s, host_t_s, acc, gyro
+_IMUSOL_SCALES = (float(STANDARD_GRAVITY_MPS2_F32),) * 3 + (float(DEG_F32),) * 6  # acc; gyro, roll pitch yaw
+_SAMPLE_EULER = struct.Struct("<3f")
+_SAMPLE_TEMPERATURE = struct.Struct("<f")
+_ABSENT_BYTES = empty_samples(1).tobytes()
+_ABSENT_LIN_ACC = _ABSENT_BYTES[SAMPLE_DTYPE.fields["lin_acc_mps2"][1]:SAMPLE_DTYPE.fields["pressure_pa"][1]]
+_ABSENT_USER_ID = _ABSENT_BYTES[SAMPLE_DTYPE.fields["user_id"][1]:]
+_PACKET = {name: slice(IMUSOL_DTYPE.fields[name][1], IMUSOL_DTYPE.fields[name][1] + IMUSOL_DTYPE.fields[name][0].itemsize)
+           for name in ("status", "pressure_pa", "mag_uT", "quat_wxyz")}
+assert [SAMPLE_DTYPE.fields[name][1] for name in ("acc_mps2", "mag_uT", "quat_wxyz", "euler_rad", "lin_acc_mps2", "pressure_pa",
+                                                   "temperature_c", "status", "user_id")] == [16, 40, 52, 68, 80, 92, 96, 100, 102]
+
+
+def imusol_times_ms(payloads: list[bytes]) -> list[int]:
+    """The system times (ms) of plain 0x91 payloads (``is_plain_imusol``)."""
+    return [_IMUSOL_TIME.unpack_from(p)[0] for p in payloads]
+
+
+def imusol_samples(payloads: list[bytes], t_s: list[float], host_t_s: float) -> np.ndarray:
+    """Plain 0x91 payloads as samples, as ``decode_payloads`` and the device clock give them,
+    for the few frames a live batch holds: in Python, one numpy call for the batch (each of
+    the vectorised path's dozen costs more than a frame here, several times more on a core
+    that slept). The fields copied unconverted are copied as bytes; the scaled ones are
+    multiplied exactly as float32 (a product of two float32 is exact in a double, and
+    packing rounds it as float32 multiplication does)."""
+    records = []
+    for p, t in zip(payloads, t_s):
+        temperature, _, *measured = _IMUSOL_CONVERTED.unpack_from(p)
+        try:
+            scaled = [v * scale for v, scale in zip(measured, _IMUSOL_SCALES)]
+            head, euler = _SAMPLE_HEAD.pack(t, host_t_s, *scaled[:6]), _SAMPLE_EULER.pack(*scaled[6:])
+        except OverflowError:  # beyond float32: infinite, as float32 multiplication makes it
+            scaled = [float(np.float32(v) * np.float32(scale)) for v, scale in zip(measured, _IMUSOL_SCALES)]
+            head, euler = _SAMPLE_HEAD.pack(t, host_t_s, *scaled[:6]), _SAMPLE_EULER.pack(*scaled[6:])
+        records += (head, p[_PACKET["mag_uT"]], p[_PACKET["quat_wxyz"]], euler, _ABSENT_LIN_ACC, p[_PACKET["pressure_pa"]],
+                    _SAMPLE_TEMPERATURE.pack(temperature), p[_PACKET["status"]], _ABSENT_USER_ID)
+    return np.frombuffer(bytearray(b"".join(records)), dtype=SAMPLE_DTYPE)
+
+
 def decode_imusol_frames(frames: np.ndarray, samples: np.ndarray, where) -> np.ndarray:
     """Vectorised decode of (N, 82) uint8 rows that each hold one whole 0x91 frame into
     ``samples[where]``; returns the system times in ms."""
@@ -247,8 +296,7 @@ def decode_imusol_frames(frames: np.ndarray, samples: np.ndarray, where) -> np.n
     return _fill_from_imusol(samples, where, packets)
 
 
-_SCALED = (("acc_mps2", "acc_g", np.float32(STANDARD_GRAVITY_MPS2)), ("gyro_radps", "gyro_dps", np.float32(_DEG)),
-           ("euler_rad", "rpy_deg", np.float32(_DEG)))
+_SCALED = (("acc_mps2", "acc_g", STANDARD_GRAVITY_MPS2_F32), ("gyro_radps", "gyro_dps", DEG_F32), ("euler_rad", "rpy_deg", DEG_F32))
 
 
 def _fill_from_imusol(samples: np.ndarray, idx: np.ndarray, packets: np.ndarray) -> np.ndarray:

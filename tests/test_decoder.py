@@ -277,3 +277,32 @@ def test_a_frame_whose_last_byte_is_the_sync_byte_is_consumed_whole():
     assert len(streamed) == len(bulk) == 2
     assert decoder.stats.bytes_skipped == bulk_stats.bytes_skipped == 0
     assert decoder.stats.resyncs == bulk_stats.resyncs == 0
+
+
+ALL_FIELDS = [name for name in empty_samples(0).dtype.names]
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(payloads=st.lists(st.binary(min_size=75, max_size=75), min_size=1, max_size=40),
+       steps=st.lists(st.sampled_from([5, 5, 5, 0, 4, 6, 7, 10, 12, -5, -(1 << 31), 61_000, (1 << 32) - 5]), min_size=40, max_size=40),
+       start=st.integers(0, (1 << 32) - 1), rate_hz=st.sampled_from([None, 200.0]), cuts=st.lists(st.integers(0, 40 * 82), max_size=20))
+def test_live_batches_of_plain_0x91_frames_decode_as_in_bulk(payloads, steps, start, rate_hz, cuts):
+    # Any packet contents (NaNs, denormals, infinities), and device times that step evenly,
+    # late, back, over the wrap or far ahead, fed a few frames at a time (the Python path) or
+    # more: every field and counter as the bulk decoder's.
+    times = np.cumsum([start] + steps[: len(payloads) - 1]) % (1 << 32)
+    data = b"".join(encode_frame(bytes([0x91]) + p[:7] + int(t).to_bytes(4, "little") + p[11:]) for p, t in zip(payloads, times))
+    bulk, bulk_stats = decode_capture(data, rate_hz)
+    decoder = StreamDecoder(rate_hz)
+    parts, last = [], 0
+    for cut in sorted(set(c for c in cuts if 0 < c < len(data))) + [len(data)]:
+        parts.append(decoder.feed(data[last:cut], 0.001 * cut))
+        last = cut
+    streamed = np.concatenate(parts + [decoder.flush()])
+    assert len(streamed) == len(bulk) == len(payloads)
+    for name in ALL_FIELDS:
+        if name != "host_t_s":
+            np.testing.assert_array_equal(streamed[name], bulk[name], err_msg=name)
+    compared = {k: v for k, v in decoder.stats.as_dict().items() if k not in ("dropped_samples", "lost_bytes", "time_jumps")}
+    assert compared == {k: v for k, v in bulk_stats.as_dict().items() if k in compared}
+    assert streamed.flags.writeable
