@@ -16,6 +16,7 @@ where a Rotation object per step would cost more than the step.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -132,6 +133,29 @@ def rotate_planar(v: np.ndarray, angle_rad) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     c, s = np.cos(angle_rad), np.sin(angle_rad)
     return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
+def quat_yaw_one(w: float, x: float, y: float, z: float) -> float:
+    """``quat_yaw`` of one quaternion in Python floats (see ``rotate_planar_one``)."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def quat_multiply_one(p: Sequence[float], q: Sequence[float]) -> tuple[float, float, float, float]:
+    """``quat_multiply`` of two quaternions (w, x, y, z) in Python floats, normalised first as it is."""
+    pn, qn = math.sqrt(sum(c * c for c in p)), math.sqrt(sum(c * c for c in q))
+    pw, px, py, pz = (c / pn for c in p)
+    qw, qx, qy, qz = (c / qn for c in q)
+    return (pw * qw - px * qx - py * qy - pz * qz, pw * qx + qw * px + py * qz - pz * qy,
+            pw * qy + qw * py + pz * qx - px * qz, pw * qz + qw * pz + px * qy - py * qx)
+
+
+def quat_rotate_one(q: Sequence[float], v: Sequence[float]) -> tuple[float, float, float]:
+    """``quat_rotate`` of one vector by one quaternion (w, x, y, z) in Python floats."""
+    n = math.sqrt(sum(c * c for c in q))
+    w, x, y, z = (c / n for c in q)
+    v1, v2, v3 = v
+    t1, t2, t3 = 2.0 * (y * v3 - z * v2), 2.0 * (z * v1 - x * v3), 2.0 * (x * v2 - y * v1)
+    return v1 + w * t1 + y * t3 - z * t2, v2 + w * t2 + z * t1 - x * t3, v3 + w * t3 + x * t2 - y * t1
 
 
 def rotate_planar_one(x: float, y: float, angle_rad: float) -> tuple[float, float]:

@@ -87,3 +87,19 @@ def test_planar_rotation_turns_counter_clockwise_and_back():
     # one vector in Python floats, as the 50 Hz odometry turns it
     one = [rotate_planar_one(x, y, a) for (x, y), a in zip(v.tolist(), yaw.tolist())]
     np.testing.assert_allclose(one, turned, atol=1e-12)
+
+
+def test_the_one_quaternion_forms_agree_with_the_array_forms():
+    from edge.tracking.trajectory import body_yaw_rad, body_yaw_rad_one
+    from firmware_io.rotations import quat_multiply, quat_multiply_one, quat_rotate, quat_rotate_one, quat_yaw, quat_yaw_one
+
+    rng = np.random.default_rng(5)
+    q, p, v = rng.normal(size=(200, 4)) * 3, rng.normal(size=(200, 4)), rng.normal(size=(200, 3))
+    unit = q / np.linalg.norm(q, axis=1, keepdims=True)
+    np.testing.assert_allclose([quat_yaw_one(*row) for row in unit.tolist()], quat_yaw(unit), atol=1e-12)
+    np.testing.assert_allclose([quat_multiply_one(a, b) for a, b in zip(q.tolist(), p.tolist())], quat_multiply(q, p), atol=1e-12)
+    np.testing.assert_allclose([quat_rotate_one(a, b) for a, b in zip(q.tolist(), v.tolist())], quat_rotate(q, v), atol=1e-12)
+    mount = p[0]
+    np.testing.assert_allclose([body_yaw_rad_one(row, tuple(mount)) for row in unit.tolist()], body_yaw_rad(unit, mount), atol=1e-12)
+    np.testing.assert_allclose([body_yaw_rad_one(row, None) for row in unit.tolist()], body_yaw_rad(unit, np.array([1.0, 0, 0, 0])),
+                               atol=1e-12)

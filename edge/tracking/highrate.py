@@ -30,9 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.tracking.pipeline import IDENTITY_QUAT, WindowResult
-from edge.tracking.trajectory import body_yaw_rad
+from edge.tracking.trajectory import body_yaw_rad_one
 from edge.tracking.uncertainty import Extent, extent_of_one
-from firmware_io.rotations import quat_rotate, rotate_planar, rotate_planar_one
+from firmware_io.rotations import quat_rotate_one, rotate_planar, rotate_planar_one
 
 VELOCITY_AVERAGE_S = 0.1
 KEEP_S = 5.0  # of samples since the last window; the oldest half is folded into the base beyond twice that
@@ -74,6 +74,7 @@ class HighRateOdometry:
         self.blend_s = blend_s
         self.mount_quat_bs = np.asarray(mount_quat_bs, dtype=np.float64)
         self._mounted = not np.array_equal(self.mount_quat_bs, IDENTITY_QUAT)
+        self._mount = tuple(self.mount_quat_bs.tolist())
         self.largest_step_m = 0.0
         self._vel_body = (0.0, 0.0)  # forward, lateral
         self._base_t: float | None = None  # the last window's end: where propagation starts
@@ -111,17 +112,15 @@ class HighRateOdometry:
         if not accepted:
             return []
         # The batch is a few samples, 50 times a second: numpy's cost is per call, and on
-        # a core that slept in between each call runs ~20 x slower than warm. So a few
-        # numpy calls for the batch's columns and the propagation in Python floats
+        # a core that slept in between each call runs ~20 x slower than warm. So one numpy
+        # call per column of the batch and the rest in Python floats
         # (the path kept as it grows: re-summing every sample since the window at each
         # pose was most of the daemon's odometry CPU at 50 Hz).
-        rows = slice(None) if len(accepted) == len(t) else accepted
-        yaw = (body_yaw_rad(samples["quat_wxyz"][rows], self.mount_quat_bs) + self._yaw_correction).tolist()
-        gyro = samples["gyro_radps"][rows]
-        if self._mounted:
-            gyro = quat_rotate(self.mount_quat_bs, gyro)
-        gyro = gyro.tolist()
-        arrival = samples["host_t_s"][rows].tolist()
+        quats, gyros, arrivals = samples["quat_wxyz"].tolist(), samples["gyro_radps"].tolist(), samples["host_t_s"].tolist()
+        mount = self._mount if self._mounted else None
+        yaw = [body_yaw_rad_one(quats[i], mount) + self._yaw_correction for i in accepted]
+        gyro = [quat_rotate_one(mount, gyros[i]) for i in accepted] if mount else [gyros[i] for i in accepted]
+        arrival = [arrivals[i] for i in accepted]
         forward, lateral = self._vel_body
         x, y = self._pos
         poses = []

@@ -14,11 +14,12 @@ Two angles about the vertical, counter-clockwise from x, and never confused:
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_io.rotations import quat_conjugate, quat_multiply, quat_yaw
+from firmware_io.rotations import quat_conjugate, quat_multiply, quat_multiply_one, quat_yaw, quat_yaw_one
 
 MIN_SPEED_FOR_COURSE_MPS = 0.05
 
@@ -106,6 +107,15 @@ def body_yaw_rad(quat_nav_sensor: np.ndarray, mount_quat_bs: np.ndarray) -> np.n
     if np.array_equal(mount_quat_bs, (1.0, 0.0, 0.0, 0.0)):  # mounted as the body: skip the product (1e-15 rad apart)
         return quat_yaw(quat_nav_sensor)
     return quat_yaw(quat_multiply(quat_nav_sensor, quat_conjugate(mount_quat_bs)))
+
+
+def body_yaw_rad_one(q_nav_sensor: Sequence[float], mount_quat_bs: Sequence[float] | None) -> float:
+    """``body_yaw_rad`` of one orientation (w, x, y, z) in Python floats; ``mount_quat_bs``
+    None where the IMU is mounted as the body."""
+    if mount_quat_bs is None:
+        return quat_yaw_one(*q_nav_sensor)
+    w, x, y, z = mount_quat_bs
+    return quat_yaw_one(*quat_multiply_one(q_nav_sensor, (w, -x, -y, -z)))
 
 
 def velocity_from_positions(t_s: np.ndarray, pos_m: np.ndarray) -> np.ndarray:
