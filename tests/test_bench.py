@@ -179,6 +179,35 @@ def test_graph_flops_count_every_matrix_product_and_convolution(tmp_path):
     assert graph_flops(path) == 2 * 200 * 9 * 32 + 2 * 200 * 32 * 5 + 2 * 200 * 200 * 32
 
 
+def test_graph_flops_count_einsum_products_as_the_research_export_has_them(tmp_path):
+    """The research TF-BRT's attention is einsum: its products count as MatMul's do."""
+    import torch
+
+    from benchmarks.step_latency import graph_flops
+
+    class Attention(torch.nn.Module):
+        def forward(self, q, k):  # (1, 8, 200, 64) each
+            scores = torch.einsum("b h i d, b h j d -> b h i j", q, k)  # 2 * 8 * 200 * 200 * 64
+            return torch.einsum("b h i j, b h j d -> b h i d", scores, k)  # the same
+
+    path = tmp_path / "attention.onnx"
+    example = (torch.zeros(1, 8, 200, 64), torch.zeros(1, 8, 200, 64))
+    torch.onnx.export(Attention().eval(), example, str(path), opset_version=17, dynamo=False)
+    assert graph_flops(path) == 2 * (2 * 8 * 200 * 200 * 64)
+
+
+def test_the_research_export_names_what_is_missing(tmp_path):
+    from benchmarks.research_export import ResearchCodeError, export_research
+
+    with pytest.raises(ResearchCodeError, match="not a checkout of NeurIT-Project/NeurIT"):
+        export_research(tmp_path, tmp_path / "research.onnx")
+    source = tmp_path / "tf-brt" / "source"
+    source.mkdir(parents=True)
+    (source / "network_model.py").write_text("import a_module_nobody_has\n")
+    with pytest.raises(ResearchCodeError, match="needs a_module_nobody_has: pip install einops"):
+        export_research(tmp_path, tmp_path / "research.onnx")
+
+
 def test_the_latency_benchmark_steps_an_earlier_two_stage_bundle_as_its_runtime_did(tiny_bundle, tmp_path):
     """An earlier bundle's two stages (the velocity stage takes the state; the state stage
     only the state and the handoff), here composed from today's stages, stepped as the

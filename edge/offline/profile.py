@@ -78,7 +78,7 @@ class ProfileError(RuntimeError):
 def percentiles_ms(times_s) -> dict[str, float]:
     ms = np.asarray(times_s, dtype=np.float64) * 1000.0
     p50, p95, p99 = np.percentile(ms, [50, 95, 99])
-    return {"p50": round(float(p50), 3), "p95": round(float(p95), 3), "p99": round(float(p99), 3),
+    return {"min": round(float(ms.min()), 3), "p50": round(float(p50), 3), "p95": round(float(p95), 3), "p99": round(float(p99), 3),
             "max": round(float(ms.max()), 3), "mean": round(float(ms.mean()), 3)}
 
 
