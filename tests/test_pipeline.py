@@ -345,3 +345,29 @@ def test_the_direction_is_a_config_key_with_its_choices(tmp_path):
     (tmp_path / "edge.toml").write_text('[pipeline]\ndirection = "course"\n')
     with pytest.raises(ConfigError, match="pipeline.direction must be one of model, heading, fused"):
         load_config(tmp_path / "edge.toml")
+
+
+@pytest.mark.parametrize("magnetometer", [True, False])
+def test_valid_samples_checks_each_field_it_needs(magnetometer):
+    from edge.tracking.pipeline import valid_samples
+    from firmware_io.schema import empty_samples
+
+    rng = np.random.default_rng(8)
+    samples = empty_samples(400)
+    for name in ("acc_mps2", "gyro_radps", "mag_uT", "quat_wxyz", "euler_rad", "lin_acc_mps2"):
+        samples[name] = rng.normal(size=samples[name].shape)
+    samples["t_s"] = np.arange(400) / 200.0
+    broken = {}
+    for k, name in enumerate(("t_s", "acc_mps2", "gyro_radps", "mag_uT", "quat_wxyz", "euler_rad", "pressure_pa")):
+        rows = np.arange(k, 400, 7)  # each field broken in its own rows, one value of it
+        if samples[name].ndim > 1:
+            samples[name][rows, rows % samples[name].shape[1]] = [np.nan, np.inf, -np.inf][k % 3]
+        else:
+            samples[name][rows] = np.nan
+        broken[name] = rows
+    needed = ["t_s", "acc_mps2", "gyro_radps", "quat_wxyz"] + (["mag_uT"] if magnetometer else [])
+    expected = np.ones(400, dtype=bool)
+    for name in needed:
+        expected[broken[name]] = False
+    np.testing.assert_array_equal(valid_samples(samples, magnetometer), expected)
+    np.testing.assert_array_equal(valid_samples(samples[1::3], magnetometer), expected[1::3])  # a strided view too

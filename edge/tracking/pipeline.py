@@ -33,6 +33,7 @@ from edge.tracking.trajectory import DIRECTIONS, along_heading, body_yaw_rad, co
 from edge.tracking.uncertainty import Extent, extent_along
 from edge.tracking.windowing import WindowAssembler
 from firmware_io.rotations import quat_normalize, quat_rotate, wrap_angle
+from firmware_io.schema import SAMPLE_DTYPE
 
 log = logging.getLogger(__name__)
 
@@ -112,14 +113,31 @@ def check_stream(samples: np.ndarray, spec: FeatureSpec) -> None:
         raise StreamMismatch("the stream carries no orientation quaternion; the device must send 0x91 (or 0xD1) packets")
 
 
+def _measured_view() -> tuple[np.dtype, np.ndarray]:
+    """The samples' time and, as one float32 row, the fields a tracked sample must carry
+    (acceleration, angular rate, magnetic field, orientation lie back to back in
+    ``SAMPLE_DTYPE``); and that row's columns without the magnetic field."""
+    names = ("acc_mps2", "gyro_radps", "mag_uT", "quat_wxyz")
+    fields = [SAMPLE_DTYPE.fields[name] for name in names]
+    start, widths = fields[0][1], [f[0].shape[0] for f in fields]
+    assert all(f[0].base == np.float32 for f in fields) and [f[1] for f in fields] == [start + 4 * sum(widths[:i]) for i in range(4)]
+    view = np.dtype({"names": ["t_s", "measured"], "formats": [SAMPLE_DTYPE.fields["t_s"][0], ("<f4", sum(widths))],
+                     "offsets": [SAMPLE_DTYPE.fields["t_s"][1], start], "itemsize": SAMPLE_DTYPE.itemsize})
+    mag_from = sum(widths[:2])
+    return view, np.r_[0:mag_from, mag_from + widths[2]:sum(widths)]
+
+
+_MEASURED_VIEW, _WITHOUT_MAGNETOMETER = _measured_view()
+
+
 def valid_samples(samples: np.ndarray, magnetometer: bool) -> np.ndarray:
     """Which samples carry a finite time, acceleration, angular rate, orientation (and
-    magnetic field, when the model reads it): the others are dropped and counted."""
-    valid = np.isfinite(samples["t_s"]) & np.isfinite(samples["acc_mps2"]).all(axis=1) & np.isfinite(samples["gyro_radps"]).all(axis=1)
-    valid &= np.isfinite(samples["quat_wxyz"]).all(axis=1)
-    if magnetometer:
-        valid &= np.isfinite(samples["mag_uT"]).all(axis=1)
-    return valid
+    magnetic field, when the model reads it): the others are dropped and counted. Read
+    through one view of the fields: the live loop asks this of a few samples 50 times a
+    second, where each numpy call costs more than the work."""
+    view = samples.view(_MEASURED_VIEW)
+    finite = np.isfinite(view["measured"])
+    return np.isfinite(view["t_s"]) & (finite if magnetometer else finite[:, _WITHOUT_MAGNETOMETER]).all(axis=1)
 
 
 def _fill(prev: np.void, nxt: np.void, count: int, rate_hz: float) -> np.ndarray:
