@@ -25,7 +25,8 @@ What rmw_zenoh specifies (``ros2/rmw_zenoh`` ``docs/design.md``), and what this 
   with every policy we set written out (empty fields are rmw_zenoh's defaults: infinite).
 
 Types and their RIHS01 hashes (REP 2016) come from ``rosbags``' ROS 2 Jazzy type store,
-which also serialises the messages; ``std_msgs/msg/String`` hashes to the value in
+which also serialises the messages (the odometry, /tf and IMU ones once, as the pre-built
+layouts ``PoseEncoder`` and ``ImuEncoder`` pack the numbers of each into); ``std_msgs/msg/String`` hashes to the value in
 rmw_zenoh's design document. ``rosbags`` is the ``ros2`` extra: a board without ROS never
 imports this module.
 
