@@ -253,6 +253,7 @@ _IMUSOL_CONVERTED = struct.Struct("<3xb4xI6f12x3f")
 _SAMPLE_HEAD = struct.Struct("<dd6f")  # t_s, host_t_s, acc, gyro
 _IMUSOL_SCALES = (float(STANDARD_GRAVITY_MPS2_F32),) * 3 + (float(DEG_F32),) * 6  # acc; gyro, roll pitch yaw
 _SAMPLE_EULER = struct.Struct("<3f")
+_NINE_F32 = struct.Struct("<9f")
 _SAMPLE_TEMPERATURE = struct.Struct("<f")
 _ABSENT_BYTES = empty_samples(1).tobytes()
 _ABSENT_LIN_ACC = _ABSENT_BYTES[SAMPLE_DTYPE.fields["lin_acc_mps2"][1]:SAMPLE_DTYPE.fields["pressure_pa"][1]]
@@ -278,15 +279,22 @@ def imusol_samples(payloads: list[bytes], t_s: list[float], host_t_s: float) -> 
     records = []
     for p, t in zip(payloads, t_s):
         temperature, _, *measured = _IMUSOL_CONVERTED.unpack_from(p)
-        try:
-            scaled = [v * scale for v, scale in zip(measured, _IMUSOL_SCALES)]
-            head, euler = _SAMPLE_HEAD.pack(t, host_t_s, *scaled[:6]), _SAMPLE_EULER.pack(*scaled[6:])
-        except OverflowError:  # beyond float32: infinite, as float32 multiplication makes it
-            scaled = [float(np.float32(v) * np.float32(scale)) for v, scale in zip(measured, _IMUSOL_SCALES)]
-            head, euler = _SAMPLE_HEAD.pack(t, host_t_s, *scaled[:6]), _SAMPLE_EULER.pack(*scaled[6:])
-        records += (head, p[_PACKET["mag_uT"]], p[_PACKET["quat_wxyz"]], euler, _ABSENT_LIN_ACC, p[_PACKET["pressure_pa"]],
-                    _SAMPLE_TEMPERATURE.pack(temperature), p[_PACKET["status"]], _ABSENT_USER_ID)
+        scaled = _scaled(measured)
+        records += (_SAMPLE_HEAD.pack(t, host_t_s, *scaled[:6]), p[_PACKET["mag_uT"]], p[_PACKET["quat_wxyz"]],
+                    _SAMPLE_EULER.pack(*scaled[6:]), _ABSENT_LIN_ACC, p[_PACKET["pressure_pa"]], _SAMPLE_TEMPERATURE.pack(temperature),
+                    p[_PACKET["status"]], _ABSENT_USER_ID)
     return np.frombuffer(bytearray(b"".join(records)), dtype=SAMPLE_DTYPE)
+
+
+def _scaled(measured: list[float]) -> list[float]:
+    """A packet's g and degrees in SI (acc, gyro, roll pitch yaw), as float32 multiplication
+    rounds them: infinite past float32's range, which packing refuses."""
+    scaled = [v * scale for v, scale in zip(measured, _IMUSOL_SCALES)]
+    try:
+        _NINE_F32.pack(*scaled)
+    except OverflowError:
+        return [float(np.float32(v) * np.float32(scale)) for v, scale in zip(measured, _IMUSOL_SCALES)]
+    return scaled
 
 
 def decode_imusol_frames(frames: np.ndarray, samples: np.ndarray, where) -> np.ndarray:
