@@ -36,7 +36,7 @@ BENCH_BUDGET ?= 20
 MORPINET ?= ../MoRPINet
 REAL_BUDGET ?= 8
 
-.PHONY: setup system-deps test test-fast demo bench bench-accuracy bench-real bench-faults deploy rollback profile clean
+.PHONY: setup system-deps test test-fast demo bench bench-accuracy bench-real bench-faults deploy rollback profile board board-stop clean
 
 setup: $(STAMP)
 
@@ -116,6 +116,16 @@ rollback: setup
 
 profile: setup
 	$(PY) -m deploy.ship profile --from-env
+
+# make board: an emulated aarch64 board on this machine (deploy/board-in-a-box, docs/deploy.md),
+# built once (about 10 minutes) and started; it prints the BOARD, SSH_PORT and SSH_OPTS for
+# make deploy, rollback and profile. make board-stop undoes its mounts and processes.
+board:
+	deploy/board-in-a-box build
+	deploy/board-in-a-box start
+
+board-stop:
+	deploy/board-in-a-box stop
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache
