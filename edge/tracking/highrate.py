@@ -73,8 +73,8 @@ class HighRateOdometry:
         self._keep = max(1, int(KEEP_S * sample_rate_hz))
         self.blend_s = blend_s
         self.mount_quat_bs = np.asarray(mount_quat_bs, dtype=np.float64)
-        self._mounted = not np.array_equal(self.mount_quat_bs, IDENTITY_QUAT)
-        self._mount = tuple(self.mount_quat_bs.tolist())
+        # None where the IMU is mounted as the body: the product is skipped (1e-15 rad apart)
+        self._mount = None if np.array_equal(self.mount_quat_bs, IDENTITY_QUAT) else tuple(self.mount_quat_bs.tolist())
         self.largest_step_m = 0.0
         self._vel_body = (0.0, 0.0)  # forward, lateral
         self._base_t: float | None = None  # the last window's end: where propagation starts
@@ -117,7 +117,7 @@ class HighRateOdometry:
         # (the path kept as it grows: re-summing every sample since the window at each
         # pose was most of the daemon's odometry CPU at 50 Hz).
         quats, gyros, arrivals = samples["quat_wxyz"].tolist(), samples["gyro_radps"].tolist(), samples["host_t_s"].tolist()
-        mount = self._mount if self._mounted else None
+        mount = self._mount
         yaw = [body_yaw_rad_one(quats[i], mount) + self._yaw_correction for i in accepted]
         gyro = [quat_rotate_one(mount, gyros[i]) for i in accepted] if mount else [gyros[i] for i in accepted]
         arrival = [arrivals[i] for i in accepted]

@@ -180,15 +180,21 @@ def _header(sec: int, nanosec: int, frame_id: str):
 
 
 def _header_at(time_ns: int, frame_id: str):
-    return _header(time_ns // 1_000_000_000, time_ns % 1_000_000_000, frame_id)
+    return _header(*stamp_parts(time_ns), frame_id)
 
 
 def _vector(v) -> object:
     return _T["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
 
-def _yaw_quaternion(yaw_rad: float):
-    return _T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=math.sin(yaw_rad / 2), w=math.cos(yaw_rad / 2))
+def stamp_parts(time_ns: int) -> tuple[int, int]:
+    """A stamp's seconds and nanoseconds, as ``builtin_interfaces/Time`` holds it."""
+    return divmod(time_ns, 1_000_000_000)
+
+
+def _yaw_zw(yaw_rad: float) -> tuple[float, float]:
+    """The z and w of the planar yaw's quaternion (x and y are 0)."""
+    return math.sin(yaw_rad / 2), math.cos(yaw_rad / 2)
 
 
 def _diagonal(values) -> np.ndarray:
@@ -225,9 +231,8 @@ def odometry_numbers(state: OdometryState, time_ns: int, covariance: CovarianceM
     elapsed, distance, turned = state.extent
     pos_var = float(covariance.position_variance_at(elapsed, distance))
     yaw_var = float(covariance.heading_variance_at(elapsed, turned))
-    half = state.yaw_rad / 2
-    return (time_ns // 1_000_000_000, time_ns % 1_000_000_000, state.x_m, state.y_m, math.sin(half), math.cos(half),
-            pos_var, yaw_var, *state.vel_body_mps, *state.gyro_body_radps)
+    return (*stamp_parts(time_ns), state.x_m, state.y_m, *_yaw_zw(state.yaw_rad), pos_var, yaw_var, *state.vel_body_mps,
+            *state.gyro_body_radps)
 
 
 ODOMETRY_KINDS = "iI" + "d" * 11
@@ -254,8 +259,7 @@ def odometry_message(state: OdometryState, time_ns: int, odom_frame: str, base_f
 
 def tf_numbers(state: OdometryState, time_ns: int) -> tuple:
     """What varies in a /tf message, in ``TF_KINDS``: the stamp, translation, yaw quaternion's z and w."""
-    half = state.yaw_rad / 2
-    return time_ns // 1_000_000_000, time_ns % 1_000_000_000, state.x_m, state.y_m, math.sin(half), math.cos(half)
+    return (*stamp_parts(time_ns), state.x_m, state.y_m, *_yaw_zw(state.yaw_rad))
 
 
 TF_KINDS = "iI" + "d" * 4
@@ -287,10 +291,16 @@ def mount_message(mount: ImuMount, time_ns: int, base_frame: str, imu_frame: str
 def imu_message(sample: np.void, time_ns: int, frame_id: str, magnetometer: bool, rate_hz: float = 200.0):
     """One sample of the device as ``sensor_msgs/msg/Imu`` in its own frame (REP 145), the
     rates' and specific force's covariances those of the device class at ``rate_hz``."""
-    w, x, y, z = (float(v) for v in sample["quat_wxyz"])
-    orientation = (x, y, z, w) if math.isfinite(w + x + y + z) else None
-    return _imu((time_ns // 1_000_000_000, time_ns % 1_000_000_000, *(orientation or ()), *(float(v) for v in sample["gyro_radps"]),
-                 *(float(v) for v in sample["acc_mps2"])), frame_id, magnetometer, rate_hz)
+    numbers = imu_numbers(sample["quat_wxyz"].tolist(), sample["gyro_radps"].tolist(), sample["acc_mps2"].tolist(), time_ns)
+    return _imu(numbers, frame_id, magnetometer, rate_hz)
+
+
+def imu_numbers(quat_wxyz: list[float], gyro: list[float], acc: list[float], time_ns: int) -> tuple:
+    """What varies in an IMU message: in ``IMU_KINDS``, or in ``IMU_UNORIENTED_KINDS`` for a
+    sample without a finite orientation."""
+    w, x, y, z = quat_wxyz
+    orientation = (x, y, z, w) if math.isfinite(w + x + y + z) else ()
+    return (*stamp_parts(time_ns), *orientation, *gyro, *acc)
 
 
 IMU_KINDS = "iI" + "d" * 10  # the stamp, orientation x y z w, angular rate, specific force
@@ -301,7 +311,7 @@ def _imu(numbers: tuple, frame_id: str, magnetometer: bool, rate_hz: float):
     """From ``IMU_KINDS`` numbers, or ``IMU_UNORIENTED_KINDS`` ones: orientation unknown,
     ``-1`` in its covariance's element 0 (REP 145)."""
     sec, nanosec, *rest = numbers
-    if len(rest) == 10:
+    if len(numbers) == len(IMU_KINDS):
         x, y, z, w = rest[:4]
         orientation = _T["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w)
         yaw_std = ORIENTATION_STD_RAD["yaw_9axis" if magnetometer else "yaw_6axis"]
@@ -347,12 +357,9 @@ class ImuEncoder:
         # a few column conversions for the batch, then Python floats: numpy's cost is per call
         quats, gyros, accs = samples["quat_wxyz"].tolist(), samples["gyro_radps"].tolist(), samples["acc_mps2"].tolist()
         messages = []
-        for (w, x, y, z), gyro, acc, stamp in zip(quats, gyros, accs, stamps_ns.tolist()):
-            sec, nanosec = divmod(stamp, 1_000_000_000)
-            if math.isfinite(w + x + y + z):
-                messages.append(self._oriented.pack((sec, nanosec, x, y, z, w, *gyro, *acc)))
-            else:
-                messages.append(self._unoriented.pack((sec, nanosec, *gyro, *acc)))
+        for quat, gyro, acc, stamp in zip(quats, gyros, accs, stamps_ns.tolist()):
+            numbers = imu_numbers(quat, gyro, acc, stamp)
+            messages.append((self._oriented if len(numbers) == len(IMU_KINDS) else self._unoriented).pack(numbers))
         return messages
 
 
@@ -366,7 +373,6 @@ class _RosPublisher:
     """One rmw_zenoh publisher: its key, its liveliness token, its sequence and GID."""
 
     def __init__(self, session: zenoh.Session, names: Ros2Config, zid: str, entity_id: int, topic: str, offer: Offer) -> None:
-        self.ros_type = offer.ros_type
         self.topic = fully_qualified(names.namespace, topic)
         self.key = topic_key(names.domain_id, self.topic, offer.ros_type)
         self.token_key = publisher_token(names.domain_id, zid, 0, entity_id, names.namespace, names.node, self.topic, offer)

@@ -37,8 +37,7 @@ class SampleStamps:
         if not len(t_s):
             return
         # a batch of a few samples, 50 times a second: in Python floats (round half to even, as numpy's)
-        hosts = host_t_s.tolist() if isinstance(host_t_s, np.ndarray) else list(host_t_s)
-        devices = t_s.tolist() if isinstance(t_s, np.ndarray) else list(t_s)
+        hosts, devices = np.asarray(host_t_s).tolist(), np.asarray(t_s).tolist()
         now = float(hosts[-1])
         newest = min(round((h - t) * 1e9) for h, t in zip(hosts, devices)) + self.wall_minus_monotonic_ns
         if self.offset_ns is None or abs(newest - self.offset_ns) > JUMP_NS:
