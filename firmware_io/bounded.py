@@ -22,13 +22,16 @@ else:  # JetPack's Python 3.10
 MAX_DEPTH = 64  # no file or message of this project nests deeper than about 6
 
 # Strings and comments, per syntax. An unterminated one runs to the end of the input (or of
-# its line, where the syntax ends it there), as the parser reads it: each quote is then
-# scanned once, so the blanking takes linear time on any input.
+# its line, where the syntax ends it there), as the parser reads it. Each loop's alternatives
+# start with different characters and its tail matches wherever the loop stops (a lone
+# backslash at the very end included), so nothing backtracks: each quote is scanned once and
+# the blanking takes linear time on any input, without Python 3.11's possessive quantifiers
+# (JetPack's Python is 3.10).
 _BLANKED = {
-    "json": re.compile(r'"(?:[^"\\]|\\.)*+(?:"|\Z)', re.DOTALL),
-    "json5": re.compile(r'"(?:[^"\\]|\\.)*+(?:"|\Z)|\'(?:[^\'\\]|\\.)*+(?:\'|\Z)|//[^\n]*+|/\*.*?(?:\*/|\Z)', re.DOTALL),
-    "toml": re.compile(r'"""(?:[^\\]|\\.)*?(?:"""|\Z)|\'\'\'.*?(?:\'\'\'|\Z)|"(?:[^"\\\n]|\\.)*+(?:"|\n|\Z)'
-                       r"|'[^'\n]*+(?:'|\n|\Z)|#[^\n]*+", re.DOTALL),
+    "json": re.compile(r'"(?:[^"\\]|\\.)*(?:"|\\?\Z)', re.DOTALL),
+    "json5": re.compile(r'"(?:[^"\\]|\\.)*(?:"|\\?\Z)|\'(?:[^\'\\]|\\.)*(?:\'|\\?\Z)|//[^\n]*|/\*.*?(?:\*/|\Z)', re.DOTALL),
+    "toml": re.compile(r'"""(?:[^\\]|\\.)*?(?:"""|\\?\Z)|\'\'\'.*?(?:\'\'\'|\Z)|"(?:[^"\\\n]|\\.)*(?:"|\n|\\?\Z)'
+                       r"|'[^'\n]*(?:'|\n|\Z)|#[^\n]*", re.DOTALL),
 }
 _DEPTH_STEP = {ord("["): 1, ord("{"): 1, ord("]"): -1, ord("}"): -1}
 
