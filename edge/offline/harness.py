@@ -69,11 +69,13 @@ def stop_process(process: subprocess.Popen, timeout_s: float = STOP_TIMEOUT_S) -
 
 
 class Harness:
-    def __init__(self, work: Path, robot_id: str = "demo") -> None:
+    def __init__(self, work: Path, robot_id: str = "demo", link: Path | None = None) -> None:
+        """``link``: where the emulator's pty link goes (default ``<work>/ch110``), e.g. inside
+        a board's root file system."""
         self.work = Path(work)
         self.work.mkdir(parents=True, exist_ok=True)
         self.robot_id = robot_id
-        self.link = self.work / "ch110"
+        self.link = Path(link) if link is not None else self.work / "ch110"
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.config = self.work / "edge.toml"
         self.log_dir = self.work / "logs"
