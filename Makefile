@@ -119,7 +119,7 @@ profile: setup
 
 # make board: an emulated aarch64 board on this machine (deploy/board-in-a-box, docs/deploy.md),
 # built once (about 10 minutes) and started; it prints the BOARD, SSH_PORT and SSH_OPTS for
-# make deploy, rollback and profile. make board-stop undoes its mounts and processes.
+# make deploy, rollback and profile. make board-stop halts it and undoes its mounts.
 board:
 	deploy/board-in-a-box build
 	deploy/board-in-a-box start
