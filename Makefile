@@ -36,7 +36,7 @@ BENCH_BUDGET ?= 20
 MORPINET ?= ../MoRPINet
 REAL_BUDGET ?= 8
 
-.PHONY: setup system-deps test test-fast demo bench bench-accuracy bench-real bench-faults deploy rollback profile board board-stop clean
+.PHONY: setup system-deps test test-fast demo bench bench-accuracy bench-real bench-faults bench-board deploy rollback profile board board-stop clean
 
 setup: $(STAMP)
 
@@ -126,6 +126,12 @@ board:
 
 board-stop:
 	deploy/board-in-a-box stop
+
+# make bench-board: all of it end to end on a 2-minute recording (benchmarks/board_in_a_box.py,
+# about 50 minutes once the box is built); PYTHON310 (JetPack's Python) installs and profiles the wheel.
+PYTHON310 ?=
+bench-board: setup
+	$(PY) -m benchmarks.board_in_a_box $(if $(PYTHON310),--python310 $(PYTHON310))
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache
