@@ -4,8 +4,8 @@ Zenoh to a watcher here, velocities equal to x86's, a second release and make ro
 
 It needs the box built (`deploy/board-in-a-box build`, about 10 minutes, cached), so a fresh
 machine's CI leaves it out with that reason; NEURIT_BOX_BUILD=1 builds it first. It takes
-about 8 minutes; `benchmarks/board_in_a_box.py` runs the same steps on a 2-minute recording
-and commits its result.
+about 10 minutes (two installs under emulation); `benchmarks/board_in_a_box.py` runs the
+same steps on a 2-minute recording and commits its result.
 """
 from __future__ import annotations
 
@@ -50,7 +50,7 @@ def box() -> Box:
 
 
 def test_deploy_run_watch_rollback_on_the_box(box, tmp_path):
-    result = board_in_a_box(tmp_path, box, source=REPO, seconds=6.0, speed=0.2, profile=False, parity_windows=2, jetpack=False)
+    result = board_in_a_box(tmp_path, box, source=REPO, seconds=6.0, speed=0.1, profile=False, parity_windows=2, jetpack=False)
     daemon, deploy = result["daemon"], result["deploy"]
     assert result["box"]["init"] == "systemd", "the box booted no systemd: the unit was not run"
     assert daemon["expected_windows"] == 6 and daemon["every_window"], daemon
