@@ -332,7 +332,7 @@ def first_release_on_recording(box: Box, harness: Harness, source: Path, config:
     starts the service; without it the daemon is started by hand here."""
     bundle = load_bundle(source / "models" / "default")
     harness.start_watcher()
-    started = time.monotonic()
+    started, since = time.monotonic(), int(time.time())  # the box shares this clock
     deploy = {"first_s": round(make(source, "deploy", box, f"CONFIG={config}", log_path=work / "deploy1.log"), 1)}
     deploy["first"] = box.releases()[1]
     watchdog: dict = {"under": box.init}
@@ -357,7 +357,8 @@ def first_release_on_recording(box: Box, harness: Harness, source: Path, config:
             notify.close()
     if box.init == "systemd":
         box.ssh("systemctl stop neurit-edge.service", "stopping the service")
-        text = box.ssh("journalctl -u neurit-edge.service -o cat --no-pager", "journalctl")
+        # this run's journal only: an earlier release's service logged its own counts
+        text = box.ssh(f"journalctl -u neurit-edge.service -o cat --no-pager --since @{since}", "journalctl")
         after = watchdog["after_stream"]
         watchdog["held"] = (after.get("ActiveState") == "active" and after.get("NRestarts") == "0"
                             and after.get("WatchdogUSec") not in (None, "0", "infinity"))
@@ -366,19 +367,19 @@ def first_release_on_recording(box: Box, harness: Harness, source: Path, config:
     time.sleep(1.0)
     harness.stop("watcher")
     (work / "daemon.log").write_text(text)
-    stopped = re.search(r"stopped: (\d+) windows published; partial window of (\d+) samples dropped", text)
+    stops = re.findall(r"stopped: (\d+) windows published; partial window of (\d+) samples dropped", text)
     emulated = re.search(r"emulator done: (\d+) frames sent, (\d+) dropped", harness.log("emulator"))
     statuses = harness.messages("neurit.status/")
     last = statuses[-1] if statuses else {}
     seqs = sorted({m["seq"] for m in harness.messages("neurit.pose/")})
     frames = int(emulated.group(1)) if emulated else None
     expected = frames // bundle.window if frames is not None else None
-    published = int(stopped.group(1)) if stopped else None
+    published = int(stops[-1][0]) if stops else None
     missing = sorted(set(range(expected or 0)) - set(seqs))
     daemon = {"recording_s": seconds, "speed": speed, "streamed_after_s": round(streamed_s, 1),
               "frames_sent": frames, "frames_dropped_by_emulator": int(emulated.group(2)) if emulated else None,
               "expected_windows": expected, "windows_published": published,
-              "partial_window_samples": int(stopped.group(2)) if stopped else None,
+              "partial_window_samples": int(stops[-1][1]) if stops else None,
               "poses_received": len(seqs), "missing_seqs": missing[:20],
               "every_window": expected is not None and published == expected and not missing and len(seqs) == expected,
               "decoder": last.get("decoder"), "pipeline": last.get("pipeline"), "load": last.get("load"),
